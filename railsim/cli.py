@@ -1,2 +1,289 @@
-def main() -> int:
+"""The ``railsim`` console script.
+
+Each sub-command imports what it needs inside its function, so ``railsim --help`` stays fast
+and the library layers stay one-directional. Errors are one line naming the bad value: exit
+status 2 for usage errors (bad options, non-physical parameters, unwritable paths), 1 for
+failures; ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+
+
+class UsageError(Exception):
+    """A bad value given by the user: exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _progress(
+    total_label: str, enabled: bool
+) -> tuple[Callable[[int, int], None] | None, Callable[[], None]]:
+    """A tqdm bar on stderr driven by ``(done, total)`` calls."""
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=0, unit="sample", unit_scale=True, desc=total_label, file=sys.stderr, leave=False
+    )
+
+    def update(done: int, total: int) -> None:
+        if bar.total != total:
+            bar.total = total
+        bar.update(done - bar.n)
+
+    return update, bar.close
+
+
+def _parse_param(text: str) -> tuple[str, str]:
+    if "=" not in text:
+        raise UsageError(f"--param expects KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    return key.strip(), value.strip()
+
+
+def _apply_params(settings, overrides: Sequence[str]):
+    """``--param vehicle.wheelset.mass_kg=1300``: replace one dotted field of RunSettings."""
+    import dataclasses
+
+    for text in overrides:
+        key, raw = _parse_param(text)
+        path = key.split(".")
+
+        def replace(obj, path, raw=raw, key=key):
+            names = {f.name: f for f in dataclasses.fields(obj)}
+            if path[0] not in names:
+                raise UsageError(
+                    f"--param {key}: unknown field {path[0]!r} of {type(obj).__name__} "
+                    f"(fields: {', '.join(names)})"
+                )
+            current = getattr(obj, path[0])
+            if len(path) > 1:
+                if not dataclasses.is_dataclass(current):
+                    raise UsageError(f"--param {key}: {path[0]!r} has no sub-fields")
+                return dataclasses.replace(obj, **{path[0]: replace(current, path[1:])})
+            try:
+                value = type(current)(raw) if not isinstance(current, tuple) else current
+            except ValueError:
+                raise UsageError(
+                    f"--param {key}: {raw!r} is not a {type(current).__name__}"
+                ) from None
+            return dataclasses.replace(obj, **{path[0]: value})
+
+        settings = replace(settings, path)
+    return settings
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from railsim.controllers import make_controller
+    from railsim.params import ContactParams, RunSettings, SensorNoise
+    from railsim.run import record_run, summary
+
+    try:
+        settings = RunSettings(
+            model=args.model,
+            variation=args.variation,
+            track=args.track,
+            duration_s=args.duration,
+            seed=args.seed,
+            sample_rate_hz=args.fs,
+            internal_rate_hz=args.internal_rate if args.internal_rate else args.fs * 10,
+        )
+        if args.noise_free:
+            settings = _dc_replace(settings, noise=SensorNoise.none())
+        settings = _apply_params(settings, args.param)
+        options: dict[str, object] = {}
+        if args.controller == "nominal" and (args.nominal_f_wheel or args.nominal_conicity):
+            from railsim.params import NOMINAL_CONTACT
+
+            options["nominal"] = ContactParams.wheel(
+                args.nominal_f_wheel or NOMINAL_CONTACT.f11_N,
+                args.nominal_conicity or NOMINAL_CONTACT.conicity,
+            )
+        if args.controller == "self-tuning":
+            options["estimator"] = args.estimator
+            if args.redesign_hz:
+                options["redesign_hz"] = args.redesign_hz
+        elif args.estimator is not None:
+            raise UsageError("--estimator needs --controller self-tuning")
+        controller = make_controller(args.controller, **options)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    _check_writable(args.out)
+    update, close = _progress("simulate", not args.quiet)
+    try:
+        result = record_run(
+            settings,
+            controller,
+            args.out,
+            controller_name=args.controller,
+            controller_options={k: str(v) for k, v in options.items()},
+            progress=update,
+        )
+    finally:
+        close()
+    if not args.quiet:
+        stats = summary(result)
+        print(
+            f"wrote {args.out}: model {settings.model}, variation {settings.variation}, "
+            f"{settings.track} track, {settings.duration_s:g} s at {settings.sample_rate_hz:g} Hz, "
+            f"controller {args.controller}, seed {settings.seed}"
+        )
+        print("  " + ", ".join(f"{k} {v:.3g}" for k, v in stats.items()))
+        print(f"  look at it: railsim info {args.out}")
     return 0
+
+
+def _dc_replace(obj, **changes):
+    import dataclasses
+
+    return dataclasses.replace(obj, **changes)
+
+
+def _check_writable(path: str) -> None:
+    import os
+
+    directory = os.path.dirname(os.path.abspath(path)) or "."
+    if not os.path.isdir(directory):
+        raise UsageError(f"cannot write {path}: directory {directory} does not exist")
+    if not os.access(directory, os.W_OK):
+        raise UsageError(f"cannot write {path}: directory {directory} is not writable")
+    if os.path.isdir(path):
+        raise UsageError(f"cannot write {path}: it is a directory")
+
+
+def _time_range(args: argparse.Namespace) -> tuple[float | None, float | None]:
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        raise UsageError(f"--end ({args.end}) must be after --start ({args.start})")
+    return args.start, args.end
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from railsim.recording import format_info, log_info
+
+    info = log_info(args.log)
+    if args.json:
+        print(json.dumps(info, indent=2, default=str))
+    else:
+        print(format_info(info))
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from railsim.recording import export_table, log_info
+
+    _check_writable(args.out)
+    start, end = _time_range(args)
+    start_ns = end_ns = None
+    if start is not None or end is not None:
+        t0 = log_info(args.log)["start_ns"] or 0
+        start_ns = None if start is None else t0 + int(round(start * 1e9))
+        end_ns = None if end is None else t0 + int(round(end * 1e9))
+    table = export_table(args.log, topics=args.topic or None, start_ns=start_ns, end_ns=end_ns)
+    if args.out.endswith(".csv"):
+        table.write_csv(args.out)
+    else:
+        table.write_parquet(args.out)
+    print(f"wrote {args.out}: {table.height} rows, {table.width} columns")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The README's main job."""
+    from analysis.demo import run_demo
+
+    return run_demo(args.out, quiet=args.quiet)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="railsim", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("simulate", help="run one closed loop and record it to MCAP")
+    p.add_argument("--model", type=int, choices=(1, 2), default=1)
+    p.add_argument("--variation", choices=("A", "B"), default="A")
+    p.add_argument("--track", choices=("straight", "curved"), default="straight")
+    p.add_argument("--duration", type=float, default=120.0, metavar="SECONDS")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--controller", default="oracle", help="oracle, nominal, self-tuning, ...")
+    p.add_argument("--estimator", default=None, help="estimator of the self-tuning controller")
+    p.add_argument("--redesign-hz", type=float, default=None, help="self-tuning re-design rate")
+    p.add_argument("--fs", type=float, default=300.0, help="sensor and controller rate, Hz")
+    p.add_argument(
+        "--internal-rate", type=float, default=None, help="plant update rate, Hz (default 10 fs)"
+    )
+    p.add_argument("--noise-free", action="store_true", help="no sensor noise")
+    p.add_argument("--nominal-f-wheel", type=float, default=None, metavar="N")
+    p.add_argument("--nominal-conicity", type=float, default=None)
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a setting, e.g. vehicle.wheelset.mass_kg=1300 (repeatable)",
+    )
+    p.add_argument("--out", required=True, metavar="RUN.mcap")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("info", help="channels, counts, rates, duration and metadata of a log")
+    p.add_argument("log", metavar="RUN.mcap")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("export", help="a log as one tidy table (parquet or csv)")
+    p.add_argument("log", metavar="RUN.mcap")
+    p.add_argument("--out", required=True, metavar="RUN.parquet")
+    p.add_argument("--topic", action="append", default=[], help="only these topics (repeatable)")
+    p.add_argument("--start", type=float, default=None, help="seconds from the log start")
+    p.add_argument("--end", type=float, default=None, help="seconds from the log start")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser(
+        "demo", help="the main job: a recorded self-tuning run, replayed and reported"
+    )
+    p.add_argument("--out", default="out", metavar="DIR")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import os
+
+    # the matrices here are small: a multi-threaded BLAS only adds contention on few cores
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except UsageError as exc:
+        if debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the CLI's one-line contract
+        if debug:
+            raise
+        from railsim.errors import describe
+
+        print(f"error: {describe(exc)}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -79,8 +79,12 @@ class LinearModel:
         inputs = [f"u{i}" for i in range(n_u)] + [f"w{i}" for i in range(n_w)]
         inputs += [f"d{i}" for i in range(n_d)]
         return control.ss(
-            self.A, self.B, np.eye(n), np.zeros((n, n_u + n_w + n_d)),
-            inputs=inputs, outputs=list(self.state_names),
+            self.A,
+            self.B,
+            np.eye(n),
+            np.zeros((n, n_u + n_w + n_d)),
+            inputs=inputs,
+            outputs=list(self.state_names),
         )
 
     def reduced(self) -> tuple[np.ndarray, np.ndarray]:

@@ -21,7 +21,9 @@ def _positive(obj: object, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-            raise ValueError(f"{type(obj).__name__}.{name} must be a positive finite number, got {value!r}")
+            raise ValueError(
+                f"{type(obj).__name__}.{name} must be a positive finite number, got {value!r}"
+            )
 
 
 def _non_negative(obj: object, *names: str) -> None:
@@ -202,7 +204,9 @@ class TrackSettings:
         _non_negative(self, "roughness_m")
         _positive(self, "min_wavelength_m", "max_wavelength_m")
         if self.psd_form not in ("standard", "printed"):
-            raise ValueError(f"TrackSettings.psd_form must be 'standard' or 'printed', got {self.psd_form!r}")
+            raise ValueError(
+                f"TrackSettings.psd_form must be 'standard' or 'printed', got {self.psd_form!r}"
+            )
         if self.min_wavelength_m >= self.max_wavelength_m:
             raise ValueError(
                 f"TrackSettings.min_wavelength_m ({self.min_wavelength_m}) must be below "
@@ -216,20 +220,29 @@ class CurveSettings:
 
     Attributes
     ----------
-    radius_m : R of the constant-radius section. Assumption: 1500 m (NOTES.md).
-    cant_rad : θc of the constant-radius section. Assumption: 7° (NOTES.md).
+    radius_m : R of the constant-radius section. Assumption: 5000 m, a radius a 300 km/h line
+        uses. The notes' published choice, 1500 m with 7°, is kept as :meth:`published`: at
+        83 m/s it has a cant deficiency v²/R − g θc of 3.4 m/s², over three times what
+        high-speed lines allow (about 1 m/s²), so it is not the default.
+    cant_rad : θc of the constant-radius section. Assumption: 150 mm of cant over a 1.5 m
+        contact-point spacing, asin(0.1) = 5.74°; cant deficiency 0.40 m/s² at 83 m/s.
     straight_m : length of straight before the transition.
     transition_m : length over which curvature and cant rise linearly to their full values.
     """
 
-    radius_m: float = 1500.0
-    cant_rad: float = math.radians(7.0)
+    radius_m: float = 5000.0
+    cant_rad: float = math.asin(0.1)
     straight_m: float = 400.0
     transition_m: float = 600.0
 
     def __post_init__(self) -> None:
         _positive(self, "radius_m")
         _non_negative(self, "cant_rad", "straight_m", "transition_m")
+
+    @classmethod
+    def published(cls) -> CurveSettings:
+        """The 1500 m, 7° curve of the reading notes' published choice."""
+        return cls(radius_m=1500.0, cant_rad=math.radians(7.0))
 
 
 MODELS = (1, 2)
@@ -277,22 +290,33 @@ class RunSettings:
         if self.variation not in VARIATIONS:
             raise ValueError(f"RunSettings.variation must be 'A' or 'B', got {self.variation!r}")
         if self.track not in TRACKS:
-            raise ValueError(f"RunSettings.track must be 'straight' or 'curved', got {self.track!r}")
+            raise ValueError(
+                f"RunSettings.track must be 'straight' or 'curved', got {self.track!r}"
+            )
         if self.track == "curved" and self.model == 1:
             raise ValueError(
                 "RunSettings.track='curved' needs model=2: Model 1 is a wheelset tied to ground"
             )
-        _positive(self, "duration_s", "sample_rate_hz", "internal_rate_hz", "parameter_update_s", "block_s")
+        _positive(
+            self,
+            "duration_s",
+            "sample_rate_hz",
+            "internal_rate_hz",
+            "parameter_update_s",
+            "block_s",
+        )
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"RunSettings.seed must be a non-negative integer, got {self.seed!r}")
         ratio = self.internal_rate_hz / self.sample_rate_hz
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(
-                f"RunSettings.internal_rate_hz ({self.internal_rate_hz}) must be an integer multiple "
-                f"of sample_rate_hz ({self.sample_rate_hz})"
+                f"RunSettings.internal_rate_hz ({self.internal_rate_hz}) must be an integer "
+                f"multiple of sample_rate_hz ({self.sample_rate_hz})"
             )
         if self.n_samples < 2:
-            raise ValueError(f"RunSettings.duration_s ({self.duration_s}) gives fewer than 2 samples")
+            raise ValueError(
+                f"RunSettings.duration_s ({self.duration_s}) gives fewer than 2 samples"
+            )
 
     @property
     def oversample(self) -> int:

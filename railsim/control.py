@@ -1,0 +1,293 @@
+"""LQR design for Model 1 and Model 2, with a guard that keeps the last good gain.
+
+The cost of Eq. 12 weighs the lateral displacement relative to the track and the yaw angle of
+each wheelset:
+
+    J = ∫ (y_LQᵀ Q y_LQ + uᵀ R u) dt,   y_LQ = [y − y_t, ψ] (Model 1) or
+    y_LQ = [y_F − y_tF, ψ_F, y_R − y_tR, ψ_R] (Model 2),
+
+with the paper's weights Q = diag(5, 10), R = 1e−12 (Model 1) and Q = diag(5, 10, 5, 10),
+R = diag(1e−12, 1e−12) (Model 2). The control law is u = −K x_s (Eq. 13–14) on the
+stabilisable states x_s (all but the track integrators y_t, which no input reaches; NOTES.md
+correction 10). The paper's Eq. 15 is the differential Riccati equation; with slowly varying
+estimates the algebraic solution at each re-design is used.
+
+Two designs are offered: ``"continuous"`` (the algebraic Riccati equation of the continuous
+plant, as in the paper) and ``"sampled"`` (the exact sampled-data equivalent of the same
+continuous cost for a torque held over each sample period, from Van Loan's block exponential,
+solved with the discrete Riccati equation). Either gain is applied through a zero-order hold
+at fs, so the guard checks the *sampled* closed loop.
+
+References
+----------
+Van Loan, C. F. (1978). Computing integrals involving the matrix exponential. IEEE TAC 23(3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+from railsim.models import LinearModel, build_model
+from railsim.params import F_WHEEL_RANGE_N, ContactParams, VehicleParams
+
+#: Indices, in the stabilisable state, of the outputs y_LQ that Q weighs.
+LQ_OUTPUTS = {1: (1, 3), 2: (1, 3, 5, 7)}
+PAPER_Q = {1: (5.0, 10.0), 2: (5.0, 10.0, 5.0, 10.0)}
+PAPER_R = 1.0e-12
+DESIGN_METHODS = ("continuous", "sampled")
+
+
+@dataclass(frozen=True)
+class LqrWeights:
+    """Weights of Eq. 12.
+
+    Attributes
+    ----------
+    q : diagonal of Q, one entry per element of y_LQ (m⁻² for displacements, rad⁻² for angles).
+    r : diagonal entry of R for each torque, (N m)⁻².
+    """
+
+    q: tuple[float, ...]
+    r: float = PAPER_R
+
+    def __post_init__(self) -> None:
+        if any(not np.isfinite(v) or v < 0 for v in self.q):
+            raise ValueError(f"LqrWeights.q must be non-negative and finite, got {self.q!r}")
+        if not (np.isfinite(self.r) and self.r > 0):
+            raise ValueError(f"LqrWeights.r must be positive, got {self.r!r}")
+
+    @classmethod
+    def paper(cls, model: int) -> LqrWeights:
+        """The paper's weights for Model 1 or Model 2."""
+        return cls(q=PAPER_Q[model], r=PAPER_R)
+
+
+@dataclass(frozen=True)
+class LqrDesign:
+    """A state-feedback gain and the closed loop it gives.
+
+    Attributes
+    ----------
+    K : (n_u, n_s) gain on the stabilisable states, u = −K x_s.
+    continuous_poles : eigenvalues of A − B K of the design plant (1/s).
+    sampled_poles : eigenvalues of Φ − Γ K with the torque held over T (dimensionless).
+    method : ``"continuous"`` or ``"sampled"``.
+    """
+
+    K: np.ndarray
+    continuous_poles: np.ndarray
+    sampled_poles: np.ndarray
+    method: str
+
+    @property
+    def sampled_spectral_radius(self) -> float:
+        return float(np.max(np.abs(self.sampled_poles)))
+
+
+def state_weight(model: int, weights: LqrWeights) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q_x, R)`` on the stabilisable states: Q_x = C_LQᵀ Q C_LQ."""
+    n_s, n_u = (4, 1) if model == 1 else (12, 2)
+    outputs = LQ_OUTPUTS[model]
+    if len(weights.q) != len(outputs):
+        raise ValueError(
+            f"Model {model} needs {len(outputs)} entries of Q (one per y_LQ), got {len(weights.q)}"
+        )
+    Q = np.zeros((n_s, n_s))
+    for idx, q in zip(outputs, weights.q, strict=True):
+        Q[idx, idx] = q
+    return Q, weights.r * np.eye(n_u)
+
+
+def zoh(A: np.ndarray, B: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation: Φ = e^{AT}, Γ = ∫₀ᵀ e^{Aτ} dτ B."""
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    E = scipy.linalg.expm(M * T)
+    return E[:n, :n], E[:n, n:]
+
+
+def sampled_cost(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, T: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Exact discrete equivalent of ∫ xᵀQx + uᵀRu over one held sample (Van Loan 1978).
+
+    Returns
+    -------
+    Phi, Gamma, Q_d, R_d, N_d : with the per-sample cost xᵀQ_d x + 2 xᵀN_d u + uᵀR_d u.
+    """
+    n, m = B.shape
+    At = np.zeros((n + m, n + m))
+    At[:n, :n] = A
+    At[:n, n:] = B
+    Qt = scipy.linalg.block_diag(Q, R)
+    k = n + m
+    M = np.zeros((2 * k, 2 * k))
+    M[:k, :k] = -At.T
+    M[:k, k:] = Qt
+    M[k:, k:] = At
+    E = scipy.linalg.expm(M * T)
+    G22 = E[k:, k:]
+    W = G22.T @ E[:k, k:]
+    W = 0.5 * (W + W.T)
+    return G22[:n, :n], G22[:n, n:], W[:n, :n], W[n:, n:], W[:n, n:]
+
+
+def design_lqr(
+    plant: LinearModel,
+    model: int,
+    weights: LqrWeights,
+    sample_period_s: float,
+    method: str = "continuous",
+) -> LqrDesign:
+    """Design the LQR of Eq. 12–14 on the stabilisable states of ``plant``.
+
+    Parameters
+    ----------
+    plant : the (estimated) model the gain is designed for.
+    model : 1 or 2, which fixes the y_LQ of Eq. 12.
+    weights : :class:`LqrWeights`, e.g. ``LqrWeights.paper(model)``.
+    sample_period_s : T, the period the gain is applied at through a zero-order hold.
+    method : ``"continuous"`` (CARE, the paper) or ``"sampled"`` (DARE of the exact
+        sampled-data cost).
+
+    Raises
+    ------
+    ValueError : an unknown method; numpy/scipy ``LinAlgError`` if the Riccati solve fails.
+    """
+    if method not in DESIGN_METHODS:
+        raise ValueError(f"LQR method must be one of {DESIGN_METHODS}, got {method!r}")
+    A, B = plant.reduced()
+    Q, R = state_weight(model, weights)
+    if method == "continuous":
+        # Eq. 15 at steady state: AᵀP + PA − P B R⁻¹ Bᵀ P + Q = 0;  K = R⁻¹ Bᵀ P (Eq. 14)
+        P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        K = np.linalg.solve(R, B.T @ P)
+        Phi, Gamma = zoh(A, B, sample_period_s)
+    else:
+        Phi, Gamma, Qd, Rd, Nd = sampled_cost(A, B, Q, R, sample_period_s)
+        P = scipy.linalg.solve_discrete_are(Phi, Gamma, Qd, Rd, s=Nd)
+        # K = (R_d + Γᵀ P Γ)⁻¹ (Γᵀ P Φ + N_dᵀ)
+        K = np.linalg.solve(Rd + Gamma.T @ P @ Gamma, Gamma.T @ P @ Phi + Nd.T)
+    return LqrDesign(
+        K=K,
+        continuous_poles=np.linalg.eigvals(A - B @ K),
+        sampled_poles=np.linalg.eigvals(Phi - Gamma @ K),
+        method=method,
+    )
+
+
+@dataclass(frozen=True)
+class GuardSettings:
+    """What the guard accepts before a gain may reach the actuator.
+
+    Attributes
+    ----------
+    f_range_N : plausible range of f11 and f22; outside it an estimate is refused.
+        Default: twice as wide as the paper's [5, 10] MN on each side in ratio, [2.5, 20] MN.
+    conicity_range : plausible range of λ. Default [0.01, 1.0].
+    max_spectral_radius : the sampled closed loop of the design plant must have every pole
+        inside this radius (strictly below 1 gives a stability margin). Default 0.999.
+    """
+
+    f_range_N: tuple[float, float] = (F_WHEEL_RANGE_N[0] / 2.0, F_WHEEL_RANGE_N[1] * 2.0)
+    conicity_range: tuple[float, float] = (0.01, 1.0)
+    max_spectral_radius: float = 0.999
+
+    def __post_init__(self) -> None:
+        lo, hi = self.f_range_N
+        if not (0 < lo < hi):
+            raise ValueError(
+                f"GuardSettings.f_range_N must satisfy 0 < lo < hi, got {self.f_range_N!r}"
+            )
+        lo, hi = self.conicity_range
+        if not (0 < lo < hi):
+            raise ValueError(
+                "GuardSettings.conicity_range must satisfy 0 < lo < hi, "
+                f"got {self.conicity_range!r}"
+            )
+        if not (0 < self.max_spectral_radius <= 1):
+            raise ValueError(
+                "GuardSettings.max_spectral_radius must be in (0, 1], "
+                f"got {self.max_spectral_radius!r}"
+            )
+
+
+@dataclass
+class GainGuard:
+    """Designs gains from (estimated) contact parameters and refuses unsafe ones.
+
+    A proposal is refused, and the last good gain kept, when any estimate is non-finite,
+    non-positive or outside the plausible ranges, when the Riccati solve fails, or when the
+    sampled closed loop of the design plant is not stable within the margin. Every refusal is
+    counted by reason.
+    """
+
+    model: int
+    vehicle: VehicleParams
+    sample_period_s: float
+    weights: LqrWeights
+    method: str = "continuous"
+    settings: GuardSettings = field(default_factory=GuardSettings)
+    design: LqrDesign | None = None
+    accepted: int = 0
+    refusals: dict[str, int] = field(default_factory=dict)
+
+    def _refuse(self, reason: str) -> tuple[bool, str]:
+        self.refusals[reason] = self.refusals.get(reason, 0) + 1
+        return False, reason
+
+    def check_contacts(self, contacts: tuple[ContactParams, ...]) -> str | None:
+        """The reason these estimates are implausible, or None if they are plausible."""
+        f_lo, f_hi = self.settings.f_range_N
+        c_lo, c_hi = self.settings.conicity_range
+        for c in contacts:
+            for name, value, lo, hi in (
+                ("f11", c.f11_N, f_lo, f_hi),
+                ("f22", c.f22_N, f_lo, f_hi),
+                ("conicity", c.conicity, c_lo, c_hi),
+            ):
+                if not (np.isfinite(value) and lo <= value <= hi):
+                    return f"implausible {name}"
+        return None
+
+    def propose(self, values: tuple[tuple[float, float, float], ...]) -> tuple[bool, str]:
+        """Try a design from ``(f11_N, f22_N, conicity)`` per wheelset.
+
+        Returns
+        -------
+        (accepted, reason) : reason is ``"ok"`` or why the gain was refused.
+        """
+        for f11, f22, lam in values:
+            if not all(np.isfinite(v) and v > 0 for v in (f11, f22, lam)):
+                return self._refuse("non-physical estimate")
+        contacts = tuple(ContactParams(f11, f22, lam) for f11, f22, lam in values)
+        reason = self.check_contacts(contacts)
+        if reason is not None:
+            return self._refuse(reason)
+        try:
+            plant = build_model(self.model, self.vehicle, contacts)
+            design = design_lqr(plant, self.model, self.weights, self.sample_period_s, self.method)
+        except (np.linalg.LinAlgError, ValueError):
+            return self._refuse("riccati failed")
+        if not np.all(np.isfinite(design.K)):
+            return self._refuse("riccati failed")
+        if design.sampled_spectral_radius >= self.settings.max_spectral_radius:
+            return self._refuse("unstable sampled loop")
+        self.design = design
+        self.accepted += 1
+        return True, "ok"
+
+    @property
+    def refused(self) -> int:
+        return sum(self.refusals.values())
+
+    @property
+    def K(self) -> np.ndarray:
+        if self.design is None:
+            raise RuntimeError("no gain has been accepted yet")
+        return self.design.K

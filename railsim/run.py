@@ -1,0 +1,115 @@
+"""A recorded run: settings in, MCAP log out, with every parameter as metadata."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+from collections.abc import Callable
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+import numpy as np
+
+from railsim.controllers import Controller
+from railsim.params import RunSettings
+from railsim.simulate import RunResult, simulate
+
+
+def settings_dict(settings: RunSettings) -> dict[str, Any]:
+    """Every setting and parameter, nested as in the dataclasses."""
+    return dataclasses.asdict(settings)
+
+
+def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, str]:
+    """``{"vehicle.wheelset.mass_kg": "1250.0", ...}``: the MCAP metadata form (strings)."""
+    out: dict[str, str] = {}
+    for key, value in d.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = repr(value) if isinstance(value, float) else str(value)
+    return out
+
+
+def settings_from_dict(d: dict[str, Any]) -> RunSettings:
+    """Inverse of :func:`settings_dict` (for a configuration read back from a log)."""
+    from railsim import params
+
+    def build(cls: type, values: dict[str, Any]) -> Any:
+        kwargs = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in values:
+                continue
+            v = values[f.name]
+            sub = {
+                "vehicle": params.VehicleParams,
+                "wheelset": params.WheelsetParams,
+                "suspension": params.SuspensionParams,
+                "body": params.BodyParams,
+                "track_settings": params.TrackSettings,
+                "curve": params.CurveSettings,
+                "noise": params.SensorNoise,
+            }.get(f.name)
+            kwargs[f.name] = build(sub, v) if sub is not None and isinstance(v, dict) else v
+        return cls(**kwargs)
+
+    return build(RunSettings, d)
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("railsim", "numpy", "scipy", "control", "mcap"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+
+
+def record_run(
+    settings: RunSettings,
+    controller: Controller,
+    out: str | os.PathLike,
+    *,
+    controller_name: str,
+    controller_options: dict[str, str] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> RunResult:
+    """Simulate and record to ``out``; a failed run leaves no file behind.
+
+    The log carries the metadata records ``run`` (every setting, flattened), ``controller``
+    and ``versions``, and the attachment ``config.json`` (the full configuration, which
+    :func:`settings_from_dict` turns back into :class:`RunSettings`).
+    """
+    from railsim.recording import SCHEMA_VERSION, Recorder
+
+    config = {
+        "schema_version": SCHEMA_VERSION,
+        "settings": settings_dict(settings),
+        "controller": {"name": controller_name, **(controller_options or {})},
+        "versions": versions(),
+    }
+    metadata = {
+        "run": flatten(config["settings"]),
+        "controller": {k: str(v) for k, v in config["controller"].items()},
+        "versions": config["versions"],
+    }
+    attachments = {"config.json": json.dumps(config, indent=2, sort_keys=True).encode()}
+    with Recorder(out, metadata=metadata, attachments=attachments) as rec:
+        return simulate(settings, controller, sink=rec, progress=progress)
+
+
+def summary(result: RunResult) -> dict[str, float]:
+    """A few numbers worth printing after a run (rms of the controlled outputs, peak torque)."""
+    out: dict[str, float] = {}
+    for ws in result.settings.wheelsets:
+        s = result.state(ws)
+        out[f"{ws}_rms_lateral_displacement_mm"] = float(np.sqrt(np.mean(s[:, 1] ** 2)) * 1e3)
+        out[f"{ws}_rms_yaw_angle_mrad"] = float(np.sqrt(np.mean(s[:, 3] ** 2)) * 1e3)
+        out[f"{ws}_peak_torque_kN_m"] = float(
+            np.max(np.abs(result.u[:, result.wheelset_index(ws)])) / 1e3
+        )
+    return out

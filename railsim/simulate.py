@@ -1,0 +1,468 @@
+"""The closed-loop simulation: one loop that takes its parts and holds no physics itself.
+
+Plant update
+------------
+Between two changes of the true parameters the plant ``ẋ = A x + B_u u + B_w w + B_d d`` is
+discretised exactly (zero-order hold) at the internal step h = 1/internal_rate, with the torque
+held over each controller sample T = M h and the track velocity w and curve inputs d held over
+each internal step. Over one sample this is, exactly,
+
+    x_{k+1} = Φ_h^M x_k + Γ_u u_k + Σ_{j<M} Φ_h^{M−1−j} (B_w,h w_{kM+j} + B_d,h d_{kM+j}),
+
+and the exogenous sum is computed for a whole segment at once, so the per-sample loop is a
+matrix-vector product, the sensor read-out and the controller call.
+
+Everything random comes from one :class:`numpy.random.Generator` seeded with the run's seed:
+the track irregularity first, then the sensor noise, so the same settings give the same run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numba
+import numpy as np
+import scipy.linalg
+
+from railsim import scenarios, track
+from railsim.controllers import Controller, Event
+from railsim.models import (
+    BODY_OFFSET,
+    WHEELSET_OFFSET,
+    LinearModel,
+    build_model,
+)
+from railsim.params import ContactParams, RunSettings
+
+
+class Sink(Protocol):
+    """Where a run's samples go (the MCAP recorder satisfies it)."""
+
+    def add_topic(self, topic: str, fields: tuple[str, ...] | list[str]) -> None: ...
+
+    def write(self, topic: str, t_ns: np.ndarray, columns: dict[str, np.ndarray]) -> None: ...
+
+    def write_event(self, t_ns: int, kind: str, **fields: object) -> None: ...
+
+
+STATE_FIELDS = ("lateral_velocity_m_s", "lateral_displacement_m", "yaw_rate_rad_s", "yaw_angle_rad")
+
+
+@dataclass
+class RunResult:
+    """A run's samples at fs, kept in memory.
+
+    Attributes
+    ----------
+    t_s : (N,) sample times.
+    t_ns : (N,) sample times in integer nanoseconds, ``round(k·1e9/fs)``.
+    x : (N, n) true state at each sample.
+    z : (N, n_s) measured stabilisable state (what the controller saw).
+    u : (N, n_u) torque applied over [t_k, t_k + T).
+    truth : (N, n_ws, 3) true f11_N, f22_N, conicity of each wheelset.
+    track_velocity : (N, n_ws) mean track lateral velocity over the sample (m/s).
+    curve : (N, n_ws, 2) curvature (1/m) and cant (rad) at each wheelset.
+    records : controller channels, topic -> (N, n_fields).
+    events : controller events.
+    """
+
+    settings: RunSettings
+    t_s: np.ndarray
+    t_ns: np.ndarray
+    x: np.ndarray
+    z: np.ndarray
+    u: np.ndarray
+    truth: np.ndarray
+    track_velocity: np.ndarray
+    curve: np.ndarray
+    records: dict[str, np.ndarray] = field(default_factory=dict)
+    events: list[Event] = field(default_factory=list)
+
+    def wheelset_index(self, wheelset: str) -> int:
+        return self.settings.wheelsets.index(wheelset)
+
+    def state(self, wheelset: str) -> np.ndarray:
+        """(N, 4) true [ẏ, y − y_t, ψ̇, ψ] of a wheelset (or ``"body"``)."""
+        o = BODY_OFFSET if wheelset == "body" else WHEELSET_OFFSET[wheelset]
+        return self.x[:, o : o + 4]
+
+    def measured(self, wheelset: str) -> np.ndarray:
+        """(N, 4) measured [ẏ, y − y_t, ψ̇, ψ] of a wheelset (or ``"body"``)."""
+        o = BODY_OFFSET if wheelset == "body" else WHEELSET_OFFSET[wheelset]
+        return self.z[:, o : o + 4]
+
+    def track_displacement(self, wheelset: str) -> np.ndarray:
+        n = self.x.shape[1]
+        return self.x[:, n - len(self.settings.wheelsets) + self.wheelset_index(wheelset)]
+
+
+def contact_schedule(settings: RunSettings) -> tuple[np.ndarray, np.ndarray]:
+    """When the plant is re-discretised and the true parameters in force from then on.
+
+    Returns
+    -------
+    starts : (n_seg,) sample indices at which a new set of true parameters takes effect
+        (the first is 0).
+    values : (n_seg, n_ws, 3) f11_N, f22_N, conicity per wheelset from each start on.
+
+    Notes
+    -----
+    The rear wheelset reaches every point of the track 2 l_B / v after the front one, so it
+    sees the same profile delayed by that much. Steps (Variation A) take effect at the first
+    sample at or after the step time; drift (Variation B) is re-sampled every
+    ``parameter_update_s``.
+    """
+    n, fs = settings.n_samples, settings.sample_rate_hz
+    delays = _delays(settings)
+    if settings.variation == "A":
+        times = [0.0]
+        for d in delays:
+            times.extend(float(t) + d for t in scenarios.step_times("A", settings.duration_s))
+        starts = np.unique(np.ceil(np.asarray(times) * fs - 1e-9).astype(np.int64))
+    else:
+        every = max(1, round(settings.parameter_update_s * fs))
+        starts = np.arange(0, n, every, dtype=np.int64)
+    starts = starts[starts < n]
+    t = starts / fs
+    values = np.empty((len(starts), len(delays), 3))
+    for i, d in enumerate(delays):
+        f, lam = scenarios.contact_profile(
+            settings.variation, np.maximum(t - d, 0.0), settings.duration_s
+        )
+        values[:, i, 0] = f
+        values[:, i, 1] = f
+        values[:, i, 2] = lam
+    return starts, values
+
+
+def _delays(settings: RunSettings) -> tuple[float, ...]:
+    return (0.0,) if settings.model == 1 else (0.0, settings.vehicle.rear_delay_s)
+
+
+@dataclass(frozen=True)
+class Segment:
+    """The exact sampled plant between two parameter changes."""
+
+    Phi: np.ndarray  # Φ_h^M
+    Gamma_u: np.ndarray  # torque held over T
+    Phi_h: np.ndarray
+    B_exo_h: np.ndarray  # [B_w,h, B_d,h] held over h
+
+
+def discretise(plant: LinearModel, h: float, oversample: int) -> Segment:
+    """Exact ZOH discretisation at the internal step h and over one sample M h."""
+    n = plant.n_states
+    B = plant.B
+    M = np.zeros((n + B.shape[1], n + B.shape[1]))
+    M[:n, :n] = plant.A
+    M[:n, n:] = B
+    E = scipy.linalg.expm(M * h)
+    Phi_h, B_h = E[:n, :n], E[:n, n:]
+    n_u = plant.B_u.shape[1]
+    # torque held over M internal steps: Γ_u = Σ_j Φ_h^j B_u,h
+    Phi = np.eye(n)
+    Gamma_u = np.zeros((n, n_u))
+    for _ in range(oversample):
+        Gamma_u = Phi_h @ Gamma_u + B_h[:, :n_u]
+        Phi = Phi_h @ Phi
+    return Segment(Phi=Phi, Gamma_u=Gamma_u, Phi_h=Phi_h, B_exo_h=B_h[:, n_u:])
+
+
+def exogenous_response(seg: Segment, exo: np.ndarray, oversample: int) -> np.ndarray:
+    """Σ_j Φ_h^{M−1−j} B_exo,h e_{kM+j} for every sample of a segment.
+
+    Parameters
+    ----------
+    exo : (K·M, n_exo) exogenous inputs held over each internal step.
+
+    Returns
+    -------
+    (K, n) contribution to x_{k+1}.
+    """
+    K = exo.shape[0] // oversample
+    n = seg.Phi_h.shape[0]
+    G = np.empty((oversample, n, seg.B_exo_h.shape[1]))
+    G[-1] = seg.B_exo_h
+    for j in range(oversample - 2, -1, -1):
+        G[j] = seg.Phi_h @ G[j + 1]
+    return np.einsum("jni,kji->kn", G, exo.reshape(K, oversample, -1))
+
+
+def simulate(
+    settings: RunSettings,
+    controller: Controller,
+    sink: Sink | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    fast: bool = True,
+) -> RunResult:
+    """Run one closed loop and return its samples.
+
+    Parameters
+    ----------
+    settings : the run.
+    controller : anything satisfying :class:`~railsim.controllers.Controller`.
+    sink : optional, receives the samples block by block while the run goes (see
+        ``docs/log-format.md`` for the topics); a run killed midway leaves every block written.
+    progress : optional ``progress(done_samples, total_samples)`` callback, called per block.
+    fast : run fixed-gain stretches (a controller whose :func:`fixed_gain` is not None) in the
+        compiled loop; ``False`` keeps the plain Python loop, the reference the compiled one is
+        tested against.
+    """
+    rng = np.random.default_rng(settings.seed)
+    vehicle, model = settings.vehicle, settings.model
+    n_ws = len(settings.wheelsets)
+    N, M, T = settings.n_samples, settings.oversample, settings.sample_period_s
+    h = 1.0 / settings.internal_rate_hz
+    delays = _delays(settings)
+
+    # Track irregularity (drawn first) and curve inputs, on the internal grid.
+    irr = track.irregularity(
+        settings.track_settings, vehicle.speed_m_s, N * T, settings.internal_rate_hz, delays, rng
+    )
+    t_int = np.arange(N * M) * h
+    if settings.track == "curved":
+        curve_int = [
+            track.curve_profile(settings.curve, vehicle.speed_m_s, t_int, d) for d in delays
+        ]
+    else:
+        curve_int = [track.straight_profile(t_int) for _ in delays]
+    w_int = irr.velocity_m_s[:, : N * M].T  # (N·M, n_ws)
+    if model == 2:
+        # d = [1/R_F, 1/R_R, θ_cF, θ_cR]
+        d_int = np.column_stack(
+            [curve_int[0][0], curve_int[1][0], curve_int[0][1], curve_int[1][1]]
+        )
+        exo_int = np.hstack([w_int, d_int])
+    else:
+        exo_int = w_int
+
+    starts, values = contact_schedule(settings)
+    ends = np.append(starts[1:], N)
+
+    # Sensor noise (drawn second).
+    plant0 = build_model(model, vehicle, _contacts(values[0]))
+    stab = np.asarray(plant0.stabilisable)
+    sigma = _noise_vector(settings, len(stab))
+    noise = rng.standard_normal((N, len(stab))) * sigma
+
+    n = plant0.n_states
+    x = np.zeros(n)
+    x[n - n_ws :] = irr.displacement_m[:, 0]  # wheelsets start centred on the track
+    n_u = plant0.B_u.shape[1]
+
+    X = np.empty((N, n))
+    Z = np.empty((N, len(stab)))
+    U = np.empty((N, n_u))
+    truth = np.empty((N, n_ws, 3))
+    controller.start(settings)
+    records = {ch.topic: np.empty((N, len(ch.fields))) for ch in controller.channels}
+    events: list[Event] = []
+    writer = _BlockWriter(settings, controller, sink) if sink is not None else None
+    u = np.zeros(n_u)
+    block = max(1, round(settings.block_s * settings.sample_rate_hz))
+    next_flush = block
+
+    for s0, s1, vals in zip(starts, ends, values, strict=True):
+        contacts = _contacts(vals)
+        seg = discretise(build_model(model, vehicle, contacts), h, M)
+        exo = exogenous_response(seg, exo_int[s0 * M : s1 * M], M)
+        truth[s0:s1] = vals
+        controller.on_parameters(s0 * T, contacts)
+        Phi, Gamma_u = seg.Phi, seg.Gamma_u
+        k = s0
+        while k < s1:
+            k_end = min(s1, next_flush)
+            gain = fixed_gain(controller) if fast else None
+            if gain is not None:
+                # compiled path: u = −K z until the next parameter change (oracle, nominal)
+                x, u = _fixed_gain_loop(
+                    x, Phi, Gamma_u, gain, stab, noise, exo, X, Z, U, s0, k, k_end
+                )
+            else:
+                for j in range(k, k_end):
+                    zk = x[stab] + noise[j]
+                    u = np.asarray(controller.step(j * T, zk, u), dtype=float).reshape(n_u)
+                    X[j] = x
+                    Z[j] = zk
+                    U[j] = u
+                    for topic, value in zip(records, controller.record(), strict=True):
+                        records[topic][j] = value
+                    # exact ZOH update over one sample
+                    x = Phi @ x + Gamma_u @ u + exo[j - s0]
+            k = k_end
+            if k == next_flush or k == N:
+                new_events = controller.drain_events()
+                events.extend(new_events)
+                if writer is not None:
+                    writer.flush(
+                        next_flush - block, k, X, Z, U, truth, irr, curve_int, records, new_events
+                    )
+                if progress is not None:
+                    progress(k, N)
+                next_flush += block
+
+    t_s = np.arange(N) * T
+    track_velocity = irr.velocity_m_s[:, : N * M].reshape(n_ws, N, M).mean(axis=2).T
+    curve = np.stack([np.column_stack([c[0][::M], c[1][::M]]) for c in curve_int], axis=1)[:N]
+    return RunResult(
+        settings=settings,
+        t_s=t_s,
+        t_ns=sample_times_ns(settings),
+        x=X,
+        z=Z,
+        u=U,
+        truth=truth,
+        track_velocity=track_velocity,
+        curve=curve,
+        records=records,
+        events=events,
+    )
+
+
+def fixed_gain(controller: Controller) -> np.ndarray | None:
+    """The constant gain K of a controller whose law is u = −K z until the next parameter change.
+
+    Controllers opt in with a ``fixed_gain()`` method; a controller with channels to record or
+    with internal dynamics (the self-tuning LQR) returns None and runs sample by sample.
+    """
+    getter = getattr(controller, "fixed_gain", None)
+    return None if getter is None else getter()
+
+
+@numba.njit(cache=True)
+def _fixed_gain_loop(x, Phi, Gamma_u, K, stab, noise, exo, X, Z, U, s0, k0, k1):  # pragma: no cover
+    n, n_u, n_s = x.shape[0], K.shape[0], stab.shape[0]
+    x = x.copy()
+    u = np.zeros(n_u)
+    z = np.empty(n_s)
+    for k in range(k0, k1):
+        for i in range(n_s):
+            z[i] = x[stab[i]] + noise[k, i]
+        for r in range(n_u):
+            acc = 0.0
+            for i in range(n_s):
+                acc -= K[r, i] * z[i]
+            u[r] = acc
+        X[k] = x
+        Z[k] = z
+        U[k] = u
+        xn = np.empty(n)
+        for r in range(n):
+            acc = exo[k - s0, r]
+            for c in range(n):
+                acc += Phi[r, c] * x[c]
+            for c in range(n_u):
+                acc += Gamma_u[r, c] * u[c]
+            xn[r] = acc
+        x = xn
+    return x, u
+
+
+def sample_times_ns(settings: RunSettings) -> np.ndarray:
+    """``t_k = round(k·1e9/fs)`` in integer nanoseconds."""
+    k = np.arange(settings.n_samples, dtype=np.int64)
+    return np.round(k * (1e9 / settings.sample_rate_hz)).astype(np.int64)
+
+
+def _contacts(vals: np.ndarray) -> tuple[ContactParams, ...]:
+    return tuple(ContactParams(float(a), float(b), float(c)) for a, b, c in vals)
+
+
+def _noise_vector(settings: RunSettings, n_s: int) -> np.ndarray:
+    nz = settings.noise
+    per = [nz.lateral_velocity_m_s, nz.lateral_displacement_m, nz.yaw_rate_rad_s, nz.yaw_angle_rad]
+    return np.array(per * (n_s // 4))
+
+
+class _BlockWriter:
+    """Hands each block of samples to the sink, topic by topic."""
+
+    def __init__(self, settings: RunSettings, controller: Controller, sink: Sink) -> None:
+        self.settings, self.sink = settings, sink
+        self.t_ns = sample_times_ns(settings)
+        self.channels = controller.channels
+        for ws in settings.wheelsets:
+            sink.add_topic(f"/{ws}/yaw_rate", ("yaw_rate_rad_s",))
+            sink.add_topic(
+                f"/{ws}/states", ("lateral_velocity_m_s", "lateral_displacement_m", "yaw_angle_rad")
+            )
+            sink.add_topic(f"/{ws}/torque", ("torque_N_m",))
+            sink.add_topic(f"/{ws}/track", ("track_irregularity_m", "track_velocity_m_s"))
+            sink.add_topic(f"/{ws}/truth", ("f11_N", "f22_N", "conicity"))
+            sink.add_topic(f"/{ws}/true_states", tuple(f"true_{f}" for f in STATE_FIELDS))
+            if settings.track == "curved":
+                sink.add_topic(f"/{ws}/curve", ("curvature_1_m", "cant_rad"))
+        if settings.model == 2:
+            sink.add_topic("/body/states", STATE_FIELDS)
+            sink.add_topic("/body/true_states", tuple(f"true_{f}" for f in STATE_FIELDS))
+        for ch in controller.channels:
+            sink.add_topic(ch.topic, ch.fields)
+
+    def flush(self, a, b, X, Z, U, truth, irr, curve_int, records, events) -> None:
+        s, sink, t = self.settings, self.sink, self.t_ns[a:b]
+        M, n = s.oversample, X.shape[1]
+        n_ws = len(s.wheelsets)
+        for i, ws in enumerate(s.wheelsets):
+            o = WHEELSET_OFFSET[ws]
+            sink.write(f"/{ws}/yaw_rate", t, {"yaw_rate_rad_s": Z[a:b, o + 2]})
+            sink.write(
+                f"/{ws}/states",
+                t,
+                {
+                    "lateral_velocity_m_s": Z[a:b, o],
+                    "lateral_displacement_m": Z[a:b, o + 1],
+                    "yaw_angle_rad": Z[a:b, o + 3],
+                },
+            )
+            sink.write(f"/{ws}/torque", t, {"torque_N_m": U[a:b, i]})
+            vel = irr.velocity_m_s[i, a * M : b * M].reshape(b - a, M).mean(axis=1)
+            sink.write(
+                f"/{ws}/track",
+                t,
+                {"track_irregularity_m": X[a:b, n - n_ws + i], "track_velocity_m_s": vel},
+            )
+            sink.write(
+                f"/{ws}/truth",
+                t,
+                {
+                    "f11_N": truth[a:b, i, 0],
+                    "f22_N": truth[a:b, i, 1],
+                    "conicity": truth[a:b, i, 2],
+                },
+            )
+            sink.write(
+                f"/{ws}/true_states",
+                t,
+                {f"true_{f}": X[a:b, o + j] for j, f in enumerate(STATE_FIELDS)},
+            )
+            if s.track == "curved":
+                kappa, cant = curve_int[i]
+                sink.write(
+                    f"/{ws}/curve",
+                    t,
+                    {
+                        "curvature_1_m": kappa[a * M : b * M : M],
+                        "cant_rad": cant[a * M : b * M : M],
+                    },
+                )
+        if s.model == 2:
+            o = BODY_OFFSET
+            sink.write("/body/states", t, {f: Z[a:b, o + j] for j, f in enumerate(STATE_FIELDS)})
+            sink.write(
+                "/body/true_states",
+                t,
+                {f"true_{f}": X[a:b, o + j] for j, f in enumerate(STATE_FIELDS)},
+            )
+        for topic, arr in records.items():
+            fields = next(ch.fields for ch in self.channels if ch.topic == topic)
+            sink.write(topic, t, {f: arr[a:b, j] for j, f in enumerate(fields)})
+        for ev in events:
+            sink.write_event(
+                int(round(ev.t_s * 1e9)),
+                ev.kind,
+                message=ev.message,
+                wheelset=ev.wheelset,
+                **ev.extra,
+            )

@@ -1,0 +1,276 @@
+"""Track inputs: the random lateral irregularity (Eq. 3) and the curved-track geometry.
+
+The irregularity is one band-limited Gaussian realisation of the track's lateral displacement
+``y_t``, synthesised by the spectral (FFT) method and seen by every wheelset, each delayed by
+the time it takes to reach the same point of track (the rear wheelset ``2 l_B / v`` after the
+front one, NOTES.md correction 4). The curve is a straight, a clothoid transition with a
+linear cant ramp, and a constant-radius canted curve. See ``docs/track.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import fft as sp_fft
+
+from railsim.params import CurveSettings, TrackSettings
+
+#: The FFT period holds at least this many periods of the longest wavelength kept, so the
+#: frequency spacing is a tenth of the band's lower edge or finer even for short runs.
+MIN_PERIODS_OF_LONGEST_WAVELENGTH = 10
+
+
+@dataclass(frozen=True)
+class TrackIrregularity:
+    """Lateral track irregularity at each wheelset, on the simulator's internal grid.
+
+    Attributes
+    ----------
+    internal_rate_hz : 1/h, rate of the grid ``t_j = j h``, j = 0..N.
+    displacement_m : (n_wheelsets, N + 1), y_t(t_j) in m at each wheelset.
+    velocity_m_s : (n_wheelsets, N), ``(y_t[j+1] − y_t[j]) / h`` in m/s: the track velocity
+        held over step j (zero-order-hold input), whose integral over the step is exactly the
+        displacement increment.
+    """
+
+    internal_rate_hz: float
+    displacement_m: np.ndarray
+    velocity_m_s: np.ndarray
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.internal_rate_hz) and self.internal_rate_hz > 0):
+            raise ValueError(
+                "TrackIrregularity.internal_rate_hz must be positive, "
+                f"got {self.internal_rate_hz!r}"
+            )
+        if self.displacement_m.ndim != 2 or self.displacement_m.shape[1] < 2:
+            raise ValueError(
+                "TrackIrregularity.displacement_m must have shape (n_wheelsets, N + 1) with N ≥ 1, "
+                f"got {self.displacement_m.shape}"
+            )
+        n_ws, n_points = self.displacement_m.shape
+        if self.velocity_m_s.shape != (n_ws, n_points - 1):
+            raise ValueError(
+                f"TrackIrregularity.velocity_m_s must have shape {(n_ws, n_points - 1)}, "
+                f"got {self.velocity_m_s.shape}"
+            )
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """(N + 1,) grid times ``t_j = j / internal_rate_hz`` in s."""
+        return np.arange(self.displacement_m.shape[1]) / self.internal_rate_hz
+
+
+def band_hz(settings: TrackSettings, speed_m_s: float) -> tuple[float, float]:
+    """Temporal frequency band kept, ``(v / max_wavelength, v / min_wavelength)`` in Hz.
+
+    Parameters
+    ----------
+    settings : the irregularity settings (wavelengths in m).
+    speed_m_s : v, forward speed in m/s.
+
+    Raises
+    ------
+    ValueError
+        If ``speed_m_s`` is not a positive finite number.
+    """
+    if not (math.isfinite(speed_m_s) and speed_m_s > 0):
+        raise ValueError(f"speed_m_s must be a positive finite number, got {speed_m_s!r}")
+    # f = v n, with n = 1 / wavelength in cycles/m
+    return speed_m_s / settings.max_wavelength_m, speed_m_s / settings.min_wavelength_m
+
+
+def velocity_psd(settings: TrackSettings, speed_m_s: float, f_hz: np.ndarray) -> np.ndarray:
+    """One-sided target PSD of the track lateral velocity ẏ_t, in (m/s)²/Hz.
+
+    Parameters
+    ----------
+    settings : roughness A (m), ``psd_form`` and the wavelength band.
+    speed_m_s : v, forward speed in m/s.
+    f_hz : temporal frequencies in Hz, any shape.
+
+    Returns
+    -------
+    np.ndarray
+        Same shape as ``f_hz``; zero outside the band ``[v / max_wavelength, v / min_wavelength]``.
+
+    Raises
+    ------
+    ValueError
+        If ``speed_m_s`` is not a positive finite number.
+
+    Notes
+    -----
+    Standard form (NOTES.md correction 5): the spatial displacement PSD ``S(n) = A / n²``
+    becomes ``S_y(f) = S(f / v) / v = A v / f²`` in time, and the velocity PSD is
+    ``(2π f)² S_y(f) = (2π)² A v``: white. Printed form (the paper's Eq. 3 as printed):
+    ``(2π)² A v² / f``.
+    """
+    f = np.asarray(f_hz, dtype=float)
+    f_low, f_high = band_hz(settings, speed_m_s)
+    in_band = (f >= f_low) & (f <= f_high)
+    A, v = settings.roughness_m, speed_m_s
+    if settings.psd_form == "standard":
+        # Eq. 3, standard form: (2π)² A v
+        level = np.full(f.shape, (2.0 * np.pi) ** 2 * A * v)
+    else:
+        # Eq. 3 as printed: (2π)² A v² / f
+        level = (2.0 * np.pi) ** 2 * A * v**2 / np.where(in_band, f, 1.0)
+    return np.where(in_band, level, 0.0)
+
+
+def displacement_psd(settings: TrackSettings, speed_m_s: float, f_hz: np.ndarray) -> np.ndarray:
+    """One-sided target PSD of the track lateral displacement y_t, in m²/Hz.
+
+    ``velocity_psd / (2π f)²``; zero outside the band (so also at f = 0). Parameters, returns
+    and errors as :func:`velocity_psd`.
+    """
+    f = np.asarray(f_hz, dtype=float)
+    s_v = velocity_psd(settings, speed_m_s, f)
+    # S_y(f) = S_v(f) / (2π f)²
+    return np.where(s_v > 0, s_v / np.where(s_v > 0, 2.0 * np.pi * f, 1.0) ** 2, 0.0)
+
+
+def _n_steps(duration_s: float, internal_rate_hz: float) -> int:
+    """N = ⌈duration · rate⌉, forgiving floating-point excess of a whole number of steps."""
+    x = duration_s * internal_rate_hz
+    return round(x) if abs(x - round(x)) < 1e-6 else math.ceil(x)
+
+
+def irregularity(
+    settings: TrackSettings,
+    speed_m_s: float,
+    duration_s: float,
+    internal_rate_hz: float,
+    delays_s: Sequence[float],
+    rng: np.random.Generator,
+) -> TrackIrregularity:
+    """Synthesise one realisation of the lateral track irregularity, delayed at each wheelset.
+
+    Parameters
+    ----------
+    settings : roughness A (m), ``psd_form`` and wavelength band of the target PSD.
+    speed_m_s : v, forward speed in m/s.
+    duration_s : the grid covers ``[0, N h]`` with N = ⌈duration_s / h⌉ steps of
+        h = 1 / internal_rate_hz.
+    internal_rate_hz : 1/h in Hz; must exceed twice the top of the band.
+    delays_s : τ_i ≥ 0 per wheelset in s: wheelset i sees ``y_t(t − τ_i)``. Front: 0; rear of
+        Model 2: ``2 l_B / v``.
+    rng : the run's generator; exactly one call, ``rng.standard_normal((2, M // 2 + 1))``.
+
+    Returns
+    -------
+    TrackIrregularity
+        Displacement (n_wheelsets, N + 1) and held velocity (n_wheelsets, N).
+
+    Raises
+    ------
+    ValueError
+        If duration or rate is not positive, the rate does not resolve the band, ``delays_s`` is
+        empty or a delay is negative or not finite.
+
+    Notes
+    -----
+    Spectral method on a periodic grid of M points, M = next fast FFT length of at least
+    ``N + 1 + ⌈max τ / h⌉`` (the whole stretch of track seen, ``[−max τ, N h]``, fits in one
+    period, so no wheelset sees a stretch twice) and of at least
+    ``MIN_PERIODS_OF_LONGEST_WAVELENGTH · max_wavelength / (v h)``. With ``f_k = k / (M h)``
+    and ``z_k = a_k + i b_k``, a, b ~ N(0, 1),
+
+    ``Y_k = sqrt(S_y(f_k) M / (4 h)) z_k``,  so ``E|Y_k|² = S_y(f_k) M / (2 h)``
+
+    and the periodogram ``2 |Y_k|² h / M`` has expectation ``S_y(f_k)``: the one-sided PSD of
+    ``y = irfft(Y)`` is the target in the band and zero outside it (no DC, nothing at Nyquist),
+    and ``E[y²] = Σ_k S_y(f_k) Δf``. Wheelset i gets ``irfft(Y_k e^{−i 2π f_k τ_i})``: the
+    band-limited (trigonometric) interpolant of the same realisation evaluated at ``t − τ_i``,
+    exact whether or not τ_i is a multiple of h. The held velocity is the finite difference of
+    the displacement; its PSD is the target times ``sinc²(f h)`` (``1 − 1.4e-4`` at 27.7 Hz and
+    3 kHz). The random numbers drawn depend only on M, so the standard and printed forms with
+    the same seed share their phases.
+    """
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration_s must be a positive finite number, got {duration_s!r}")
+    if not (math.isfinite(internal_rate_hz) and internal_rate_hz > 0):
+        raise ValueError(
+            f"internal_rate_hz must be a positive finite number, got {internal_rate_hz!r}"
+        )
+    if len(delays_s) == 0:
+        raise ValueError("delays_s must hold one delay per wheelset, got none")
+    delays = np.asarray(delays_s, dtype=float)
+    if not np.all(np.isfinite(delays) & (delays >= 0)):
+        raise ValueError(f"delays_s must be non-negative finite numbers, got {list(delays_s)!r}")
+    f_low, f_high = band_hz(settings, speed_m_s)
+    if f_high >= internal_rate_hz / 2:
+        raise ValueError(
+            f"internal_rate_hz ({internal_rate_hz}) must exceed twice the top of the band "
+            f"({f_high:.4g} Hz = v / min_wavelength_m)"
+        )
+    h = 1.0 / internal_rate_hz
+    n_steps = _n_steps(duration_s, internal_rate_hz)
+    n_min = max(
+        n_steps + 1 + math.ceil(float(delays.max()) * internal_rate_hz),
+        math.ceil(MIN_PERIODS_OF_LONGEST_WAVELENGTH * internal_rate_hz / f_low),
+    )
+    M = sp_fft.next_fast_len(n_min, real=True)
+    f = sp_fft.rfftfreq(M, h)
+    # E|Y_k|² = S_y(f_k) M / (2 h); zero at DC and Nyquist, which lie outside the band
+    z = rng.standard_normal((2, f.size))
+    Y = np.sqrt(displacement_psd(settings, speed_m_s, f) * M / (4.0 * h)) * (z[0] + 1j * z[1])
+    # delay τ_i: Y_k e^{−i 2π f_k τ_i}
+    Y_i = Y[None, :] * np.exp(-2j * np.pi * f[None, :] * delays[:, None])
+    y = sp_fft.irfft(Y_i, n=M, axis=-1)[:, : n_steps + 1]
+    # velocity held over step j: (y[j+1] − y[j]) / h
+    velocity = np.diff(y, axis=-1) * internal_rate_hz
+    return TrackIrregularity(
+        internal_rate_hz=internal_rate_hz, displacement_m=y, velocity_m_s=velocity
+    )
+
+
+def curve_profile(
+    curve: CurveSettings, speed_m_s: float, t_s: np.ndarray, delay_s: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Curvature and cant seen by a wheelset on the straight–transition–curve layout.
+
+    Parameters
+    ----------
+    curve : radius R (m), cant θc (rad), straight and transition lengths (m).
+    speed_m_s : v, forward speed in m/s.
+    t_s : times in s, any shape.
+    delay_s : τ ≥ 0, the wheelset is at track position ``s = v (t − τ)``.
+
+    Returns
+    -------
+    curvature_1_m, cant_rad : np.ndarray
+        Same shape as ``t_s``.
+
+    Raises
+    ------
+    ValueError
+        If ``speed_m_s`` is not positive or ``delay_s`` is negative or not finite.
+
+    Notes
+    -----
+    With ``r(s) = clip((s − straight_m) / transition_m, 0, 1)`` (a step at ``straight_m`` if
+    ``transition_m`` is 0): curvature ``r(s) / R`` (clothoid: curvature linear in length) and
+    cant ``r(s) θc`` (linear ramp). Straight for ``s < straight_m``, including s < 0.
+    """
+    if not (math.isfinite(speed_m_s) and speed_m_s > 0):
+        raise ValueError(f"speed_m_s must be a positive finite number, got {speed_m_s!r}")
+    if not (math.isfinite(delay_s) and delay_s >= 0):
+        raise ValueError(f"delay_s must be a non-negative finite number, got {delay_s!r}")
+    # s = v (t − τ)
+    s = speed_m_s * (np.asarray(t_s, dtype=float) - delay_s)
+    if curve.transition_m > 0:
+        ramp = np.clip((s - curve.straight_m) / curve.transition_m, 0.0, 1.0)
+    else:
+        ramp = (s >= curve.straight_m).astype(float)
+    return ramp / curve.radius_m, ramp * curve.cant_rad
+
+
+def straight_profile(t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Curvature (1/m) and cant (rad) of straight level track: zeros shaped like ``t_s``."""
+    t = np.asarray(t_s, dtype=float)
+    return np.zeros(t.shape), np.zeros(t.shape)
