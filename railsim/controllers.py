@@ -36,7 +36,7 @@ class Event:
     t_s: float
     kind: str
     message: str
-    wheelset: str = ""
+    wheelset: str | None = None
     extra: dict[str, float | str] = field(default_factory=dict)
 
 

@@ -278,7 +278,7 @@ class RunSettings:
     sample_rate_hz: float = 300.0
     internal_rate_hz: float = 3000.0
     parameter_update_s: float = 0.1
-    block_s: float = 0.1
+    block_s: float = 1.0
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     track_settings: TrackSettings = field(default_factory=TrackSettings)
     curve: CurveSettings = field(default_factory=CurveSettings)

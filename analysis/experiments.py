@@ -1,0 +1,590 @@
+"""Declarative experiment definitions: a TOML file of cells, checked before any run starts.
+
+A *cell* is one test condition of the paper: a table, an estimator with its settings, a model,
+a variation, a track, a sampling rate, a run length and the m runs (seeds) to average over.
+The schema (``docs/metrics.md`` has it with an example)::
+
+    [experiment]                 # optional; name defaults to the file's stem
+    name = "paper"
+    description = "..."
+
+    [defaults]                   # any cell key but `name`; a cell's own value wins,
+    model = 1                    # `overrides` are merged key by key
+    fs_hz = 300
+
+    [[cell]]
+    table = "Table 2"            # required, str
+    name = "LSE, fs sweep"       # optional label
+    estimator = "lse"            # required, a registry name (KNOWN_ESTIMATORS by default)
+    model = 1                    # 1 | 2
+    variation = ["A", "B"]       # "A" | "B"
+    track = "straight"           # "straight" | "curved" (curved needs model 2)
+    fs_hz = [100, 300, 500]      # > 0
+    lf = 3                       # int >= 1 (may also be given in overrides)
+    duration_s = 120             # > 0
+    runs = 10                    # int >= 1, default 10
+    seeds = [0, 1, ...]          # distinct ints >= 0, default range(runs); len == runs
+    redesign_hz = 10             # optional, > 0: LQR re-design rate
+    eps_min_paper = 0.08         # optional, >= 0: the paper's absolute ε_min (lae, lae-vff)
+    kappa_paper = 0.08           # optional, >= 0: the paper's absolute κ (lae-vff)
+    eps_min_scale = "paper"      # with a *_paper threshold: the estimator maps it to its scaling
+    overrides = { mu = 0.99 }    # free-form estimator settings, passed to the registry
+
+*Sweeps*: ``variation``, ``fs_hz``, ``lf``, ``eps_min`` and ``eps_min_paper`` may be lists;
+a cell expands to their product (in that order). ``eps_min`` at cell level is the same as
+``overrides.eps_min``. Known override keys are checked here: ``lf`` int >= 1, ``eps_min`` >= 0
+(lae, lae-vff), ``mu`` in (0, 1] (lse, lae), ``kappa`` >= 0, ``mu1``, ``mu2`` in (0, 1]
+(lae-vff); others pass through to the estimator registry. Any problem raises
+:class:`ExperimentError` naming the file, the cell and the key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import tomllib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+
+#: registry names accepted by default.
+KNOWN_ESTIMATORS: tuple[str, ...] = ("lse", "lae", "lae-vff")
+#: keys a cell may give as a list, expanded to the product in this order.
+SWEEPABLE: tuple[str, ...] = ("variation", "fs_hz", "lf", "eps_min", "eps_min_paper")
+#: values of ``eps_min_scale``: ``"paper"`` = the estimator maps the paper's absolute
+#: thresholds (``eps_min_paper``, ``kappa_paper``) to its own signal scaling.
+EPS_MIN_SCALES: tuple[str, ...] = ("paper",)
+#: defaults of the cell keys that have one (the paper's m = 10, fs = 300 Hz, l_f = 3).
+CELL_DEFAULTS: dict[str, Any] = {
+    "model": 1,
+    "track": "straight",
+    "fs_hz": 300.0,
+    "lf": 3,
+    "duration_s": 120.0,
+    "runs": 10,
+}
+#: override keys this module checks, and the estimators they apply to.
+KNOWN_OVERRIDES: dict[str, tuple[str, ...]] = {
+    "lf": KNOWN_ESTIMATORS,
+    "eps_min": ("lae", "lae-vff"),
+    "mu": ("lse", "lae"),
+    "kappa": ("lae-vff",),
+    "mu1": ("lae-vff",),
+    "mu2": ("lae-vff",),
+}
+_PAPER_THRESHOLDS: dict[str, tuple[str, ...]] = {
+    "eps_min_paper": ("lae", "lae-vff"),
+    "kappa_paper": ("lae-vff",),
+}
+_CELL_KEYS = (
+    "table",
+    "name",
+    "estimator",
+    "model",
+    "variation",
+    "track",
+    "fs_hz",
+    "lf",
+    "eps_min",
+    "duration_s",
+    "runs",
+    "seeds",
+    "redesign_hz",
+    "eps_min_paper",
+    "kappa_paper",
+    "eps_min_scale",
+    "overrides",
+)
+_TOP_KEYS = ("experiment", "defaults", "cell")
+_EXPERIMENT_KEYS = ("name", "description")
+#: descriptor columns :func:`with_cell_descriptors` adds, with their types.
+DESCRIPTOR_SCHEMA: dict[str, pl.DataType] = {
+    "table": pl.String(),
+    "cell": pl.String(),
+    "estimator": pl.String(),
+    "model": pl.Int64(),
+    "variation": pl.String(),
+    "track": pl.String(),
+    "fs_hz": pl.Float64(),
+    "lf": pl.Int64(),
+    "eps_min_paper": pl.Float64(),
+    "kappa_paper": pl.Float64(),
+    "duration_s": pl.Float64(),
+}
+
+
+class ExperimentError(ValueError):
+    """An experiment file that cannot be run: the message names the file, cell and key."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One test condition: m runs of one estimator on one scenario.
+
+    Attributes
+    ----------
+    table : the paper table it belongs to, e.g. ``"Table 2"``.
+    estimator : estimator registry name (``"lse"``, ``"lae"``, ``"lae-vff"``).
+    model : 1 (wheelset) or 2 (two-axle vehicle).
+    variation : ``"A"`` (steps) or ``"B"`` (drift).
+    track : ``"straight"`` or ``"curved"``.
+    fs_hz : sampling rate fs, Hz.
+    lf : LIF window length l_f (in sample periods, as in the paper's p = n·l_f + 1).
+    duration_s : run length, s.
+    seeds : one seed per run; m = ``len(seeds)``.
+    overrides : estimator settings as sorted ``(key, value)`` pairs, ``lf`` excluded.
+    name : optional label.
+    redesign_hz : LQR re-design rate, Hz, or None for the runner's default.
+    eps_min_paper, kappa_paper : the paper's absolute thresholds, or None.
+    eps_min_scale : how the estimator reads them (``"paper"``), None without them.
+    """
+
+    table: str
+    estimator: str
+    model: int
+    variation: str
+    track: str
+    fs_hz: float
+    lf: int
+    duration_s: float
+    seeds: tuple[int, ...]
+    overrides: tuple[tuple[str, Any], ...] = ()
+    name: str | None = None
+    redesign_hz: float | None = None
+    eps_min_paper: float | None = None
+    kappa_paper: float | None = None
+    eps_min_scale: str | None = None
+    source: str = field(default="<memory>", compare=False)
+
+    @property
+    def runs(self) -> int:
+        """m, the number of runs."""
+        return len(self.seeds)
+
+    def _content(self) -> dict[str, Any]:
+        return {
+            "estimator": self.estimator,
+            "model": self.model,
+            "variation": self.variation,
+            "track": self.track,
+            "fs_hz": self.fs_hz,
+            "lf": self.lf,
+            "duration_s": self.duration_s,
+            "seeds": list(self.seeds),
+            "overrides": [list(kv) for kv in self.overrides],
+            "redesign_hz": self.redesign_hz,
+            "eps_min_paper": self.eps_min_paper,
+            "kappa_paper": self.kappa_paper,
+            "eps_min_scale": self.eps_min_scale,
+        }
+
+    def _slug(self) -> str:
+        parts = [
+            self.estimator,
+            f"m{self.model}",
+            self.track,
+            self.variation,
+            f"fs{self.fs_hz:g}",
+            f"lf{self.lf}",
+        ]
+        if self.eps_min_paper is not None:
+            parts.append(f"eps{self.eps_min_paper:g}")
+        return "_".join(parts)
+
+    @property
+    def run_key(self) -> str:
+        """Stable id of what is simulated and estimated (everything but table and name):
+        cells of different tables with the same run_key can share their runs."""
+        digest = _digest(self._content())
+        return f"{self._slug()}_{digest}"
+
+    @property
+    def key(self) -> str:
+        """Stable id of the cell (table + run_key), e.g.
+        ``table-2_lse_m1_straight_A_fs300_lf3_1a2b3c4d``."""
+        digest = _digest({"table": self.table, **self._content()})
+        return f"{_slugify(self.table)}_{self._slug()}_{digest}"
+
+    def estimator_options(self) -> dict[str, Any]:
+        """Settings for the estimator registry: ``lf`` and the overrides."""
+        return {"lf": self.lf, **dict(self.overrides)}
+
+    def descriptors(self) -> dict[str, Any]:
+        """The cell's descriptor columns (:data:`DESCRIPTOR_SCHEMA`) as a dict."""
+        return {
+            "table": self.table,
+            "cell": self.key,
+            "estimator": self.estimator,
+            "model": self.model,
+            "variation": self.variation,
+            "track": self.track,
+            "fs_hz": self.fs_hz,
+            "lf": self.lf,
+            "eps_min_paper": self.eps_min_paper,
+            "kappa_paper": self.kappa_paper,
+            "duration_s": self.duration_s,
+        }
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A named, ordered set of cells; cell keys are unique."""
+
+    name: str
+    cells: tuple[Cell, ...]
+    description: str = ""
+    source: str = field(default="<memory>", compare=False)
+
+    def tables(self) -> tuple[str, ...]:
+        """The tables, in the order they first appear."""
+        return tuple(dict.fromkeys(c.table for c in self.cells))
+
+    def cell(self, key: str) -> Cell:
+        """The cell with this key; KeyError if none."""
+        for c in self.cells:
+            if c.key == key:
+                return c
+        raise KeyError(key)
+
+
+def _digest(content: Mapping[str, Any]) -> str:
+    return hashlib.sha1(json.dumps(content, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def _slugify(text: str) -> str:
+    return "-".join("".join(ch if ch.isalnum() else " " for ch in text.lower()).split())
+
+
+class _Where:
+    """Where a value comes from, for error messages."""
+
+    def __init__(self, source: str, index: int | None = None, label: str | None = None):
+        self.source, self.index, self.label = source, index, label
+
+    def error(self, key: str, problem: str) -> ExperimentError:
+        cell = ""
+        if self.index is not None:
+            cell = f" cell {self.index}" + (f" ({self.label})" if self.label else "")
+        elif self.label:
+            cell = f" [{self.label}]"
+        return ExperimentError(f"{self.source}:{cell} key {key!r}: {problem}")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _number(
+    where: _Where, key: str, value: Any, *, low: float, low_open: bool, high: float | None = None
+) -> float:
+    if not _is_number(value) or not math.isfinite(value):
+        raise where.error(key, f"must be a finite number, got {value!r}")
+    bad_low = value <= low if low_open else value < low
+    if bad_low or (high is not None and value > high):
+        bracket = "(" if low_open else "["
+        upper = f"{high:g}]" if high is not None else "∞)"
+        raise where.error(key, f"must be in {bracket}{low:g}, {upper}, got {value!r}")
+    return float(value)
+
+
+def _integer(where: _Where, key: str, value: Any, *, low: int) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise where.error(key, f"must be an integer, got {value!r}")
+    if value < low:
+        raise where.error(key, f"must be >= {low}, got {value!r}")
+    return value
+
+
+def _choice(where: _Where, key: str, value: Any, choices: Sequence[Any]) -> Any:
+    if isinstance(value, bool) or value not in choices:
+        valid = ", ".join(repr(c) for c in choices)
+        raise where.error(key, f"must be one of {valid}, got {value!r}")
+    return value
+
+
+def _string(where: _Where, key: str, value: Any) -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise where.error(key, f"must be a non-empty string, got {value!r}")
+    return value
+
+
+def _check_override(where: _Where, key: str, value: Any) -> Any:
+    name = f"overrides.{key}"
+    if key == "lf":
+        return _integer(where, name, value, low=1)
+    if key in ("eps_min", "kappa"):
+        return _number(where, name, value, low=0.0, low_open=False)
+    if key in ("mu", "mu1", "mu2"):
+        return _number(where, name, value, low=0.0, low_open=True, high=1.0)
+    return value
+
+
+def _build_cell(where: _Where, spec: Mapping[str, Any], estimators: Sequence[str]) -> Cell:
+    """One cell from a fully expanded spec (defaults merged, no lists left)."""
+    for key in ("table", "estimator", "variation"):
+        if key not in spec:
+            raise where.error(key, "is required")
+    table = _string(where, "table", spec["table"])
+    name = None if spec.get("name") is None else _string(where, "name", spec["name"])
+    estimator = _choice(where, "estimator", spec["estimator"], estimators)
+    model = _choice(where, "model", spec["model"], (1, 2))
+    variation = _choice(where, "variation", spec["variation"], ("A", "B"))
+    track = _choice(where, "track", spec["track"], ("straight", "curved"))
+    if track == "curved" and model != 2:
+        raise where.error("track", "'curved' needs model = 2 (Model 1 is tied to ground)")
+    fs_hz = _number(where, "fs_hz", spec["fs_hz"], low=0.0, low_open=True)
+    duration_s = _number(where, "duration_s", spec["duration_s"], low=0.0, low_open=True)
+
+    overrides = dict(spec["overrides"])
+    for key, value in overrides.items():
+        overrides[key] = _check_override(where, key, value)
+        if key in KNOWN_OVERRIDES and estimator not in KNOWN_OVERRIDES[key]:
+            raise where.error(f"overrides.{key}", f"does not apply to estimator {estimator!r}")
+        if isinstance(value, Mapping | list):
+            raise where.error(f"overrides.{key}", f"must be a scalar, got {value!r}")
+    lf = _integer(where, "lf", spec["lf"], low=1)
+    if spec.get("eps_min") is not None:
+        if estimator not in KNOWN_OVERRIDES["eps_min"]:
+            raise where.error("eps_min", f"does not apply to estimator {estimator!r}")
+        overrides["eps_min"] = _check_override(where, "eps_min", spec["eps_min"])
+
+    thresholds: dict[str, float | None] = {}
+    for key, applies in _PAPER_THRESHOLDS.items():
+        value = spec.get(key)
+        if value is not None:
+            if estimator not in applies:
+                raise where.error(key, f"does not apply to estimator {estimator!r}")
+            value = _number(where, key, value, low=0.0, low_open=False)
+            absolute = key.removesuffix("_paper")
+            if absolute in overrides:
+                raise where.error(key, f"conflicts with overrides.{absolute}: give one of them")
+        thresholds[key] = value
+    has_paper = any(v is not None for v in thresholds.values())
+    scale = spec.get("eps_min_scale")
+    if scale is not None:
+        scale = _choice(where, "eps_min_scale", scale, EPS_MIN_SCALES)
+        if not has_paper:
+            raise where.error("eps_min_scale", "needs eps_min_paper or kappa_paper")
+    elif has_paper:
+        scale = "paper"
+
+    redesign = spec.get("redesign_hz")
+    if redesign is not None:
+        redesign = _number(where, "redesign_hz", redesign, low=0.0, low_open=True)
+
+    seeds_raw = spec.get("seeds")
+    runs_raw = spec.get("runs")
+    if seeds_raw is None:
+        runs = _integer(where, "runs", runs_raw, low=1)
+        seeds: tuple[int, ...] = tuple(range(runs))
+    else:
+        if not isinstance(seeds_raw, list) or not seeds_raw:
+            raise where.error("seeds", f"must be a non-empty list of integers, got {seeds_raw!r}")
+        seeds = tuple(_integer(where, "seeds", s, low=0) for s in seeds_raw)
+        if len(set(seeds)) != len(seeds):
+            raise where.error("seeds", f"must be distinct, got {list(seeds)}")
+        if spec["_runs_in_entry"] and runs_raw != len(seeds):
+            raise where.error("runs", f"is {runs_raw!r} but seeds has {len(seeds)} entries")
+
+    return Cell(
+        table=table,
+        estimator=estimator,
+        model=model,
+        variation=variation,
+        track=track,
+        fs_hz=fs_hz,
+        lf=lf,
+        duration_s=duration_s,
+        seeds=seeds,
+        overrides=tuple(sorted(overrides.items())),
+        name=name,
+        redesign_hz=redesign,
+        eps_min_paper=thresholds["eps_min_paper"],
+        kappa_paper=thresholds["kappa_paper"],
+        eps_min_scale=scale,
+        source=where.source,
+    )
+
+
+def _check_keys(where: _Where, table: Mapping[str, Any], allowed: Iterable[str]) -> None:
+    allowed = tuple(allowed)
+    for key in table:
+        if key not in allowed:
+            raise where.error(key, f"is not a known key; valid: {', '.join(allowed)}")
+
+
+def expand(
+    entry: Mapping[str, Any],
+    defaults: Mapping[str, Any] | None = None,
+    *,
+    source: str = "<memory>",
+    index: int = 0,
+    estimators: Sequence[str] = KNOWN_ESTIMATORS,
+) -> tuple[Cell, ...]:
+    """The cells of one ``[[cell]]`` entry: defaults merged, sweeps expanded to their product.
+
+    Parameters
+    ----------
+    entry : the entry as parsed from TOML.
+    defaults : the file's ``[defaults]``; :data:`CELL_DEFAULTS` fill what neither gives.
+    source, index : file and entry position, for error messages.
+    estimators : accepted estimator names.
+
+    Returns
+    -------
+    tuple[Cell, ...]
+        One cell per combination of the swept values, in :data:`SWEEPABLE` order.
+
+    Raises
+    ------
+    ExperimentError
+        Unknown key, bad type, value out of range, or an inconsistency; the message names the
+        file, the entry (index, table) and the key.
+    """
+    defaults = dict(defaults or {})
+    if not isinstance(entry, Mapping):
+        raise _Where(source, index).error("cell", f"must be a table, got {entry!r}")
+    label = entry.get("table") if isinstance(entry.get("table"), str) else None
+    where = _Where(source, index, label)
+    _check_keys(where, entry, _CELL_KEYS)
+    spec: dict[str, Any] = {**CELL_DEFAULTS, **defaults, **entry}
+    overrides: dict[str, Any] = {}
+    for table in (defaults, entry):  # the cell's own values win over the defaults'
+        level_overrides = table.get("overrides", {})
+        if not isinstance(level_overrides, Mapping):
+            raise where.error("overrides", f"must be a table, got {level_overrides!r}")
+        # lf and eps_min may be given directly or in overrides, not both at one level
+        for key in ("lf", "eps_min"):
+            if key in table and key in level_overrides:
+                raise where.error(key, f"is given both as {key} and as overrides.{key}")
+            if key in table or key in level_overrides:
+                spec[key] = table[key] if key in table else level_overrides[key]
+        overrides.update({k: v for k, v in level_overrides.items() if k not in ("lf", "eps_min")})
+    spec["overrides"] = overrides
+    spec["_runs_in_entry"] = "runs" in entry
+
+    swept: list[tuple[str, list[Any]]] = []
+    for key in SWEEPABLE:
+        value = spec.get(key)
+        if isinstance(value, list):
+            if not value:
+                raise where.error(key, "sweep list is empty")
+            if len(set(map(repr, value))) != len(value):
+                raise where.error(key, f"sweep list has repeated values: {value!r}")
+            swept.append((key, value))
+    for key, value in spec.items():
+        if key not in SWEEPABLE and key not in ("seeds", "overrides") and isinstance(value, list):
+            raise where.error(key, f"cannot be a list (sweepable: {', '.join(SWEEPABLE)})")
+    cells = []
+    for combo in itertools.product(*(values for _, values in swept)):
+        one = {**spec, **dict(zip((k for k, _ in swept), combo, strict=True))}
+        cells.append(_build_cell(where, one, estimators))
+    return tuple(cells)
+
+
+def parse_experiment(
+    data: Mapping[str, Any],
+    source: str = "<memory>",
+    *,
+    estimators: Sequence[str] = KNOWN_ESTIMATORS,
+) -> Experiment:
+    """An :class:`Experiment` from parsed TOML data (see the module docstring).
+
+    Raises
+    ------
+    ExperimentError
+        For any problem, naming ``source``, the cell and the key; also for no cells and for
+        two cells with the same key.
+    """
+    top = _Where(source)
+    _check_keys(top, data, _TOP_KEYS)
+    meta = data.get("experiment", {})
+    if not isinstance(meta, Mapping):
+        raise top.error("experiment", f"must be a table, got {meta!r}")
+    _check_keys(_Where(source, label="experiment"), meta, _EXPERIMENT_KEYS)
+    defaults = data.get("defaults", {})
+    if not isinstance(defaults, Mapping):
+        raise top.error("defaults", f"must be a table, got {defaults!r}")
+    _check_keys(_Where(source, label="defaults"), defaults, [k for k in _CELL_KEYS if k != "name"])
+    entries = data.get("cell", [])
+    if not isinstance(entries, list) or not entries:
+        raise top.error("cell", "needs at least one [[cell]] entry")
+    name = meta.get("name", Path(source).stem)
+    name = _string(_Where(source, label="experiment"), "name", name)
+    description = meta.get("description", "")
+    if not isinstance(description, str):
+        raise _Where(source, label="experiment").error("description", "must be a string")
+    cells: list[Cell] = []
+    seen: dict[str, int] = {}
+    for index, entry in enumerate(entries):
+        if not isinstance(entry, Mapping):
+            raise _Where(source, index).error("cell", f"must be a table, got {entry!r}")
+        for c in expand(entry, defaults, source=source, index=index, estimators=estimators):
+            if c.key in seen:
+                raise _Where(source, index, c.table).error(
+                    "cell", f"duplicates a cell of entry {seen[c.key]} ({c.key})"
+                )
+            seen[c.key] = index
+            cells.append(c)
+    return Experiment(name=name, cells=tuple(cells), description=description, source=source)
+
+
+def load_experiment(
+    path: str | Path, *, estimators: Sequence[str] = KNOWN_ESTIMATORS
+) -> Experiment:
+    """Read and check an experiment TOML file.
+
+    Parameters
+    ----------
+    path : the file.
+    estimators : accepted estimator names (pass the registry's names to allow your own).
+
+    Raises
+    ------
+    ExperimentError
+        If the file is missing, is not valid TOML, or fails a check; the message names the
+        file (and the cell and key).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ExperimentError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    return loads_experiment(text, str(path), estimators=estimators)
+
+
+def loads_experiment(
+    text: str, source: str = "<memory>", *, estimators: Sequence[str] = KNOWN_ESTIMATORS
+) -> Experiment:
+    """:func:`load_experiment` from TOML text; ``source`` names it in errors."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ExperimentError(f"{source}: not valid TOML: {exc}") from exc
+    return parse_experiment(data, source, estimators=estimators)
+
+
+def paper_experiment() -> Experiment:
+    """The paper's Tables 2–5, from the packaged ``analysis/experiments/paper.toml``."""
+    resource = resources.files("analysis").joinpath("experiments", "paper.toml")
+    return loads_experiment(resource.read_text(encoding="utf-8"), "analysis/experiments/paper.toml")
+
+
+def with_cell_descriptors(
+    frame: pl.LazyFrame | pl.DataFrame, cell: Cell
+) -> pl.LazyFrame | pl.DataFrame:
+    """``frame`` (an estimates table of the cell's runs) with the cell's descriptor columns
+    (:data:`DESCRIPTOR_SCHEMA`) added as literals, typed even when null. An ``estimator``
+    column already in the frame (the engine's name) is kept."""
+    columns = frame.collect_schema().names()
+    return frame.with_columns(
+        pl.lit(value, dtype=DESCRIPTOR_SCHEMA[name]).alias(name)
+        for name, value in cell.descriptors().items()
+        if not (name == "estimator" and name in columns)
+    )

@@ -1,0 +1,238 @@
+"""Our E_m and steady-state errors next to the paper's Tables 2–5.
+
+:func:`side_by_side` joins :func:`analysis.metrics.cell_metrics` with
+:func:`analysis.paper.paper_values`; :func:`summary_csv_frame` gives the flat summary table;
+:func:`tables_markdown` renders one markdown section per paper table.
+"""
+
+from __future__ import annotations
+
+import polars as pl
+
+from analysis.experiments import KNOWN_ESTIMATORS
+from analysis.metrics import PAPER_PARAMETERS, PARAMETERS
+from analysis.paper import PAPER_SCHEMA, PAPER_TABLES, paper_values
+
+#: the columns that identify a cell of a paper table, for one parameter.
+JOIN_KEYS: tuple[str, ...] = (
+    "table",
+    "estimator",
+    "model",
+    "variation",
+    "track",
+    "wheelset",
+    "fs_hz",
+    "lf",
+    "eps_min_paper",
+    "parameter",
+)
+#: columns of :func:`summary_csv_frame`, in order.
+SUMMARY_COLUMNS: tuple[str, ...] = (
+    "table",
+    "estimator",
+    "model",
+    "variation",
+    "track",
+    "wheelset",
+    "fs_hz",
+    "lf",
+    "parameter",
+    "runs",
+    "e_m_pct",
+    "steady_state_pct",
+    "paper_e_m_pct",
+    "paper_steady_state_pct",
+)
+_OURS_COLUMNS = (
+    "runs",
+    "e_m_pct",
+    "e_m_std_pct",
+    "e_m_min_pct",
+    "e_m_max_pct",
+    "steady_state_pct",
+)
+_DESCRIPTORS = ("estimator", "model", "variation", "track", "wheelset", "fs_hz", "lf")
+_PARAMETER_LABELS = {"f_wheel": "f_wheel", "conicity": "λ"}
+
+
+def _keyed(frame: pl.LazyFrame) -> pl.LazyFrame:
+    return frame.with_columns(pl.col(k).cast(PAPER_SCHEMA[k]) for k in JOIN_KEYS)
+
+
+def side_by_side(
+    cell_metrics_df: pl.DataFrame | pl.LazyFrame, paper_df: pl.DataFrame | None = None
+) -> pl.DataFrame:
+    """Ours and the paper's values per cell and parameter, with their differences.
+
+    Parameters
+    ----------
+    cell_metrics_df : output of :func:`analysis.metrics.cell_metrics` with (at least) the
+        :data:`JOIN_KEYS` columns; ``estimator`` holds registry names (``lse``, ``lae``,
+        ``lae-vff``), ``eps_min_paper`` the paper's ε_min (null for LSE). A ``cell`` column is
+        kept if present.
+    paper_df : the paper's values; default :func:`analysis.paper.paper_values`.
+
+    Returns
+    -------
+    pl.DataFrame
+        Full outer join on :data:`JOIN_KEYS` (nulls match nulls), sorted by table (paper order
+        first), model, track, variation, parameter and estimator (paper order) and the rest:
+        ``JOIN_KEYS..., [cell,] runs, e_m_pct, e_m_std_pct, e_m_min_pct, e_m_max_pct,
+        steady_state_pct, paper_e_m_pct, paper_steady_state_pct, paper_note,
+        e_m_difference_pp, steady_state_difference_pp`` (ours − paper, percentage points;
+        null where either is missing). Every paper cell appears, with or without ours.
+
+    Raises
+    ------
+    ValueError
+        If ``cell_metrics_df`` lacks a join key or a metric column.
+    """
+    ours = cell_metrics_df.lazy()
+    columns = ours.collect_schema().names()
+    absent = [c for c in (*JOIN_KEYS, *_OURS_COLUMNS) if c not in columns]
+    if absent:
+        raise ValueError(f"cell metrics lack the columns {absent}; they have {columns}")
+    extra = ["cell"] if "cell" in columns else []
+    ours = _keyed(ours.select(*JOIN_KEYS, *extra, *_OURS_COLUMNS))
+    paper = _keyed(
+        (paper_values() if paper_df is None else paper_df)
+        .lazy()
+        .select(
+            *JOIN_KEYS,
+            pl.col("e_m_pct").alias("paper_e_m_pct"),
+            pl.col("steady_state_pct").alias("paper_steady_state_pct"),
+            pl.col("note").alias("paper_note"),
+        )
+    )
+    ranks = {
+        "_table_rank": ("table", list(PAPER_TABLES)),
+        "_parameter_rank": ("parameter", list(PARAMETERS)),
+        "_estimator_rank": ("estimator", list(KNOWN_ESTIMATORS)),
+    }
+    return (
+        ours.join(paper, on=list(JOIN_KEYS), how="full", coalesce=True, nulls_equal=True)
+        .with_columns(
+            (pl.col("e_m_pct") - pl.col("paper_e_m_pct")).alias("e_m_difference_pp"),
+            (pl.col("steady_state_pct") - pl.col("paper_steady_state_pct")).alias(
+                "steady_state_difference_pp"
+            ),
+            *(
+                pl.col(column)
+                .replace_strict({v: i for i, v in enumerate(values)}, default=len(values))
+                .alias(name)
+                for name, (column, values) in ranks.items()
+            ),
+        )
+        .sort(
+            [
+                "_table_rank",
+                "table",
+                "model",
+                "track",
+                "variation",
+                "_parameter_rank",
+                "parameter",
+                "_estimator_rank",
+                *JOIN_KEYS,
+            ],
+            nulls_last=True,
+        )
+        .drop(ranks)
+        .collect()
+    )
+
+
+def estimator_label() -> pl.Expr:
+    """``estimator``, with ``" eps_min=<ε_min>"`` appended where the cell has the paper's
+    ε_min: the summary's only way to tell Table 3's three LAE columns apart."""
+    return (
+        pl.when(pl.col("eps_min_paper").is_null())
+        .then(pl.col("estimator"))
+        .otherwise(pl.format("{} eps_min={}", "estimator", "eps_min_paper"))
+    )
+
+
+def summary_csv_frame(side_by_side_df: pl.DataFrame) -> pl.DataFrame:
+    """The summary table: exactly :data:`SUMMARY_COLUMNS`, one row per side-by-side row.
+
+    ``estimator`` is :func:`estimator_label` (e.g. ``"lae eps_min=0.08"``); the paper columns
+    are null where the paper has no value.
+    """
+    return side_by_side_df.with_columns(estimator_label().alias("estimator")).select(
+        SUMMARY_COLUMNS
+    )
+
+
+def _fixed(expr: pl.Expr, decimals: int = 2) -> pl.Expr:
+    """A float as text with exactly ``decimals`` decimals (null stays null)."""
+    scaled = (expr.abs() * 10**decimals).round(0).cast(pl.Int64)
+    whole = (scaled // 10**decimals).cast(pl.String)
+    frac = (scaled % 10**decimals).cast(pl.String).str.zfill(decimals)
+    sign = pl.when((expr < 0) & (scaled > 0)).then(pl.lit("−")).otherwise(pl.lit(""))
+    return pl.concat_str(sign, whole, pl.lit("."), frac)
+
+
+def _as_printed(expr: pl.Expr) -> pl.Expr:
+    """A paper value as printed: its own digits, at least two decimals (4.9 -> 4.90)."""
+    text = expr.cast(pl.String)
+    parts = text.str.split_exact(".", 1)
+    return pl.concat_str(
+        parts.struct.field("field_0"),
+        pl.lit("."),
+        parts.struct.field("field_1").fill_null("").str.pad_end(2, "0"),
+    )
+
+
+def _section(table: str, rows: pl.DataFrame) -> str:
+    constant = [c for c in (*_DESCRIPTORS, "eps_min_paper") if rows.get_column(c).n_unique() == 1]
+    varying = [c for c in (*_DESCRIPTORS, "eps_min_paper") if c not in constant]
+    shown = rows.select(
+        *(pl.col(c).cast(pl.String).str.strip_suffix(".0").fill_null("—") for c in varying),
+        pl.col("parameter").replace(_PARAMETER_LABELS),
+        pl.col("runs").cast(pl.String).fill_null("—"),
+        _fixed(pl.col("e_m_pct")).fill_null("—").alias("E_m ours %"),
+        _as_printed(pl.col("paper_e_m_pct")).fill_null("—").alias("E_m paper %"),
+        _fixed(pl.col("e_m_difference_pp")).fill_null("—").alias("Δ E_m pp"),
+        _fixed(pl.col("steady_state_pct")).fill_null("—").alias("steady ours %"),
+        _as_printed(pl.col("paper_steady_state_pct")).fill_null("—").alias("steady paper %"),
+        _fixed(pl.col("steady_state_difference_pp")).fill_null("—").alias("Δ steady pp"),
+    )
+    first = rows.row(0, named=True)
+    fixed = [
+        f"{c} = {first[c]:g}" if isinstance(first[c], float) else f"{c} = {first[c]}"
+        for c in constant
+        if first[c] is not None
+    ]
+    notes = rows.get_column("paper_note").drop_nulls().unique(maintain_order=True).to_list()
+    title = PAPER_TABLES.get(table)
+    lines = [f"## {table}" + (f": {title}" if title else ""), ""]
+    if fixed:
+        lines += ["All rows: " + ", ".join(fixed) + ".", ""]
+    with pl.Config(
+        tbl_formatting="MARKDOWN",
+        tbl_rows=-1,
+        tbl_cols=-1,
+        tbl_hide_column_data_types=True,
+        tbl_hide_dataframe_shape=True,
+        fmt_str_lengths=1000,
+        tbl_width_chars=-1,
+    ):
+        lines.append(str(shown))
+    if notes:
+        lines += [""] + [f"Note: {n}." for n in notes]
+    return "\n".join(lines)
+
+
+def tables_markdown(side_by_side_df: pl.DataFrame) -> str:
+    """One markdown section per table (Table 2 … Table 5, then any other table of ours).
+
+    Each row is one cell and parameter (the paper's ρ: f_wheel and λ) with our E_m, the
+    paper's, the difference in percentage points, and the same for the steady-state error;
+    ``—`` where a value is missing. Paper values keep their printed digits.
+    """
+    frame = side_by_side_df.filter(pl.col("parameter").is_in(list(PAPER_PARAMETERS)))
+    present = frame.get_column("table").unique().to_list()
+    tables = [t for t in PAPER_TABLES if t in present]
+    tables += sorted(t for t in present if t not in PAPER_TABLES and t is not None)
+    sections = [_section(t, frame.filter(pl.col("table") == t)) for t in tables]
+    return "\n\n".join(sections) + "\n"

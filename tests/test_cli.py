@@ -1,0 +1,117 @@
+"""The railsim console script: simulate, info, export, and its bad-input contract."""
+
+import json
+import subprocess
+import sys
+
+import polars as pl
+import pytest
+
+from railsim.cli import main
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "railsim.cli", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+@pytest.fixture(scope="module")
+def short_log(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run.mcap"
+    assert (
+        main(
+            [
+                "simulate",
+                "--model",
+                "2",
+                "--duration",
+                "2",
+                "--seed",
+                "5",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    return out
+
+
+def test_simulate_info_json(short_log):
+    proc = run_cli("info", str(short_log), "--json")
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout)
+    topics = {c["topic"]: c for c in info["channels"]}
+    for ws in ("front", "rear"):
+        for name in ("yaw_rate", "states", "torque", "track", "truth", "true_states"):
+            assert topics[f"/{ws}/{name}"]["samples"] == 600
+    assert "/body/states" in topics
+    assert info["duration_s"] == pytest.approx(599 / 300, abs=1e-6)
+    assert info["metadata"]["run"]["model"] == "2"
+    assert info["metadata"]["run"]["seed"] == "5"
+    assert not info["truncated"]
+
+
+def test_info_text(short_log):
+    proc = run_cli("info", str(short_log))
+    assert proc.returncode == 0
+    assert "/front/yaw_rate" in proc.stdout
+
+
+def test_export_table(short_log, tmp_path):
+    out = tmp_path / "run.parquet"
+    assert main(["export", str(short_log), "--out", str(out)]) == 0
+    table = pl.read_parquet(out)
+    assert {"t_s", "wheelset", "yaw_rate_rad_s", "torque_N_m", "f11_N", "conicity"} <= set(
+        table.columns
+    )
+    front = table.filter(pl.col("wheelset") == "front")
+    assert front.height == 600
+    assert front["t_s"].min() == 0.0
+
+
+def test_same_seed_same_bytes(tmp_path):
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    for p in (a, b):
+        assert main(["simulate", "--duration", "1", "--seed", "9", "--out", str(p), "--quiet"]) == 0
+    assert a.read_bytes() == b.read_bytes()
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["simulate", "--bogus"], "--bogus"),
+        (["simulate", "--duration", "0"], "duration_s"),
+        (["simulate", "--param", "vehicle.wheelset.mass_kg=-3"], "mass_kg"),
+        (["simulate", "--param", "vehicle.wheelset.nope=1"], "nope"),
+        (["simulate", "--internal-rate", "1000"], "internal_rate_hz"),
+        (["simulate", "--controller", "nominal", "--nominal-conicity", "-0.1"], "conicity"),
+        (["simulate", "--controller", "nobody"], "nobody"),
+        (["simulate", "--track", "curved", "--model", "1"], "curved"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_leaves_no_file(tmp_path, args, needle):
+    out = tmp_path / "x.mcap"
+    proc = run_cli(*args, "--out", str(out))
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_unwritable_output_path(tmp_path):
+    proc = run_cli("simulate", "--duration", "1", "--out", str(tmp_path / "missing" / "x.mcap"))
+    assert proc.returncode == 2
+    assert "does not exist" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_info_on_a_missing_and_a_non_mcap_file(tmp_path):
+    proc = run_cli("info", str(tmp_path / "none.mcap"))
+    assert proc.returncode == 1 and len(proc.stderr.strip().splitlines()) == 1
+    bad = tmp_path / "bad.mcap"
+    bad.write_text("not a log")
+    proc = run_cli("info", str(bad))
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
