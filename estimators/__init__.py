@@ -1,0 +1,29 @@
+"""The paper's continuous-time estimators of the wheel-rail contact parameters.
+
+* :mod:`estimators.lif` — the linear integral filter operators (Eq. 7) and their streaming form.
+* :mod:`estimators.wheelset` — the regression of one wheelset (Eq. 9, 10), its scaling, the
+  mapping θ → (f11, f22, λ) and :class:`LifEstimator`.
+* :mod:`estimators.algorithms` — LSE, LAE and LAE+VFF (Table 1) as pure update functions.
+* :mod:`estimators.base` — the :class:`Estimator` protocol, :class:`WheelsetSample`,
+  :class:`ContactEstimate`.
+* :mod:`estimators.registry` — estimators by name (``lse``, ``lae``, ``lae-vff``, variants).
+* :mod:`estimators.calibration` — ε_min from a run with known parameters.
+
+See ``docs/estimators.md``.
+"""
+
+from estimators.base import ContactEstimate, Estimator, WheelsetSample
+from estimators.registry import available, create, register
+from estimators.wheelset import LifEstimator, LifEstimatorSettings, RegressionSettings
+
+__all__ = [
+    "ContactEstimate",
+    "Estimator",
+    "LifEstimator",
+    "LifEstimatorSettings",
+    "RegressionSettings",
+    "WheelsetSample",
+    "available",
+    "create",
+    "register",
+]

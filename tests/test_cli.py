@@ -115,3 +115,33 @@ def test_info_on_a_missing_and_a_non_mcap_file(tmp_path):
     bad.write_text("not a log")
     proc = run_cli("info", str(bad))
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
+
+
+def test_simulate_self_tuning_records_estimates_gains_and_events(tmp_path):
+    out = tmp_path / "st.mcap"
+    assert (
+        main(
+            [
+                "simulate",
+                "--controller",
+                "self-tuning",
+                "--estimator",
+                "lae-vff",
+                "--duration",
+                "3",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    from railsim.recording import read_events, read_log
+
+    data = read_log(out)
+    est = data["/front/estimate"]
+    assert set(est.columns) == {"f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid"}
+    assert len(est.t_ns) == 900
+    assert len(data["/controller/gain"].columns) == 4
+    kinds = {e["kind"] for e in read_events(out)}
+    assert "redesign" in kinds

@@ -1,0 +1,607 @@
+"""Recursive estimators of Table 1: LSE, LAE and LAE+VFF (with NOTES.md corrections 8, 9).
+
+Each algorithm is a pure update function ``(state, phi, y, settings) -> (new_state, output)``
+(:func:`lse_update`, :func:`lae_update`, :func:`lae_vff_update`, or :func:`update` for any
+of them), and :func:`run` is its batch form over a block of samples (same kernel, same
+numbers). The state is an :class:`AlgorithmState` (θ, P and event counters); the settings are
+frozen dataclasses (:class:`LseSettings`, :class:`LaeSettings`, :class:`LaeVffSettings`).
+
+Forgetting
+----------
+The paper's criteria weight the past with ``μ^(t−τ)``, t in seconds, so the per-sample
+forgetting factor is ``γ = μ^T`` (``forgetting_per="second"``, the default): μ = 0.99 keeps
+about ``1/(−ln μ) = 99.5 s`` of memory, μ = 0.8 about 4.5 s, at any sample rate.
+``forgetting_per="sample"`` uses ``γ = μ`` (μ = 0.99 → 100 samples, 0.33 s at 300 Hz).
+
+Equations
+---------
+LSE (Table 1)::
+
+    ε_k = y_k − φ_kᵀ θ_(k−1)
+    θ_k = θ_(k−1) + P_(k−1) φ_k ε_k / (γ + φ_kᵀ P_(k−1) φ_k)
+    P_k = (P_(k−1) − (P_(k−1) φ_k)(P_(k−1) φ_k)ᵀ / (γ + φ_kᵀ P_(k−1) φ_k)) / γ
+
+The covariance update is written with the outer product of ``g = Pφ`` with itself, which
+keeps P exactly symmetric; the textbook ``P − g (φᵀP)`` drifts and diverges at 300 Hz with
+forgetting < 1 (DESIGN.md).
+
+LAE (Table 1, corrected)::
+
+    ε_k = y_k − φ_kᵀ θ_(k−1)                                   a-priori error
+    ε̃_k = ε_k − (1/γ_k) φ_kᵀ P_(k−1) φ_k sgn(ε_k)              a-posteriori error (scalar)
+    ξ_k = φ_k / |ε̃_k|  if |ε̃_k| >= ε_min, else keep θ and P     IV vector
+    θ_k = θ_(k−1) + P_(k−1) ξ_k ε_k / (γ_k + φ_kᵀ P_(k−1) ξ_k)
+    P_k = (P_(k−1) − P_(k−1) ξ_k φ_kᵀ P_(k−1) / (γ_k + φ_kᵀ P_(k−1) ξ_k)) / γ_k
+
+Because ``ξ_k`` is ``φ_k`` times a positive scalar, multiplying numerator and denominator by
+``|ε̃_k|`` gives the same update as ``g ε / (γ|ε̃| + φᵀg)`` and ``(P − g gᵀ/(γ|ε̃| + φᵀg))/γ``
+with ``g = Pφ``: symmetric, and free of the division by a small ``|ε̃|``. The paper's
+``ξ = 0`` branch would still divide P by γ (covariance wind-up while nothing is learnt); as in
+NOTES.md correction 8 θ *and* P are kept.
+
+LAE+VFF: as LAE with ``μ = μ1 if |ε_k| > κ else μ2`` and ``γ_k = μ^T``.
+
+Guards
+------
+* A sample with a non-finite φ or y is skipped (``skipped`` counter): θ and P never see it.
+* A non-positive or non-finite denominator, or a P that fails a Cholesky test after the
+  update, resets P to ``covariance_reset · I`` and keeps θ (``covariance_resets``).
+* ``trace(P) > covariance_trace_max`` scales P down to that trace (``covariance_clamps``):
+  with forgetting and poor excitation P otherwise grows like ``γ^(−k)``.
+
+References
+----------
+Selamat, Yusof & Goodall, Table 1; Kowalczuk & Kozłowski (UKACC Control 1998); P. C. Young,
+"An instrumental variable method for real-time identification of a noisy process",
+Automatica 6 (1970) 271–287.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+FORGETTING_PER = ("second", "sample")
+
+#: Kernel codes of the three algorithms.
+_LSE, _LAE, _LAE_VFF = 0, 1, 2
+
+
+class Event(IntEnum):
+    """What one update did (``StepOutput.event``)."""
+
+    UPDATED = 0  # θ and P updated
+    SKIPPED = 1  # non-finite φ or y: nothing touched
+    HELD = 2  # LAE: |ε̃| < ε_min (or φ = 0), θ and P kept
+    RESET = 3  # bad denominator or P lost positive definiteness: P reset, θ kept
+    CLAMPED = 4  # θ and P updated, then trace(P) clamped
+
+
+class AlgorithmState(NamedTuple):
+    """Learned state of a recursive estimator.
+
+    Attributes
+    ----------
+    theta : (n_p,) parameter estimate θ.
+    P : (n_p, n_p) symmetric positive definite "covariance" matrix.
+    samples : samples seen (including skipped ones).
+    updates : samples that changed θ and P.
+    skipped : samples skipped because φ or y was not finite.
+    held : LAE samples with ``|ε̃| < ε_min``: θ and P kept.
+    covariance_resets : times P was reset to ``covariance_reset · I``.
+    covariance_clamps : times trace(P) was clamped to ``covariance_trace_max``.
+    """
+
+    theta: np.ndarray
+    P: np.ndarray
+    samples: int = 0
+    updates: int = 0
+    skipped: int = 0
+    held: int = 0
+    covariance_resets: int = 0
+    covariance_clamps: int = 0
+
+
+class StepOutput(NamedTuple):
+    """Output of one update.
+
+    Attributes
+    ----------
+    error : a-priori error ``ε_k = y_k − φ_kᵀ θ_(k−1)`` (NaN when skipped).
+    gamma : per-sample forgetting factor γ_k used (NaN when skipped).
+    event : :class:`Event` code.
+    """
+
+    error: float
+    gamma: float
+    event: int
+
+
+class RunOutput(NamedTuple):
+    """Outputs of :func:`run`, one row per sample.
+
+    Attributes
+    ----------
+    theta : (N, n_p) θ after each sample.
+    error : (N,) a-priori errors.
+    gamma : (N,) forgetting factors used.
+    event : (N,) :class:`Event` codes (int8).
+    """
+
+    theta: np.ndarray
+    error: np.ndarray
+    gamma: np.ndarray
+    event: np.ndarray
+
+
+def _unit_interval(obj: object, name: str) -> None:
+    value = getattr(obj, name)
+    if not (isinstance(value, int | float) and math.isfinite(value) and 0.0 < value <= 1.0):
+        raise ValueError(f"{type(obj).__name__}.{name} must be in (0, 1], got {value!r}")
+
+
+def _non_negative(obj: object, name: str) -> None:
+    value = getattr(obj, name)
+    if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
+        raise ValueError(
+            f"{type(obj).__name__}.{name} must be a non-negative finite number, got {value!r}"
+        )
+
+
+def _positive(obj: object, name: str) -> None:
+    value = getattr(obj, name)
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
+        raise ValueError(
+            f"{type(obj).__name__}.{name} must be a positive finite number, got {value!r}"
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class _CommonSettings:
+    """Settings shared by the three algorithms.
+
+    Attributes
+    ----------
+    forgetting_per : ``"second"`` (γ = μ^T, the paper, default) or ``"sample"`` (γ = μ).
+    sample_period_s : T; needed for ``forgetting_per="second"``.
+    covariance_trace_max : bound on trace(P); above it P is scaled down (counted).
+    covariance_reset : P is reset to this times the identity when it breaks (counted).
+    """
+
+    forgetting_per: str = "second"
+    sample_period_s: float | None = None
+    covariance_trace_max: float = 1.0e6
+    covariance_reset: float = 1.0
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        if self.forgetting_per not in FORGETTING_PER:
+            raise ValueError(
+                f"{name}.forgetting_per must be 'second' or 'sample', got {self.forgetting_per!r}"
+            )
+        if self.sample_period_s is None:
+            if self.forgetting_per == "second":
+                raise ValueError(
+                    f"{name}.sample_period_s is needed for forgetting_per='second' (γ = μ^T), "
+                    "got None"
+                )
+        else:
+            _positive(self, "sample_period_s")
+        _positive(self, "covariance_trace_max")
+        _positive(self, "covariance_reset")
+
+    def gamma_of(self, mu: float) -> float:
+        """Per-sample forgetting factor of μ: ``μ^T`` or ``μ``."""
+        if self.forgetting_per == "second":
+            return mu**self.sample_period_s
+        return mu
+
+    def _exponent(self) -> float:
+        return self.sample_period_s if self.forgetting_per == "second" else 1.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class LseSettings(_CommonSettings):
+    """Least-squares error (LSE) with constant forgetting.
+
+    Attributes
+    ----------
+    forgetting : μ in (0, 1]; the paper uses 0.99. μ = 1: no forgetting.
+    (and the fields of the common settings: ``forgetting_per``, ``sample_period_s``,
+    ``covariance_trace_max``, ``covariance_reset``)
+    """
+
+    forgetting: float = 0.99
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _unit_interval(self, "forgetting")
+
+    @property
+    def gamma(self) -> float:
+        """Per-sample forgetting factor γ."""
+        return self.gamma_of(self.forgetting)
+
+    def _kernel(self) -> tuple[int, float, float, float, float]:
+        return _LSE, self.forgetting, self.forgetting, 0.0, 0.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class LaeSettings(_CommonSettings):
+    """Least-absolute error (LAE) with constant forgetting.
+
+    Attributes
+    ----------
+    forgetting : μ in (0, 1]; the paper uses 0.99.
+    eps_min : ε_min >= 0, threshold on ``|ε̃|`` below which θ and P are kept. An absolute
+        threshold in the units of the (scaled) equation error: calibrate it
+        (:func:`estimators.calibration.calibrate_eps_min`, NOTES.md correction 9).
+    """
+
+    forgetting: float = 0.99
+    eps_min: float
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _unit_interval(self, "forgetting")
+        _non_negative(self, "eps_min")
+
+    @property
+    def gamma(self) -> float:
+        """Per-sample forgetting factor γ."""
+        return self.gamma_of(self.forgetting)
+
+    def _kernel(self) -> tuple[int, float, float, float, float]:
+        return _LAE, self.forgetting, self.forgetting, 0.0, self.eps_min
+
+
+@dataclass(frozen=True, kw_only=True)
+class LaeVffSettings(_CommonSettings):
+    """LAE with a variable forgetting factor (LAE+VFF).
+
+    Attributes
+    ----------
+    eps_min : ε_min >= 0, as in :class:`LaeSettings`.
+    kappa : κ >= 0: ``μ = μ1`` when ``|ε_k| > κ``, else ``μ2``.
+    forgetting_fast : μ1 in (0, 1], the paper's 0.8 (fast tracking after a change).
+    forgetting_slow : μ2 in (0, 1], the paper's 0.99 (smooth steady state).
+    """
+
+    eps_min: float
+    kappa: float
+    forgetting_fast: float = 0.8
+    forgetting_slow: float = 0.99
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _non_negative(self, "eps_min")
+        _non_negative(self, "kappa")
+        _unit_interval(self, "forgetting_fast")
+        _unit_interval(self, "forgetting_slow")
+
+    def _kernel(self) -> tuple[int, float, float, float, float]:
+        return _LAE_VFF, self.forgetting_slow, self.forgetting_fast, self.kappa, self.eps_min
+
+
+AlgorithmSettings = LseSettings | LaeSettings | LaeVffSettings
+
+
+def initial_state(theta0: np.ndarray, P0: np.ndarray | float) -> AlgorithmState:
+    """A fresh :class:`AlgorithmState`.
+
+    Parameters
+    ----------
+    theta0 : (n_p,) initial estimate.
+    P0 : (n_p, n_p) symmetric positive definite matrix, or a positive scalar p0 for ``p0 I``.
+
+    Raises
+    ------
+    ValueError : non-finite θ0, or P0 not symmetric positive definite.
+    """
+    theta = np.array(theta0, dtype=float).reshape(-1)
+    if not np.all(np.isfinite(theta)):
+        raise ValueError(f"theta0 must be finite, got {theta0!r}")
+    if np.ndim(P0) == 0:
+        p0 = float(P0)
+        if not (math.isfinite(p0) and p0 > 0):
+            raise ValueError(f"P0 must be a positive finite scalar or an SPD matrix, got {P0!r}")
+        P = p0 * np.eye(theta.size)
+    else:
+        P = np.array(P0, dtype=float)
+        if P.shape != (theta.size, theta.size):
+            raise ValueError(f"P0 must have shape ({theta.size}, {theta.size}), got {P.shape}")
+        if not np.all(np.isfinite(P)) or not np.array_equal(P, P.T) or not _is_spd(P):
+            raise ValueError("P0 must be a finite, exactly symmetric, positive definite matrix")
+    return AlgorithmState(theta=theta, P=P)
+
+
+@numba.njit(cache=True)
+def _is_spd(P: np.ndarray) -> bool:
+    """Cholesky test: True when P (assumed symmetric) is positive definite and finite."""
+    n = P.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = P[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not (s > 0.0) or not np.isfinite(s):
+            return False
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            t = P[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    return True
+
+
+@numba.njit(cache=True)
+def _step(
+    theta: np.ndarray,
+    P: np.ndarray,
+    counters: np.ndarray,
+    phi: np.ndarray,
+    y: float,
+    kind: int,
+    mu_slow: float,
+    mu_fast: float,
+    kappa: float,
+    eps_min: float,
+    exponent: float,
+    trace_max: float,
+    p_reset: float,
+) -> tuple[float, float, int]:
+    """One update of θ, P (in place) and the counters; returns (ε, γ, event).
+
+    counters = [samples, updates, skipped, held, covariance_resets, covariance_clamps].
+    """
+    n = theta.size
+    counters[0] += 1
+    # skip non-finite samples: they never reach θ or P
+    finite = np.isfinite(y)
+    for i in range(n):
+        finite = finite and np.isfinite(phi[i])
+    if not finite:
+        counters[2] += 1
+        return np.nan, np.nan, 1
+    # Table 1: a-priori prediction error ε_k = y_k − φ_kᵀ θ_(k−1)
+    eps = y
+    for i in range(n):
+        eps -= phi[i] * theta[i]
+    # Table 1, LAE+VFF: decide μ (μ1 if |ε_k| > κ else μ2), γ_k = μ^T
+    mu = mu_slow
+    if kind == 2 and abs(eps) > kappa:
+        mu = mu_fast
+    gamma = mu**exponent
+    # g = P_(k−1) φ_k and s = φ_kᵀ P_(k−1) φ_k
+    g = np.zeros(n)
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += P[i, j] * phi[j]
+        g[i] = acc
+    s = 0.0
+    for i in range(n):
+        s += phi[i] * g[i]
+    if kind == 0:
+        # Table 1, LSE: denominator γ + φᵀ P φ
+        den = gamma + s
+    else:
+        # Table 1, LAE: a-posteriori error ε̃_k = ε_k − (1/γ_k) φᵀ P φ sgn(ε_k)
+        sgn = 0.0
+        if eps > 0.0:
+            sgn = 1.0
+        elif eps < 0.0:
+            sgn = -1.0
+        eps_post = eps - s / gamma * sgn
+        # Table 1, LAE: IV vector ξ_k = φ_k / |ε̃_k| if |ε̃_k| >= ε_min, else keep θ and P
+        if not np.isfinite(eps_post):
+            den = np.nan
+        elif abs(eps_post) < eps_min or (s == 0.0 and eps_post == 0.0):
+            counters[3] += 1
+            return eps, gamma, 2
+        else:
+            # |ε̃| (γ + φᵀ P ξ) = γ |ε̃| + φᵀ P φ
+            den = gamma * abs(eps_post) + s
+    if not (den > 0.0) or not np.isfinite(den):
+        for i in range(n):
+            for j in range(n):
+                P[i, j] = p_reset if i == j else 0.0
+        counters[4] += 1
+        return eps, gamma, 3
+    # Table 1: generate the estimate θ_k = θ_(k−1) + P ξ ε / (γ + φᵀ P ξ)
+    new_theta = theta + g * (eps / den)
+    # Table 1: update the covariance P_k = (P − P ξ φᵀ P / (γ + φᵀ P ξ)) / γ, as (P − g gᵀ/den)/γ
+    new_P = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            new_P[i, j] = (P[i, j] - g[i] * g[j] / den) / gamma
+    finite = True
+    for i in range(n):
+        finite = finite and np.isfinite(new_theta[i])
+    if not finite or not _is_spd(new_P):
+        for i in range(n):
+            for j in range(n):
+                P[i, j] = p_reset if i == j else 0.0
+        counters[4] += 1
+        return eps, gamma, 3
+    theta[:] = new_theta
+    P[:, :] = new_P
+    counters[1] += 1
+    # guard: bound trace(P)
+    trace = 0.0
+    for i in range(n):
+        trace += P[i, i]
+    if trace > trace_max:
+        scale = trace_max / trace
+        for i in range(n):
+            for j in range(n):
+                P[i, j] *= scale
+        counters[5] += 1
+        return eps, gamma, 4
+    return eps, gamma, 0
+
+
+@numba.njit(cache=True)
+def _run(
+    theta: np.ndarray,
+    P: np.ndarray,
+    counters: np.ndarray,
+    Phi: np.ndarray,
+    Y: np.ndarray,
+    kind: int,
+    mu_slow: float,
+    mu_fast: float,
+    kappa: float,
+    eps_min: float,
+    exponent: float,
+    trace_max: float,
+    p_reset: float,
+    theta_out: np.ndarray,
+    error_out: np.ndarray,
+    gamma_out: np.ndarray,
+    event_out: np.ndarray,
+) -> None:
+    for k in range(Y.size):
+        eps, gamma, event = _step(
+            theta,
+            P,
+            counters,
+            Phi[k],
+            Y[k],
+            kind,
+            mu_slow,
+            mu_fast,
+            kappa,
+            eps_min,
+            exponent,
+            trace_max,
+            p_reset,
+        )
+        theta_out[k] = theta
+        error_out[k] = eps
+        gamma_out[k] = gamma
+        event_out[k] = event
+
+
+def _unpack(state: AlgorithmState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    theta = np.array(state.theta, dtype=float)
+    P = np.array(state.P, dtype=float)
+    if theta.ndim != 1 or P.shape != (theta.size, theta.size):
+        raise ValueError(f"state.theta {theta.shape} and state.P {P.shape} do not match")
+    counters = np.array(state[2:], dtype=np.int64)
+    return theta, P, counters
+
+
+def _pack(theta: np.ndarray, P: np.ndarray, counters: np.ndarray) -> AlgorithmState:
+    return AlgorithmState(theta, P, *(int(c) for c in counters))
+
+
+def _args(settings: AlgorithmSettings) -> tuple:
+    if not isinstance(settings, LseSettings | LaeSettings | LaeVffSettings):
+        raise TypeError(
+            f"settings must be LseSettings, LaeSettings or LaeVffSettings, got {settings!r}"
+        )
+    kind, mu_slow, mu_fast, kappa, eps_min = settings._kernel()
+    return (
+        kind,
+        float(mu_slow),
+        float(mu_fast),
+        float(kappa),
+        float(eps_min),
+        float(settings._exponent()),
+        float(settings.covariance_trace_max),
+        float(settings.covariance_reset),
+    )
+
+
+def _check_phi(phi: np.ndarray, n: int) -> np.ndarray:
+    phi = np.asarray(phi, dtype=float)
+    if phi.shape != (n,):
+        raise ValueError(f"phi must have shape ({n},), got {phi.shape}")
+    return phi
+
+
+def update(
+    state: AlgorithmState, phi: np.ndarray, y: float, settings: AlgorithmSettings
+) -> tuple[AlgorithmState, StepOutput]:
+    """One sample of LSE, LAE or LAE+VFF, chosen by the type of ``settings``.
+
+    Parameters
+    ----------
+    state : current :class:`AlgorithmState` (not modified).
+    phi : (n_p,) regressor φ_k.
+    y : regressand y_k.
+    settings : :class:`LseSettings`, :class:`LaeSettings` or :class:`LaeVffSettings`.
+
+    Returns
+    -------
+    new_state : :class:`AlgorithmState` (new arrays).
+    output : :class:`StepOutput` (a-priori error, γ, event).
+    """
+    theta, P, counters = _unpack(state)
+    phi = _check_phi(phi, theta.size)
+    eps, gamma, event = _step(theta, P, counters, phi, float(y), *_args(settings))
+    return _pack(theta, P, counters), StepOutput(float(eps), float(gamma), int(event))
+
+
+def lse_update(
+    state: AlgorithmState, phi: np.ndarray, y: float, settings: LseSettings
+) -> tuple[AlgorithmState, StepOutput]:
+    """Table 1, LSE: one sample. See :func:`update`."""
+    if not isinstance(settings, LseSettings):
+        raise TypeError(f"lse_update needs LseSettings, got {type(settings).__name__}")
+    return update(state, phi, y, settings)
+
+
+def lae_update(
+    state: AlgorithmState, phi: np.ndarray, y: float, settings: LaeSettings
+) -> tuple[AlgorithmState, StepOutput]:
+    """Table 1, LAE: one sample. See :func:`update`."""
+    if not isinstance(settings, LaeSettings):
+        raise TypeError(f"lae_update needs LaeSettings, got {type(settings).__name__}")
+    return update(state, phi, y, settings)
+
+
+def lae_vff_update(
+    state: AlgorithmState, phi: np.ndarray, y: float, settings: LaeVffSettings
+) -> tuple[AlgorithmState, StepOutput]:
+    """Table 1, LAE+VFF: one sample. See :func:`update`."""
+    if not isinstance(settings, LaeVffSettings):
+        raise TypeError(f"lae_vff_update needs LaeVffSettings, got {type(settings).__name__}")
+    return update(state, phi, y, settings)
+
+
+def run(
+    state: AlgorithmState, Phi: np.ndarray, Y: np.ndarray, settings: AlgorithmSettings
+) -> tuple[AlgorithmState, RunOutput]:
+    """Batch form of :func:`update`: the same kernel over a block of samples.
+
+    Parameters
+    ----------
+    state : state before the block (not modified).
+    Phi : (N, n_p) regressors.
+    Y : (N,) regressands.
+    settings : algorithm settings.
+
+    Returns
+    -------
+    new_state : state after the block; feeding the block in chunks gives the same state.
+    outputs : :class:`RunOutput` with one row per sample.
+    """
+    theta, P, counters = _unpack(state)
+    Phi = np.ascontiguousarray(Phi, dtype=float)
+    Y = np.ascontiguousarray(Y, dtype=float).reshape(-1)
+    if Phi.shape != (Y.size, theta.size):
+        raise ValueError(f"Phi must have shape ({Y.size}, {theta.size}), got {Phi.shape}")
+    theta_out = np.empty((Y.size, theta.size))
+    error_out = np.empty(Y.size)
+    gamma_out = np.empty(Y.size)
+    event_out = np.empty(Y.size, dtype=np.int8)
+    _run(theta, P, counters, Phi, Y, *_args(settings), theta_out, error_out, gamma_out, event_out)
+    return _pack(theta, P, counters), RunOutput(theta_out, error_out, gamma_out, event_out)

@@ -1,0 +1,77 @@
+"""What every wheelset estimator takes, gives and implements.
+
+A sample goes in (:class:`WheelsetSample`), an estimate comes out (:class:`ContactEstimate`),
+and the estimator satisfies :class:`Estimator`: settings given at construction and never
+changed, learned state kept apart (``get_state``/``set_state`` for checkpoints), no history.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple, Protocol, runtime_checkable
+
+
+class WheelsetSample(NamedTuple):
+    """One sample of one wheelset, taken at ``t_s``.
+
+    Attributes
+    ----------
+    t_s : sample time in s.
+    yaw_rate_rad_s : measured yaw rate ψ̇.
+    torque_N_m : yaw torque u computed at this sample and held until the next one.
+    lateral_displacement_m : y − y_t, if measured (NaN otherwise; unused by the LIF estimators).
+    lateral_velocity_m_s : ẏ, if measured (NaN otherwise).
+    yaw_angle_rad : ψ, if measured (NaN otherwise).
+    """
+
+    t_s: float
+    yaw_rate_rad_s: float
+    torque_N_m: float
+    lateral_displacement_m: float = math.nan
+    lateral_velocity_m_s: float = math.nan
+    yaw_angle_rad: float = math.nan
+
+
+class ContactEstimate(NamedTuple):
+    """Estimated contact parameters of one wheelset.
+
+    Attributes
+    ----------
+    f11_hat_N, f22_hat_N : longitudinal and lateral creep coefficients.
+    f_wheel_hat_N : the paper's single creep coefficient (f11 = f22 = f_wheel).
+    conicity_hat : λ.
+    valid : False while the estimator has not warmed up or when the numbers are not
+        physical (non-finite or non-positive); the numbers are then for diagnosis only.
+    """
+
+    f11_hat_N: float
+    f22_hat_N: float
+    f_wheel_hat_N: float
+    conicity_hat: float
+    valid: bool
+
+
+@runtime_checkable
+class Estimator(Protocol):
+    """The protocol every wheelset estimator (built-in or user variant) satisfies."""
+
+    def update(self, sample: WheelsetSample) -> ContactEstimate:
+        """Take one sample and return the current estimate."""
+        ...
+
+    @property
+    def estimate(self) -> ContactEstimate:
+        """The current estimate (before any sample: the initial guess, ``valid=False``)."""
+        ...
+
+    def reset(self) -> None:
+        """Forget everything learned: back to the state right after construction."""
+        ...
+
+    def get_state(self) -> dict[str, Any]:
+        """A copy of the learned state (numpy arrays and ints), for checkpoints."""
+        ...
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a state returned by :meth:`get_state` (of an estimator with equal settings)."""
+        ...

@@ -1,0 +1,67 @@
+"""The self-tuning LQR: one estimator per wheelset, gains through railsim's guard."""
+
+import numpy as np
+import pytest
+
+from estimators.base import ContactEstimate
+from estimators.selftuning import GainScheduler, SelfTuningLqr, redesign_every
+from railsim.control import GainGuard, LqrWeights
+from railsim.controllers import controller_names, make_controller
+from railsim.params import RunSettings, VehicleParams
+from railsim.simulate import simulate
+
+
+def test_self_tuning_is_reachable_through_railsim_hook():
+    assert "self-tuning" in controller_names()
+    assert isinstance(make_controller("self-tuning", estimator="lse"), SelfTuningLqr)
+
+
+def test_unknown_estimator_is_refused_by_name():
+    with pytest.raises(ValueError, match="available: .*lae-vff"):
+        make_controller("self-tuning", estimator="nope")
+
+
+@pytest.mark.parametrize("model", [1, 2])
+@pytest.mark.parametrize("variation", ["A", "B"])
+def test_self_tuning_closed_loop_stays_stable(model, variation):
+    s = RunSettings(model=model, variation=variation, duration_s=30.0, seed=2)
+    c = make_controller("self-tuning", estimator="lae-vff")
+    r = simulate(s, c)
+    for ws in s.wheelsets:
+        st = r.state(ws)
+        assert np.abs(st[:, 1]).max() < 0.02  # y − y_t within 20 mm
+        assert np.abs(st[:, 3]).max() < 0.02  # yaw within 20 mrad
+        est = r.records[f"/{ws}/estimate"]
+        assert est.shape == (s.n_samples, 5)
+    # every gain that was used passed the guard: it is one of the accepted designs
+    gains = r.records["/controller/gain"]
+    assert np.isfinite(gains).all()
+    assert c.guard.accepted >= 1
+
+
+def test_a_non_physical_estimate_never_reaches_the_actuator():
+    guard = GainGuard(
+        model=1, vehicle=VehicleParams(), sample_period_s=1 / 300, weights=LqrWeights.paper(1)
+    )
+    assert guard.propose(((7.5e6, 7.5e6, 0.275),))[0]
+    K0 = guard.K.copy()
+    sched = GainScheduler(guard, redesign_every=2)
+    bad = [ContactEstimate(-1e6, 7e6, 3e6, 0.2, True)]
+    invalid = [ContactEstimate(7e6, 7e6, 7e6, 0.2, False)]
+    assert sched.after_sample(bad) is None  # not a re-design sample
+    assert sched.after_sample(bad) == (False, "non-physical estimate")
+    sched.after_sample(invalid)
+    assert sched.after_sample(invalid) == (False, "estimate not valid")
+    np.testing.assert_array_equal(guard.K, K0)
+    good = [ContactEstimate(6e6, 6e6, 6e6, 0.3, True)]
+    sched.after_sample(good)
+    assert sched.after_sample(good) == (True, "ok")
+    assert not np.array_equal(guard.K, K0)
+
+
+def test_redesign_rate():
+    assert redesign_every(300.0, 10.0) == 30
+    assert redesign_every(300.0, 300.0) == 1
+    assert redesign_every(300.0, 1000.0) == 1
+    with pytest.raises(ValueError, match="redesign_hz"):
+        redesign_every(300.0, 0.0)
