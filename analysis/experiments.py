@@ -78,6 +78,12 @@ KNOWN_OVERRIDES: dict[str, tuple[str, ...]] = {
     "mu1": ("lae-vff",),
     "mu2": ("lae-vff",),
 }
+#: the paper's symbols in ``overrides`` -> the estimator registry's setting names.
+REGISTRY_NAMES: dict[str, str] = {
+    "mu": "forgetting",
+    "mu1": "forgetting_fast",
+    "mu2": "forgetting_slow",
+}
 _PAPER_THRESHOLDS: dict[str, tuple[str, ...]] = {
     "eps_min_paper": ("lae", "lae-vff"),
     "kappa_paper": ("lae-vff",),
@@ -214,6 +220,13 @@ class Cell:
     def estimator_options(self) -> dict[str, Any]:
         """Settings for the estimator registry: ``lf`` and the overrides."""
         return {"lf": self.lf, **dict(self.overrides)}
+
+    def registry_options(self) -> dict[str, Any]:
+        """:meth:`estimator_options` with the paper's symbols renamed to the registry's
+        settings (:data:`REGISTRY_NAMES`: ``mu`` -> ``forgetting``, ``mu1`` ->
+        ``forgetting_fast``, ``mu2`` -> ``forgetting_slow``). The ``*_paper`` thresholds are
+        not in it: mapping them to the estimator's scaling is the runner's job."""
+        return {REGISTRY_NAMES.get(k, k): v for k, v in self.estimator_options().items()}
 
     def descriptors(self) -> dict[str, Any]:
         """The cell's descriptor columns (:data:`DESCRIPTOR_SCHEMA`) as a dict."""

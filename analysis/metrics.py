@@ -119,11 +119,11 @@ def _lazy(frame: pl.LazyFrame | pl.DataFrame) -> pl.LazyFrame:
 def _prepared(estimates: pl.LazyFrame | pl.DataFrame) -> tuple[pl.LazyFrame, list[str]]:
     """Lazy estimates with ``duration_s`` as Float64 (it joins the segment table), and its
     column names."""
-    lf = _lazy(estimates)
-    columns = lf.collect_schema().names()
+    frame = _lazy(estimates)
+    columns = frame.collect_schema().names()
     if "duration_s" in columns:
-        lf = lf.with_columns(pl.col("duration_s").cast(pl.Float64))
-    return lf, columns
+        frame = frame.with_columns(pl.col("duration_s").cast(pl.Float64))
+    return frame, columns
 
 
 def default_keys(columns: Sequence[str]) -> list[str]:
@@ -168,8 +168,8 @@ def long_estimates(
         If a parameter is unknown or a needed column is absent.
     """
     _check_parameters(parameters)
-    lf = _lazy(estimates)
-    columns = lf.collect_schema().names()
+    frame = _lazy(estimates)
+    columns = frame.collect_schema().names()
     keep = list(dict.fromkeys(k for k in keep if k != "t_s"))
     parts = []
     for p in parameters:
@@ -181,7 +181,7 @@ def long_estimates(
             _check_columns(columns, [*keep, "t_s", est, truth], "the estimates table")
             truth_expr = pl.col(truth)
         parts.append(
-            lf.select(
+            frame.select(
                 *keep,
                 pl.col("t_s").cast(pl.Float64),
                 pl.lit(p).alias("parameter"),
@@ -249,6 +249,13 @@ def _segments_lazy(
     return seg, by
 
 
+def _segment_join_columns(segments: pl.DataFrame | None) -> list[str]:
+    """Estimates columns a sample needs to find its segment."""
+    if segments is None:
+        return ["variation", "duration_s"]
+    return [c for c in segments.columns if c not in _SEGMENT_COLUMNS]
+
+
 def _with_segments(
     long: pl.LazyFrame, columns: Sequence[str], segments: pl.DataFrame | None
 ) -> pl.LazyFrame:
@@ -256,8 +263,11 @@ def _with_segments(
     join on the segment start); samples before the first segment are dropped."""
     seg, by = _segments_lazy(long, columns, segments)
     seg = seg.with_columns((pl.col("start_s") - TIME_TOLERANCE_S).alias("_asof_s")).sort("_asof_s")
-    return (
-        long.sort("t_s")
+    # runs share their time grid: assign segments to the distinct times, then join back
+    times = (
+        long.select(*by, "t_s")
+        .unique()
+        .sort("t_s")
         .join_asof(
             seg,
             left_on="t_s",
@@ -269,6 +279,7 @@ def _with_segments(
         .drop("_asof_s")
         .filter(pl.col("segment").is_not_null())
     )
+    return long.join(times, on=[*by, "t_s"], how="inner", nulls_equal=True)
 
 
 def _check_fraction(name: str, value: float) -> None:
@@ -328,14 +339,11 @@ def run_metrics(
     _check_fraction("tail_fraction", tail_fraction)
     if not (isinstance(skip_s, int | float) and math.isfinite(skip_s)):
         raise ValueError(f"skip_s must be a finite number of seconds, got {skip_s!r}")
-    lf, columns = _prepared(estimates)
+    frame, columns = _prepared(estimates)
     keys = default_keys(columns) if keys is None else list(keys)
     ident = list(dict.fromkeys([*keys, *(["seed"] if "seed" in columns else []), *RUN_COLUMNS]))
     group = [*ident, "parameter"]
-    seg_cols = [] if segments is not None else ["variation", "duration_s"]
-    if segments is not None:
-        seg_cols = [c for c in segments.columns if c not in _SEGMENT_COLUMNS]
-    long = long_estimates(lf, [*ident, *seg_cols], parameters)
+    long = long_estimates(frame, [*ident, *_segment_join_columns(segments)], parameters)
 
     whole = (
         long.filter(pl.col("t_s") >= skip_s)
@@ -406,26 +414,26 @@ def settling_times(
     """
     if not (isinstance(band_pct, int | float) and math.isfinite(band_pct) and band_pct > 0):
         raise ValueError(f"band_pct must be a positive number (%), got {band_pct!r}")
-    lf, columns = _prepared(estimates)
+    frame, columns = _prepared(estimates)
     keys = default_keys(columns) if keys is None else list(keys)
     ident = list(dict.fromkeys([*keys, *(["seed"] if "seed" in columns else []), *RUN_COLUMNS]))
     group = [*ident, "parameter", "segment"]
-    seg_cols = ["variation", "duration_s"]
-    if segments is not None:
-        seg_cols = [c for c in segments.columns if c not in _SEGMENT_COLUMNS]
-    long = long_estimates(lf, [*ident, *seg_cols], parameters)
+    long = long_estimates(frame, [*ident, *_segment_join_columns(segments)], parameters)
     outside = pl.col("ape_pct").fill_nan(None).is_null() | (pl.col("ape_pct") > band_pct)
-    t_out = pl.col("t_s").filter(outside).max().fill_null(-math.inf)
+    # t_out: the segment's last sample outside the band (-inf if none)
+    t_out = pl.when(outside).then(pl.col("t_s")).max().over(group).fill_null(-math.inf)
     return (
         _with_segments(long, columns, segments)
+        .with_columns(t_out.alias("_t_out"))
         .group_by(group)
         .agg(
             pl.col("start_s").first().alias("step_s"),
             pl.col("end_s").first(),
-            (pl.col("t_s").filter(pl.col("t_s") > t_out).min() - pl.col("start_s").first()).alias(
-                "settling_s"
-            ),
+            # t_settle: the first sample after t_out (null if t_out is the last sample)
+            pl.when(pl.col("t_s") > pl.col("_t_out")).then(pl.col("t_s")).min().alias("_t_in"),
         )
+        .with_columns((pl.col("_t_in") - pl.col("step_s")).alias("settling_s"))
+        .drop("_t_in")
         .sort(group, nulls_last=True)
         .collect()
     )
@@ -456,8 +464,8 @@ def cell_metrics(
     -----
     Section 3, (ii) with correction 6: ``E_m = (1/m) Σ_{j=1}^{m} Λ_j``.
     """
-    lf = _lazy(run_metrics_df)
-    columns = lf.collect_schema().names()
+    frame = _lazy(run_metrics_df)
+    columns = frame.collect_schema().names()
     if keys is None:
         skip = {"run_id", "seed", *_RUN_METRIC_COLUMNS}
         keys = [c for c in columns if c not in skip]
@@ -465,7 +473,7 @@ def cell_metrics(
     _check_columns(columns, [*group, "run_id", "mape_pct", "steady_state_pct"], "run metrics")
     lam = pl.col("mape_pct").fill_nan(None)
     return (
-        lf.group_by(group)
+        frame.group_by(group)
         .agg(
             # E_m = (1/m) Σ_j Λ_j   (section 3, (ii); NOTES correction 6)
             lam.mean().alias("e_m_pct"),

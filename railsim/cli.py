@@ -24,23 +24,37 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _progress(
-    total_label: str, enabled: bool
+    label: str, enabled: bool
 ) -> tuple[Callable[[int, int], None] | None, Callable[[], None]]:
-    """A tqdm bar on stderr driven by ``(done, total)`` calls."""
+    """A tqdm bar on stderr driven by ``(done, total)`` calls, created at the first call."""
     if not enabled:
         return None, lambda: None
-    from tqdm import tqdm
-
-    bar = tqdm(
-        total=0, unit="sample", unit_scale=True, desc=total_label, file=sys.stderr, leave=False
-    )
+    bars: list = []
 
     def update(done: int, total: int) -> None:
+        if not bars:
+            from tqdm import tqdm
+
+            bars.append(
+                tqdm(
+                    total=total,
+                    unit="sample",
+                    unit_scale=True,
+                    desc=label,
+                    file=sys.stderr,
+                    leave=False,
+                )
+            )
+        bar = bars[0]
         if bar.total != total:
             bar.total = total
         bar.update(done - bar.n)
 
-    return update, bar.close
+    def close() -> None:
+        for bar in bars:
+            bar.close()
+
+    return update, close
 
 
 def _parse_param(text: str) -> tuple[str, str]:
@@ -196,6 +210,100 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from replay.reader import ReplayInputError, parse_map
+    from replay.run import Outputs, replay_log
+
+    if args.out is None and args.rrd is None and not args.spawn and args.connect is None:
+        raise UsageError("replay: give --out EST.parquet, --rrd OUT.rrd, --spawn or --connect URL")
+    for path in (args.out, args.rrd):
+        if path is not None:
+            _check_writable(path)
+    start, end = _time_range(args)
+    estimators = args.estimator or ["lse", "lae", "lae-vff"]
+    try:
+        mapping = parse_map(args.map)
+    except ReplayInputError as exc:
+        raise UsageError(str(exc)) from None
+    realtime = None
+    if args.realtime is not None:
+        realtime = float(args.realtime)
+        if realtime <= 0:
+            raise UsageError(f"--realtime must be a positive rate, got {args.realtime}")
+    update, close = _progress("replay", not args.quiet)
+    try:
+        result = replay_log(
+            args.log,
+            estimators=estimators,
+            mapping=mapping,
+            start_s=start,
+            end_s=end,
+            redesign_hz=args.redesign_hz,
+            outputs=Outputs(
+                table=args.out,
+                rrd=args.rrd,
+                spawn=args.spawn,
+                connect=args.connect,
+                realtime=realtime,
+            ),
+            progress=update,
+        )
+    except ReplayInputError as exc:
+        close()
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        close()
+        if "unknown estimator" in str(exc):
+            raise UsageError(str(exc)) from None
+        raise
+    close()
+    if not args.quiet:
+        s = result.streams
+        print(
+            f"replayed {args.log}: {len(s.t_ns)} samples at {s.sample_rate_hz:g} Hz, "
+            f"wheelsets {', '.join(s.wheelsets)}, estimators {', '.join(estimators)}"
+            + ("" if s.has_truth else " (no truth in the log)")
+        )
+        if args.out:
+            print(f"wrote {args.out}: {result.table.height} rows")
+        if args.rrd:
+            print(f"wrote {args.rrd}; open it with: rerun {args.rrd}")
+    return 0
+
+
+def cmd_import_csv(args: argparse.Namespace) -> int:
+    from replay.fieldlog import import_csv, parse_csv_map
+    from replay.reader import ReplayInputError
+
+    _check_writable(args.out)
+    try:
+        counts = import_csv(
+            args.csv, args.out, parse_csv_map(args.map), time_column=args.time_column
+        )
+    except ReplayInputError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"wrote {args.out}: {len(counts)} topics, {max(counts.values())} samples")
+    return 0
+
+
+def cmd_export_foxglove(args: argparse.Namespace) -> int:
+    from railsim.recording import export_foxglove, log_info
+
+    _check_writable(args.out)
+    start, end = _time_range(args)
+    t0 = log_info(args.log)["start_ns"] or 0
+    n = export_foxglove(
+        args.log,
+        args.out,
+        topics=args.topic or None,
+        start_ns=None if start is None else t0 + int(round(start * 1e9)),
+        end_ns=None if end is None else t0 + int(round(end * 1e9)),
+    )
+    print(f"wrote {args.out}: {n} JSON messages (one sample each)")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """The README's main job."""
     from analysis.demo import run_demo
@@ -247,6 +355,55 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", type=float, default=None, help="seconds from the log start")
     p.add_argument("--end", type=float, default=None, help="seconds from the log start")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("replay", help="a log through front and rear estimators and the LQR")
+    p.add_argument("log", metavar="RUN.mcap")
+    p.add_argument(
+        "--estimator",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="registered name or package.module:factory (repeatable; default: all three)",
+    )
+    p.add_argument(
+        "--map",
+        action="append",
+        default=[],
+        metavar="KEY=TOPIC[.FIELD]",
+        help="read a signal from another topic, e.g. yaw_rate=/imu/data.angular_velocity.z",
+    )
+    p.add_argument("--start", type=float, default=None, help="seconds from the log start")
+    p.add_argument("--end", type=float, default=None, help="seconds from the log start")
+    p.add_argument("--redesign-hz", type=float, default=None)
+    p.add_argument("--out", default=None, metavar="EST.parquet")
+    p.add_argument("--rrd", default=None, metavar="OUT.rrd")
+    p.add_argument("--spawn", action="store_true", help="open a live Rerun viewer")
+    p.add_argument("--connect", default=None, metavar="URL", help="send to a running viewer")
+    p.add_argument(
+        "--realtime",
+        nargs="?",
+        const=1.0,
+        default=None,
+        metavar="RATE",
+        help="pace the live view at RATE × wall clock (default 1)",
+    )
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("import-csv", help="a CSV table of timestamped signals into a log")
+    p.add_argument("csv", metavar="FILE.csv")
+    p.add_argument("--map", action="append", default=[], metavar="KEY=COLUMN", required=True)
+    p.add_argument("--time-column", default="t_s")
+    p.add_argument("--out", required=True, metavar="RUN.mcap")
+    p.set_defaults(func=cmd_import_csv)
+
+    p = sub.add_parser("export-foxglove", help="one-sample-per-message JSON copy for Foxglove")
+    p.add_argument("log", metavar="RUN.mcap")
+    p.add_argument("--out", required=True, metavar="PLOT.mcap")
+    p.add_argument("--topic", action="append", default=[])
+    p.add_argument("--start", type=float, default=None)
+    p.add_argument("--end", type=float, default=None)
+    p.set_defaults(func=cmd_export_foxglove)
 
     p = sub.add_parser(
         "demo", help="the main job: a recorded self-tuning run, replayed and reported"

@@ -1422,3 +1422,85 @@ def export_table(
         .select("t_s", "t_ns", "wheelset", *field_order)
         .sort("wheelset", "t_ns", maintain_order=True)
     )
+
+
+def _foxglove_schema(fields: Sequence[str]) -> bytes:
+    props: dict[str, Any] = {
+        "timestamp": {
+            "type": "object",
+            "title": "time",
+            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+        }
+    }
+    for f in fields:
+        props[f] = {"type": "number", "description": f"unit: {unit_of(f) or '1'}"}
+    return json.dumps({"type": "object", "properties": props}).encode()
+
+
+def export_foxglove(
+    path: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    topics: Sequence[str] | None = None,
+    start_ns: int | None = None,
+    end_ns: int | None = None,
+) -> int:
+    """Copy a log as one-sample-per-message JSON channels that Foxglove and PlotJuggler plot.
+
+    Each message is ``{"timestamp": {"sec": s, "nsec": ns}, <field>: value, ...}`` with a
+    jsonschema schema (the ``timestamp`` field follows Foxglove's time convention), and
+    ``log_time = publish_time`` = the sample time. Metadata, attachments and events are copied.
+
+    Returns
+    -------
+    The number of messages written.
+    """
+    data = read_log(path, topics=topics, start_ns=start_ns, end_ns=end_ns)
+    metadata = {k: v for k, v in read_metadata(path).items() if k != FORMAT_METADATA}
+    attachments = read_attachments(path)
+    events = read_events(path)
+    file = _open_for_writing(os.fspath(out))
+    count = 0
+    try:
+        writer = Writer(file, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        writer.start(profile="", library=f"railsim {SCHEMA_VERSION}")
+        for name, record in metadata.items():
+            writer.add_metadata(name, record)
+        for name, blob in attachments.items():
+            writer.add_attachment(create_time=0, log_time=0, name=name,
+                                  media_type=_media_type(name), data=blob)
+        channels = {}
+        for topic, td in data.items():
+            schema = writer.register_schema(topic.strip("/").replace("/", "."), "jsonschema",
+                                            _foxglove_schema(list(td.columns)))
+            channels[topic] = writer.register_channel(topic, "json", schema)
+        # interleave topics in time order so a reader can stream the file
+        order = sorted(
+            ((int(t), topic, i) for topic, td in data.items() for i, t in enumerate(td.t_ns)),
+        )
+        seq: dict[str, int] = {}
+        for t, topic, i in order:
+            td = data[topic]
+            msg = {"timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}}
+            msg.update({f: _jsonable(float(col[i])) for f, col in td.columns.items()})
+            s = seq.get(topic, 0)
+            writer.add_message(channels[topic], log_time=t, publish_time=t, sequence=s,
+                               data=json.dumps(msg).encode())
+            seq[topic] = s + 1
+            count += 1
+        if events:
+            schema = writer.register_schema(EVENT_SCHEMA_NAME, "jsonschema", _EVENT_SCHEMA)
+            ch = writer.register_channel(EVENTS_TOPIC, "json", schema)
+            for s, ev in enumerate(events):
+                t = int(ev.get("t_ns", 0))
+                writer.add_message(ch, log_time=t, publish_time=t, sequence=s,
+                                   data=json.dumps(_jsonable(ev)).encode())
+                count += 1
+        writer.finish()
+        file.close()
+    except BaseException:
+        file.close()
+        with contextlib.suppress(OSError):
+            os.remove(os.fspath(out))
+        raise
+    return count

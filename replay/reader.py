@@ -1,0 +1,272 @@
+"""Any log into per-wheelset sample streams: topic map, time range, one clock.
+
+Signals
+-------
+Each wheelset stream has the signals ``yaw_rate`` (rad/s, required), ``torque`` (N m,
+required), ``lateral_displacement`` (y − y_t, m), ``lateral_velocity`` (m/s), ``yaw_angle``
+(rad), and the truth ``f11``, ``f22`` (N), ``conicity`` when the log has them. The body of
+Model 2 has ``body.lateral_velocity`` … ``body.yaw_angle``.
+
+Topic map
+---------
+By default a signal is read from the project's own topics (``docs/log-format.md``), e.g.
+``front.yaw_rate`` from ``/front/yaw_rate`` field ``yaw_rate_rad_s``. A map entry
+``KEY=TOPIC[.FIELD.PATH]`` points a signal elsewhere, in Foxglove's message-path style:
+``yaw_rate=/imu/gyro_z`` (a topic with one numeric field) or
+``rear.torque=/actuator/rear.command.torque`` (a field path inside a structured message). A key
+without a wheelset prefix means ``front``.
+
+Timing rule
+-----------
+The yaw-rate channel of the front wheelset is the clock. Its samples must be strictly
+increasing and evenly spaced: a step more than 10 % away from the median step is refused with
+a message naming the topic and the time (a gap, a duplicate, a jump back). The sample rate is
+1 / median step, rounded to 1 mHz (integer-nanosecond stamps of 300 Hz give 300.00003 Hz).
+Every other signal is taken at each clock sample as its latest value at or before that time
+(sample and hold, which is exact for the held torque); a signal that has no value yet at a
+clock sample is NaN there, and the estimators skip NaN samples.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from railsim.recording import LogError, log_info, read_log
+
+WHEELSET_SIGNALS = {
+    "yaw_rate": ("yaw_rate", "yaw_rate_rad_s"),
+    "torque": ("torque", "torque_N_m"),
+    "lateral_displacement": ("states", "lateral_displacement_m"),
+    "lateral_velocity": ("states", "lateral_velocity_m_s"),
+    "yaw_angle": ("states", "yaw_angle_rad"),
+    "f11": ("truth", "f11_N"),
+    "f22": ("truth", "f22_N"),
+    "conicity": ("truth", "conicity"),
+}
+BODY_SIGNALS = {
+    "lateral_velocity": ("states", "lateral_velocity_m_s"),
+    "lateral_displacement": ("states", "lateral_displacement_m"),
+    "yaw_rate": ("states", "yaw_rate_rad_s"),
+    "yaw_angle": ("states", "yaw_angle_rad"),
+}
+REQUIRED = ("yaw_rate", "torque")
+TRUTH = ("f11", "f22", "conicity")
+WHEELSETS = ("front", "rear")
+#: Largest accepted deviation of a clock step from the median step.
+STEP_TOLERANCE = 0.10
+
+
+class ReplayInputError(ValueError):
+    """The log cannot be replayed as asked: the message names the channel and what is wrong."""
+
+
+@dataclass(frozen=True)
+class Source:
+    """Where one signal comes from: a topic and a field (dotted path) in it."""
+
+    topic: str
+    field: str | None  # None: the topic's only numeric field
+
+
+@dataclass(frozen=True)
+class Streams:
+    """The signals of a log on one clock.
+
+    Attributes
+    ----------
+    t_ns : (N,) int64 clock, absolute.
+    t0_ns : the log's first timestamp (the origin of ``t_s`` and of ``--start``/``--end``).
+    sample_rate_hz : 1 / median clock step, rounded to 1 mHz.
+    wheelsets : wheelsets present (``("front",)`` or ``("front", "rear")``).
+    signals : ``"front.yaw_rate"`` → (N,) float64, ``"body.yaw_angle"`` …
+    """
+
+    t_ns: np.ndarray
+    t0_ns: int
+    sample_rate_hz: float
+    wheelsets: tuple[str, ...]
+    signals: dict[str, np.ndarray]
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return (self.t_ns - self.t0_ns) / 1e9
+
+    def has(self, key: str) -> bool:
+        return key in self.signals
+
+    @property
+    def has_truth(self) -> bool:
+        return all(self.has(f"{ws}.{s}") for ws in self.wheelsets for s in TRUTH)
+
+    @property
+    def has_states(self) -> bool:
+        names = ("lateral_velocity", "lateral_displacement", "yaw_angle")
+        return all(self.has(f"{ws}.{s}") for ws in self.wheelsets for s in names)
+
+    @property
+    def has_body(self) -> bool:
+        return all(self.has(f"body.{s}") for s in BODY_SIGNALS)
+
+
+def parse_map(entries: Sequence[str]) -> dict[str, Source]:
+    """``["yaw_rate=/imu/gyro_z", "rear.torque=/act/rear.cmd.torque"]`` → sources by key."""
+    out: dict[str, Source] = {}
+    for entry in entries:
+        if "=" not in entry:
+            raise ReplayInputError(f"--map expects KEY=TOPIC[.FIELD], got {entry!r}")
+        key, target = (s.strip() for s in entry.split("=", 1))
+        if "." not in key:
+            key = f"front.{key}"
+        group, signal = key.split(".", 1)
+        known = BODY_SIGNALS if group == "body" else WHEELSET_SIGNALS
+        if group not in (*WHEELSETS, "body") or signal not in known:
+            keys = ", ".join(list(WHEELSET_SIGNALS) + [f"rear.{s}" for s in REQUIRED])
+            raise ReplayInputError(f"--map {entry!r}: unknown key {key!r} (keys: {keys}, ...)")
+        if not target.startswith("/"):
+            raise ReplayInputError(f"--map {entry!r}: the topic must start with '/'")
+        out[key] = _split_target(target)
+    return out
+
+
+def _split_target(target: str) -> Source:
+    # the topic is everything up to the first '.' after the last '/'
+    slash = target.rfind("/")
+    dot = target.find(".", slash)
+    if dot < 0:
+        return Source(target, None)
+    return Source(target[:dot], target[dot + 1 :])
+
+
+def default_sources(topics: Sequence[str]) -> dict[str, Source]:
+    """Sources of the project's own log format, for the topics the log has."""
+    out: dict[str, Source] = {}
+    for ws in WHEELSETS:
+        for signal, (name, field) in WHEELSET_SIGNALS.items():
+            if f"/{ws}/{name}" in topics:
+                out[f"{ws}.{signal}"] = Source(f"/{ws}/{name}", field)
+    for signal, (name, field) in BODY_SIGNALS.items():
+        if f"/body/{name}" in topics:
+            out[f"body.{signal}"] = Source(f"/body/{name}", field)
+    return out
+
+
+def read_streams(
+    path: str | os.PathLike,
+    *,
+    mapping: Mapping[str, Source] | None = None,
+    start_s: float | None = None,
+    end_s: float | None = None,
+) -> Streams:
+    """Read the signals of a log onto the front yaw-rate clock (see the module notes).
+
+    Parameters
+    ----------
+    path : the log.
+    mapping : sources that replace the defaults (:func:`parse_map`).
+    start_s, end_s : keep samples with start ≤ t − t0 < end, seconds from the log's start.
+
+    Raises
+    ------
+    ReplayInputError : a required channel is missing (the message lists what the log has), a
+        mapped topic or field is not there, the clock is not usable, or nothing is left.
+    LogError : the file is not a readable log.
+    """
+    info = log_info(path)
+    topics = [c["topic"] for c in info["channels"]]
+    if not topics or info.get("start_ns") is None:
+        raise ReplayInputError(f"{path}: the log holds no samples")
+    t0 = int(info["start_ns"])
+    sources = default_sources(topics)
+    for key, src in (mapping or {}).items():
+        if src.topic not in topics:
+            raise ReplayInputError(
+                f"--map {key}={src.topic}: no topic {src.topic!r} in {path} "
+                f"(topics: {', '.join(sorted(topics))})"
+            )
+        sources[key] = src
+    for signal in REQUIRED:
+        if f"front.{signal}" not in sources:
+            raise ReplayInputError(
+                f"{path}: no channel for the front {signal.replace('_', ' ')} "
+                f"(expected /front/{WHEELSET_SIGNALS[signal][0]}, or give --map {signal}=TOPIC); "
+                f"the log has: {', '.join(sorted(topics))}"
+            )
+    wheelsets = ("front", "rear") if all(f"rear.{s}" in sources for s in REQUIRED) else ("front",)
+    start_ns = None if start_s is None else t0 + int(round(start_s * 1e9))
+    end_ns = None if end_s is None else t0 + int(round(end_s * 1e9))
+    needed = sorted({src.topic for src in sources.values()})
+    try:
+        data = read_log(path, topics=needed, start_ns=start_ns, end_ns=end_ns)
+    except LogError:
+        raise
+    clock_src = sources["front.yaw_rate"]
+    t_ns, _ = _column(data, clock_src, "front.yaw_rate")
+    if len(t_ns) < 2:
+        raise ReplayInputError(
+            f"{path}: fewer than 2 samples of {clock_src.topic} in the selected time range"
+        )
+    fs = _check_clock(t_ns, clock_src.topic, t0)
+    signals: dict[str, np.ndarray] = {}
+    for key, src in sources.items():
+        ts, values = _column(data, src, key)
+        signals[key] = _hold_onto(t_ns, ts, values)
+    return Streams(t_ns=t_ns, t0_ns=t0, sample_rate_hz=fs, wheelsets=wheelsets, signals=signals)
+
+
+def _column(data, src: Source, key: str) -> tuple[np.ndarray, np.ndarray]:
+    topic = data.get(src.topic)
+    if topic is None:
+        return np.empty(0, np.int64), np.empty(0)
+    fields = list(topic.columns)
+    if src.field is None:
+        if len(fields) != 1:
+            raise ReplayInputError(
+                f"{key}: topic {src.topic} has fields {', '.join(fields)}; name one "
+                f"(--map {key.split('.', 1)[1]}={src.topic}.FIELD)"
+            )
+        field = fields[0]
+    else:
+        field = src.field
+        if field not in topic.columns:
+            raise ReplayInputError(
+                f"{key}: topic {src.topic} has no field {field!r} (fields: {', '.join(fields)})"
+            )
+    return topic.t_ns, np.asarray(topic.columns[field], dtype=float)
+
+
+def _check_clock(t_ns: np.ndarray, topic: str, t0: int) -> float:
+    dt = np.diff(t_ns)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        k = bad[0]
+        what = "duplicated" if dt[k] == 0 else "non-monotonic"
+        raise ReplayInputError(
+            f"{topic}: {what} timestamp at t = {(t_ns[k + 1] - t0) / 1e9:.6f} s; "
+            "replay needs strictly increasing sample times"
+        )
+    step = float(np.median(dt))
+    off = np.flatnonzero(np.abs(dt - step) > STEP_TOLERANCE * step)
+    if off.size:
+        k = off[0]
+        raise ReplayInputError(
+            f"{topic}: uneven sampling at t = {(t_ns[k] - t0) / 1e9:.6f} s "
+            f"(step {dt[k] / 1e6:.3f} ms, median {step / 1e6:.3f} ms); "
+            "replay needs evenly spaced samples — resample the log first"
+        )
+    # integer-ns timestamps make 1/step inexact (300 Hz → 300.00003 Hz): round to 1 mHz
+    return round(1e9 / step, 3)
+
+
+def _hold_onto(clock: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Latest value at or before each clock time (NaN before the first)."""
+    if len(t) == 0:
+        return np.full(len(clock), np.nan)
+    if len(t) == len(clock) and np.array_equal(t, clock):
+        return values
+    idx = np.searchsorted(t, clock, side="right") - 1
+    out = np.where(idx >= 0, values[np.maximum(idx, 0)], np.nan)
+    return out

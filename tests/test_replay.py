@@ -1,0 +1,228 @@
+"""Replay: any log through the estimators, the topic map, field data in and out, Rerun out."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from mcap.writer import Writer
+
+from railsim.cli import main
+from railsim.controllers import make_controller
+from railsim.params import RunSettings
+from railsim.recording import read_log
+from railsim.run import record_run
+from replay.reader import ReplayInputError, parse_map, read_streams
+from replay.run import replay_log
+
+
+@pytest.fixture(scope="module")
+def self_tuning_log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("replay") / "st.mcap"
+    s = RunSettings(model=2, duration_s=4.0, seed=11)
+    result = record_run(
+        s, make_controller("self-tuning", estimator="lae-vff"), path, controller_name="self-tuning"
+    )
+    return path, result
+
+
+def test_replay_reproduces_the_recorded_self_tuning_estimates(self_tuning_log):
+    path, result = self_tuning_log
+    out = replay_log(path, estimators=["lae-vff"])
+    for ws in ("front", "rear"):
+        rows = out.table.filter((pl.col("wheelset") == ws) & (pl.col("estimator") == "lae-vff"))
+        recorded = result.records[f"/{ws}/estimate"]
+        for j, col in enumerate(("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat")):
+            np.testing.assert_array_equal(rows[col].to_numpy(), recorded[:, j])
+        # the implied torque of the replayed gain is the torque the controller applied
+        np.testing.assert_array_equal(
+            rows["implied_torque_N_m"].to_numpy(), rows["recorded_torque_N_m"].to_numpy()
+        )
+
+
+def test_independent_instances_per_wheelset_and_estimator(self_tuning_log):
+    path, _ = self_tuning_log
+    out = replay_log(path, estimators=["lse", "lae"])
+    counts = out.table.group_by("wheelset", "estimator").len().sort("wheelset", "estimator")
+    assert counts["len"].to_list() == [1200] * 4
+    assert {"f11_N", "f22_N", "conicity", "gain_norm", "k_0"} <= set(out.table.columns)
+
+
+def test_time_range(self_tuning_log):
+    path, _ = self_tuning_log
+    out = replay_log(path, estimators=["lse"], start_s=1.0, end_s=2.5)
+    t = out.table["t_s"].to_numpy()
+    assert t.min() >= 1.0 - 1e-9 and t.max() < 2.5
+    assert out.table.filter(pl.col("wheelset") == "front").height == 450
+
+
+def _json_log(path: Path, *, truth: bool, rate: float = 300.0, n: int = 900, jitter=None):
+    """A field-style log written with the mcap library: JSON, other names, nested fields."""
+    rng = np.random.default_rng(0)
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("Imu", "jsonschema", json.dumps({"type": "object"}).encode())
+        imu = w.register_channel("/imu/data", "json", sid)
+        act = w.register_channel("/actuator/front/torque", "json", sid)
+        for k in range(n):
+            t = int(round(k * 1e9 / rate)) + (0 if jitter is None else jitter(k))
+            gyro = {"angular_velocity": {"x": 0.0, "y": 0.0, "z": float(rng.normal(0, 0.05))}}
+            w.add_message(imu, log_time=t, publish_time=t, data=json.dumps(gyro).encode())
+            cmd = {"value": float(rng.normal(0, 1e3))}
+            w.add_message(act, log_time=t, publish_time=t, data=json.dumps(cmd).encode())
+        w.finish()
+
+
+def test_topic_map_on_a_log_written_with_the_mcap_library(tmp_path):
+    log = tmp_path / "field.mcap"
+    _json_log(log, truth=False)
+    mapping = parse_map(["yaw_rate=/imu/data.angular_velocity.z", "torque=/actuator/front/torque"])
+    streams = read_streams(log, mapping=mapping)
+    assert streams.wheelsets == ("front",)
+    assert streams.sample_rate_hz == pytest.approx(300.0)
+    out = replay_log(log, estimators=["lse"], mapping=mapping)
+    assert out.table.height == 900
+    assert "f11_N" not in out.table.columns  # no truth in the log: no truth columns
+
+
+def test_missing_channel_names_it_and_lists_the_log(tmp_path):
+    log = tmp_path / "field.mcap"
+    _json_log(log, truth=False)
+    with pytest.raises(ReplayInputError, match="front yaw rate.*/actuator/front/torque"):
+        read_streams(log)
+
+
+def test_uneven_and_duplicated_timestamps_are_refused(tmp_path):
+    log = tmp_path / "gap.mcap"
+    _json_log(log, truth=False, jitter=lambda k: 50_000_000 if k > 400 else 0)
+    mapping = parse_map(["yaw_rate=/imu/data.angular_velocity.z", "torque=/actuator/front/torque"])
+    with pytest.raises(ReplayInputError, match="uneven sampling at t = 1.3"):
+        read_streams(log, mapping=mapping)
+
+
+def test_csv_to_mcap_to_replay_round_trip(tmp_path, self_tuning_log):
+    path, result = self_tuning_log
+    data = read_log(path)
+    csv = tmp_path / "field.csv"
+    pl.DataFrame(
+        {
+            "time": data["/front/yaw_rate"].t_ns / 1e9,
+            "gyro_z": data["/front/yaw_rate"].columns["yaw_rate_rad_s"],
+            "tq": data["/front/torque"].columns["torque_N_m"],
+            "speed_kmh": np.full(len(data["/front/yaw_rate"].t_ns), 299.0),
+        }
+    ).write_csv(csv)
+    log = tmp_path / "field.mcap"
+    assert (
+        main(
+            [
+                "import-csv",
+                str(csv),
+                "--time-column",
+                "time",
+                "--map",
+                "yaw_rate=gyro_z",
+                "--map",
+                "torque=tq",
+                "--out",
+                str(log),
+            ]
+        )
+        == 0
+    )
+    got = read_log(log)
+    assert "/field/speed_kmh" in got
+    out = replay_log(log, estimators=["lae-vff"])
+    est = out.table["f_wheel_hat_N"].to_numpy()
+    # CSV keeps 15+ significant digits: the estimates match the simulation's to rounding
+    np.testing.assert_allclose(est, result.records["/front/estimate"][:, 2], rtol=1e-6)
+
+
+def test_export_foxglove_one_sample_per_message(tmp_path, self_tuning_log):
+    path, _ = self_tuning_log
+    out = tmp_path / "plot.mcap"
+    assert main(["export-foxglove", str(path), "--out", str(out), "--end", "1"]) == 0
+    from mcap.reader import make_reader
+
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        n = 0
+        for schema, channel, message in reader.iter_messages(topics=["/front/yaw_rate"]):
+            body = json.loads(message.data)
+            assert message.log_time == body["timestamp"]["sec"] * 10**9 + body["timestamp"]["nsec"]
+            assert set(body) == {"timestamp", "yaw_rate_rad_s"}
+            n += 1
+    assert n == 300
+
+
+def run_cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "railsim.cli", *args], capture_output=True, text=True, timeout=300
+    )
+
+
+def test_rrd_written_by_replay_verifies_and_holds_the_entities(tmp_path, self_tuning_log):
+    path, _ = self_tuning_log
+    rrd = tmp_path / "run.rrd"
+    proc = run_cli(
+        "replay",
+        str(path),
+        "--estimator",
+        "lse",
+        "--estimator",
+        "lae-vff",
+        "--rrd",
+        str(rrd),
+        "--out",
+        str(tmp_path / "e.parquet"),
+        "--quiet",
+    )
+    assert proc.returncode == 0, proc.stderr
+    rerun = Path(sys.executable).with_name("rerun")
+    verify = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    from collections import Counter
+
+    from rerun.chunk import RrdReader
+
+    rows: Counter = Counter()
+    for chunk in RrdReader(rrd).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] += chunk.num_rows
+    for ws in ("front", "rear"):
+        est_paths = [p for p in rows if ws in p and "lae-vff" in p and "f_wheel" in p]
+        assert est_paths, sorted(rows)
+        assert all(rows[p] == 1200 for p in est_paths)
+
+
+@pytest.mark.parametrize(
+    "args,code,needle",
+    [
+        (["--estimator", "nope", "--out", "x.parquet"], 2, "available: lae, lae-vff, lse"),
+        (["--map", "yaw_rate=/nope", "--out", "x.parquet"], 1, "no topic '/nope'"),
+        (["--map", "bogus=/front/yaw_rate", "--out", "x.parquet"], 2, "unknown key"),
+        ([], 2, "give --out"),
+    ],
+)
+def test_replay_bad_input_is_one_line(tmp_path, self_tuning_log, args, code, needle):
+    path, _ = self_tuning_log
+    args = [a if a != "x.parquet" else str(tmp_path / a) for a in args]
+    proc = run_cli("replay", str(path), *args, "--quiet")
+    assert proc.returncode == code, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
+
+
+def test_replay_of_an_empty_log_fails_with_one_line(tmp_path):
+    log = tmp_path / "empty.mcap"
+    with open(log, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.finish()
+    proc = run_cli("replay", str(log), "--out", str(tmp_path / "e.parquet"), "--quiet")
+    assert proc.returncode == 1
+    assert "no samples" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
