@@ -304,6 +304,64 @@ def cmd_export_foxglove(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_report(experiment, args, compare_paper: bool) -> int:
+    from analysis.report import with_runs, write_report
+
+    experiment = with_runs(experiment, args.runs, args.duration)
+    update, close = _progress("runs", not args.quiet)
+    try:
+        outcome = write_report(
+            experiment,
+            args.out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            progress=update,
+            compare_paper=compare_paper,
+        )
+    finally:
+        close()
+    for key, seed, err in outcome["failures"]:
+        print(f"warning: run {key} seed {seed} failed: {err.splitlines()[-1]}", file=sys.stderr)
+    if not args.quiet:
+        print(f"{len(experiment.cells)} cells, wall time {outcome['elapsed_s']:.1f} s")
+        for path in outcome["written"]:
+            print(f"wrote {path}")
+    return 1 if outcome["failures"] else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from analysis.experiments import paper_experiment
+
+    return _run_report(paper_experiment(), args, compare_paper=True)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from analysis.experiments import ExperimentError, load_experiment
+    from estimators.registry import available
+
+    try:
+        experiment = load_experiment(args.experiment, estimators=available())
+    except (ExperimentError, OSError) as exc:
+        raise UsageError(str(exc)) from None
+    return _run_report(experiment, args, compare_paper=True)
+
+
+def _add_sweep_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--runs", type=int, default=None, help="seeds per cell (default: as defined)")
+    p.add_argument(
+        "--duration", type=float, default=None, help="run length, s (default: as defined)"
+    )
+    p.add_argument("--out", default="report", metavar="DIR")
+    p.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="run on a Dask distributed cluster (railsim[cluster])",
+    )
+    p.add_argument("--quiet", action="store_true")
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """The README's main job."""
     from analysis.demo import run_demo
@@ -389,6 +447,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("report", help="the paper's Tables 2-5 beside ours")
+    p.add_argument("which", choices=("paper",))
+    _add_sweep_options(p)
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("sweep", help="run an experiment file (TOML) and report it")
+    p.add_argument("experiment", metavar="EXPERIMENT.toml")
+    _add_sweep_options(p)
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("import-csv", help="a CSV table of timestamped signals into a log")
     p.add_argument("csv", metavar="FILE.csv")

@@ -3,11 +3,11 @@
 This is the only module of the project that imports ``rerun`` (rerun-sdk 0.41). Everything
 else hands it plain numpy / polars data in a :class:`RerunSources`.
 
-Every time series goes out with one ``send_columns`` call per entity on the ``sim_time``
-duration timeline, ``sim_time = t_ns - t0_ns`` as ``timedelta64[ns]`` (plain integers would be
-read as seconds). Each series gets its name, colour and width once, as a static
-``SeriesLines``. The blueprint is built in one place, :func:`_blueprint`. Entity paths and the
-layout are documented in ``docs/rerun.md``.
+Every time series is one entity, sent with ``send_columns`` (one call per ``CHUNK_ROWS`` rows,
+never one per sample) on the ``sim_time`` duration timeline: ``sim_time = t_ns - t0_ns`` as
+``timedelta64[ns]`` (plain integers would be read as seconds). Each series gets its name,
+colour and width once, as a static ``SeriesLines``. The blueprint is built in one place,
+:func:`_blueprint`. Entity paths and the layout are documented in ``docs/rerun.md``.
 """
 
 from __future__ import annotations

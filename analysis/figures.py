@@ -1,0 +1,94 @@
+"""Figures of a sweep: Figure 3 (profiles) and Figures 4–6 style estimates against truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import polars as pl
+
+from analysis.sweep import SweepResult, trace_arrays
+
+PARAMS = (
+    ("f_wheel_hat_N", "f11_N", 1e-6, r"$\hat f_{wheel}$ (MN)"),
+    ("conicity_hat", "conicity", 1.0, r"$\hat\lambda$ (–)"),
+)
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def profile_figure(path: Path) -> Path:
+    """Figure 3 as reconstructed (railsim.scenarios)."""
+    from railsim.plots import plot_scenarios
+
+    plot_scenarios(path)
+    return path
+
+
+def plot_traces(path: Path, title: str, traces: list[tuple[str, pl.DataFrame, str]]) -> Path:
+    """Estimates of f_wheel and λ against truth, one line per (label, trace, wheelset)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True, constrained_layout=True)
+    truth_drawn = False
+    for label, trace, ws in traces:
+        for ax, (est, truth, scale, ylabel) in zip(axes, PARAMS, strict=True):
+            t, y = trace_arrays(trace, ws, est)
+            ax.plot(t, y * scale, label=label, linewidth=1.0)
+            ax.set_ylabel(ylabel)
+            if not truth_drawn:
+                tt, yt = trace_arrays(trace, ws, truth)
+                ax.plot(tt, yt * scale, color="k", linewidth=2.0, label="truth")
+        truth_drawn = True
+    axes[0].set_ylim(0, 15)
+    axes[1].set_ylim(0, 1.0)
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8, ncol=2)
+    axes[1].set_xlabel("time t (s)")
+    fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def estimate_figures(sweep: SweepResult, out: Path) -> list[Path]:
+    """Figures 4 and 5 (Table 4 cells, Variation A and B) and 6 (Table 5 cells)."""
+    cells = sweep.experiment.cells
+    written = []
+    for number, variation in ((4, "A"), (5, "B")):
+        chosen = [c for c in cells if c.table == "Table 4" and c.variation == variation]
+        traces = [
+            (c.estimator, sweep.traces[c.key], "front") for c in chosen if c.key in sweep.traces
+        ]
+        if traces:
+            written.append(
+                plot_traces(
+                    out / f"figure{number}_table4_variation_{variation}.png",
+                    f"Figure {number} style: LSE, LAE and LAE+VFF, straight track, Variation {variation} "
+                    f"(seed {chosen[0].seeds[0]})",
+                    traces,
+                )
+            )
+    chosen = [c for c in cells if c.table == "Table 5"]
+    traces = []
+    for c in chosen:
+        if c.key in sweep.traces:
+            wheelsets = ("front",) if c.model == 1 else ("front", "rear")
+            traces += [
+                (f"Model {c.model} {ws} ({c.track})", sweep.traces[c.key], ws) for ws in wheelsets
+            ]
+    if traces:
+        written.append(
+            plot_traces(
+                out / "figure6_table5_models.png",
+                "Figure 6 style: LAE+VFF on Model 1 and on each wheelset of Model 2",
+                traces,
+            )
+        )
+    return written

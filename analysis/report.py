@@ -1,0 +1,98 @@
+"""``railsim report paper`` and ``railsim sweep``: tables, CSV, parquet and figures in a folder."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import polars as pl
+
+from analysis.experiments import Experiment
+from analysis.metrics import cell_metrics
+from analysis.paper import paper_values
+from analysis.sweep import SweepResult, run_sweep
+from analysis.tables import side_by_side, summary_csv_frame, tables_markdown
+
+
+def with_runs(
+    experiment: Experiment, runs: int | None, duration_s: float | None = None
+) -> Experiment:
+    """The experiment with m = ``runs`` seeds (0 … runs−1) and optionally another run length."""
+    cells = []
+    for c in experiment.cells:
+        changes = {}
+        if runs is not None:
+            changes["seeds"] = tuple(range(runs))
+        if duration_s is not None:
+            changes["duration_s"] = duration_s
+        cells.append(dataclasses.replace(c, **changes))
+    return dataclasses.replace(experiment, cells=tuple(cells))
+
+
+def write_report(
+    experiment: Experiment,
+    out_dir: str | Path,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    compare_paper: bool = True,
+) -> dict[str, object]:
+    """Run the sweep and write ``tables.md``, ``summary.csv``, per-run metrics and figures."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    sweep = run_sweep(experiment, workers=workers, scheduler=scheduler, progress=progress)
+    elapsed = time.perf_counter() - start
+    written = write_outputs(sweep, out, compare_paper=compare_paper, elapsed_s=elapsed)
+    return {"elapsed_s": elapsed, "failures": sweep.failures, "written": written, "sweep": sweep}
+
+
+def write_outputs(
+    sweep: SweepResult, out: Path, *, compare_paper: bool, elapsed_s: float
+) -> list[Path]:
+    written: list[Path] = []
+    if sweep.run_metrics.is_empty():
+        raise RuntimeError(
+            "every run failed: "
+            + "; ".join(f"{k}/{s}: {e.splitlines()[-1]}" for k, s, e in sweep.failures)
+        )
+    runs = sweep.run_metrics
+    for name, frame in (("run_metrics", runs), ("settling", sweep.settling)):
+        frame.write_csv(out / f"{name}.csv")
+        frame.write_parquet(out / f"{name}.parquet")
+        written += [out / f"{name}.csv", out / f"{name}.parquet"]
+    if not sweep.guard.is_empty():
+        sweep.guard.write_csv(out / "guard.csv")
+        written.append(out / "guard.csv")
+    cells = cell_metrics(runs)
+    both = side_by_side(cells, paper_values() if compare_paper else paper_values().clear())
+    summary_csv_frame(both).write_csv(out / "summary.csv")
+    written.append(out / "summary.csv")
+    header = [
+        f"# {sweep.experiment.name}: this project beside the paper",
+        "",
+        f"{runs['run_id'].n_unique()} runs, wall time {elapsed_s:.1f} s. E_m and steady-state "
+        "error in %, difference in percentage points (ours − paper). Definitions: "
+        "docs/metrics.md.",
+        "",
+    ]
+    if sweep.failures:
+        header += (
+            ["## Failed runs", ""]
+            + [f"- `{k}` seed {s}: {e.splitlines()[-1]}" for k, s, e in sweep.failures]
+            + [""]
+        )
+    (out / "tables.md").write_text("\n".join(header) + tables_markdown(both))
+    written.append(out / "tables.md")
+    from analysis.figures import estimate_figures, profile_figure
+
+    written.append(profile_figure(out / "figure3_profiles.png"))
+    written += estimate_figures(sweep, out)
+    return written
+
+
+def summary_table(sweep: SweepResult) -> pl.DataFrame:
+    return cell_metrics(sweep.run_metrics)

@@ -1,0 +1,275 @@
+"""Sweeps: every (cell, seed) of an experiment as one closed-loop self-tuning run.
+
+A run is the simulation of the cell's model, variation and track with the self-tuning LQR
+driven by the estimator under test (as in the paper), kept in memory; the worker returns only
+its metrics (and, for the cell's first seed, a thinned trace for the figures). Runs are
+independent and deterministic in (cell, seed), so the results are the same whatever the
+executor and the number of workers: a local process pool (default, every core) or a Dask
+distributed cluster (``scheduler="tcp://HOST:PORT"``, the ``railsim[cluster]`` extra).
+"""
+
+from __future__ import annotations
+
+import os
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+
+import numpy as np
+import polars as pl
+
+from analysis.experiments import Cell, Experiment, with_cell_descriptors
+from analysis.metrics import run_metrics, settling_times
+
+#: The paper's ε_min = 0.08 (its Table 3 middle column, used in Table 4) was its calibrated
+#: mean a-priori error; ours, at fs = 300 Hz and l_f = 3, is the registry's DEFAULT_EPS_MIN.
+#: A paper threshold maps to ours by that ratio ("paper" scale).
+PAPER_CALIBRATED_EPS_MIN = 0.08
+#: Every how many samples the figure traces keep one.
+TRACE_EVERY = 10
+
+
+@dataclass(frozen=True)
+class RunTask:
+    cell: Cell
+    seed: int
+
+
+@dataclass
+class RunOutput:
+    """What one run gives back: its metrics, settling times and maybe a thinned trace."""
+
+    run_key: str
+    seed: int
+    metrics: pl.DataFrame | None = None
+    settling: pl.DataFrame | None = None
+    trace: pl.DataFrame | None = None
+    error: str | None = None
+    guard: dict[str, int] = field(default_factory=dict)
+
+
+def estimator_options(cell: Cell) -> dict:
+    """Registry settings of a cell, with the paper's thresholds mapped to our scaling."""
+    from estimators.registry import DEFAULT_EPS_MIN
+
+    options = cell.registry_options()
+    scale = DEFAULT_EPS_MIN / PAPER_CALIBRATED_EPS_MIN
+    if cell.eps_min_paper is not None:
+        options["eps_min"] = cell.eps_min_paper * scale
+    if cell.kappa_paper is not None:
+        options["kappa"] = cell.kappa_paper * scale
+    return options
+
+
+def estimates_frame(result, estimator: str) -> pl.DataFrame:
+    """The tidy estimates table of one in-memory run (all wheelsets)."""
+    frames = []
+    for i, ws in enumerate(result.settings.wheelsets):
+        est = result.records[f"/{ws}/estimate"]
+        frames.append(
+            pl.DataFrame(
+                {
+                    "t_s": result.t_s,
+                    "wheelset": [ws] * len(result.t_s),
+                    "estimator": [estimator] * len(result.t_s),
+                    "f11_hat_N": est[:, 0],
+                    "f22_hat_N": est[:, 1],
+                    "f_wheel_hat_N": est[:, 2],
+                    "conicity_hat": est[:, 3],
+                    "f11_N": result.truth[:, i, 0],
+                    "f22_N": result.truth[:, i, 1],
+                    "conicity": result.truth[:, i, 2],
+                }
+            )
+        )
+    return pl.concat(frames)
+
+
+def run_task(task: RunTask, keep_trace: bool = False) -> RunOutput:
+    """Simulate one (cell, seed) and measure it; never raises (the error is returned)."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    cell, seed = task.cell, task.seed
+    try:
+        from estimators.selftuning import DEFAULT_REDESIGN_HZ, SelfTuningLqr
+        from railsim.params import RunSettings
+        from railsim.simulate import simulate
+
+        settings = RunSettings(
+            model=cell.model,
+            variation=cell.variation,
+            track=cell.track,
+            duration_s=cell.duration_s,
+            seed=seed,
+            sample_rate_hz=cell.fs_hz,
+            internal_rate_hz=cell.fs_hz * 10,
+        )
+        controller = SelfTuningLqr(
+            estimator=cell.estimator,
+            redesign_hz=cell.redesign_hz or DEFAULT_REDESIGN_HZ,
+            estimator_options=estimator_options(cell),
+        )
+        result = simulate(settings, controller)
+        frame = estimates_frame(result, cell.estimator).with_columns(
+            pl.lit(f"{cell.run_key}/{seed}").alias("run_id"), pl.lit(seed).alias("seed")
+        )
+        frame = with_cell_descriptors(frame, cell)
+        metrics = run_metrics(frame)
+        settling = settling_times(frame)
+        trace = frame.gather_every(TRACE_EVERY) if keep_trace else None
+        guard = dict(controller.guard.refusals)
+        guard["accepted"] = controller.guard.accepted
+        guard["not_ready"] = controller.scheduler.not_ready
+        return RunOutput(cell.run_key, seed, metrics, settling, trace, guard=guard)
+    except Exception:  # noqa: BLE001 - a failed run is reported, the sweep goes on
+        return RunOutput(cell.run_key, seed, error=traceback.format_exc(limit=3).strip())
+
+
+def _run_traced(task: RunTask) -> RunOutput:
+    return run_task(task, keep_trace=True)
+
+
+@dataclass
+class SweepResult:
+    """Per-run metrics of every cell (cells sharing runs share rows), and what failed."""
+
+    experiment: Experiment
+    run_metrics: pl.DataFrame
+    settling: pl.DataFrame
+    traces: dict[str, pl.DataFrame]
+    failures: list[tuple[str, int, str]]
+    guard: pl.DataFrame
+
+
+def unique_tasks(experiment: Experiment) -> list[RunTask]:
+    """One task per distinct (run_key, seed): cells of different tables may share runs."""
+    seen: dict[tuple[str, int], RunTask] = {}
+    for cell in experiment.cells:
+        for seed in cell.seeds:
+            seen.setdefault((cell.run_key, seed), RunTask(cell, seed))
+    return list(seen.values())
+
+
+def run_sweep(
+    experiment: Experiment,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> SweepResult:
+    """Run every task of ``experiment`` and collect the metrics per cell."""
+    tasks = unique_tasks(experiment)
+    first_seed = {c.run_key: c.seeds[0] for c in experiment.cells}
+    traced = [t.seed == first_seed[t.cell.run_key] for t in tasks]
+    if scheduler is not None:
+        outputs = _run_dask(tasks, traced, scheduler, progress)
+    else:
+        outputs = _run_local(tasks, traced, workers or os.cpu_count() or 1, progress)
+    by_key: dict[str, list[RunOutput]] = {}
+    failures = []
+    for out in outputs:
+        if out.error is not None:
+            failures.append((out.run_key, out.seed, out.error))
+        else:
+            by_key.setdefault(out.run_key, []).append(out)
+    metrics, settling, guards = [], [], []
+    traces: dict[str, pl.DataFrame] = {}
+    for cell in experiment.cells:
+        outs = sorted(by_key.get(cell.run_key, []), key=lambda o: o.seed)
+        outs = [o for o in outs if o.seed in cell.seeds]
+        for o in outs:
+            metrics.append(
+                with_cell_descriptors(o.metrics.drop(_descriptor_names(o.metrics)), cell)
+            )
+            settling.append(
+                with_cell_descriptors(o.settling.drop(_descriptor_names(o.settling)), cell)
+            )
+            guards.append(
+                {"cell": cell.key, "seed": o.seed, **{k: int(v) for k, v in o.guard.items()}}
+            )
+            if o.trace is not None:
+                traces[cell.key] = with_cell_descriptors(
+                    o.trace.drop(_descriptor_names(o.trace)), cell
+                )
+    return SweepResult(
+        experiment=experiment,
+        run_metrics=pl.concat(metrics, how="diagonal_relaxed") if metrics else pl.DataFrame(),
+        settling=pl.concat(settling, how="diagonal_relaxed") if settling else pl.DataFrame(),
+        traces=traces,
+        failures=failures,
+        guard=pl.DataFrame(guards).fill_null(0) if guards else pl.DataFrame(),
+    )
+
+
+def _descriptor_names(frame: pl.DataFrame) -> list[str]:
+    from analysis.experiments import DESCRIPTOR_SCHEMA
+
+    return [c for c in DESCRIPTOR_SCHEMA if c in frame.columns and c != "estimator"]
+
+
+def _run_local(
+    tasks: Sequence[RunTask], traced: Sequence[bool], workers: int, progress
+) -> list[RunOutput]:
+    outputs: list[RunOutput] = []
+    if workers <= 1:
+        for i, (task, tr) in enumerate(zip(tasks, traced, strict=True)):
+            outputs.append(run_task(task, keep_trace=tr))
+            if progress:
+                progress(i + 1, len(tasks))
+        return outputs
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = {
+            pool.submit(_run_traced if tr else run_task, task): task
+            for task, tr in zip(tasks, traced, strict=True)
+        }
+        for done, fut in enumerate(as_completed(futures), 1):
+            task = futures[fut]
+            try:
+                outputs.append(fut.result())
+            except Exception as exc:  # noqa: BLE001 - a worker that died
+                outputs.append(
+                    RunOutput(
+                        task.cell.run_key,
+                        task.seed,
+                        error=f"worker died: {type(exc).__name__}: {exc}",
+                    )
+                )
+            if progress:
+                progress(done, len(tasks))
+    return outputs
+
+
+def _run_dask(tasks, traced, scheduler: str, progress) -> list[RunOutput]:
+    try:
+        from distributed import Client, as_completed as dask_completed
+    except ImportError:
+        raise ValueError(
+            "--scheduler needs the cluster extra: pip install 'railsim[cluster]'"
+        ) from None
+    outputs: list[RunOutput] = []
+    with Client(scheduler) as client:
+        futures = [
+            client.submit(_run_traced if tr else run_task, task, pure=False)
+            for task, tr in zip(tasks, traced, strict=True)
+        ]
+        index = {f.key: t for f, t in zip(futures, tasks, strict=True)}
+        for done, fut in enumerate(dask_completed(futures), 1):
+            try:
+                outputs.append(fut.result())
+            except Exception as exc:  # noqa: BLE001 - a worker that died
+                task = index[fut.key]
+                outputs.append(
+                    RunOutput(
+                        task.cell.run_key,
+                        task.seed,
+                        error=f"worker died: {type(exc).__name__}: {exc}",
+                    )
+                )
+            if progress:
+                progress(done, len(tasks))
+    return outputs
+
+
+def trace_arrays(trace: pl.DataFrame, wheelset: str, column: str) -> tuple[np.ndarray, np.ndarray]:
+    rows = trace.filter(pl.col("wheelset") == wheelset).sort("t_s")
+    return rows["t_s"].to_numpy(), rows[column].to_numpy()

@@ -1,0 +1,298 @@
+"""Rerun sink: write synthetic sources to an .rrd, verify it headless, read it back."""
+
+import re
+import socket
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from replay import rerun_sink
+from replay.rerun_sink import RerunSources, write_recording
+
+RERUN_CLI = Path(sys.executable).with_name("rerun")
+T0_NS = 1_700_000_000_000_000_000
+DT_NS = 3_333_333  # 300 Hz
+N = 300
+WHEELSETS = ("front", "rear")
+ESTIMATORS = ("LSE", "LAE", "LAE+VFF")
+PARAMS = ("f_wheel", "conicity", "f11", "f22")
+SIGNALS = ("yaw_rate_rad_s", "lateral_displacement_m", "lateral_velocity_m_s", "yaw_angle_rad")
+EVENTS = [
+    {"t_ns": T0_NS + 200 * DT_NS, "kind": "guard", "wheelset": "rear", "message": "K refused"},
+    {"t_ns": T0_NS + 100 * DT_NS, "kind": "redesign", "wheelset": "front", "message": "K updated"},
+    {"t_ns": T0_NS + 250 * DT_NS, "kind": "fault", "wheelset": "", "message": "sensor dropout"},
+]
+METADATA = {
+    "run": {"seed": "7", "scenario": "var_a"},
+    "vehicle": {"speed_m_s": "83.3", "note": "a | b"},
+}
+
+
+def _sources(*, truth: bool = True, nan_rows: int = 0) -> RerunSources:
+    """2 wheelsets × 3 estimators × N samples; the first ``nan_rows`` LSE conicity are NaN."""
+    t = T0_NS + DT_NS * np.arange(N, dtype=np.int64)
+    rng = np.random.default_rng(0)
+    estimates = pl.concat(
+        pl.DataFrame(
+            {
+                "t_ns": t,
+                "wheelset": w,
+                "estimator": e,
+                "f11_hat_N": 7.5e6 + rng.normal(0, 1e5, N),
+                "f22_hat_N": 7.5e6 + rng.normal(0, 1e5, N),
+                "f_wheel_hat_N": 7.5e6 + rng.normal(0, 1e5, N),
+                "conicity_hat": np.where(
+                    (e == "LSE") & (np.arange(N) < nan_rows), np.nan, 0.2 + rng.normal(0, 0.01, N)
+                ),
+                "gain_norm": 1.0 + rng.random(N),
+                "implied_torque_N_m": rng.normal(0, 1e3, N),
+            }
+        )
+        for w in WHEELSETS
+        for e in ESTIMATORS
+    ).sample(fraction=1.0, shuffle=True, seed=1)  # the sink must sort, not trust the order
+    sensors = pl.concat(
+        pl.DataFrame({"t_ns": t, "wheelset": w, "torque_N_m": rng.normal(0, 1e3, N)}).with_columns(
+            **{s: rng.normal(0, 1e-3, N) for s in SIGNALS}
+        )
+        for w in WHEELSETS
+    )
+    truth_frame = pl.concat(
+        pl.DataFrame({"t_ns": t[::3], "wheelset": w, "f11_N": 7.5e6, "f22_N": 7.5e6}).with_columns(
+            conicity=pl.lit(0.2)
+        )
+        for w in WHEELSETS
+    )
+    return RerunSources(
+        run_name="synthetic",
+        t0_ns=T0_NS,
+        estimates=estimates,
+        truth=truth_frame if truth else None,
+        sensors=sensors,
+        events=EVENTS,
+        metadata=METADATA,
+    )
+
+
+def _write(tmp_path: Path, sources: RerunSources) -> Path:
+    path = tmp_path / "run.rrd"
+    write_recording(sources, rrd=path, strict=True)
+    return path
+
+
+def _rows(path: Path) -> tuple[Counter, dict[str, list]]:
+    """Temporal rows per entity path, and the static chunks' record batches per path."""
+    rows: Counter = Counter()
+    static: dict[str, list] = {}
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static:
+            static.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+        else:
+            assert chunk.timeline_names == ["sim_time"]
+            rows[chunk.entity_path] += chunk.num_rows
+    return rows, static
+
+
+def _ep(*parts: str) -> str:
+    return "/" + "/".join(p.replace("+", "\\+") for p in parts)
+
+
+def _column(batches: list, name: str) -> list:
+    return [v for b in batches if name in b.schema.names for v in b.column(name).to_pylist()]
+
+
+def test_rrd_verifies_headless(tmp_path):
+    path = _write(tmp_path, _sources())
+    result = subprocess.run([str(RERUN_CLI), "rrd", "verify", str(path)], capture_output=True)
+    assert result.returncode == 0, result.stderr.decode()
+
+
+def test_entities_hold_every_sample(tmp_path):
+    rows, static = _rows(_write(tmp_path, _sources()))
+    expected = Counter()
+    for w in WHEELSETS:
+        for p in PARAMS:
+            expected[_ep("params", p, w, "truth")] = len(range(0, N, 3))
+            for e in ESTIMATORS:
+                expected[_ep("params", p, w, e)] = N
+        for e in ESTIMATORS:
+            expected[_ep("control", w, "torque", e)] = N
+            expected[_ep("control", w, "gain_norm", e)] = N
+        expected[_ep("control", w, "torque", "recorded")] = N
+        for s in SIGNALS:
+            expected[_ep("sensors", w, s)] = N
+    expected["/events"] = len(EVENTS)
+    assert rows == expected
+    for path in expected:
+        if path != "/events":
+            assert _column(static[path], "SeriesLines:names"), path
+    truth_name = _column(static[_ep("params", "conicity", "front", "truth")], "SeriesLines:names")
+    lae_name = _column(static[_ep("params", "conicity", "front", "LAE+VFF")], "SeriesLines:names")
+    assert truth_name == [["truth"]] and lae_name == [["LAE+VFF"]]
+
+
+def test_values_and_time_round_trip(tmp_path):
+    sources = _sources()
+    path = _write(tmp_path, sources)
+    want = (
+        sources.estimates.filter(pl.col("wheelset") == "rear", pl.col("estimator") == "LAE")
+        .sort("t_ns")
+        .select("t_ns", "gain_norm")
+    )
+    entity = _ep("control", "rear", "gain_norm", "LAE")
+    chunks = [c.to_record_batch() for c in RrdReader(path).stream() if c.entity_path == entity]
+    got = pl.concat(
+        pl.DataFrame(
+            {
+                "sim_time": b.column("sim_time").to_numpy(),
+                "value": [v[0] for v in b.column("Scalars:scalars").to_pylist()],
+            }
+        )
+        for b in chunks
+        if "sim_time" in b.schema.names
+    ).sort("sim_time")
+    np.testing.assert_array_equal(
+        got["sim_time"].to_numpy().astype(np.int64), want["t_ns"].to_numpy() - T0_NS
+    )
+    np.testing.assert_array_equal(got["value"].to_numpy(), want["gain_norm"].to_numpy())
+
+
+def test_events_metadata_properties_and_blueprint(tmp_path):
+    path = _write(tmp_path, _sources())
+    _, static = _rows(path)
+    events = [
+        b
+        for c in RrdReader(path).stream()
+        if c.entity_path == "/events"
+        for b in [c.to_record_batch()]
+    ]
+    levels = [v[0] for v in _column(events, "TextLog:level")]
+    texts = [v[0] for v in _column(events, "TextLog:text")]
+    assert levels == ["INFO", "WARN", "ERROR"]  # time order: redesign, guard, fault
+    assert texts == ["front redesign: K updated", "rear guard: K refused", "fault: sensor dropout"]
+
+    (document,) = _column(static["/run/metadata"], "TextDocument:text")
+    assert _column(static["/run/metadata"], "TextDocument:media_type") == [["text/markdown"]]
+    assert "## vehicle" in document[0] and "| note | a \\| b |" in document[0]
+    assert "| seed | 7 |" in document[0]
+
+    (seed,) = _column(static["/__properties/run"], "seed")
+    assert seed == ["7"]
+    assert _column(static["/__properties"], "RecordingInfo:name") == [["synthetic"]]
+    assert len(RrdReader(path).blueprints()) == 1
+
+
+def _views(path: Path) -> dict[str, tuple[str, str]]:
+    """Blueprint views: display name -> (view class, space origin)."""
+    fields: dict[str, dict] = {}
+    reader = RrdReader(path)
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        if chunk.entity_path.startswith("/view/"):
+            batch = chunk.to_record_batch()
+            for name in batch.schema.names:
+                key = name.split(":")[-1]
+                if key in ("class_identifier", "display_name", "space_origin"):
+                    fields.setdefault(chunk.entity_path, {})[key] = batch.column(name)[0][0].as_py()
+    return {f["display_name"]: (f["class_identifier"], f["space_origin"]) for f in fields.values()}
+
+
+def test_blueprint_views_point_at_logged_entities(tmp_path):
+    path = _write(tmp_path, _sources())
+    rows, static = _rows(path)
+    views = _views(path)
+    assert views["Events"] == ("TextLog", "/events")
+    assert views["Run"] == ("TextDocument", "/run/metadata")
+    for p in ("f_wheel [N]", "conicity λ [-]", "f11 [N]", "f22 [N]"):
+        for w in WHEELSETS:
+            assert views[f"{p} — {w}"][0] == "TimeSeries"
+    series_views = [o for kind, o in views.values() if kind == "TimeSeries"]
+    assert len(series_views) == 4 * 2 + 4 + 2 * 2  # parameters, sensor channels, control
+    for origin in series_views:
+        assert any(e.startswith(origin + "/") for e in rows), origin
+    assert "/run/metadata" in static
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_streams_to_a_grpc_server(tmp_path):
+    server = rr.RecordingStream("railsim_test_server")
+    url = server.serve_grpc(grpc_port=_free_port())
+    try:
+        write_recording(_sources(), connect=url, strict=True)
+    finally:
+        server.disconnect()
+
+
+def test_unreachable_viewer_fails_fast_before_writing(tmp_path):
+    path = tmp_path / "run.rrd"
+    url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"
+    start = time.monotonic()
+    with pytest.raises(ConnectionError, match=re.escape(f"listening at {url}")):
+        write_recording(_sources(), rrd=path, connect=url, strict=True)
+    assert time.monotonic() - start < 2.0
+    assert not path.exists()
+
+
+def test_no_truth_logs_no_truth_entities(tmp_path):
+    rows, static = _rows(_write(tmp_path, _sources(truth=False)))
+    assert not [p for p in [*rows, *static] if p.endswith("/truth")]
+    assert rows[_ep("params", "f_wheel", "front", "LSE")] == N
+
+
+def test_long_series_are_cut_into_chunks_without_losing_rows(tmp_path, monkeypatch):
+    whole, _ = _rows(_write(tmp_path, _sources()))
+    monkeypatch.setattr(rerun_sink, "CHUNK_ROWS", 128)
+    path = tmp_path / "chunked.rrd"
+    write_recording(_sources(), rrd=path, strict=True)
+    cut, _ = _rows(path)
+    assert cut == whole
+    entity = _ep("params", "f_wheel", "rear", "LAE")
+    chunks = [c for c in RrdReader(path).stream() if c.entity_path == entity and not c.is_static]
+    assert [c.num_rows for c in chunks] == [128, 128, N - 256]
+
+
+def test_nan_estimates_are_not_points(tmp_path):
+    rows, _ = _rows(_write(tmp_path, _sources(nan_rows=40)))
+    assert rows[_ep("params", "conicity", "front", "LSE")] == N - 40
+    assert rows[_ep("params", "conicity", "front", "LAE")] == N
+
+
+def test_realtime_slices_hold_the_same_rows_and_take_their_time(tmp_path):
+    sources = _sources()
+    all_at_once, _ = _rows(_write(tmp_path, sources))
+    path = tmp_path / "paced.rrd"
+    start = time.monotonic()
+    write_recording(sources, rrd=path, realtime=4.0, strict=True)  # ~1 s of data → ≥ 0.25 s
+    elapsed = time.monotonic() - start
+    paced, _ = _rows(path)
+    assert paced == all_at_once
+    assert elapsed >= (N - 1) * DT_NS / 4.0 / 1e9 - 0.05
+
+
+def test_needs_an_output():
+    with pytest.raises(ValueError, match="needs an output"):
+        write_recording(_sources())
+
+
+@pytest.mark.parametrize("realtime", [0.0, -1.0, float("nan")])
+def test_rejects_bad_realtime(tmp_path, realtime):
+    with pytest.raises(ValueError, match="realtime"):
+        write_recording(_sources(), rrd=tmp_path / "x.rrd", realtime=realtime)
+
+
+def test_missing_column_is_named():
+    s = _sources()
+    with pytest.raises(ValueError, match="gain_norm"):
+        RerunSources(s.run_name, s.t0_ns, s.estimates.drop("gain_norm"), None, s.sensors, [], {})
