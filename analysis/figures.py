@@ -70,8 +70,8 @@ def estimate_figures(sweep: SweepResult, out: Path) -> list[Path]:
             written.append(
                 plot_traces(
                     out / f"figure{number}_table4_variation_{variation}.png",
-                    f"Figure {number} style: LSE, LAE and LAE+VFF, straight track, Variation {variation} "
-                    f"(seed {chosen[0].seeds[0]})",
+                    f"Figure {number} style: LSE, LAE and LAE+VFF, straight track, "
+                    f"Variation {variation} (seed {chosen[0].seeds[0]})",
                     traces,
                 )
             )

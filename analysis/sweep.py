@@ -10,6 +10,7 @@ distributed cluster (``scheduler="tcp://HOST:PORT"``, the ``railsim[cluster]`` e
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import traceback
 from collections.abc import Callable, Sequence
@@ -217,7 +218,9 @@ def _run_local(
             if progress:
                 progress(i + 1, len(tasks))
         return outputs
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    # spawn, not fork: polars' and OpenBLAS's thread pools do not survive a fork
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         futures = {
             pool.submit(_run_traced if tr else run_task, task): task
             for task, tr in zip(tasks, traced, strict=True)
@@ -241,7 +244,8 @@ def _run_local(
 
 def _run_dask(tasks, traced, scheduler: str, progress) -> list[RunOutput]:
     try:
-        from distributed import Client, as_completed as dask_completed
+        from distributed import Client
+        from distributed import as_completed as dask_completed
     except ImportError:
         raise ValueError(
             "--scheduler needs the cluster extra: pip install 'railsim[cluster]'"

@@ -151,7 +151,7 @@ def test_export_foxglove_one_sample_per_message(tmp_path, self_tuning_log):
     with open(out, "rb") as f:
         reader = make_reader(f)
         n = 0
-        for schema, channel, message in reader.iter_messages(topics=["/front/yaw_rate"]):
+        for _schema, _channel, message in reader.iter_messages(topics=["/front/yaw_rate"]):
             body = json.loads(message.data)
             assert message.log_time == body["timestamp"]["sec"] * 10**9 + body["timestamp"]["nsec"]
             assert set(body) == {"timestamp", "yaw_rate_rad_s"}

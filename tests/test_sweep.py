@@ -4,6 +4,7 @@ import dataclasses
 
 import polars as pl
 import pytest
+from polars.testing import assert_frame_equal
 
 from analysis.experiments import loads_experiment, paper_experiment
 from analysis.paper import paper_values
@@ -39,7 +40,7 @@ def test_local_pool_and_serial_give_identical_results():
     pooled = run_sweep(exp, workers=2)
     assert not serial.failures and not pooled.failures
     assert serial.run_metrics.height == 2 * 2 * 2 + 2 * 2 * 2  # cells × seeds × wheelsets × params
-    assert serial.run_metrics.equals(pooled.run_metrics)
+    assert_frame_equal(serial.run_metrics, pooled.run_metrics)
 
 
 def test_dask_local_cluster_gives_the_same_results():
@@ -50,7 +51,7 @@ def test_dask_local_cluster_gives_the_same_results():
                                   host="127.0.0.1", dashboard_address=None) as cluster:
         dask = run_sweep(exp, scheduler=cluster.scheduler_address)
     assert not dask.failures
-    assert dask.run_metrics.equals(local.run_metrics)
+    assert_frame_equal(dask.run_metrics, local.run_metrics)
 
 
 def test_a_failing_run_is_reported_and_the_others_kept(monkeypatch):
