@@ -187,7 +187,10 @@ def exogenous_response(seg: Segment, exo: np.ndarray, oversample: int) -> np.nda
     G[-1] = seg.B_exo_h
     for j in range(oversample - 2, -1, -1):
         G[j] = seg.Phi_h @ G[j + 1]
-    return np.einsum("jni,kji->kn", G, exo.reshape(K, oversample, -1))
+    # Σ_j G_j e_{kM+j} for all k at once: one (K, M·n_exo) × (M·n_exo, n) product
+    n_exo = seg.B_exo_h.shape[1]
+    lifted = G.transpose(0, 2, 1).reshape(oversample * n_exo, n)
+    return exo.reshape(K, oversample * n_exo) @ lifted
 
 
 def simulate(
