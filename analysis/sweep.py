@@ -221,24 +221,29 @@ def _run_local(
     # spawn, not fork: polars' and OpenBLAS's thread pools do not survive a fork
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        futures = {
-            pool.submit(_run_traced if tr else run_task, task): task
+        futures = [
+            pool.submit(_run_traced if tr else run_task, task)
             for task, tr in zip(tasks, traced, strict=True)
-        }
-        for done, fut in enumerate(as_completed(futures), 1):
-            task = futures[fut]
-            try:
-                outputs.append(fut.result())
-            except Exception as exc:  # noqa: BLE001 - a worker that died
-                outputs.append(
-                    RunOutput(
-                        task.cell.run_key,
-                        task.seed,
-                        error=f"worker died: {type(exc).__name__}: {exc}",
-                    )
+        ]
+        return _collect(futures, tasks, as_completed, progress)
+
+
+def _collect(futures, tasks, completed, progress) -> list[RunOutput]:
+    """Results as they complete; a future that raised (a dead worker) becomes a failed run."""
+    task_of = {id(f): t for f, t in zip(futures, tasks, strict=True)}
+    outputs: list[RunOutput] = []
+    for done, fut in enumerate(completed(futures), 1):
+        try:
+            outputs.append(fut.result())
+        except Exception as exc:  # noqa: BLE001 - a worker that died
+            task = task_of[id(fut)]
+            outputs.append(
+                RunOutput(
+                    task.cell.run_key, task.seed, error=f"worker died: {type(exc).__name__}: {exc}"
                 )
-            if progress:
-                progress(done, len(tasks))
+            )
+        if progress:
+            progress(done, len(tasks))
     return outputs
 
 
@@ -250,28 +255,12 @@ def _run_dask(tasks, traced, scheduler: str, progress) -> list[RunOutput]:
         raise ValueError(
             "--scheduler needs the cluster extra: pip install 'railsim[cluster]'"
         ) from None
-    outputs: list[RunOutput] = []
     with Client(scheduler) as client:
         futures = [
             client.submit(_run_traced if tr else run_task, task, pure=False)
             for task, tr in zip(tasks, traced, strict=True)
         ]
-        index = {f.key: t for f, t in zip(futures, tasks, strict=True)}
-        for done, fut in enumerate(dask_completed(futures), 1):
-            try:
-                outputs.append(fut.result())
-            except Exception as exc:  # noqa: BLE001 - a worker that died
-                task = index[fut.key]
-                outputs.append(
-                    RunOutput(
-                        task.cell.run_key,
-                        task.seed,
-                        error=f"worker died: {type(exc).__name__}: {exc}",
-                    )
-                )
-            if progress:
-                progress(done, len(tasks))
-    return outputs
+        return _collect(futures, tasks, dask_completed, progress)
 
 
 def trace_arrays(trace: pl.DataFrame, wheelset: str, column: str) -> tuple[np.ndarray, np.ndarray]:

@@ -22,6 +22,7 @@ from estimators.selftuning import (
     DEFAULT_REDESIGN_HZ,
     EstimatorBank,
     GainScheduler,
+    axle_positions,
     redesign_every,
 )
 from railsim.control import GainGuard, LqrWeights
@@ -103,6 +104,8 @@ def replay_streams(
         for ws in ws_list
     }
     nan = np.full(N, np.nan)
+    body = {s: streams.signals.get(f"body.{s}", nan) for s in STATE_SIGNALS}
+    axles = dict(zip(ws_list, axle_positions(ws_list, settings.vehicle), strict=True))
     samples = [
         [
             WheelsetSample(
@@ -116,6 +119,11 @@ def replay_streams(
                     (d["lateral_velocity"] if d["lateral_velocity"] is not None else nan)[k]
                 ),
                 yaw_angle_rad=float((d["yaw_angle"] if d["yaw_angle"] is not None else nan)[k]),
+                body_lateral_velocity_m_s=float(body["lateral_velocity"][k]),
+                body_lateral_displacement_m=float(body["lateral_displacement"][k]),
+                body_yaw_rate_rad_s=float(body["yaw_rate"][k]),
+                body_yaw_angle_rad=float(body["yaw_angle"][k]),
+                axle_position_m=axles[ws],
             )
             for ws, d in per_ws.items()
         ]

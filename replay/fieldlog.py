@@ -9,29 +9,14 @@ import numpy as np
 import polars as pl
 
 from railsim.recording import Recorder
-from replay.reader import BODY_SIGNALS, REQUIRED, WHEELSET_SIGNALS, ReplayInputError
+from replay.reader import BODY_SIGNALS, REQUIRED, ReplayInputError, split_map_entry
 
 STATE_FIELDS = ("lateral_velocity_m_s", "lateral_displacement_m", "yaw_angle_rad")
 
 
 def parse_csv_map(entries: list[str]) -> dict[str, str]:
     """``["yaw_rate=gyro_z", "rear.torque=tq_r"]`` → ``{"front.yaw_rate": "gyro_z", ...}``."""
-    out: dict[str, str] = {}
-    for entry in entries:
-        if "=" not in entry:
-            raise ReplayInputError(f"--map expects KEY=COLUMN, got {entry!r}")
-        key, column = (s.strip() for s in entry.split("=", 1))
-        if "." not in key:
-            key = f"front.{key}"
-        group, signal = key.split(".", 1)
-        known = BODY_SIGNALS if group == "body" else WHEELSET_SIGNALS
-        if group not in ("front", "rear", "body") or signal not in known:
-            raise ReplayInputError(
-                f"--map {entry!r}: unknown key {key!r} (keys: {', '.join(WHEELSET_SIGNALS)}, "
-                "with an optional rear. or body. prefix)"
-            )
-        out[key] = column
-    return out
+    return dict(split_map_entry(entry, "COLUMN") for entry in entries)
 
 
 def import_csv(

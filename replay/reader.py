@@ -112,20 +112,34 @@ class Streams:
         return all(self.has(f"body.{s}") for s in BODY_SIGNALS)
 
 
+def split_map_entry(entry: str, what: str) -> tuple[str, str]:
+    """``"yaw_rate=X"`` → ``("front.yaw_rate", "X")``, the key checked against the signals.
+
+    Parameters
+    ----------
+    entry : one ``--map`` value.
+    what : what stands right of ``=`` (for the message), e.g. ``"TOPIC[.FIELD]"``.
+    """
+    if "=" not in entry:
+        raise ReplayInputError(f"--map expects KEY={what}, got {entry!r}")
+    key, target = (s.strip() for s in entry.split("=", 1))
+    if "." not in key:
+        key = f"front.{key}"
+    group, signal = key.split(".", 1)
+    known = BODY_SIGNALS if group == "body" else WHEELSET_SIGNALS
+    if group not in (*WHEELSETS, "body") or signal not in known:
+        raise ReplayInputError(
+            f"--map {entry!r}: unknown key {key!r} (keys: {', '.join(WHEELSET_SIGNALS)}, "
+            "with an optional rear. or body. prefix)"
+        )
+    return key, target
+
+
 def parse_map(entries: Sequence[str]) -> dict[str, Source]:
     """``["yaw_rate=/imu/gyro_z", "rear.torque=/act/rear.cmd.torque"]`` → sources by key."""
     out: dict[str, Source] = {}
     for entry in entries:
-        if "=" not in entry:
-            raise ReplayInputError(f"--map expects KEY=TOPIC[.FIELD], got {entry!r}")
-        key, target = (s.strip() for s in entry.split("=", 1))
-        if "." not in key:
-            key = f"front.{key}"
-        group, signal = key.split(".", 1)
-        known = BODY_SIGNALS if group == "body" else WHEELSET_SIGNALS
-        if group not in (*WHEELSETS, "body") or signal not in known:
-            keys = ", ".join(list(WHEELSET_SIGNALS) + [f"rear.{s}" for s in REQUIRED])
-            raise ReplayInputError(f"--map {entry!r}: unknown key {key!r} (keys: {keys}, ...)")
+        key, target = split_map_entry(entry, "TOPIC[.FIELD]")
         if not target.startswith("/"):
             raise ReplayInputError(f"--map {entry!r}: the topic must start with '/'")
         out[key] = _split_target(target)

@@ -95,7 +95,7 @@ def sensors_frame(result: ReplayResult) -> pl.DataFrame:
 
 def write_rerun(path: str | os.PathLike, result: ReplayResult, outputs: Outputs) -> None:
     """The replay as a Rerun recording (``replay.rerun_sink`` is the only Rerun adapter)."""
-    from replay.rerun_sink import RerunSources, write_recording
+    from replay.rerun_sink import ESTIMATE_COLUMNS, RerunSources, write_recording
 
     table = result.table
     truth = None
@@ -103,18 +103,8 @@ def write_rerun(path: str | os.PathLike, result: ReplayResult, outputs: Outputs)
         truth = table.filter(pl.col("estimator") == table["estimator"][0]).select(
             "t_ns", "wheelset", "f11_N", "f22_N", "conicity"
         )
-    estimates = table.select(
-        "t_ns",
-        "wheelset",
-        "estimator",
-        "f11_hat_N",
-        "f22_hat_N",
-        "f_wheel_hat_N",
-        "conicity_hat",
-        "gain_norm",
-        pl.col("implied_torque_N_m"),
-    )
-    recorded = [e for e in read_events(path)]
+    estimates = table.select(*ESTIMATE_COLUMNS, "implied_torque_N_m")
+    recorded = read_events(path)
     sources = RerunSources(
         run_name=os.path.splitext(os.path.basename(os.fspath(path)))[0],
         t0_ns=result.streams.t0_ns,
