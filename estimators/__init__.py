@@ -6,7 +6,12 @@
 * :mod:`estimators.algorithms` — LSE, LAE and LAE+VFF (Table 1) as pure update functions.
 * :mod:`estimators.base` — the :class:`Estimator` protocol, :class:`WheelsetSample`,
   :class:`ContactEstimate`.
-* :mod:`estimators.registry` — estimators by name (``lse``, ``lae``, ``lae-vff``, variants).
+* :mod:`estimators.structured` — the equations of motion of the wheelset with its measured
+  states, LIF-filtered, linear in f11, f11·λ, f22 (``structured-*``; ``docs/structured.md``).
+* :mod:`estimators.ekf` — a joint state–parameter extended Kalman filter (``ekf``).
+* :mod:`estimators.registry` — estimators by name (``lse``, ``lae``, ``lae-vff``,
+  ``structured-lse``, ``structured-lae``, ``structured-vff``, ``structured-vff-fast``,
+  ``ekf``, variants).
 * :mod:`estimators.calibration` — ε_min from a run with known parameters.
 
 See ``docs/estimators.md``.

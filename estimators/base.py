@@ -22,6 +22,13 @@ class WheelsetSample(NamedTuple):
     lateral_displacement_m : y − y_t, if measured (NaN otherwise; unused by the LIF estimators).
     lateral_velocity_m_s : ẏ, if measured (NaN otherwise).
     yaw_angle_rad : ψ, if measured (NaN otherwise).
+    body_lateral_velocity_m_s : ẏ_B of the vehicle body (Model 2), if measured (NaN otherwise).
+    body_lateral_displacement_m : y_B − (y_tF + y_tR)/2 of the body, if measured (NaN otherwise).
+    body_yaw_rate_rad_s : ψ̇_B of the body, if measured (NaN otherwise).
+    body_yaw_angle_rad : ψ_B of the body, if measured (NaN otherwise).
+    axle_position_m : x_a, how far this wheelset's axle is ahead of the body centre: +l_B for
+        the front and −l_B for the rear wheelset of Model 2; NaN for a wheelset on springs to
+        ground (Model 1). The body's lateral velocity at the axle is ``ẏ_B + x_a ψ̇_B``.
     """
 
     t_s: float
@@ -30,6 +37,11 @@ class WheelsetSample(NamedTuple):
     lateral_displacement_m: float = math.nan
     lateral_velocity_m_s: float = math.nan
     yaw_angle_rad: float = math.nan
+    body_lateral_velocity_m_s: float = math.nan
+    body_lateral_displacement_m: float = math.nan
+    body_yaw_rate_rad_s: float = math.nan
+    body_yaw_angle_rad: float = math.nan
+    axle_position_m: float = math.nan
 
 
 class ContactEstimate(NamedTuple):

@@ -19,6 +19,10 @@ fs = 300 Hz and l_f = 3 are the paper's; n = 5 is fixed by the model. Forgetting
 * ``lae``: μ = 0.99, ε_min = :data:`DEFAULT_EPS_MIN`.
 * ``lae-vff``: ε_min = κ = :data:`DEFAULT_EPS_MIN`, μ1 = 0.8, μ2 = 0.99.
 
+The structured estimators (``structured-lse``, ``structured-lae``, ``structured-vff``: the
+paper's forgetting; ``structured-vff-fast``: tuned for tracking) and ``ekf`` are registered
+by import path (:mod:`estimators.structured`, :mod:`estimators.ekf`, ``docs/structured.md``).
+
 ε_min is the mean a-priori error (:func:`estimators.calibration.calibrate_eps_min`) of runs
 with known parameters, θ held at the true θ, in the units of the default regression scaling
 (s_y = 9.02e−3 rad/s at 300 Hz, l_f = 3): ``railsim.simulate.simulate`` of Model 1,
@@ -252,6 +256,12 @@ def create(
 register("lse", _lse)
 register("lae", _lae)
 register("lae-vff", _lae_vff)
+# the structured estimators (docs/structured.md), loaded on first use
+register("structured-lse", "estimators.structured:structured_lse")
+register("structured-lae", "estimators.structured:structured_lae")
+register("structured-vff", "estimators.structured:structured_vff")
+register("structured-vff-fast", "estimators.structured:structured_vff_fast")
+register("ekf", "estimators.ekf:ekf")
 
 
 def resolve(name: str) -> Factory:

@@ -15,6 +15,7 @@ The controller plugs into railsim through the ``railsim.controllers`` entry poin
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -24,7 +25,7 @@ from estimators import registry
 from estimators.base import ContactEstimate, Estimator, WheelsetSample
 from railsim.control import GainGuard, LqrWeights
 from railsim.controllers import Channel, Event, GuardedLqr
-from railsim.models import WHEELSET_OFFSET
+from railsim.models import BODY_OFFSET, WHEELSET_OFFSET
 from railsim.params import NOMINAL_CONTACT, ContactParams, RunSettings, VehicleParams
 
 #: Re-design rate when none is given. The paper's K(t) follows the estimates continuously but
@@ -34,8 +35,16 @@ DEFAULT_REDESIGN_HZ = 10.0
 ESTIMATE_FIELDS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
 
 
-def wheelset_sample(t_s: float, z: np.ndarray, offset: int, torque: float) -> WheelsetSample:
-    """The sample of one wheelset from the measured stabilisable state ``z``."""
+def wheelset_sample(
+    t_s: float, z: np.ndarray, offset: int, torque: float, axle_position_m: float = math.nan
+) -> WheelsetSample:
+    """The sample of one wheelset from the measured stabilisable state ``z``.
+
+    ``z`` of Model 2 also holds the body's states (from ``BODY_OFFSET``): they go into the
+    sample's ``body_*`` fields, with the axle position ``x_a`` (+l_B front, −l_B rear).
+    """
+    has_body = z.shape[0] >= BODY_OFFSET + 4
+    body = z[BODY_OFFSET : BODY_OFFSET + 4] if has_body else np.full(4, math.nan)
     return WheelsetSample(
         t_s=t_s,
         yaw_rate_rad_s=float(z[offset + 2]),
@@ -43,7 +52,20 @@ def wheelset_sample(t_s: float, z: np.ndarray, offset: int, torque: float) -> Wh
         lateral_displacement_m=float(z[offset + 1]),
         lateral_velocity_m_s=float(z[offset]),
         yaw_angle_rad=float(z[offset + 3]),
+        body_lateral_velocity_m_s=float(body[0]),
+        body_lateral_displacement_m=float(body[1]),
+        body_yaw_rate_rad_s=float(body[2]),
+        body_yaw_angle_rad=float(body[3]),
+        axle_position_m=float(axle_position_m) if has_body else math.nan,
     )
+
+
+def axle_positions(wheelsets: Sequence[str], vehicle: VehicleParams) -> tuple[float, ...]:
+    """x_a of each wheelset: NaN for Model 1's single wheelset, ±l_B for Model 2's two."""
+    if len(wheelsets) == 1:
+        return (math.nan,)
+    l_b = vehicle.body.semi_wheelbase_m
+    return tuple(l_b if ws == "front" else -l_b for ws in wheelsets)
 
 
 class EstimatorBank:
@@ -154,6 +176,7 @@ class SelfTuningLqr(GuardedLqr):
         super().start(settings)
         wheelsets = settings.wheelsets
         self.offsets = [WHEELSET_OFFSET[ws] for ws in wheelsets]
+        self.axles = axle_positions(wheelsets, settings.vehicle)
         self.bank = EstimatorBank(
             self.estimator_name,
             wheelsets,
@@ -180,7 +203,7 @@ class SelfTuningLqr(GuardedLqr):
         # Eq. 13 with the gain in force
         u = -(K @ z)
         estimates = self.bank.update(
-            [wheelset_sample(t_s, z, o, u[i]) for i, o in enumerate(self.offsets)]
+            [wheelset_sample(t_s, z, o, u[i], self.axles[i]) for i, o in enumerate(self.offsets)]
         )
         outcome = self.scheduler.after_sample(estimates)
         if outcome is not None:

@@ -397,6 +397,24 @@ class LifEstimatorSettings:
             )
 
 
+def information_diagnostics(P: np.ndarray) -> dict[str, float]:
+    """Identifiability from a recursive estimator's P: its information matrix is ``P⁻¹``.
+
+    For LSE, ``P⁻¹ = Σ_j γ^(k−j) φ_j φ_jᵀ + γ^k P0⁻¹``, the forgetting-weighted regressor
+    information matrix (in the scaled coordinates of θ̃); for LAE the weights also carry
+    ``1/|ε̃_j|``, and a trace clamp or reset of P changes it too.
+
+    Returns
+    -------
+    ``condition_number`` (λ_max / λ_min of P⁻¹; inf when P is not positive definite) and
+    ``min_information`` (λ_min of P⁻¹ = 1 / λ_max(P); 0 when P is not positive definite).
+    """
+    eig = np.linalg.eigvalsh(0.5 * (P + P.T))
+    if not (np.all(np.isfinite(eig)) and eig[0] > 0):
+        return {"condition_number": math.inf, "min_information": 0.0}
+    return {"condition_number": float(eig[-1] / eig[0]), "min_information": float(1.0 / eig[-1])}
+
+
 class ContactEstimates(NamedTuple):
     """Estimates for a block of samples (:meth:`LifEstimator.update_many`), arrays of (N,)."""
 
@@ -539,6 +557,10 @@ class LifEstimator:
     def samples(self) -> int:
         """Samples taken since construction or :meth:`reset`."""
         return self._samples
+
+    def diagnostics(self) -> dict[str, float]:
+        """Identifiability of θ̃ now: :func:`information_diagnostics` of the 8×8 P."""
+        return information_diagnostics(self._algorithm.P)
 
     @property
     def updates(self) -> int:

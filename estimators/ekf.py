@@ -1,0 +1,495 @@
+"""Extended Kalman filter: the states of one wheelset and its contact parameters, jointly.
+
+A comparator for the structured LIF estimator (:mod:`estimators.structured`): the same
+measured states, the same equations of motion, but an output-error (state-space) fit instead
+of an equation-error (regression) fit, with the parameters as random-walk states.
+
+Model (Eq. 1, with the suspension force as a state)
+---------------------------------------------------
+State ``x = [ẏ, y − y_t, ψ̇, ψ, F, M, Ḟ_c, Ṁ_c, θ_f11, θ_f22, θ_f11λ]`` with ``f11 = θ_f11 f_ref``,
+``f22 = θ_f22 f_ref``, ``f11 λ = θ_f11λ f_ref λ_ref`` (the model is then bilinear: linear in θ
+for given states; a parametrisation in λ itself diverged at λ = 0.05, where f11 and λ are
+barely separable)::
+
+    m ÿ    = −(2 f22/v + C_l) ẏ + 2 f22 ψ + C_l w_B + F
+    d/dt (y − y_t) = ẏ − ẏ_t                       (ẏ_t: track velocity, process noise)
+    I ψ̈    = −(2 f11 l λ/r0)(y − y_t) − (2 f11 l²/v) ψ̇ + u + M
+    Ḟ      = K_l (w_B − ẏ) + Ḟ_c,   Ṁ = Ṁ_c         (+ process noise)
+    d/dt Ḟ_c = d/dt Ṁ_c = 0,  θ̇ = 0                  (random walks)
+
+F is the suspension spring force on the wheelset, ``−K_l y`` in Model 1 and
+``K_l (y_B + x_a ψ_B − y)`` plus the curving forces in Model 2; integrating ``Ḟ`` from the
+measured ẏ and the body velocity at the axle ``w_B = ẏ_B + x_a ψ̇_B`` (0 in Model 1) avoids
+the unmeasured absolute y and track y_t. M is the curving moment ``2 f11 l²/R`` (0 on straight
+track); Ḟ_c and Ṁ_c are the rates of the curving force and moment (constant on a clothoid
+transition, 0 elsewhere). The torque u and w_B are held over the sample.
+
+Filter
+------
+Prediction over one sample with the exact zero-order-hold transition of the linear part for
+the current θ, and its exact sensitivity to θ from one block exponential (Van Loan)::
+
+    d/dt [ξ; s_i; v] = [[A, 0, B], [A_i, A, 0], [0, 0, 0]] [ξ; s_i; v],   A_i = ∂A/∂θ_i
+
+so ``ξ_(k+1) = Φ ξ_k + Γ v_k`` and ``∂ξ_(k+1)/∂θ_i = s_i(T)``. Measurement
+``z = [ẏ, y − y_t, ψ̇, ψ] + noise``; the covariance update is in Joseph form. States are
+scaled internally so that P is well conditioned.
+
+References
+----------
+R. Labbe, *Kalman and Bayesian Filters in Python* (filterpy), ch. 11 (EKF); C. F. Van Loan,
+IEEE TAC 23(3), 1978 (integrals of the matrix exponential).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+import scipy.linalg
+
+from estimators.base import ContactEstimate, WheelsetSample
+from estimators.structured import REQUIRED_BODY_SIGNALS, REQUIRED_SIGNALS
+from estimators.wheelset import information_diagnostics
+from railsim.params import NOMINAL_CONTACT, ContactParams, SensorNoise, VehicleParams
+
+STATE_NAMES = (
+    "lateral_velocity",
+    "lateral_displacement",
+    "yaw_rate",
+    "yaw_angle",
+    "suspension_force",
+    "curving_moment",
+    "curving_force_rate",
+    "curving_moment_rate",
+    "theta_f11",
+    "theta_f22",
+    "theta_f11_conicity",
+)
+#: Measured channels, in the order of z (replay names).
+MEASURED = ("lateral_velocity", "lateral_displacement", "yaw_rate", "yaw_angle")
+N_DYN, N_PAR = 8, 3
+N = N_DYN + N_PAR
+#: Internal scale of each state (units of the physical state per unit of the scaled one).
+STATE_SCALE = np.array([1e-2, 1e-3, 1e-2, 1e-3, 1e3, 1e3, 1e3, 1e3, 1.0, 1.0, 1.0])
+#: A channel non-finite for this many consecutive samples is reported missing.
+MISSING_AFTER_SAMPLES = 30
+
+
+def _positive(name: str, value: object) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ValueError(f"EkfSettings.{name} must be a positive finite number, got {value!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class EkfSettings:
+    """Settings of :class:`EkfEstimator` (never changed after construction).
+
+    Attributes
+    ----------
+    vehicle : known vehicle parameters.
+    sample_rate_hz : fs.
+    sensor_noise : measurement noise standard deviations (R); default the simulator's.
+    track_velocity_psd_m2_s : one-sided PSD of the track velocity ẏ_t, (m/s)²/Hz; default
+        ``(2π)² A v`` for A = 1e-8 m, v = 83 m/s (the simulator's track, NOTES.md 5).
+    force_walk_N : random-walk intensity of F, N/√s.
+    moment_walk_N_m : random-walk intensity of M, N m/√s.
+    force_rate_walk_N_s, moment_rate_walk_N_m_s : random-walk intensities of the rates Ḟ_c,
+        Ṁ_c (N/s/√s, N m/s/√s): F and M are integrated random walks, so that the ramps of
+        the curving force and moment on a transition are followed without lag.
+    parameter_walk : random-walk intensity of each scaled θ, 1/√s (default 0.05: 5 % of the
+        reference per √s).
+    acceleration_noise : white model noise on ẏ and ψ̇ as a fraction of the reference
+        (scaled units per √s).
+    initial_contact : θ0 (default nominal); ``f_ref``, ``λ_ref`` are those of the nominal
+        contact.
+    initial_parameter_std : prior standard deviation of each scaled θ (default 0.5).
+    min_samples : the estimate is ``valid`` after this many measurement updates (default 30).
+    """
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    sample_rate_hz: float = 300.0
+    sensor_noise: SensorNoise = field(default_factory=SensorNoise)
+    track_velocity_psd_m2_s: float = (2.0 * math.pi) ** 2 * 1.0e-8 * 83.0
+    force_walk_N: float = 100.0
+    moment_walk_N_m: float = 10.0
+    force_rate_walk_N_s: float = 300.0
+    moment_rate_walk_N_m_s: float = 30.0
+    parameter_walk: float = 0.05
+    acceleration_noise: float = 1.0e-3
+    initial_contact: ContactParams = NOMINAL_CONTACT
+    initial_parameter_std: float = 0.5
+    min_samples: int = 30
+
+    def __post_init__(self) -> None:
+        for name in (
+            "sample_rate_hz",
+            "track_velocity_psd_m2_s",
+            "force_walk_N",
+            "moment_walk_N_m",
+            "force_rate_walk_N_s",
+            "moment_rate_walk_N_m_s",
+            "parameter_walk",
+            "acceleration_noise",
+            "initial_parameter_std",
+        ):
+            _positive(name, getattr(self, name))
+        if not isinstance(self.sensor_noise, SensorNoise):
+            raise ValueError(
+                f"EkfSettings.sensor_noise must be SensorNoise, got {self.sensor_noise!r}"
+            )
+        if not isinstance(self.initial_contact, ContactParams):
+            raise ValueError(
+                f"EkfSettings.initial_contact must be ContactParams, got {self.initial_contact!r}"
+            )
+        if (
+            isinstance(self.min_samples, bool)
+            or not isinstance(self.min_samples, int)
+            or (self.min_samples < 0)
+        ):
+            raise ValueError(
+                f"EkfSettings.min_samples must be an integer >= 0, got {self.min_samples!r}"
+            )
+
+    @property
+    def sample_period_s(self) -> float:
+        return 1.0 / self.sample_rate_hz
+
+
+class EkfState(NamedTuple):
+    """Learned state: scaled x (9,), its covariance P (9, 9), counters and NaN runs."""
+
+    x: np.ndarray
+    P: np.ndarray
+    samples: int
+    updates: int
+    skipped: int
+    nan_runs: np.ndarray
+    started: int
+
+
+class _Model(NamedTuple):
+    A0: np.ndarray  # θ-independent part of A (scaled)
+    dA: tuple[np.ndarray, ...]  # building blocks: A = A0 + Σ coefficient_j(θ) · dA_j
+    B: np.ndarray  # (6, 2) scaled, inputs [u, w_B]
+    Qc: np.ndarray  # (6, 6) continuous process noise intensity of ξ (scaled)
+    q_theta: float  # discrete random-walk variance of each scaled θ per sample
+    R: np.ndarray  # (4,) measurement variances (scaled)
+
+
+def _model(settings: EkfSettings) -> _Model:
+    veh = settings.vehicle
+    ws, v = veh.wheelset, veh.speed_m_s
+    m, inertia, l, r0 = ws.mass_kg, ws.yaw_inertia_kg_m2, ws.half_gauge_m, ws.rolling_radius_m
+    k_l, c_l = veh.suspension.lateral_stiffness_N_m, veh.suspension.lateral_damping_N_s_m
+    f_ref, lam_ref = NOMINAL_CONTACT.f11_N, NOMINAL_CONTACT.conicity
+    D = STATE_SCALE[:N_DYN]
+    A0 = np.zeros((N_DYN, N_DYN))
+    A0[0, 0] = -c_l / m
+    A0[0, 4] = 1.0 / m
+    A0[1, 0] = 1.0
+    A0[2, 5] = 1.0 / inertia
+    A0[3, 2] = 1.0
+    A0[4, 0] = -k_l
+    A0[4, 6] = 1.0  # Ḟ = K_l (w_B − ẏ) + Ḟ_c
+    A0[5, 7] = 1.0  # Ṁ = Ṁ_c
+    # A = A0 + θ_f11 A_f11 + θ_f22 A_f22 + θ_f11λ A_f11λ (physical units)
+    A_f22 = np.zeros((N_DYN, N_DYN))
+    A_f22[0, 0] = -2.0 * f_ref / (v * m)
+    A_f22[0, 3] = 2.0 * f_ref / m
+    A_f11 = np.zeros((N_DYN, N_DYN))
+    A_f11[2, 2] = -2.0 * f_ref * l**2 / (v * inertia)
+    A_f11lam = np.zeros((N_DYN, N_DYN))
+    A_f11lam[2, 1] = -2.0 * f_ref * lam_ref * l / (r0 * inertia)
+    B = np.zeros((N_DYN, 2))
+    B[2, 0] = 1.0 / inertia
+    B[0, 1] = c_l / m
+    B[4, 1] = k_l
+
+    def scaled(a: np.ndarray) -> np.ndarray:
+        return a * (D[None, :] / D[:, None])
+
+    T = settings.sample_period_s
+    q = np.zeros(N_DYN)
+    q[0] = q[2] = settings.acceleration_noise**2
+    q[1] = 0.5 * settings.track_velocity_psd_m2_s / D[1] ** 2  # two-sided intensity of ẏ_t
+    q[4] = (settings.force_walk_N / D[4]) ** 2
+    q[5] = (settings.moment_walk_N_m / D[5]) ** 2
+    q[6] = (settings.force_rate_walk_N_s / D[6]) ** 2
+    q[7] = (settings.moment_rate_walk_N_m_s / D[7]) ** 2
+    nz = settings.sensor_noise
+    sigma = np.array(
+        [nz.lateral_velocity_m_s, nz.lateral_displacement_m, nz.yaw_rate_rad_s, nz.yaw_angle_rad]
+    )
+    # a floor keeps S invertible for noise-free data: 1e-3 of the state scale
+    R = np.maximum(sigma / D[:4], 1e-3) ** 2
+    return _Model(
+        A0=scaled(A0),
+        dA=(scaled(A_f22), scaled(A_f11), scaled(A_f11lam)),
+        B=B / D[:, None],
+        Qc=np.diag(q),
+        q_theta=settings.parameter_walk**2 * T,
+        R=R,
+    )
+
+
+def _transition(
+    model: _Model, theta: np.ndarray, xi: np.ndarray, v: np.ndarray, T: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact ZOH step of the linear part, its Jacobian (6, 9) w.r.t. [ξ, θ] and the discrete
+    process noise (6, 6) of ξ."""
+    A_f22, A_f11, A_f11lam = model.dA
+    # A is linear in θ: A = A0 + θ_f11 A_f11 + θ_f22 A_f22 + θ_f11λ A_f11λ
+    partials = (A_f11, A_f22, A_f11lam)
+    A = model.A0 + sum(t * A_i for t, A_i in zip(theta, partials, strict=True))
+    n, n_v = N_DYN, model.B.shape[1]
+    size = n * (1 + N_PAR) + n_v
+    M = np.zeros((size, size))
+    M[:n, :n] = A
+    M[:n, size - n_v :] = model.B
+    for i, A_i in enumerate(partials):
+        r = n * (1 + i)
+        M[r : r + n, :n] = A_i
+        M[r : r + n, r : r + n] = A
+    E = scipy.linalg.expm(M * T)
+    w = np.concatenate((xi, np.zeros(n * N_PAR), v))
+    out = E @ w
+    J = np.zeros((n, N))
+    J[:, :n] = E[:n, :n]
+    for i in range(N_PAR):
+        J[:, n + i] = out[n * (1 + i) : n * (2 + i)]
+    # Van Loan: Q_d = ∫_0^T e^(Aτ) Q_c e^(Aᵀτ) dτ from expm([[−A, Q_c], [0, Aᵀ]] T)
+    V = np.zeros((2 * n, 2 * n))
+    V[:n, :n] = -A
+    V[:n, n:] = model.Qc
+    V[n:, n:] = A.T
+    G = scipy.linalg.expm(V * T)
+    Q = G[n:, n:].T @ G[:n, n:]
+    return out[:n], J, 0.5 * (Q + Q.T)
+
+
+def initial_ekf_state(settings: EkfSettings) -> EkfState:
+    """x0 = 0 with θ0 of the initial contact; P0 = the measurement variances for the measured
+    states, (1 kN)² for F and M, ``initial_parameter_std²`` for θ."""
+    c, ref = settings.initial_contact, NOMINAL_CONTACT
+    x = np.zeros(N)
+    x[N_DYN:] = (
+        c.f11_N / ref.f11_N,
+        c.f22_N / ref.f11_N,
+        c.f11_N * c.conicity / (ref.f11_N * ref.conicity),
+    )
+    p = np.ones(N)
+    p[N_DYN:] = settings.initial_parameter_std**2
+    return EkfState(
+        x=x,
+        P=np.diag(p),
+        samples=0,
+        updates=0,
+        skipped=0,
+        nan_runs=np.zeros(len(MEASURED) + 2, dtype=np.int64),
+        started=0,
+    )
+
+
+def _inputs(sample: WheelsetSample) -> tuple[np.ndarray, np.ndarray]:
+    z = np.array(
+        [
+            sample.lateral_velocity_m_s,
+            sample.lateral_displacement_m,
+            sample.yaw_rate_rad_s,
+            sample.yaw_angle_rad,
+        ],
+        dtype=float,
+    )
+    if math.isnan(sample.axle_position_m):
+        w_b = 0.0
+    else:
+        w_b = sample.body_lateral_velocity_m_s + sample.axle_position_m * sample.body_yaw_rate_rad_s
+    return z, np.array([sample.torque_N_m, w_b], dtype=float)
+
+
+def ekf_step(
+    state: EkfState, sample: WheelsetSample, settings: EkfSettings, model: _Model
+) -> EkfState:
+    """Measurement update with the sample's states, then prediction over the sample with its
+    held torque. Non-finite measurements are left out of the update; a non-finite torque or
+    body velocity skips the sample (counted) and keeps x, P."""
+    z, v = _inputs(sample)
+    D = STATE_SCALE[:4]
+    finite = np.isfinite(z)
+    nan_runs = np.where(np.append(finite, np.isfinite(v)), 0, state.nan_runs + 1)
+    x, P = state.x.copy(), state.P.copy()
+    samples, updates, started = state.samples + 1, state.updates, state.started
+    if not started and np.all(finite):
+        # first complete sample: start the measured states at their measurements
+        x[:4] = z / D
+        started = 1
+    elif started and np.any(finite):
+        rows = np.flatnonzero(finite)
+        H = np.zeros((rows.size, N))
+        H[np.arange(rows.size), rows] = 1.0
+        R = np.diag(model.R[rows])
+        # innovation y = z − H x⁻, S = H P⁻ Hᵀ + R
+        y = z[rows] / D[rows] - x[rows]
+        S = P[np.ix_(rows, rows)] + R
+        # Kalman gain K = P⁻ Hᵀ S⁻¹
+        K = np.linalg.solve(S, P[rows, :]).T
+        # x = x⁻ + K y
+        x = x + K @ y
+        # Joseph form: P = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ
+        I_KH = np.eye(N) - K @ H
+        P = I_KH @ P @ I_KH.T + K @ R @ K.T
+        updates += 1
+    if not (started and np.all(np.isfinite(v))):
+        skipped = state.skipped + (1 if started else 0)
+        return EkfState(x, P, samples, updates, skipped, nan_runs, started)
+    # prediction: x⁻ = f(x, u), P⁻ = F P Fᵀ + Q
+    xi, J, Q_dyn = _transition(model, x[N_DYN:], x[:N_DYN], v, settings.sample_period_s)
+    F = np.eye(N)
+    F[:N_DYN, :] = J
+    x = np.concatenate((xi, x[N_DYN:]))
+    Q = np.zeros((N, N))
+    Q[:N_DYN, :N_DYN] = Q_dyn
+    Q[N_DYN:, N_DYN:] = model.q_theta * np.eye(N_PAR)
+    P = F @ P @ F.T + Q
+    P = 0.5 * (P + P.T)
+    return EkfState(x, P, samples, updates, state.skipped, nan_runs, started)
+
+
+def contact_of(state: EkfState, settings: EkfSettings) -> ContactEstimate:
+    """(f11, f22, λ) of the state; ``valid`` needs ``min_samples`` updates and positive values."""
+    ref = NOMINAL_CONTACT
+    f11 = float(state.x[N_DYN] * ref.f11_N)
+    f22 = float(state.x[N_DYN + 1] * ref.f11_N)
+    lam = float(state.x[N_DYN + 2] / state.x[N_DYN] * ref.conicity) if state.x[N_DYN] else math.nan
+    f_wheel = 0.5 * (f11 + f22)
+    values = (f11, f22, f_wheel, lam)
+    valid = (
+        all(math.isfinite(a) and a > 0 for a in values) and state.updates >= settings.min_samples
+    )
+    return ContactEstimate(f11, f22, f_wheel, lam, valid)
+
+
+class EkfEstimator:
+    """Joint state–parameter EKF of one wheelset (module notes); the Estimator protocol.
+
+    Parameters
+    ----------
+    settings : :class:`EkfSettings`.
+    """
+
+    required_signals = REQUIRED_SIGNALS
+    required_body_signals = REQUIRED_BODY_SIGNALS
+
+    def __init__(self, settings: EkfSettings) -> None:
+        if not isinstance(settings, EkfSettings):
+            raise TypeError(f"EkfEstimator needs EkfSettings, got {type(settings).__name__}")
+        self._settings = settings
+        self._model = _model(settings)
+        self.reset()
+
+    @property
+    def settings(self) -> EkfSettings:
+        return self._settings
+
+    def reset(self) -> None:
+        self._state = initial_ekf_state(self._settings)
+        self._estimate = contact_of(self._state, self._settings)
+
+    def update(self, sample: WheelsetSample) -> ContactEstimate:
+        self._state = ekf_step(self._state, sample, self._settings, self._model)
+        self._estimate = contact_of(self._state, self._settings)
+        return self._estimate
+
+    @property
+    def estimate(self) -> ContactEstimate:
+        return self._estimate
+
+    @property
+    def x(self) -> np.ndarray:
+        """Physical state estimate (a copy), ordered as :data:`STATE_NAMES`."""
+        return self._state.x * STATE_SCALE
+
+    @property
+    def skipped(self) -> int:
+        return self._state.skipped
+
+    def missing_channels(self) -> tuple[str, ...]:
+        """Channels non-finite for the last :data:`MISSING_AFTER_SAMPLES` samples."""
+        names = (*MEASURED, "torque", "body")
+        out = [
+            n
+            for n, r in zip(names, self._state.nan_runs, strict=True)
+            if r >= MISSING_AFTER_SAMPLES
+        ]
+        if "body" in out:
+            out[out.index("body")] = "body.lateral_velocity"
+        return tuple(out)
+
+    def diagnostics(self) -> dict[str, float]:
+        """Condition number and smallest eigenvalue of the parameter information ``P_θθ⁻¹``
+        (scaled θ), the filter's counterpart of the regression information."""
+        return information_diagnostics(self._state.P[N_DYN:, N_DYN:])
+
+    def get_state(self) -> dict[str, Any]:
+        """A copy: ``x`` (scaled), ``P``, ``samples``, ``updates``, ``skipped``, ``nan_runs``,
+        ``started``."""
+        s = self._state
+        return {
+            "x": s.x.copy(),
+            "P": s.P.copy(),
+            "samples": s.samples,
+            "updates": s.updates,
+            "skipped": s.skipped,
+            "nan_runs": s.nan_runs.copy(),
+            "started": s.started,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        missing = sorted(set(EkfState._fields) - set(state))
+        if missing:
+            raise ValueError(f"state lacks {missing}")
+        x, P = np.array(state["x"], dtype=float), np.array(state["P"], dtype=float)
+        runs = np.array(state["nan_runs"], dtype=np.int64)
+        if x.shape != (N,) or P.shape != (N, N) or runs.shape != self._state.nan_runs.shape:
+            raise ValueError(
+                f"state x, P, nan_runs must have shapes {(N,)}, {(N, N)}, "
+                f"{self._state.nan_runs.shape}; got {x.shape}, {P.shape}, {runs.shape}"
+            )
+        self._state = EkfState(
+            x,
+            P,
+            int(state["samples"]),
+            int(state["updates"]),
+            int(state["skipped"]),
+            runs,
+            int(state["started"]),
+        )
+        self._estimate = contact_of(self._state, self._settings)
+
+
+_FIELDS = {
+    "sensor_noise",
+    "track_velocity_psd_m2_s",
+    "force_walk_N",
+    "moment_walk_N_m",
+    "force_rate_walk_N_s",
+    "moment_rate_walk_N_m_s",
+    "parameter_walk",
+    "acceleration_noise",
+    "initial_contact",
+    "initial_parameter_std",
+    "min_samples",
+}
+
+
+def ekf(*, vehicle: VehicleParams, sample_rate_hz: float, **overrides: Any) -> EkfEstimator:
+    """Registry factory: :class:`EkfEstimator` with :class:`EkfSettings` fields as overrides."""
+    unknown = set(overrides) - _FIELDS
+    if unknown:
+        raise ValueError(
+            f"unknown setting(s) {sorted(unknown)} for ekf; accepted: {sorted(_FIELDS)}"
+        )
+    return EkfEstimator(EkfSettings(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **overrides))

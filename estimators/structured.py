@@ -1,0 +1,945 @@
+"""Structured estimator: the LIF-filtered equations of motion of one wheelset, linear in f11,
+f11·λ and f22, on the recursive algorithms of Table 1.
+
+The paper's estimators fit the 8 coefficients of the ψ̇/u transfer function, in which the
+track enters like the torque (NOTES.md 4). With the lateral states measured, each equation of
+motion of the wheelset is itself a regression with *no* unmeasured input and only one or two
+physical unknowns.
+
+Yaw (Eq. 1b, 2b, 2d; the same in Model 1 and Model 2)::
+
+    I ψ̈ − u = f11 · (−2 l²/v) ψ̇ + (f11 λ) · (−2 l/r0)(y − y_t) + c0,    c0 = 2 f11 l²/R
+
+y − y_t is measured, so nothing is unmeasured: θ_yaw = [f11, f11 λ, c0] (c0, the curving
+moment, is 0 on straight track and constant on a constant curve: an intercept).
+
+Lateral (Eq. 1a, 2a, 2c) *differentiated once*, because the absolute y (and with it the
+track force K_l y_t) is not measured but ẏ is::
+
+    m y⃛ + C_l ÿ + K_l ẏ − C_l ẅ_B − K_l w_B = f22 · (2 ψ̇ − (2/v) ÿ) + c1
+
+with ``w_B = ẏ_B + x_a ψ̇_B`` the body's lateral velocity at the axle (x_a = +l_B front,
+−l_B rear; ``w_B = 0`` for Model 1's wheelset on springs to ground) and c1 the rate of change
+of the curving forces (0 on straight track and on a constant curve, constant on a clothoid
+transition): θ_lat = [f22, c1]. Differentiating removes the unmeasured ``K_l y_t`` exactly
+(about 5 % of the lateral force balance; measured in ``docs/structured.md``).
+
+LIF operators
+-------------
+Γⁿ (n window integrals of length ``l_f T``, Eq. 6) turns each equation into an algebraic one,
+``Γⁿ p^i x = J_i^n x`` (:mod:`estimators.lif`). The terms are chosen so that every
+derivative is an exact difference of a measured signal and only smooth signals are
+integrated. With the yaw order n_y (default 1) and the lateral order n_l ≥ 2 (default 2)::
+
+    yaw      I J_1[ψ̇] − J_0^zoh[u] = f11 (−2l²/v) J_1[ψ] + f11λ (−2l/r0) J_0[y − y_t] + c0 J_0[1]
+    lateral  m J_2[ẏ] + C_l J_1[ẏ] + K_l J_0[ẏ] − C_l J_1[w_B] − K_l J_0[w_B]
+                 = f22 (2 J_1[ψ] − (2/v) J_1[ẏ]) + c1 J_0[1]
+
+(for n_y ≥ 2 the inertia term is ``I J_2[ψ]``). ``J_n^n = N_a (1 − q^(−l_f))^n`` is an exact
+difference; ψ̇ is only differenced, never integrated, because ψ̈ jumps with the held torque
+at every sample; y − y_t, ẏ, w_B and ψ are integrated with the spline of order
+``spline_order`` (default 3: cubic; error O(T⁴) against O(T²) for the trapezoidal a = 1); the
+torque uses the exact zero-order-hold operator with the common normaliser N_a
+(:func:`~estimators.lif.lif_taps_zoh` with ``b = a``).
+
+Scaling
+-------
+Each equation is divided by its reference level, so that the a-priori error ε (the unit of
+ε_min and κ) reads as a window-averaged moment or force::
+
+    yaw      s_yaw = M_ref · ΣJ_0^(n_y)[1],        θ̃_yaw = [f11/f_ref, f11λ/(f_ref λ_ref), c0/M_ref]
+    lateral  s_lat = F_ref ω_ref · ΣJ_0^(n_l)[1],  θ̃_lat = [f22/f_ref, c1/(F_ref ω_ref)]
+
+(``ΣJ_0^n[1] = N_a(1) (l_f T)^n``, the gain of the operator on a constant; ``M_ref = 1 kN m``,
+``F_ref = 1 kN``, ``ω_ref = 2π · 10 Hz``, ``f_ref``, ``λ_ref`` of the nominal contact): ε_yaw
+is in kN m, ε_lat in kN at 10 Hz, and the nominal θ̃ is ``[1, 1, 0]`` and ``[1, 0]``.
+
+Mapping
+-------
+``f11 = θ̃_yaw,0 f_ref``, ``λ = λ_ref θ̃_yaw,1 / θ̃_yaw,0``, ``f22 = θ̃_lat,0 f_ref`` (or
+``f22 = f11`` with ``f22_source="f11"``, when ẏ is not measured), ``f_wheel = (f11 + f22)/2``.
+
+References
+----------
+Selamat, Yusof & Goodall, Eq. 1, 2, 6, 7 and Table 1 (``paper/``, NOTES.md corrections 2, 4,
+7, 8); Kowalczuk & Kozłowski, UKACC Control 1998 (the spline integration operators).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from estimators.algorithms import (
+    AlgorithmState,
+    LaeSettings,
+    LaeVffSettings,
+    LseSettings,
+    initial_state,
+    update,
+)
+from estimators.base import ContactEstimate, WheelsetSample
+from estimators.lif import LifBank, lif_taps, lif_taps_zoh
+from estimators.wheelset import information_diagnostics
+from railsim.params import NOMINAL_CONTACT, ContactParams, VehicleParams
+
+AlgorithmSettings = LseSettings | LaeSettings | LaeVffSettings
+
+#: Signals the structured estimator reads, named as the replay streams name them
+#: (``replay.reader``): a log without one of them cannot feed it.
+REQUIRED_SIGNALS = ("yaw_rate", "torque", "lateral_displacement", "lateral_velocity", "yaw_angle")
+#: Body signals it also reads for a Model 2 wheelset (replay keys ``body.<name>``).
+REQUIRED_BODY_SIGNALS = ("lateral_velocity", "yaw_rate")
+#: Raw input channels, in the order of :attr:`StructuredState.nan_runs`.
+CHANNELS = (
+    "yaw_rate",
+    "yaw_angle",
+    "lateral_displacement",
+    "torque",
+    "lateral_velocity",
+    "body.lateral_velocity",
+    "body.yaw_rate",
+)
+#: LIF delay lines: the signals that are filtered (``body`` is w_B = ẏ_B + x_a ψ̇_B).
+LINES = ("yaw_rate", "yaw_angle", "lateral_displacement", "torque", "lateral_velocity", "body")
+YAW_THETA = ("f11", "f11_conicity", "curving_moment")
+LATERAL_THETA = ("f22", "curving_force_rate")
+F22_SOURCES = ("lateral", "f11")
+
+#: ε_min (LAE, LAE+VFF) and κ (LAE+VFF) of each regression, in its scaled units (kN m for the
+#: yaw equation, kN at 10 Hz for the lateral one): the mean |ε| of the true θ (NOTES.md 9),
+#: measured in ``docs/structured.md`` (section "Thresholds").
+DEFAULT_EPS_MIN_YAW = 0.027
+DEFAULT_EPS_MIN_LATERAL = 0.024
+#: ``structured-vff-fast``: μ1 per second (γ1 = μ1^T = 0.858 at 300 Hz, a 22 ms memory), so
+#: that the old data is forgotten within a few samples once |ε| > κ after a change.
+FAST_FORGETTING = 1.0e-20
+#: ``structured-vff-fast`` thresholds: ε_min = 0.3 ε̄, κ = 2 ε̄ with ε̄ the calibrated mean
+#: |ε| of each regression (measured in ``docs/structured.md``, section "Tuning").
+FAST_THRESHOLDS = {
+    "eps_min_yaw": 0.008,
+    "eps_min_lateral": 0.007,
+    "kappa_yaw": 0.054,
+    "kappa_lateral": 0.048,
+}
+
+
+def _positive(cls: str, name: str, value: object) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{cls}.{name} must be a positive finite number, got {value!r}")
+
+
+def _integer(cls: str, name: str, value: object, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{cls}.{name} must be an integer >= {minimum}, got {value!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class StructuredRegressionSettings:
+    """How the samples of one wheelset become the yaw and lateral regressions.
+
+    Attributes
+    ----------
+    vehicle : known vehicle parameters (m, I, l, r0, v, K_l, C_l, l_B).
+    sample_rate_hz : fs of the samples.
+    lf : window length factor l_f; default 10 (33 ms at 300 Hz). The paper's 3 suits its
+        5-fold integration; for these 1- and 2-fold ones a short window leaves the differences
+        of the noisy states small beside their noise (measured in ``docs/structured.md``).
+    spline_order : interpolation order a of the integrated signals (default 3, cubic).
+    yaw_order : n_y >= 1, window integrations of the yaw equation (default 1).
+    lateral_order : n_l >= 2, window integrations of the differentiated lateral equation.
+    intercept : True (default): the curving offsets c0, c1 are estimated; False: they are 0.
+    f22_source : ``"lateral"`` (default, the lateral equation) or ``"f11"`` (f22 = f11, the
+        paper's convention, for data without ẏ).
+    reference_contact : f_ref = its f11, λ_ref = its conicity (the θ̃ scales).
+    moment_scale_N_m : M_ref, unit of the yaw equation error (1 kN m).
+    force_scale_N : F_ref, unit of the lateral equation error at ``reference_frequency_hz``.
+    reference_frequency_hz : f_ref of the lateral scale, ω_ref = 2π f_ref (10 Hz).
+    """
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    sample_rate_hz: float = 300.0
+    lf: int = 10
+    spline_order: int = 3
+    yaw_order: int = 1
+    lateral_order: int = 2
+    intercept: bool = True
+    f22_source: str = "lateral"
+    reference_contact: ContactParams = NOMINAL_CONTACT
+    moment_scale_N_m: float = 1.0e3
+    force_scale_N: float = 1.0e3
+    reference_frequency_hz: float = 10.0
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        for attr in (
+            "sample_rate_hz",
+            "moment_scale_N_m",
+            "force_scale_N",
+            "reference_frequency_hz",
+        ):
+            _positive(name, attr, getattr(self, attr))
+        _integer(name, "lf", self.lf, 1)
+        _integer(name, "spline_order", self.spline_order, 0)
+        _integer(name, "yaw_order", self.yaw_order, 1)
+        _integer(name, "lateral_order", self.lateral_order, 2)
+        if not isinstance(self.intercept, bool):
+            raise ValueError(f"{name}.intercept must be True or False, got {self.intercept!r}")
+        if self.f22_source not in F22_SOURCES:
+            raise ValueError(
+                f"{name}.f22_source must be 'lateral' or 'f11', got {self.f22_source!r}"
+            )
+        if not isinstance(self.vehicle, VehicleParams):
+            raise ValueError(f"{name}.vehicle must be VehicleParams, got {self.vehicle!r}")
+        if not isinstance(self.reference_contact, ContactParams):
+            raise ValueError(
+                f"{name}.reference_contact must be ContactParams, got {self.reference_contact!r}"
+            )
+
+    @property
+    def sample_period_s(self) -> float:
+        return 1.0 / self.sample_rate_hz
+
+    @property
+    def uses_lateral(self) -> bool:
+        """Whether f22 comes from the lateral equation."""
+        return self.f22_source == "lateral"
+
+    @property
+    def n_yaw(self) -> int:
+        """Parameters of the yaw regression."""
+        return 3 if self.intercept else 2
+
+    @property
+    def n_lateral(self) -> int:
+        """Parameters of the lateral regression."""
+        return 2 if self.intercept else 1
+
+
+class Operators(NamedTuple):
+    """The LIF banks and fixed scales of a :class:`StructuredRegressionSettings`.
+
+    Attributes
+    ----------
+    banks : one :class:`~estimators.lif.LifBank` per entry of :data:`LINES`; its rows are
+        named in ``rows``.
+    rows : per line, the names of the bank's rows (``"J1y"``: J_1 of the yaw order,
+        ``"J0l"``: J_0 of the lateral order, …).
+    one_yaw, one_lateral : ``ΣJ_0^n[1]`` of each order (the operator on a constant).
+    yaw_scale, lateral_scale : s_yaw, s_lat.
+    yaw_columns, lateral_columns : θ scales (θ = θ̃ · scale).
+    warmup : samples before every delay line holds only measured data.
+    """
+
+    banks: tuple[LifBank, ...]
+    rows: tuple[tuple[str, ...], ...]
+    one_yaw: float
+    one_lateral: float
+    yaw_scale: float
+    lateral_scale: float
+    yaw_columns: np.ndarray
+    lateral_columns: np.ndarray
+    warmup: int
+
+
+def _bank(rows: list[np.ndarray]) -> LifBank:
+    length = max(len(r) for r in rows)
+    taps = np.zeros((len(rows), length))
+    for i, r in enumerate(rows):
+        taps[i, : len(r)] = r
+    return LifBank(taps)
+
+
+@functools.lru_cache(maxsize=32)
+def operators(settings: StructuredRegressionSettings) -> Operators:
+    """Banks and scales of ``settings`` (cached: settings are frozen).
+
+    Every smooth signal uses :func:`~estimators.lif.lif_taps` with ``a = spline_order`` and
+    ``b = 0``, the held torque :func:`~estimators.lif.lif_taps_zoh` with ``b = spline_order``,
+    so that all terms of an equation carry the same normaliser ``N_a`` (Eq. 7).
+    """
+    T, lf, a = settings.sample_period_s, settings.lf, settings.spline_order
+    ny, nl = settings.yaw_order, settings.lateral_order
+
+    def smooth(i: int, n: int) -> np.ndarray:
+        return lif_taps(i, n, lf, T, a=a, b=0)
+
+    spec: dict[str, dict[str, np.ndarray]] = {
+        "yaw_rate": {"J1y": smooth(1, ny)} if ny == 1 else {},
+        "yaw_angle": {"J1y": smooth(1, ny), "J1l": smooth(1, nl)}
+        | ({"J2y": smooth(2, ny)} if ny >= 2 else {}),
+        "lateral_displacement": {"J0y": smooth(0, ny)},
+        "torque": {"J0y": lif_taps_zoh(0, ny, lf, T, b=a)},
+        "lateral_velocity": {"J2l": smooth(2, nl), "J1l": smooth(1, nl), "J0l": smooth(0, nl)},
+        "body": {"J1l": smooth(1, nl), "J0l": smooth(0, nl)},
+    }
+    banks, rows = [], []
+    for line in LINES:
+        entries = spec[line] or {"J0y": smooth(0, ny)}  # an unused line keeps a valid bank
+        banks.append(_bank(list(entries.values())))
+        rows.append(tuple(entries))
+    one_yaw, one_lateral = float(np.sum(smooth(0, ny))), float(np.sum(smooth(0, nl)))
+    c = settings.reference_contact
+    omega_ref = 2.0 * math.pi * settings.reference_frequency_hz
+    yaw_columns = np.array([c.f11_N, c.f11_N * c.conicity, settings.moment_scale_N_m])
+    lateral_columns = np.array([c.f11_N, settings.force_scale_N * omega_ref])
+    return Operators(
+        banks=tuple(banks),
+        rows=tuple(rows),
+        one_yaw=one_yaw,
+        one_lateral=one_lateral,
+        yaw_scale=settings.moment_scale_N_m * one_yaw,
+        lateral_scale=settings.force_scale_N * omega_ref * one_lateral,
+        yaw_columns=yaw_columns[: settings.n_yaw],
+        lateral_columns=lateral_columns[: settings.n_lateral],
+        warmup=max(b.length for b in banks) - 1,
+    )
+
+
+def _row(outputs: dict[str, np.ndarray], ops: Operators, line: str, row: str) -> np.ndarray:
+    i = LINES.index(line)
+    return outputs[line][..., ops.rows[i].index(row)]
+
+
+def regressions_from_lif(
+    outputs: dict[str, np.ndarray], settings: StructuredRegressionSettings
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Scaled yaw and lateral regressions from the LIF outputs of every line.
+
+    Parameters
+    ----------
+    outputs : line name (:data:`LINES`) → (..., rows) bank outputs.
+    settings : regression settings.
+
+    Returns
+    -------
+    y_yaw (...), phi_yaw (..., n_yaw), y_lat (...), phi_lat (..., n_lateral); the lateral
+    ones are NaN when ``f22_source="f11"``.
+    """
+    ops = operators(settings)
+    veh = settings.vehicle
+    ws, v = veh.wheelset, veh.speed_m_s
+    m, inertia, l, r0 = ws.mass_kg, ws.yaw_inertia_kg_m2, ws.half_gauge_m, ws.rolling_radius_m
+    k_l, c_l = veh.suspension.lateral_stiffness_N_m, veh.suspension.lateral_damping_N_s_m
+    r = functools.partial(_row, outputs, ops)
+    # yaw: I J_1[ψ̇] (n_y = 1) or I J_2[ψ] (n_y ≥ 2), minus the held torque J_0^zoh[u]
+    inertia_term = r("yaw_rate", "J1y") if settings.yaw_order == 1 else r("yaw_angle", "J2y")
+    y_yaw = (inertia * inertia_term - r("torque", "J0y")) / ops.yaw_scale
+    shape = np.shape(y_yaw)
+    yaw_cols = [
+        -(2.0 * l**2 / v) * r("yaw_angle", "J1y"),  # × f11
+        -(2.0 * l / r0) * r("lateral_displacement", "J0y"),  # × f11 λ
+        np.full(shape, ops.one_yaw),  # × c0
+    ][: settings.n_yaw]
+    phi_yaw = np.stack(yaw_cols, axis=-1) * (ops.yaw_columns / ops.yaw_scale)
+    if not settings.uses_lateral:
+        nan = np.full(shape, np.nan)
+        return y_yaw, phi_yaw, nan, np.full(shape + (settings.n_lateral,), np.nan)
+    # lateral, differentiated: m J_2[ẏ] + C_l J_1[ẏ] + K_l J_0[ẏ] − C_l J_1[w_B] − K_l J_0[w_B]
+    y_lat = (
+        m * r("lateral_velocity", "J2l")
+        + c_l * (r("lateral_velocity", "J1l") - r("body", "J1l"))
+        + k_l * (r("lateral_velocity", "J0l") - r("body", "J0l"))
+    ) / ops.lateral_scale
+    lat_cols = [
+        2.0 * r("yaw_angle", "J1l") - (2.0 / v) * r("lateral_velocity", "J1l"),  # × f22
+        np.full(shape, ops.one_lateral),  # × c1
+    ][: settings.n_lateral]
+    phi_lat = np.stack(lat_cols, axis=-1) * (ops.lateral_columns / ops.lateral_scale)
+    return y_yaw, phi_yaw, y_lat, phi_lat
+
+
+def line_inputs(sample: WheelsetSample) -> tuple[float, ...]:
+    """The value each LIF line takes from one sample (:data:`LINES` order).
+
+    The body line is ``w_B = ẏ_B + x_a ψ̇_B`` when the sample has an axle position (Model 2),
+    else 0 (Model 1: the suspension is tied to ground).
+    """
+    if math.isnan(sample.axle_position_m):
+        body = 0.0
+    else:
+        body = (
+            sample.body_lateral_velocity_m_s + sample.axle_position_m * sample.body_yaw_rate_rad_s
+        )
+    return (
+        sample.yaw_rate_rad_s,
+        sample.yaw_angle_rad,
+        sample.lateral_displacement_m,
+        sample.torque_N_m,
+        sample.lateral_velocity_m_s,
+        body,
+    )
+
+
+def _channel_values(sample: WheelsetSample) -> tuple[float, ...]:
+    return (
+        sample.yaw_rate_rad_s,
+        sample.yaw_angle_rad,
+        sample.lateral_displacement_m,
+        sample.torque_N_m,
+        sample.lateral_velocity_m_s,
+        sample.body_lateral_velocity_m_s,
+        sample.body_yaw_rate_rad_s,
+    )
+
+
+def regressions(
+    columns: dict[str, np.ndarray], settings: StructuredRegressionSettings
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Batch form: the scaled regressions of a whole record (zero initial delay lines).
+
+    Parameters
+    ----------
+    columns : (N,) arrays named by :class:`~estimators.base.WheelsetSample` fields
+        (``yaw_rate_rad_s``, ``torque_N_m``, ``lateral_displacement_m``,
+        ``lateral_velocity_m_s``, ``yaw_angle_rad``; for Model 2 also
+        ``body_lateral_velocity_m_s``, ``body_yaw_rate_rad_s`` and a scalar or (N,)
+        ``axle_position_m``).
+    settings : regression settings.
+
+    Returns
+    -------
+    As :func:`regressions_from_lif`, (N, …); the first ``operators(settings).warmup`` rows
+    still see the zero initial delay lines.
+    """
+    n = len(columns["yaw_rate_rad_s"])
+    nan = np.full(n, np.nan)
+
+    def col(name: str) -> np.ndarray:
+        return np.broadcast_to(np.asarray(columns.get(name, nan), dtype=float), (n,))
+
+    axle = col("axle_position_m")
+    body = np.where(
+        np.isnan(axle), 0.0, col("body_lateral_velocity_m_s") + axle * col("body_yaw_rate_rad_s")
+    )
+    signals = {
+        "yaw_rate": col("yaw_rate_rad_s"),
+        "yaw_angle": col("yaw_angle_rad"),
+        "lateral_displacement": col("lateral_displacement_m"),
+        "torque": col("torque_N_m"),
+        "lateral_velocity": col("lateral_velocity_m_s"),
+        "body": body,
+    }
+    ops = operators(settings)
+    outputs = {line: ops.banks[i].filter(signals[line])[0] for i, line in enumerate(LINES)}
+    return regressions_from_lif(outputs, settings)
+
+
+def a_priori_errors(
+    columns: dict[str, np.ndarray],
+    contact: ContactParams,
+    settings: StructuredRegressionSettings,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Scaled errors ``ε = ỹ − φ̃ᵀ θ̃_true`` of both regressions with θ at the true contact
+    (straight track: intercepts 0), after the warm-up: the paper's calibration of ε_min and κ
+    (NOTES.md 9). ``columns`` as for :func:`regressions`; returns (ε_yaw, ε_lat)."""
+    y_yaw, phi_yaw, y_lat, phi_lat = regressions(columns, settings)
+    theta_yaw, theta_lat = theta_from_contact(contact, settings)
+    start = operators(settings).warmup
+    return (
+        y_yaw[start:] - phi_yaw[start:] @ theta_yaw,
+        y_lat[start:] - phi_lat[start:] @ theta_lat,
+    )
+
+
+def theta_from_contact(
+    contact: ContactParams, settings: StructuredRegressionSettings
+) -> tuple[np.ndarray, np.ndarray]:
+    """Scaled (θ̃_yaw, θ̃_lat) of a contact on straight track (intercepts 0)."""
+    ops = operators(settings)
+    yaw = np.array([contact.f11_N, contact.f11_N * contact.conicity, 0.0])[: settings.n_yaw]
+    lateral = np.array([contact.f22_N, 0.0])[: settings.n_lateral]
+    return yaw / ops.yaw_columns, lateral / ops.lateral_columns
+
+
+def contact_from_theta(
+    theta_yaw: np.ndarray, theta_lateral: np.ndarray, settings: StructuredRegressionSettings
+) -> ContactEstimate:
+    """The mapping of the module notes; ``valid`` is False for non-finite or non-positive."""
+    ops = operators(settings)
+    f11 = float(theta_yaw[0] * ops.yaw_columns[0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        conicity = float(theta_yaw[1] * ops.yaw_columns[1] / f11) if f11 != 0 else math.nan
+    if settings.uses_lateral:
+        f22 = float(theta_lateral[0] * ops.lateral_columns[0])
+    else:
+        f22 = f11
+    f_wheel = 0.5 * (f11 + f22)
+    values = (f11, f22, f_wheel, conicity)
+    valid = all(math.isfinite(x) and x > 0 for x in values)
+    return ContactEstimate(f11, f22, f_wheel, conicity, valid)
+
+
+@dataclass(frozen=True, kw_only=True)
+class StructuredEstimatorSettings:
+    """Everything a :class:`StructuredEstimator` is built from (never changed afterwards).
+
+    Attributes
+    ----------
+    regression : :class:`StructuredRegressionSettings`.
+    yaw_algorithm, lateral_algorithm : Table 1 settings of each regression
+        (:class:`~estimators.algorithms.LseSettings`, ``LaeSettings`` or ``LaeVffSettings``);
+        with ``forgetting_per="second"`` their ``sample_period_s`` must be 1/fs.
+    initial_contact : initial guess (default the nominal contact; intercepts start at 0).
+    initial_covariance : p0, ``P0 = p0 I`` in the scaled coordinates (1: a prior standard
+        deviation of about 100 % of the reference values).
+    min_updates : the estimate is ``valid`` only after this many updates of each regression
+        in use, once the delay lines hold only measured data (default 30, 0.1 s at 300 Hz).
+    plausible_f_N, plausible_conicity : ranges outside which an estimate is implausible and
+        not ``valid`` (default [0.5, 50] MN and [0.005, 2]: a decade around the paper's ranges;
+        they only catch the ratio λ = f11λ/f11 blowing up while f11 passes near 0 after a step).
+    hold_implausible : True (default): while the estimate is not valid after the warm-up, the
+        last valid numbers are reported (with ``valid=False``), as the controller's guard keeps
+        the last good gain; False: the raw numbers are reported.
+    """
+
+    regression: StructuredRegressionSettings = field(default_factory=StructuredRegressionSettings)
+    yaw_algorithm: AlgorithmSettings
+    lateral_algorithm: AlgorithmSettings
+    initial_contact: ContactParams = NOMINAL_CONTACT
+    initial_covariance: float = 1.0
+    min_updates: int = 30
+    plausible_f_N: tuple[float, float] = (0.5e6, 50.0e6)
+    plausible_conicity: tuple[float, float] = (0.005, 2.0)
+    hold_implausible: bool = True
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        for attr in ("plausible_f_N", "plausible_conicity"):
+            lo, hi = getattr(self, attr)
+            if not (0 <= lo < hi):
+                raise ValueError(
+                    f"{name}.{attr} must satisfy 0 <= lo < hi, got {getattr(self, attr)!r}"
+                )
+        if not isinstance(self.hold_implausible, bool):
+            raise ValueError(
+                f"{name}.hold_implausible must be True or False, got {self.hold_implausible!r}"
+            )
+        if not isinstance(self.regression, StructuredRegressionSettings):
+            raise ValueError(
+                f"{name}.regression must be StructuredRegressionSettings, got {self.regression!r}"
+            )
+        for attr in ("yaw_algorithm", "lateral_algorithm"):
+            alg = getattr(self, attr)
+            if not isinstance(alg, LseSettings | LaeSettings | LaeVffSettings):
+                raise ValueError(
+                    f"{name}.{attr} must be LseSettings, LaeSettings or LaeVffSettings, got {alg!r}"
+                )
+            if alg.forgetting_per == "second" and not math.isclose(
+                alg.sample_period_s, self.regression.sample_period_s, rel_tol=1e-9
+            ):
+                raise ValueError(
+                    f"{name}.{attr}.sample_period_s ({alg.sample_period_s!r}) must be "
+                    f"1/sample_rate_hz ({self.regression.sample_period_s!r})"
+                )
+        if not isinstance(self.initial_contact, ContactParams):
+            raise ValueError(
+                f"{name}.initial_contact must be ContactParams, got {self.initial_contact!r}"
+            )
+        _positive(name, "initial_covariance", self.initial_covariance)
+        _integer(name, "min_updates", self.min_updates, 0)
+
+
+class StructuredState(NamedTuple):
+    """Learned state of a :class:`StructuredEstimator`.
+
+    Attributes
+    ----------
+    lines : one LIF delay line per entry of :data:`LINES`.
+    yaw, lateral : :class:`~estimators.algorithms.AlgorithmState` of each regression.
+    samples : samples taken.
+    nan_runs : (len(CHANNELS),) consecutive non-finite samples of each raw channel, up to now.
+    body : 1 when the last sample had an axle position (a Model 2 wheelset), else 0.
+    last_valid : (4,) the last valid (f11, f22, f_wheel, λ), NaN before the first one.
+    """
+
+    lines: tuple[np.ndarray, ...]
+    yaw: AlgorithmState
+    lateral: AlgorithmState
+    samples: int
+    nan_runs: np.ndarray
+    body: int
+    last_valid: np.ndarray
+
+
+def initial_structured_state(settings: StructuredEstimatorSettings) -> StructuredState:
+    """Empty delay lines, θ̃0 from the initial contact, ``P0 = p0 I``, zero counters."""
+    ops = operators(settings.regression)
+    yaw0, lateral0 = theta_from_contact(settings.initial_contact, settings.regression)
+    p0 = settings.initial_covariance
+    return StructuredState(
+        lines=tuple(bank.initial_state() for bank in ops.banks),
+        yaw=initial_state(yaw0, p0),
+        lateral=initial_state(lateral0, p0),
+        samples=0,
+        nan_runs=np.zeros(len(CHANNELS), dtype=np.int64),
+        body=0,
+        last_valid=np.full(4, np.nan),
+    )
+
+
+def structured_step(
+    state: StructuredState, sample: WheelsetSample, settings: StructuredEstimatorSettings
+) -> tuple[StructuredState, ContactEstimate]:
+    """One sample: push it into the delay lines, update both regressions, map to the contact.
+
+    A non-finite value spoils the regressions whose windows contain it: the algorithms skip
+    them (counted in their ``skipped``) and θ, P never see them.
+    """
+    reg = settings.regression
+    ops = operators(reg)
+    outputs: dict[str, np.ndarray] = {}
+    lines = []
+    for bank, line, name, x in zip(ops.banks, state.lines, LINES, line_inputs(sample), strict=True):
+        new_line, out = bank.step(line, x)
+        lines.append(new_line)
+        outputs[name] = out
+    finite = np.isfinite(np.asarray(_channel_values(sample), dtype=float))
+    nan_runs = np.where(finite, 0, state.nan_runs + 1)
+    samples = state.samples + 1
+    yaw, lateral = state.yaw, state.lateral
+    if samples > ops.warmup:
+        y_yaw, phi_yaw, y_lat, phi_lat = regressions_from_lif(outputs, reg)
+        yaw, _ = update(yaw, phi_yaw, float(y_yaw), settings.yaw_algorithm)
+        if reg.uses_lateral:
+            lateral, _ = update(lateral, phi_lat, float(y_lat), settings.lateral_algorithm)
+    new = StructuredState(
+        lines=tuple(lines),
+        yaw=yaw,
+        lateral=lateral,
+        samples=samples,
+        nan_runs=nan_runs,
+        body=int(not math.isnan(sample.axle_position_m)),
+        last_valid=state.last_valid,
+    )
+    estimate = estimate_of(new, settings)
+    if estimate.valid:
+        new = new._replace(last_valid=np.array(estimate[:4], dtype=float))
+    return new, estimate
+
+
+def _plausible(estimate: ContactEstimate, settings: StructuredEstimatorSettings) -> bool:
+    (f_lo, f_hi), (c_lo, c_hi) = settings.plausible_f_N, settings.plausible_conicity
+    f_ok = all(f_lo <= f <= f_hi for f in (estimate.f11_hat_N, estimate.f22_hat_N))
+    return f_ok and c_lo <= estimate.conicity_hat <= c_hi
+
+
+def estimate_of(state: StructuredState, settings: StructuredEstimatorSettings) -> ContactEstimate:
+    """The contact estimate a state implies.
+
+    ``valid`` needs the warm-up, ``min_updates`` updates of each regression in use and a
+    physical, plausible estimate; after the warm-up an estimate that is not valid reports the
+    last valid numbers when ``hold_implausible`` (see :class:`StructuredEstimatorSettings`).
+    """
+    reg = settings.regression
+    estimate = contact_from_theta(state.yaw.theta, state.lateral.theta, reg)
+    ready = state.samples > operators(reg).warmup and state.yaw.updates >= settings.min_updates
+    if reg.uses_lateral:
+        ready = ready and state.lateral.updates >= settings.min_updates
+    valid = estimate.valid and ready and _plausible(estimate, settings)
+    if not valid and ready and settings.hold_implausible and np.isfinite(state.last_valid[0]):
+        return ContactEstimate(*(float(v) for v in state.last_valid), valid=False)
+    return estimate._replace(valid=valid)
+
+
+def needed_channels(settings: StructuredRegressionSettings, body: bool) -> tuple[str, ...]:
+    """The raw channels (:data:`CHANNELS`) the regressions in use read."""
+    needed = ["yaw_rate", "yaw_angle", "lateral_displacement", "torque"]
+    if settings.yaw_order >= 2:
+        needed.remove("yaw_rate")
+    if settings.uses_lateral:
+        needed.append("lateral_velocity")
+        if body:
+            needed += ["body.lateral_velocity", "body.yaw_rate"]
+    return tuple(needed)
+
+
+class StructuredEstimator:
+    """Yaw and lateral equations of one wheelset (module notes) on Table 1 algorithms.
+
+    Parameters
+    ----------
+    settings : :class:`StructuredEstimatorSettings`.
+
+    Notes
+    -----
+    Same protocol as :class:`~estimators.wheelset.LifEstimator`: samples evenly spaced at fs
+    (``t_s`` is not used), no history, ``get_state``/``set_state`` for checkpoints. It needs the
+    signals of :attr:`required_signals` (and, on a Model 2 wheelset, the body's
+    :attr:`required_body_signals`); a channel that stays non-finite for a whole LIF window is
+    reported by :meth:`missing_channels` while the estimate stays ``valid=False``.
+    """
+
+    required_signals = REQUIRED_SIGNALS
+    required_body_signals = REQUIRED_BODY_SIGNALS
+
+    def __init__(self, settings: StructuredEstimatorSettings) -> None:
+        if not isinstance(settings, StructuredEstimatorSettings):
+            raise TypeError(
+                f"StructuredEstimator needs StructuredEstimatorSettings, got "
+                f"{type(settings).__name__}"
+            )
+        self._settings = settings
+        self.reset()
+
+    @property
+    def settings(self) -> StructuredEstimatorSettings:
+        return self._settings
+
+    def reset(self) -> None:
+        """Back to the initial guess, empty delay lines and zero counters."""
+        self._state = initial_structured_state(self._settings)
+        self._estimate = estimate_of(self._state, self._settings)
+
+    def update(self, sample: WheelsetSample) -> ContactEstimate:
+        """Take one sample; return the current estimate."""
+        self._state, self._estimate = structured_step(self._state, sample, self._settings)
+        return self._estimate
+
+    @property
+    def estimate(self) -> ContactEstimate:
+        return self._estimate
+
+    @property
+    def theta_yaw(self) -> np.ndarray:
+        """Physical [f11, f11 λ, c0 (N m)] (c0 only with the intercept)."""
+        return self._state.yaw.theta * operators(self._settings.regression).yaw_columns
+
+    @property
+    def theta_lateral(self) -> np.ndarray:
+        """Physical [f22, c1 (N/s)] (c1 only with the intercept)."""
+        return self._state.lateral.theta * operators(self._settings.regression).lateral_columns
+
+    @property
+    def samples(self) -> int:
+        return self._state.samples
+
+    @property
+    def skipped(self) -> int:
+        """Regression updates skipped because a window held a non-finite sample (both)."""
+        return self._state.yaw.skipped + self._state.lateral.skipped
+
+    @property
+    def yaw_state(self) -> AlgorithmState:
+        return self._state.yaw
+
+    @property
+    def lateral_state(self) -> AlgorithmState:
+        return self._state.lateral
+
+    def missing_channels(self) -> tuple[str, ...]:
+        """Needed channels non-finite over the last whole LIF window (replay names)."""
+        window = operators(self._settings.regression).warmup + 1
+        needed = needed_channels(self._settings.regression, bool(self._state.body))
+        runs = dict(zip(CHANNELS, self._state.nan_runs, strict=True))
+        return tuple(c for c in needed if runs[c] >= window)
+
+    def diagnostics(self) -> dict[str, float]:
+        """Identifiability of each regression: condition number and smallest eigenvalue of its
+        information matrix ``P⁻¹`` (scaled units; see :func:`information_diagnostics`).
+
+        Keys ``yaw_condition_number``, ``yaw_min_information``, ``lateral_condition_number``,
+        ``lateral_min_information`` (NaN when f22 = f11), and ``condition_number`` /
+        ``min_information``: the worst of the regressions in use.
+        """
+        yaw = information_diagnostics(self._state.yaw.P)
+        yaw_cond, yaw_min = yaw["condition_number"], yaw["min_information"]
+        out = {"yaw_condition_number": yaw_cond, "yaw_min_information": yaw_min}
+        if self._settings.regression.uses_lateral:
+            lat = information_diagnostics(self._state.lateral.P)
+            lat_cond, lat_min = lat["condition_number"], lat["min_information"]
+        else:
+            lat_cond, lat_min = math.nan, math.nan
+        out |= {"lateral_condition_number": lat_cond, "lateral_min_information": lat_min}
+        out["condition_number"] = float(np.nanmax([yaw_cond, lat_cond]))
+        out["min_information"] = float(np.nanmin([yaw_min, lat_min]))
+        return out
+
+    def get_state(self) -> dict[str, Any]:
+        """A copy of the learned state: ``line_<name>`` delay lines, ``yaw_<field>`` and
+        ``lateral_<field>`` (:class:`~estimators.algorithms.AlgorithmState` fields),
+        ``samples``, ``nan_runs``, ``body``, ``last_valid``."""
+        s = self._state
+        out: dict[str, Any] = {
+            f"line_{n}": line.copy() for n, line in zip(LINES, s.lines, strict=True)
+        }
+        for prefix, alg in (("yaw", s.yaw), ("lateral", s.lateral)):
+            for name, value in alg._asdict().items():
+                out[f"{prefix}_{name}"] = (
+                    value.copy() if isinstance(value, np.ndarray) else int(value)
+                )
+        out |= {
+            "samples": s.samples,
+            "nan_runs": s.nan_runs.copy(),
+            "body": s.body,
+            "last_valid": s.last_valid.copy(),
+        }
+        return out
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`get_state` result (keys and shapes are checked)."""
+        current = self.get_state()
+        missing = sorted(set(current) - set(state))
+        if missing:
+            raise ValueError(f"state lacks {missing}")
+        arrays = {}
+        for key, value in current.items():
+            if isinstance(value, np.ndarray):
+                arr = np.array(state[key], dtype=value.dtype)
+                if arr.shape != value.shape:
+                    raise ValueError(
+                        f"state[{key!r}] must have shape {value.shape}, got {arr.shape}"
+                    )
+                arrays[key] = arr
+
+        def algorithm(prefix: str) -> AlgorithmState:
+            return AlgorithmState(
+                **{
+                    name: arrays[f"{prefix}_{name}"]
+                    if name in ("theta", "P")
+                    else int(state[f"{prefix}_{name}"])
+                    for name in AlgorithmState._fields
+                }
+            )
+
+        self._state = StructuredState(
+            lines=tuple(arrays[f"line_{n}"] for n in LINES),
+            yaw=algorithm("yaw"),
+            lateral=algorithm("lateral"),
+            samples=int(state["samples"]),
+            nan_runs=arrays["nan_runs"],
+            body=int(state["body"]),
+            last_valid=arrays["last_valid"],
+        )
+        self._estimate = estimate_of(self._state, self._settings)
+
+
+# ---------------------------------------------------------------------------------------------
+# Factories for the registry
+
+_REGRESSION_FIELDS = {f.name for f in dataclasses.fields(StructuredRegressionSettings)} - {
+    "vehicle",
+    "sample_rate_hz",
+}
+_ESTIMATOR_FIELDS = {
+    "initial_contact",
+    "initial_covariance",
+    "min_updates",
+    "plausible_f_N",
+    "plausible_conicity",
+    "hold_implausible",
+}
+_THRESHOLDS = ("eps_min_yaw", "kappa_yaw", "eps_min_lateral", "kappa_lateral")
+#: trace(P) bound of the registry's settings: ten times trace(P0), as for the LIF estimators.
+TRACE_BOUND_FACTOR = 10.0
+
+
+def structured_estimator(
+    algorithm: type[LseSettings] | type[LaeSettings] | type[LaeVffSettings],
+    *,
+    vehicle: VehicleParams,
+    sample_rate_hz: float,
+    **overrides: Any,
+) -> StructuredEstimator:
+    """A :class:`StructuredEstimator` with ``algorithm`` on both regressions.
+
+    Parameters
+    ----------
+    algorithm : :class:`~estimators.algorithms.LseSettings`, ``LaeSettings`` or
+        ``LaeVffSettings``.
+    vehicle, sample_rate_hz : known vehicle parameters and fs.
+    **overrides : fields of :class:`StructuredRegressionSettings` (``lf``, ``spline_order``,
+        ``intercept``, ``f22_source``, …), of :class:`StructuredEstimatorSettings`
+        (``initial_contact``, ``initial_covariance``, ``min_updates``, ``plausible_*``,
+        ``hold_implausible``), of the algorithm
+        settings applied to both regressions (``forgetting``, ``forgetting_fast``,
+        ``forgetting_slow``, ``forgetting_per``, ``covariance_*``), and the thresholds of
+        each regression ``eps_min_yaw``, ``kappa_yaw``, ``eps_min_lateral``,
+        ``kappa_lateral`` (LAE: ε_min; LAE+VFF: ε_min and κ; defaults
+        :data:`DEFAULT_EPS_MIN_YAW`, :data:`DEFAULT_EPS_MIN_LATERAL`, κ = ε_min).
+
+    Raises
+    ------
+    ValueError : an unknown override (the message lists the accepted ones) or a bad value.
+    """
+    algorithm_fields = {f.name for f in dataclasses.fields(algorithm)} - {
+        "sample_period_s",
+        "eps_min",
+        "kappa",
+    }
+    thresholds = {
+        LseSettings: (),
+        LaeSettings: ("eps_min_yaw", "eps_min_lateral"),
+        LaeVffSettings: _THRESHOLDS,
+    }[algorithm]
+    accepted = algorithm_fields | _REGRESSION_FIELDS | _ESTIMATOR_FIELDS | set(thresholds)
+    unknown = set(overrides) - accepted
+    if unknown:
+        raise ValueError(
+            f"unknown setting(s) {sorted(unknown)} for the structured {algorithm.__name__} "
+            f"estimator; accepted: {sorted(accepted)}"
+        )
+    regression = StructuredRegressionSettings(
+        vehicle=vehicle,
+        sample_rate_hz=sample_rate_hz,
+        **{k: v for k, v in overrides.items() if k in _REGRESSION_FIELDS},
+    )
+    estimator_kw = {k: v for k, v in overrides.items() if k in _ESTIMATOR_FIELDS}
+    p0 = estimator_kw.get("initial_covariance", 1.0)
+
+    def settings_of(n_p: int, eps_default: float, which: str) -> AlgorithmSettings:
+        kw: dict[str, Any] = {
+            "covariance_reset": p0,
+            "covariance_trace_max": TRACE_BOUND_FACTOR * n_p * p0,
+        }
+        if algorithm is not LseSettings:
+            kw["eps_min"] = overrides.get(f"eps_min_{which}", eps_default)
+        if algorithm is LaeVffSettings:
+            kw["kappa"] = overrides.get(f"kappa_{which}", kw["eps_min"])
+        kw.update({k: v for k, v in overrides.items() if k in algorithm_fields})
+        return algorithm(sample_period_s=regression.sample_period_s, **kw)
+
+    return StructuredEstimator(
+        StructuredEstimatorSettings(
+            regression=regression,
+            yaw_algorithm=settings_of(regression.n_yaw, DEFAULT_EPS_MIN_YAW, "yaw"),
+            lateral_algorithm=settings_of(regression.n_lateral, DEFAULT_EPS_MIN_LATERAL, "lateral"),
+            **estimator_kw,
+        )
+    )
+
+
+def structured_lse(*, vehicle: VehicleParams, sample_rate_hz: float, **overrides: Any):
+    """Structured regressions + LSE (Table 1), μ = 0.99 (the paper's)."""
+    return structured_estimator(
+        LseSettings, vehicle=vehicle, sample_rate_hz=sample_rate_hz, **overrides
+    )
+
+
+def structured_lae(*, vehicle: VehicleParams, sample_rate_hz: float, **overrides: Any):
+    """Structured regressions + LAE (Table 1), μ = 0.99, ε_min of each regression."""
+    return structured_estimator(
+        LaeSettings, vehicle=vehicle, sample_rate_hz=sample_rate_hz, **overrides
+    )
+
+
+def structured_vff(*, vehicle: VehicleParams, sample_rate_hz: float, **overrides: Any):
+    """Structured regressions + LAE+VFF (Table 1), μ1 = 0.8, μ2 = 0.99, κ = ε_min."""
+    return structured_estimator(
+        LaeVffSettings, vehicle=vehicle, sample_rate_hz=sample_rate_hz, **overrides
+    )
+
+
+def structured_vff_fast(*, vehicle: VehicleParams, sample_rate_hz: float, **overrides: Any):
+    """Structured regressions + LAE+VFF tuned for fast tracking (not the paper's settings):
+    μ1 = :data:`FAST_FORGETTING`, μ2 = 0.99, ε_min and κ of :data:`FAST_THRESHOLDS`."""
+    settings = {"forgetting_fast": FAST_FORGETTING, **FAST_THRESHOLDS}
+    settings.update(overrides)
+    return structured_estimator(
+        LaeVffSettings, vehicle=vehicle, sample_rate_hz=sample_rate_hz, **settings
+    )
