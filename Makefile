@@ -21,6 +21,11 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
+# the property tests of the log readers with thousands of damaged files (make test runs 150)
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/python -m pytest tests/test_reliability.py -k fuzz \
+		--hypothesis-show-statistics
+
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from collections.abc import Callable, Sequence
 
 
@@ -24,7 +25,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _progress(
-    label: str, enabled: bool
+    label: str, enabled: bool, unit: str = "sample"
 ) -> tuple[Callable[[int, int], None] | None, Callable[[], None]]:
     """A tqdm bar on stderr driven by ``(done, total)`` calls, created at the first call."""
     if not enabled:
@@ -38,8 +39,8 @@ def _progress(
             bars.append(
                 tqdm(
                     total=total,
-                    unit="sample",
-                    unit_scale=True,
+                    unit=unit,
+                    unit_scale=unit == "sample",
                     desc=label,
                     file=sys.stderr,
                     leave=False,
@@ -188,6 +189,13 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(json.dumps(info, indent=2, default=str))
     else:
         print(format_info(info))
+    if info["truncated"] and info["messages"] == 0:
+        print(
+            f"error: {args.log}: truncated after {info['complete_bytes']} bytes, before its "
+            "first complete chunk: no message to read",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 
@@ -202,11 +210,38 @@ def cmd_export(args: argparse.Namespace) -> int:
         start_ns = None if start is None else t0 + int(round(start * 1e9))
         end_ns = None if end is None else t0 + int(round(end * 1e9))
     table = export_table(args.log, topics=args.topic or None, start_ns=start_ns, end_ns=end_ns)
+    if table.height == 0 and log_info(args.log)["truncated"]:
+        print(
+            f"error: {args.log}: truncated before its first complete chunk: no sample to export",
+            file=sys.stderr,
+        )
+        return 1
     if args.out.endswith(".csv"):
         table.write_csv(args.out)
     else:
         table.write_parquet(args.out)
     print(f"wrote {args.out}: {table.height} rows, {table.width} columns")
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from railsim.recording import recover_log
+
+    _check_writable(args.out)
+    try:
+        result = recover_log(args.log, args.out, overwrite=args.force)
+    except FileExistsError:
+        raise UsageError(f"{args.out} exists; pass --force to overwrite it") from None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    for note in result.notes:
+        print(f"warning: {note}", file=sys.stderr)
+    print(
+        f"wrote {args.out}: {result.messages} messages ({result.samples} samples) on "
+        f"{result.channels} channels from {result.chunks} chunks of {args.log}, metadata "
+        f"records {result.metadata}, attachments {result.attachments}; left out: "
+        f"{result.skipped_chunks} damaged chunks, {result.lost_bytes} bytes"
+    )
     return 0
 
 
@@ -258,6 +293,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             raise UsageError(str(exc)) from None
         raise
     close()
+    for warning in result.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     if not args.quiet:
         s = result.streams
         print(
@@ -308,7 +345,7 @@ def _run_report(experiment, args, compare_paper: bool) -> int:
     from analysis.report import with_runs, write_report
 
     experiment = with_runs(experiment, args.runs, args.duration)
-    update, close = _progress("runs", not args.quiet)
+    update, close = _progress("runs", not args.quiet, unit="run")
     try:
         outcome = write_report(
             experiment,
@@ -414,6 +451,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--end", type=float, default=None, help="seconds from the log start")
     p.set_defaults(func=cmd_export)
 
+    p = sub.add_parser(
+        "recover",
+        help="copy what is intact of a truncated or damaged log into a complete, indexed MCAP",
+        description="like `mcap recover in.mcap -o out.mcap`: copies the header, metadata, "
+        "attachments and every message of every chunk that passes its CRC check, and writes "
+        "new indexes, summary and footer",
+    )
+    p.add_argument("log", metavar="RUN.mcap")
+    p.add_argument("-o", "--out", required=True, metavar="FIXED.mcap")
+    p.add_argument("--force", action="store_true", help="overwrite FIXED.mcap if it exists")
+    p.set_defaults(func=cmd_recover)
+
     p = sub.add_parser("replay", help="a log through front and rear estimators and the LQR")
     p.add_argument("log", metavar="RUN.mcap")
     p.add_argument(
@@ -482,6 +531,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: object = None,
+    line: str | None = None,
+) -> None:
+    """Warnings as one line on stderr, like the errors."""
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     import os
 
@@ -491,8 +552,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     try:
-        args = build_parser().parse_args(argv)
-        return args.func(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            args = build_parser().parse_args(argv)
+            return args.func(args)
     except UsageError as exc:
         if debug:
             raise

@@ -10,18 +10,25 @@ Writing is :class:`Recorder`; reading is :func:`read_log` (whole topics), :func:
 (streaming), :func:`read_events`, :func:`read_metadata`, :func:`read_attachments`,
 :func:`log_info` / :func:`format_info` (like ``mcap info``) and :func:`export_table` (one tidy
 polars table). Every reader salvages the complete chunks of a truncated file (a run killed
-before :meth:`Recorder.close`) and reports the truncation with a :class:`LogTruncatedWarning`.
+before :meth:`Recorder.close`) and reports the truncation with a :class:`LogTruncatedWarning`;
+every CRC the file carries is checked, and damage raises a one-line :class:`LogError` naming
+the byte offset. :func:`recover_log` (like ``mcap recover``) copies what is intact of a
+truncated or damaged log into a complete, indexed file.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import heapq
 import json
+import mmap
 import os
 import re
 import struct
+import tempfile
 import warnings
+import zlib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import IO, TYPE_CHECKING, Any
@@ -29,19 +36,26 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import EndOfFile, McapError
-from mcap.reader import SeekingReader
+from mcap.exceptions import EndOfFile
+from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
+    AttachmentIndex,
     Channel,
     Chunk,
     ChunkIndex,
+    DataEnd,
+    Footer,
     Header,
     Message,
+    MessageIndex,
     Metadata,
+    MetadataIndex,
     Schema,
+    Statistics,
+    SummaryOffset,
 )
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.summary import Summary
 from mcap.writer import CompressionType, Writer
 
 if TYPE_CHECKING:
@@ -64,8 +78,12 @@ DEFAULT_CHUNK_SIZE = 256 * 1024
 """Uncompressed chunk size in bytes: the most a killed run loses (see docs/log-format.md)."""
 
 _MAGIC = b"\x89MCAP0\r\n"
-_FOOTER_OPCODE = 0x02
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
 _FOOTER_RECORD_SIZE = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, crc
+_CHUNK_MIN_BYTES = 8 + 8 + 8 + 4 + 4 + 8  # a chunk body with empty compression and records
+_MAX_RECORD_BYTES = 4 * 2**30  # mcap's default record size limit; longer is damage
+_ZSTD_MAX_RATIO = 32 * 1024  # a zstd block holds at most 128 KiB in at least 4 bytes
+_GAP_FACTOR = 2.0  # a step longer than this times the typical one is reported as a gap
 _HEADER = struct.Struct("<II")  # n_samples, n_fields
 _TOPIC_RE = re.compile(r"^(/[^/\s]+)+$")
 _UINT32_MAX = 2**32 - 1
@@ -101,9 +119,6 @@ _MEDIA_TYPES = {
     ".png": "image/png",
 }
 
-# What a corrupt (not merely truncated) file raises inside mcap; turned into LogError.
-_CORRUPT = (McapError, ValueError, struct.error, zstandard.ZstdError)
-
 
 class LogError(Exception):
     """A log that cannot be read: missing, empty, not MCAP, corrupt, or in an unknown encoding.
@@ -114,6 +129,13 @@ class LogError(Exception):
 
 class LogTruncatedWarning(UserWarning):
     """The log has no footer (the run was killed); only its complete chunks were read."""
+
+
+class LogTimingWarning(UserWarning):
+    """A topic's sample times are duplicated or go back (or, in :func:`export_table`, a gap).
+
+    The samples are returned anyway, sorted by time; the message names the topic and the time.
+    """
 
 
 def unit_of(field: str) -> str:
@@ -586,80 +608,418 @@ class TopicData:
 
 
 class _ExactReader:
-    """A file whose short reads raise ``EndOfFile``: a record cut by truncation is never decoded."""
+    """Bytes whose short reads raise ``EndOfFile``: a record is decoded whole or not at all."""
 
-    def __init__(self, file: IO[bytes]) -> None:
-        self._file = file
+    def __init__(self, data: bytes) -> None:
+        self._data = data
         self.offset = 0
 
-    def read(self, n: int = -1) -> bytes:
-        data = self._file.read(n)
-        if n >= 0 and len(data) < n:
+    def read(self, n: int) -> bytes:
+        end = self.offset + n
+        if n < 0 or end > len(self._data):
             raise EndOfFile()
-        self.offset += len(data)
+        data = self._data[self.offset : end]
+        self.offset = end
         return data
 
 
-class _Scan:
-    """Every record in file order, the records of each chunk after it; stops at a truncation."""
+class _Damage(Exception):
+    """A damaged record (internal): ``offset`` of the record in the file, ``reason`` one line."""
 
-    def __init__(self, file: IO[bytes], path: str, *, expand_chunks: bool = True) -> None:
-        file.seek(0)
-        self._exact = _ExactReader(file)
-        self._path = path
-        self._expand = expand_chunks
-        self.complete_bytes = 0
+    def __init__(self, offset: int, reason: str) -> None:
+        super().__init__(reason)
+        self.offset = offset
+        self.reason = reason
+
+
+def _damage_error(path: str, exc: _Damage) -> LogError:
+    return LogError(
+        f"{path}: damaged at byte {exc.offset}: {exc.reason}; "
+        "`railsim recover` copies the intact chunks to a new file"
+    )
+
+
+def _opcode_name(opcode: int) -> str:
+    try:
+        return Opcode(opcode).name.lower().replace("_", " ")
+    except ValueError:
+        return f"unknown (opcode 0x{opcode:02x})"
+
+
+_RECORD_READERS: dict[int, Callable[[ReadDataStream], Any]] = {
+    Opcode.HEADER: Header.read,
+    Opcode.FOOTER: Footer.read,
+    Opcode.SCHEMA: Schema.read,
+    Opcode.CHANNEL: Channel.read,
+    Opcode.CHUNK: Chunk.read,
+    Opcode.MESSAGE_INDEX: MessageIndex.read,
+    Opcode.CHUNK_INDEX: ChunkIndex.read,
+    Opcode.ATTACHMENT: Attachment.read,
+    Opcode.ATTACHMENT_INDEX: AttachmentIndex.read,
+    Opcode.STATISTICS: Statistics.read,
+    Opcode.METADATA: Metadata.read,
+    Opcode.METADATA_INDEX: MetadataIndex.read,
+    Opcode.SUMMARY_OFFSET: SummaryOffset.read,
+    Opcode.DATA_END: DataEnd.read,
+}
+_MESSAGE_HEAD_SIZE = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
+
+
+def _decode_record(opcode: int, body: bytes, offset: int) -> Any:
+    """One record from its body, or None for an opcode this reader does not know.
+
+    Raises ``_Damage`` if the body is shorter than its fields say or a string is not UTF-8.
+    """
+    stream = ReadDataStream(_ExactReader(body))
+    try:
+        if opcode == Opcode.MESSAGE:
+            if len(body) < _MESSAGE_HEAD_SIZE:
+                raise EndOfFile()
+            return Message.read(stream, len(body))
+        reader = _RECORD_READERS.get(opcode)
+        record = None if reader is None else reader(stream)
+    except (EndOfFile, struct.error, UnicodeDecodeError):
+        raise _Damage(offset, f"malformed {_opcode_name(opcode)} record") from None
+    if isinstance(record, Attachment):  # the CRC covers every field before it
+        (crc,) = struct.unpack_from("<I", body, stream.count - 4)
+        computed = zlib.crc32(body[: stream.count - 4])
+        if crc and crc != computed:
+            raise _Damage(
+                offset, f"attachment {record.name!r}: CRC mismatch " + _crcs(crc, computed)
+            )
+    return record
+
+
+def _crcs(stored: int, computed: int) -> str:
+    return f"(stored 0x{stored:08x}, computed 0x{computed:08x})"
+
+
+def _decompress(chunk: Chunk, offset: int) -> bytes:
+    """The records of a chunk, decompressed and checked against its CRC; raises ``_Damage``."""
+    size = chunk.uncompressed_size
+    if chunk.compression == "":
+        data = chunk.data
+    elif chunk.compression == "zstd":
+        # a zstd block (at most 128 KiB out) takes at least 4 bytes in: larger claims are damage
+        if size > _ZSTD_MAX_RATIO * len(chunk.data) + 1024 or size > _MAX_RECORD_BYTES:
+            raise _Damage(
+                offset, f"chunk claims {size} bytes from {len(chunk.data)} bytes of zstd data"
+            )
+        try:
+            declared = zstandard.frame_content_size(chunk.data)
+            if declared not in (-1, size):
+                raise _Damage(
+                    offset,
+                    f"chunk header says {size} bytes uncompressed, its zstd frame {declared}",
+                )
+            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=size)
+        except (zstandard.ZstdError, MemoryError) as exc:
+            raise _Damage(offset, f"chunk: zstd data is corrupt ({exc})") from None
+    elif chunk.compression == "lz4":
+        try:
+            import lz4.frame
+        except ImportError:
+            raise _Damage(offset, "chunk is lz4-compressed; install lz4 to read it") from None
+        try:
+            data = lz4.frame.decompress(chunk.data)
+        except RuntimeError as exc:
+            raise _Damage(offset, f"chunk: lz4 data is corrupt ({exc})") from None
+    else:
+        raise _Damage(offset, f"chunk has unknown compression {chunk.compression!r}")
+    if len(data) != size:
+        raise _Damage(offset, f"chunk holds {len(data)} bytes, its header says {size}")
+    computed = zlib.crc32(data)
+    if chunk.uncompressed_crc and computed != chunk.uncompressed_crc:
+        raise _Damage(offset, "chunk CRC mismatch " + _crcs(chunk.uncompressed_crc, computed))
+    return data
+
+
+def _chunk_records(chunk: Chunk, offset: int) -> list[Any]:
+    """The schema, channel and message records of a chunk; raises ``_Damage``.
+
+    Records of other types inside a chunk are skipped, as the MCAP specification asks.
+    """
+    data = _decompress(chunk, offset)
+    records = []
+    pos, size = 0, len(data)
+    while pos < size:
+        if pos + 9 > size:
+            raise _Damage(offset, f"chunk: record header cut at byte {pos} of {size}")
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        end = pos + 9 + length
+        if end > size:
+            raise _Damage(
+                offset,
+                f"chunk: {_opcode_name(opcode)} record of {length} bytes at byte {pos} "
+                f"runs past the chunk's {size} bytes",
+            )
+        if opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
+            records.append(_decode_record(opcode, data[pos + 9 : end], offset))
+        pos = end
+    return records
+
+
+class _LogFile:
+    """A log opened for reading: magic checked, bytes memory-mapped (every read is bounded)."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        try:
+            file = open(path, "rb")
+        except FileNotFoundError:
+            raise LogError(f"{path}: no such file") from None
+        except IsADirectoryError:
+            raise LogError(f"{path}: is a directory, not an MCAP log") from None
+        except OSError as exc:
+            raise LogError(f"{path}: cannot read: {exc.strerror}") from None
+        with file:
+            size = os.fstat(file.fileno()).st_size
+            head = file.read(len(_MAGIC))
+            if size == 0:
+                raise LogError(f"{path}: empty file (0 bytes), not an MCAP log")
+            if head != _MAGIC:
+                if _MAGIC.startswith(head):
+                    raise LogError(
+                        f"{path}: truncated inside the MCAP magic ({size} bytes), nothing to read"
+                    )
+                raise LogError(f"{path}: not an MCAP file (bad magic {head!r})")
+            try:
+                self.buf = mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ)
+            except (OSError, ValueError) as exc:
+                raise LogError(f"{path}: cannot map the file for reading: {exc}") from None
+        self.size = len(self.buf)
+        footer = self.size - len(_MAGIC) - _FOOTER_RECORD_SIZE
+        self.has_footer = (
+            footer >= len(_MAGIC)
+            and self.buf[footer] == Opcode.FOOTER
+            and self.buf[self.size - len(_MAGIC) :] == _MAGIC
+        )
+
+    def record_at(self, offset: int) -> tuple[int, int] | None:
+        """(opcode, body length) of the record at ``offset``, None if the file ends inside it."""
+        if offset + 9 > self.size:
+            return None
+        opcode, length = _RECORD_HEAD.unpack_from(self.buf, offset)
+        return (opcode, length) if offset + 9 + length <= self.size else None
+
+    def close(self) -> None:
+        self.buf.close()
+
+    def __enter__(self) -> _LogFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _Records:
+    """The top-level records of a log in file order, decoded, up to the footer or a cut.
+
+    Iterating yields ``(offset, record)`` (``record`` None for an opcode this reader skips) and
+    raises ``_Damage`` at the first damaged record. A record that runs past the end of a file
+    without a footer is a truncation: iteration stops and ``truncated`` is set. ``end`` is the
+    offset after the last complete record. The data-section CRC (``DataEnd``), the summary
+    CRC (``Footer``) and attachment CRCs are checked; chunks are returned undecompressed.
+
+    With ``lenient``, damage does not raise: it is noted in ``notes`` and the scan goes on at
+    the next chunk record that decompresses and passes its CRC (``resync``); damage in the
+    summary section (after ``data_end``) ends the scan, as the summary holds no data.
+    """
+
+    def __init__(self, log: _LogFile, *, lenient: bool = False) -> None:
+        self._log = log
+        self._lenient = lenient
+        self.end = len(_MAGIC)
         self.truncated = False
+        self.profile: str | None = None
+        self.notes: list[tuple[int, str]] = []
+        self.skipped_bytes = 0
+        self.data_end: int | None = None  # where the data section ends (the DataEnd record)
+        self.footer = False
+
+    def __iter__(self) -> Iterator[tuple[int, Any]]:
+        log = self._log
+        buf, size = log.buf, log.size
+        offset = len(_MAGIC)
+        crc = zlib.crc32(_MAGIC)
+        while True:
+            try:
+                head = log.record_at(offset)
+                if head is None:
+                    if offset + 9 <= size:
+                        opcode, length = _RECORD_HEAD.unpack_from(buf, offset)
+                        if log.has_footer or length > _MAX_RECORD_BYTES:
+                            raise _Damage(
+                                offset,
+                                f"{_opcode_name(opcode)} record of {length} bytes runs past the "
+                                f"end of the file ({size} bytes)",
+                            )
+                    elif log.has_footer:
+                        raise _Damage(offset, "the footer is not where the file ends")
+                    self.truncated = True
+                    return
+                opcode, length = head
+                end = offset + 9 + length
+                name = _opcode_name(opcode)
+                if offset == len(_MAGIC) and opcode != Opcode.HEADER:
+                    raise _Damage(offset, f"the first record is {name}, not a header")
+                known = opcode in _RECORD_READERS or opcode == Opcode.MESSAGE
+                if opcode == 0 or (not known and self.profile == PROFILE):
+                    # the railsim writer uses no private records; other writers may
+                    raise _Damage(offset, f"record with {name} in a {self.profile!r} log")
+                body = buf[offset + 9 : end]
+                record = _decode_record(opcode, body, offset)
+                if isinstance(record, Header):
+                    self.profile = record.profile
+                elif isinstance(record, DataEnd):
+                    self.data_end = end
+                    if record.data_section_crc and record.data_section_crc != crc:
+                        self._note(
+                            _Damage(
+                                offset,
+                                "data section CRC mismatch: a record before it is damaged "
+                                + _crcs(record.data_section_crc, crc),
+                            )
+                        )
+                elif isinstance(record, Footer):
+                    self.footer = True
+                    tail = buf[end:]
+                    if len(tail) < len(_MAGIC) and _MAGIC.startswith(tail):
+                        self.truncated = True  # cut inside the closing magic: nothing is lost
+                    else:
+                        self._check_footer(record, offset, end)
+            except _Damage as exc:
+                self._note(exc)
+                if self.data_end is not None:
+                    return
+                resumed = self.resync(exc.offset + 1)
+                self.skipped_bytes += (size if resumed is None else resumed) - exc.offset
+                if resumed is None:
+                    return
+                offset = resumed
+                continue
+            crc = zlib.crc32(buf[offset:end], crc)
+            self.end = size if isinstance(record, Footer) and not self.truncated else end
+            yield offset, record
+            if isinstance(record, Footer):
+                return
+            offset = end
+
+    def _note(self, exc: _Damage) -> None:
+        if not self._lenient:
+            raise exc
+        self.notes.append((exc.offset, exc.reason))
+
+    def _check_footer(self, footer: Footer, offset: int, end: int) -> None:
+        if end + len(_MAGIC) != self._log.size or self._log.buf[end:] != _MAGIC:
+            raise _Damage(offset, f"footer record, but the file goes on to byte {self._log.size}")
+        _check_summary(self._log, footer, offset)
+
+    def resync(self, start: int) -> int | None:
+        """The offset of the next chunk record at or after ``start`` that is intact, or None."""
+        if not self._lenient:
+            return None
+        log = self._log
+        p = log.buf.find(b"\x06", start)
+        while p >= 0:
+            head = log.record_at(p)
+            if head is not None and head[1] >= _CHUNK_MIN_BYTES:
+                try:
+                    chunk = _decode_record(Opcode.CHUNK, log.buf[p + 9 : p + 9 + head[1]], p)
+                    if chunk.uncompressed_crc:
+                        _decompress(chunk, p)
+                        return p
+                except _Damage:
+                    pass
+            p = log.buf.find(b"\x06", p + 1)
+        return None
+
+
+class _Scan:
+    """Every record of a log in file order, each chunk's records after it; stops at a cut.
+
+    Damage raises a one-line :class:`LogError`.
+    """
+
+    def __init__(self, log: _LogFile, *, expand_chunks: bool = True) -> None:
+        self._log = log
+        self._records = _Records(log)
+        self._expand = expand_chunks
+
+    @property
+    def truncated(self) -> bool:
+        return self._records.truncated
+
+    @property
+    def complete_bytes(self) -> int:
+        return self._records.end
 
     def __iter__(self) -> Iterator[Any]:
-        records = StreamReader(self._exact, emit_chunks=True, validate_crcs=True).records
         try:
-            for record in records:
-                self.complete_bytes = self._exact.offset
+            for offset, record in self._records:
+                if record is None:
+                    continue
                 yield record
                 if self._expand and isinstance(record, Chunk):
-                    yield from breakup_chunk(record, validate_crc=True)
-        except EndOfFile:
-            self.truncated = True
-        except _CORRUPT as exc:
-            raise LogError(
-                f"{self._path}: corrupt record after byte {self.complete_bytes}: {exc}"
-            ) from None
+                    yield from _chunk_records(record, offset)
+        except _Damage as exc:
+            raise _damage_error(self._log.path, exc) from None
 
 
-def _open_log_file(path: str) -> tuple[IO[bytes], int]:
-    """Open for reading and check the magic, or raise a one-line :class:`LogError`."""
-    try:
-        file = open(path, "rb")
-    except FileNotFoundError:
-        raise LogError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise LogError(f"{path}: is a directory, not an MCAP log") from None
-    except OSError as exc:
-        raise LogError(f"{path}: cannot read: {exc.strerror}") from None
-    size = os.fstat(file.fileno()).st_size
-    head = file.read(len(_MAGIC))
-    if size == 0:
-        file.close()
-        raise LogError(f"{path}: empty file (0 bytes), not an MCAP log")
-    if head != _MAGIC:
-        file.close()
-        if _MAGIC.startswith(head):
-            raise LogError(
-                f"{path}: truncated inside the MCAP magic ({size} bytes), nothing to read"
-            )
-        raise LogError(f"{path}: not an MCAP file (bad magic {head!r})")
-    file.seek(0)
-    return file, size
+def _check_summary(log: _LogFile, footer: Footer, offset: int) -> None:
+    """Check the summary start and CRC of the footer at ``offset``; raises ``_Damage``.
+
+    The CRC covers the summary section and the footer up to its ``summary_crc`` field.
+    """
+    start = footer.summary_start or offset
+    if not len(_MAGIC) <= start <= offset:
+        raise _Damage(offset, f"footer: summary start {start} is outside the file")
+    if footer.summary_crc:
+        computed = zlib.crc32(log.buf[start : offset + 9 + 16])
+        if computed != footer.summary_crc:
+            raise _Damage(offset, "summary CRC mismatch " + _crcs(footer.summary_crc, computed))
 
 
-def _has_footer(file: IO[bytes], size: int) -> bool:
-    if size < 2 * len(_MAGIC) + _FOOTER_RECORD_SIZE:
-        return False
-    file.seek(size - len(_MAGIC) - _FOOTER_RECORD_SIZE)
-    tail = file.read(_FOOTER_RECORD_SIZE + len(_MAGIC))
-    file.seek(0)
-    return tail[0] == _FOOTER_OPCODE and tail[-len(_MAGIC) :] == _MAGIC
+def _read_summary(log: _LogFile) -> Summary | None:
+    """The summary section of a complete log, CRC-checked, or None if it has none.
+
+    Raises ``_Damage``.
+    """
+    offset = log.size - len(_MAGIC) - _FOOTER_RECORD_SIZE
+    if log.record_at(offset) != (Opcode.FOOTER, _FOOTER_RECORD_SIZE - 9):
+        raise _Damage(offset, "malformed footer record")
+    footer = _decode_record(Opcode.FOOTER, log.buf[offset + 9 : offset + 9 + 20], offset)
+    _check_summary(log, footer, offset)
+    start = footer.summary_start
+    if start == 0:
+        return None
+    summary = Summary()
+    pos = start
+    while pos < offset:
+        head = log.record_at(pos)
+        if head is None or pos + 9 + head[1] > offset:
+            raise _Damage(pos, "summary record runs into the footer")
+        opcode, length = head
+        record = _decode_record(opcode, log.buf[pos + 9 : pos + 9 + length], pos)
+        if isinstance(record, Schema):
+            summary.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            summary.channels[record.id] = record
+        elif isinstance(record, ChunkIndex):
+            if not (
+                len(_MAGIC) <= record.chunk_start_offset
+                and record.chunk_start_offset + record.chunk_length <= start
+            ):
+                raise _Damage(
+                    pos,
+                    f"chunk index points outside the data section "
+                    f"(byte {record.chunk_start_offset})",
+                )
+            summary.chunk_indexes.append(record)
+        elif isinstance(record, Statistics):
+            summary.statistics = record
+        pos += 9 + length
+    return summary
 
 
 class _Log:
@@ -671,29 +1031,30 @@ class _Log:
 
     def __init__(self, path: str | os.PathLike, keep: Callable[[str], bool]) -> None:
         self.path = os.fspath(path)
-        self.file, self.size = _open_log_file(self.path)
+        self._file = _LogFile(self.path)
+        self.size = self._file.size
         self.truncated = False
         self.complete_bytes = self.size
         self.chunks = 0
+        self.samples = 0
         self.start_ns: int | None = None
         self.channels: dict[int, tuple[Channel, Schema | None]] = {}
         self._index: list[ChunkIndex] | None = None
         self._salvaged: list[tuple[Channel, Message]] = []
         try:
-            if _has_footer(self.file, self.size):
+            if self._file.has_footer:
                 self._open_index()
             if self._index is None:
                 self._scan(keep)
         except BaseException:
-            self.file.close()
+            self._file.close()
             raise
 
     def _open_index(self) -> None:
-        reader = SeekingReader(self.file, validate_crcs=True)
         try:
-            summary = reader.get_summary()
-        except (*_CORRUPT, EndOfFile) as exc:
-            raise LogError(f"{self.path}: corrupt summary section: {exc}") from None
+            summary = _read_summary(self._file)
+        except _Damage as exc:
+            raise _damage_error(self.path, exc) from None
         if summary is None or not summary.chunk_indexes or not summary.channels:
             return
         self.channels = {
@@ -708,7 +1069,7 @@ class _Log:
 
     def _scan(self, keep: Callable[[str], bool]) -> None:
         schemas: dict[int, Schema] = {}
-        scan = _Scan(self.file, self.path)
+        scan = _Scan(self._file)
         for record in scan:
             if isinstance(record, Schema):
                 schemas[record.id] = record
@@ -728,6 +1089,8 @@ class _Log:
                     )
                 if self.start_ns is None or record.log_time < self.start_ns:
                     self.start_ns = record.log_time
+                if entry[0].topic != EVENTS_TOPIC:
+                    self.samples += _sample_count(entry[0], record)
                 if keep(entry[0].topic):
                     self._salvaged.append((entry[0], record))
             elif isinstance(record, Chunk):
@@ -740,7 +1103,8 @@ class _Log:
         if self.truncated:
             warnings.warn(
                 f"{self.path}: truncated log (no footer): read the {self.chunks} complete chunks "
-                f"in its first {self.complete_bytes} of {self.size} bytes",
+                f"({self.samples} samples) in its first {self.complete_bytes} of {self.size} "
+                "bytes",
                 LogTruncatedWarning,
                 stacklevel=3,  # the caller of the public function
             )
@@ -793,22 +1157,107 @@ class _Log:
                 yield self.channels[cid][0], message
 
     def _read_chunk(self, index: ChunkIndex) -> list[Any]:
+        offset = index.chunk_start_offset
         try:
-            self.file.seek(index.chunk_start_offset + 1 + 8)  # opcode, record length
-            return breakup_chunk(Chunk.read(ReadDataStream(self.file)), validate_crc=True)
-        except (*_CORRUPT, EndOfFile) as exc:
-            raise LogError(
-                f"{self.path}: corrupt chunk at byte {index.chunk_start_offset}: {exc}"
-            ) from None
+            head = self._file.record_at(offset)
+            if head is None or head[0] != Opcode.CHUNK or 9 + head[1] != index.chunk_length:
+                raise _Damage(offset, "the chunk index does not point at a chunk record")
+            body = self._file.buf[offset + 9 : offset + 9 + head[1]]
+            return _chunk_records(_decode_record(Opcode.CHUNK, body, offset), offset)
+        except _Damage as exc:
+            raise _damage_error(self.path, exc) from None
 
     def close(self) -> None:
-        self.file.close()
+        self._file.close()
 
     def __enter__(self) -> _Log:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _sample_count(channel: Channel, message: Message) -> int:
+    """Samples in a message: the batch header's count, 1 for a one-sample JSON message."""
+    if channel.message_encoding != MESSAGE_ENCODING or len(message.data) < _HEADER.size:
+        return 1
+    return _HEADER.unpack_from(message.data)[0]
+
+
+@dataclass
+class _TopicTiming:
+    """What :class:`_Timing` keeps of one topic (times in integer ns)."""
+
+    samples: int
+    prev_ns: int  # the last sample read
+    min_ns: int
+    max_ns: int
+    duplicated: int = 0
+    decreasing: int = 0
+    first_bad_ns: int | None = None
+    max_step_ns: int = 0
+    max_step_at_ns: int = 0
+
+
+class _Timing:
+    """Order and spacing of each topic's sample times, fed batch by batch in read order."""
+
+    def __init__(self) -> None:
+        self.topics: dict[str, _TopicTiming] = {}
+
+    def add(self, topic: str, t: np.ndarray) -> None:
+        if t.size == 0:
+            return
+        state = self.topics.get(topic)
+        if state is None:
+            first = int(t[0])
+            state = self.topics[topic] = _TopicTiming(0, first, first, first)
+            times = t
+        else:  # with the step from the previous batch
+            times = np.concatenate((np.array([state.prev_ns], dtype=np.int64), t))
+        state.samples += t.size
+        if times.size > 1:
+            d = np.diff(times)
+            bad = d <= 0
+            if bad.any():
+                state.duplicated += int(np.count_nonzero(d == 0))
+                state.decreasing += int(np.count_nonzero(d < 0))
+                if state.first_bad_ns is None:
+                    state.first_bad_ns = int(times[int(np.argmax(bad)) + 1])
+            k = int(np.argmax(d))
+            if d[k] > state.max_step_ns:
+                state.max_step_ns, state.max_step_at_ns = int(d[k]), int(times[k])
+        state.prev_ns = int(t[-1])
+        state.min_ns = min(state.min_ns, int(t.min()))
+        state.max_ns = max(state.max_ns, int(t.max()))
+
+    def problems(self, path: str, t0_ns: int, *, gaps: bool) -> list[str]:
+        """One line per topic whose times are not strictly increasing.
+
+        With ``gaps``, also one line per (well-ordered) topic whose largest step is more than
+        twice its typical step, ``(span - largest step) / (samples - 2)``: a sample is missing.
+        """
+        out = []
+        for topic, s in self.topics.items():
+            if s.duplicated or s.decreasing:
+                kinds = [
+                    f"{count} {what}"
+                    for count, what in ((s.duplicated, "duplicated"), (s.decreasing, "decreasing"))
+                    if count
+                ]
+                out.append(
+                    f"{path}: {topic}: {' and '.join(kinds)} sample times, the first at t = "
+                    f"{(s.first_bad_ns - t0_ns) / 1e9:.6f} s (times must be strictly increasing)"
+                )
+            elif gaps and s.samples >= 3:  # in disordered times, steps say little
+                typical = (s.max_ns - s.min_ns - s.max_step_ns) / (s.samples - 2)
+                if typical > 0 and s.max_step_ns > _GAP_FACTOR * typical:
+                    out.append(
+                        f"{path}: {topic}: gap of {s.max_step_ns / 1e9:.6f} s after t = "
+                        f"{(s.max_step_at_ns - t0_ns) / 1e9:.6f} s ({s.max_step_ns / typical:.1f} "
+                        f"times the typical step of {typical / 1e6:.3f} ms)"
+                    )
+        return out
 
 
 class _ColumnsDecoder:
@@ -876,7 +1325,7 @@ class _JsonDecoder:
     def __call__(self, message: Message) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         try:
             obj = json.loads(message.data)
-        except ValueError:
+        except (ValueError, RecursionError):
             raise LogError(
                 f"{self._path}: {self.topic} message {message.sequence} is not valid JSON"
             ) from None
@@ -890,7 +1339,9 @@ class _JsonDecoder:
         return t, {name: np.array([value]) for name, value in flat.items()}
 
 
-def _decoder(path: str, channel: Channel, schema: Schema | None) -> _ColumnsDecoder | _JsonDecoder:
+def _decoder(
+    path: str, channel: Channel, schema: Schema | None, hint: str = "; pass topics= to leave it out"
+) -> _ColumnsDecoder | _JsonDecoder:
     if channel.message_encoding == MESSAGE_ENCODING:
         return _ColumnsDecoder(path, channel, schema)
     if channel.message_encoding == "json" and (
@@ -901,7 +1352,7 @@ def _decoder(path: str, channel: Channel, schema: Schema | None) -> _ColumnsDeco
     raise LogError(
         f"{path}: channel {channel.topic} has message encoding {channel.message_encoding!r} "
         f"({schema_encoding}), which this reader does not understand (it reads "
-        f"{MESSAGE_ENCODING!r} and 'json'); pass topics= to leave it out"
+        f"{MESSAGE_ENCODING!r} and 'json'){hint}"
     )
 
 
@@ -960,7 +1411,9 @@ def _batches(
     decoders: Mapping[int, Any],
     start_ns: int | None,
     end_ns: int | None,
+    timing: _Timing,
 ) -> Iterator[tuple[str, np.ndarray, dict[str, np.ndarray]]]:
+    """Decoded batches in log-time order, cut to the time range; their times go to ``timing``."""
     for channel, message in log.messages(names, end_ns):
         t, columns = decoders[channel.id](message)
         if start_ns is not None or end_ns is not None:
@@ -973,7 +1426,13 @@ def _batches(
                 t = t[keep]
                 columns = {name: values[keep] for name, values in columns.items()}
         if t.size:
+            timing.add(channel.topic, t)
             yield channel.topic, t, columns
+
+
+def _warn_timing(log: _Log, timing: _Timing, *, gaps: bool) -> None:
+    for problem in timing.problems(log.path, log.start_ns or 0, gaps=gaps):
+        warnings.warn(problem, LogTimingWarning, stacklevel=4)  # the public function's caller
 
 
 def iter_batches(
@@ -1005,6 +1464,11 @@ def iter_batches(
     LogError
         See :func:`read_log`.
 
+    Warns
+    -----
+    LogTruncatedWarning, LogTimingWarning
+        See :func:`read_log` (the timing warning comes when the iteration ends).
+
     Notes
     -----
     Batches come in the order of their messages' log time (a batch's first sample). On a
@@ -1022,7 +1486,9 @@ def _iter_batches(
     with _Log(path, _keep(names)) as log:  # opened at the first next(), closed with the iterator
         log.warn_if_truncated()
         names, decoders = _select(log, names)
-        yield from _batches(log, names, decoders, start_ns, end_ns)
+        timing = _Timing()
+        yield from _batches(log, names, decoders, start_ns, end_ns, timing)
+        _warn_timing(log, timing, gaps=False)
 
 
 def _concatenate(
@@ -1045,17 +1511,25 @@ def _concatenate(
 
 
 def _read(
-    log: _Log, names: list[str] | None, start_ns: int | None, end_ns: int | None
+    log: _Log,
+    names: list[str] | None,
+    start_ns: int | None,
+    end_ns: int | None,
+    *,
+    gaps: bool = False,
 ) -> dict[str, TopicData]:
+    """Whole topics; warns (``LogTimingWarning``) of disordered times and, with ``gaps``, gaps."""
     names, decoders = _select(log, names)
+    timing = _Timing()
     parts: dict[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]] = {n: [] for n in names}
     fields: dict[str, dict[str, None]] = {n: {} for n in names}
     for decoder in decoders.values():
         fields[decoder.topic].update(dict.fromkeys(decoder.fields))
-    for topic, t, columns in _batches(log, names, decoders, start_ns, end_ns):
+    for topic, t, columns in _batches(log, names, decoders, start_ns, end_ns, timing):
         parts[topic].append((t, columns))
         if len(columns) != len(fields[topic]) or not all(k in fields[topic] for k in columns):
             fields[topic].update(dict.fromkeys(columns))
+    _warn_timing(log, timing, gaps=gaps)
     return {topic: _concatenate(topic, parts[topic], fields[topic]) for topic in names}
 
 
@@ -1086,9 +1560,10 @@ def read_log(
     Raises
     ------
     LogError
-        File missing, empty, not MCAP or corrupt; a requested topic not in the log; a channel
-        in an encoding other than :data:`MESSAGE_ENCODING` or one-sample JSON; a payload whose
-        size does not match its header.
+        File missing, empty, not MCAP or damaged (a CRC mismatch, a malformed record); a
+        requested topic not in the log; a channel in an encoding other than
+        :data:`MESSAGE_ENCODING` or one-sample JSON; a payload whose size does not match its
+        header.
     ValueError
         Bad ``start_ns``/``end_ns``, or ``/events`` requested (use :func:`read_events`).
 
@@ -1096,6 +1571,8 @@ def read_log(
     -----
     LogTruncatedWarning
         The file has no footer; every complete chunk was read.
+    LogTimingWarning
+        A topic has duplicated or decreasing sample times (returned sorted by time).
     """
     names = _topic_list(topics)
     start_ns, end_ns = _check_range(start_ns, end_ns)
@@ -1127,7 +1604,7 @@ def read_events(path: str | os.PathLike) -> list[dict[str, Any]]:
         for _, message in log.messages([EVENTS_TOPIC], None):
             try:
                 event = json.loads(message.data)
-            except ValueError:
+            except (ValueError, RecursionError):
                 raise LogError(f"{log.path}: event {message.sequence} is not valid JSON") from None
             if not isinstance(event, dict):
                 raise LogError(f"{log.path}: event {message.sequence} is not a JSON object")
@@ -1137,24 +1614,20 @@ def read_events(path: str | os.PathLike) -> list[dict[str, Any]]:
 
 def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
     """The metadata records, ``name -> {key: value}``, including the format record ``railsim``."""
-    path = os.fspath(path)
-    file, _ = _open_log_file(path)
-    with file:
+    with _LogFile(os.fspath(path)) as log:
         return {
             record.name: dict(record.metadata)
-            for record in _Scan(file, path, expand_chunks=False)
+            for record in _Scan(log, expand_chunks=False)
             if isinstance(record, Metadata)
         }
 
 
 def read_attachments(path: str | os.PathLike) -> dict[str, bytes]:
     """The attachments, ``name -> data`` (e.g. ``config.json``)."""
-    path = os.fspath(path)
-    file, _ = _open_log_file(path)
-    with file:
+    with _LogFile(os.fspath(path)) as log:
         return {
             record.name: bytes(record.data)
-            for record in _Scan(file, path, expand_chunks=False)
+            for record in _Scan(log, expand_chunks=False)
             if isinstance(record, Attachment)
         }
 
@@ -1166,45 +1639,60 @@ def log_info(path: str | os.PathLike) -> dict[str, Any]:
     -------
     dict
         ``path``, ``size_bytes``, ``profile``, ``library``, ``schema_version`` (int, or None if
-        the file has no ``railsim`` metadata record), ``truncated`` (no footer), ``start_ns``
-        (earliest log time: the first sample), ``end_ns`` (latest sample time), ``duration_s``,
-        ``messages``, ``channels`` (list of ``topic, schema, schema_encoding,
-        message_encoding, fields, messages, samples, start_ns, end_ns, rate_hz``), ``metadata``
-        (``name -> {key: value}``), ``attachments`` (list of ``name, media_type, size``),
-        ``chunks``, ``compression``, ``compressed_bytes``, ``uncompressed_bytes``.
+        the file has no ``railsim`` metadata record), ``truncated`` (no footer),
+        ``complete_bytes`` (the bytes up to the last complete record), ``start_ns`` (earliest
+        log time: the first sample), ``end_ns`` (latest sample time), ``duration_s``,
+        ``messages``, ``samples`` (of the sample channels, all but ``/events``), ``channels``
+        (list of ``topic, schema, schema_encoding, message_encoding, fields, messages,
+        samples, start_ns, end_ns, rate_hz, duplicated_times, decreasing_times,
+        max_step_ns``), ``metadata`` (``name -> {key: value}``), ``attachments`` (list of
+        ``name, media_type, size``), ``chunks``, ``compression``, ``compressed_bytes``,
+        ``uncompressed_bytes``, ``warnings`` (one line each: the truncation, sample times that
+        are not strictly increasing, the largest gap of a topic when it exceeds twice the
+        topic's typical step, a channel the readers cannot decode: an unknown encoding, a
+        columns schema without its field list, a JSON channel whose first message is not an
+        object).
 
     Raises
     ------
     LogError
-        File missing, empty, not MCAP or corrupt; a batch payload whose size does not match.
+        File missing, empty, not MCAP or damaged (a CRC mismatch of a chunk, an attachment,
+        the data section or the summary; a malformed record); a batch payload whose size
+        does not match.
 
     Notes
     -----
-    The whole file is read (a truncated one up to its last complete record). ``rate_hz`` of a
-    channel is its mean sample rate, ``(samples - 1) / (last - first sample time)``: for a
-    uniformly sampled channel, exactly its rate; None below two samples.
+    The whole file is read (a truncated one up to its last complete record) and every CRC is
+    checked. ``rate_hz`` of a channel is its mean sample rate, ``(samples - 1) / (last - first
+    sample time)``: for a uniformly sampled channel, exactly its rate; None below two samples.
     """
     path = os.fspath(path)
-    file, size = _open_log_file(path)
     header: Header | None = None
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     counts: dict[int, list[int]] = {}  # channel id -> [messages, samples, first t, last t]
+    timing = _Timing()
     metadata: dict[str, dict[str, str]] = {}
     attachments: list[dict[str, Any]] = []
     compressions: dict[str, int] = {}
     sizes = [0, 0]
-    with file:
-        scan = _Scan(file, path)
+    notes: list[str] = []
+    with _LogFile(path) as log:
+        scan = _Scan(log)
         for record in scan:
             if isinstance(record, Message):
                 channel = channels.get(record.channel_id)
                 if channel is None:
                     raise LogError(f"{path}: message on undefined channel id {record.channel_id}")
-                samples, last = _extent(path, channel, record)
+                t = _times(path, channel, record)
+                if channel.topic != EVENTS_TOPIC:
+                    timing.add(channel.topic, t)
+                if channel.message_encoding == "json" and record.channel_id not in counts:
+                    notes.extend(_json_problem(path, channel, record))  # its first message
+                last = int(t[-1]) if t.size else record.log_time
                 entry = counts.setdefault(record.channel_id, [0, 0, record.log_time, last])
                 entry[0] += 1
-                entry[1] += samples
+                entry[1] += t.size
                 entry[2] = min(entry[2], record.log_time)
                 entry[3] = max(entry[3], last)
             elif isinstance(record, Channel):
@@ -1224,6 +1712,7 @@ def log_info(path: str | os.PathLike) -> dict[str, Any]:
                 )
             elif isinstance(record, Header):
                 header = record
+        size = log.size
     channel_rows = []
     for cid, channel in sorted(channels.items()):
         schema = schemas.get(channel.schema_id)
@@ -1233,6 +1722,7 @@ def log_info(path: str | os.PathLike) -> dict[str, Any]:
         if channel.message_encoding == MESSAGE_ENCODING and schema is not None:
             with contextlib.suppress(ValueError, KeyError, TypeError):
                 fields = list(json.loads(schema.data)["x-railsim-fields"])
+        order = timing.topics.get(channel.topic)
         channel_rows.append(
             {
                 "topic": channel.topic,
@@ -1245,6 +1735,9 @@ def log_info(path: str | os.PathLike) -> dict[str, Any]:
                 "start_ns": first,
                 "end_ns": last,
                 "rate_hz": (samples - 1) / span if samples >= 2 and span else None,
+                "duplicated_times": 0 if order is None else order.duplicated,
+                "decreasing_times": 0 if order is None else order.decreasing,
+                "max_step_ns": None if order is None or order.samples < 2 else order.max_step_ns,
             }
         )
     starts = [c[2] for c in counts.values()]
@@ -1252,6 +1745,22 @@ def log_info(path: str | os.PathLike) -> dict[str, Any]:
     start_ns = min(starts) if starts else None
     end_ns = max(ends) if ends else None
     version = metadata.get(FORMAT_METADATA, {}).get("schema_version")
+    samples = sum(r["samples"] for r in channel_rows if r["topic"] != EVENTS_TOPIC)
+    messages = sum(c[0] for c in counts.values())
+    chunks = sum(compressions.values())
+    if scan.truncated:
+        notes.insert(
+            0,
+            f"{path}: truncated (no footer): salvaged {chunks} complete chunks, {samples} "
+            f"samples in {messages} messages, from the first {scan.complete_bytes} of {size} "
+            "bytes",
+        )
+    notes.extend(timing.problems(path, start_ns or 0, gaps=True))
+    for _, channel in sorted(channels.items()):
+        try:
+            _decoder(path, channel, schemas.get(channel.schema_id), hint="")
+        except LogError as exc:
+            notes.append(str(exc))
     return {
         "path": path,
         "size_bytes": size,
@@ -1259,24 +1768,40 @@ def log_info(path: str | os.PathLike) -> dict[str, Any]:
         "library": None if header is None else header.library,
         "schema_version": int(version) if version is not None and version.isdigit() else None,
         "truncated": scan.truncated,
+        "complete_bytes": scan.complete_bytes,
         "start_ns": start_ns,
         "end_ns": end_ns,
         "duration_s": 0.0 if start_ns is None else (end_ns - start_ns) / 1e9,
-        "messages": sum(c[0] for c in counts.values()),
+        "messages": messages,
+        "samples": samples,
         "channels": channel_rows,
         "metadata": metadata,
         "attachments": attachments,
-        "chunks": sum(compressions.values()),
+        "chunks": chunks,
         "compression": ", ".join(sorted(compressions)) or "none",
         "compressed_bytes": sizes[0],
         "uncompressed_bytes": sizes[1],
+        "warnings": notes,
     }
 
 
-def _extent(path: str, channel: Channel, message: Message) -> tuple[int, int]:
-    """(samples, last sample time) of a message, from the batch header and time column."""
+def _json_problem(path: str, channel: Channel, message: Message) -> list[str]:
+    """A one-line problem if a JSON message is not one JSON object, as the readers need."""
+    try:
+        if isinstance(json.loads(message.data), dict):
+            return []
+    except (ValueError, RecursionError):
+        pass
+    return [
+        f"{path}: {channel.topic} message {message.sequence} is not a JSON object (the readers "
+        "need one object per sample)"
+    ]
+
+
+def _times(path: str, channel: Channel, message: Message) -> np.ndarray:
+    """The sample times of a message: the batch's time column, or the JSON message's log time."""
     if channel.message_encoding != MESSAGE_ENCODING:
-        return 1, message.log_time
+        return np.array([message.log_time], dtype=np.int64)
     data = message.data
     if len(data) < _HEADER.size:
         raise LogError(f"{path}: {channel.topic} message {message.sequence}: payload size mismatch")
@@ -1286,10 +1811,7 @@ def _extent(path: str, channel: Channel, message: Message) -> tuple[int, int]:
             f"{path}: {channel.topic} message {message.sequence}: payload size mismatch, "
             f"{len(data)} bytes for {n} samples x {m} fields"
         )
-    if n == 0:
-        return 0, message.log_time
-    (last,) = struct.unpack_from("<q", data, _HEADER.size + 8 * (n - 1))
-    return n, last
+    return np.frombuffer(data, dtype="<i8", count=n, offset=_HEADER.size).astype(np.int64)
 
 
 def _human_bytes(n: int) -> str:
@@ -1308,6 +1830,13 @@ def format_info(info: Mapping[str, Any]) -> str:
         return "-" if ns is None else f"{ns / 1e9:.9f} s ({ns} ns)"
 
     version = info["schema_version"]
+    truncation = (
+        f"yes (no footer): salvaged {info['chunks']} complete chunks, {info['samples']} samples "
+        f"in {info['messages']} messages, from the first {info['complete_bytes']} of "
+        f"{info['size_bytes']} bytes; `railsim recover` writes a complete copy"
+        if info["truncated"]
+        else "no"
+    )
     ratio = (
         f", {info['uncompressed_bytes'] / info['compressed_bytes']:.2f}x"
         if info["compressed_bytes"]
@@ -1319,7 +1848,7 @@ def format_info(info: Mapping[str, Any]) -> str:
         f"profile:     {info['profile']}",
         f"library:     {info['library']}",
         f"format:      {'-' if version is None else f'railsim log format v{version}'}",
-        f"truncated:   {'yes (no footer; complete chunks only)' if info['truncated'] else 'no'}",
+        f"truncated:   {truncation}",
         f"start:       {seconds(info['start_ns'])}",
         f"end:         {seconds(info['end_ns'])}",
         f"duration:    {info['duration_s']:.3f} s",
@@ -1348,6 +1877,8 @@ def format_info(info: Mapping[str, Any]) -> str:
     for name, record in info["metadata"].items():
         lines.append(f"  {name} ({len(record)} keys)")
         lines.extend(f"    {key}: {value}" for key, value in record.items())
+    lines.append(f"warnings ({len(info['warnings'])}):")
+    lines.extend(f"  warning: {text}" for text in info["warnings"])
     return "\n".join(lines)
 
 
@@ -1379,6 +1910,12 @@ def export_table(
     ------
     LogError
         As :func:`read_log`; or two topics of one group share a field name.
+
+    Warns
+    -----
+    LogTruncatedWarning, LogTimingWarning
+        As :func:`read_log`; the timing warning also names a topic's largest gap when it is
+        more than twice the topic's typical step (rows are missing there).
     """
     import polars as pl
 
@@ -1386,7 +1923,7 @@ def export_table(
     start_ns, end_ns = _check_range(start_ns, end_ns)
     with _Log(path, _keep(names)) as log:
         log.warn_if_truncated()
-        data = _read(log, names, start_ns, end_ns)
+        data = _read(log, names, start_ns, end_ns, gaps=True)
         t0 = log.start_ns or 0
         where = log.path
     groups: dict[str, list[TopicData]] = {}
@@ -1467,12 +2004,14 @@ def export_foxglove(
         for name, record in metadata.items():
             writer.add_metadata(name, record)
         for name, blob in attachments.items():
-            writer.add_attachment(create_time=0, log_time=0, name=name,
-                                  media_type=_media_type(name), data=blob)
+            writer.add_attachment(
+                create_time=0, log_time=0, name=name, media_type=_media_type(name), data=blob
+            )
         channels = {}
         for topic, td in data.items():
-            schema = writer.register_schema(topic.strip("/").replace("/", "."), "jsonschema",
-                                            _foxglove_schema(list(td.columns)))
+            schema = writer.register_schema(
+                topic.strip("/").replace("/", "."), "jsonschema", _foxglove_schema(list(td.columns))
+            )
             channels[topic] = writer.register_channel(topic, "json", schema)
         # interleave topics in time order so a reader can stream the file
         order = sorted(
@@ -1484,8 +2023,13 @@ def export_foxglove(
             msg = {"timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}}
             msg.update({f: _jsonable(float(col[i])) for f, col in td.columns.items()})
             s = seq.get(topic, 0)
-            writer.add_message(channels[topic], log_time=t, publish_time=t, sequence=s,
-                               data=json.dumps(msg).encode())
+            writer.add_message(
+                channels[topic],
+                log_time=t,
+                publish_time=t,
+                sequence=s,
+                data=json.dumps(msg).encode(),
+            )
             seq[topic] = s + 1
             count += 1
         if events:
@@ -1493,8 +2037,13 @@ def export_foxglove(
             ch = writer.register_channel(EVENTS_TOPIC, "json", schema)
             for s, ev in enumerate(events):
                 t = int(ev.get("t_ns", 0))
-                writer.add_message(ch, log_time=t, publish_time=t, sequence=s,
-                                   data=json.dumps(_jsonable(ev)).encode())
+                writer.add_message(
+                    ch,
+                    log_time=t,
+                    publish_time=t,
+                    sequence=s,
+                    data=json.dumps(_jsonable(ev)).encode(),
+                )
                 count += 1
         writer.finish()
         file.close()
@@ -1504,3 +2053,306 @@ def export_foxglove(
             os.remove(os.fspath(out))
         raise
     return count
+
+
+# ----------------------------------------------------------------------------------------------
+# Recovery
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """What :func:`recover_log` copied.
+
+    Attributes
+    ----------
+    path, out : str
+        The damaged log and the complete copy written.
+    truncated : bool
+        The input had no footer (the writer did not finish).
+    chunks : int
+        Chunks of the input whose records were copied (each passed its CRC check).
+    skipped_chunks : int
+        Chunks left out because they are damaged (CRC mismatch, undecodable).
+    messages : int
+        Messages copied, ``/events`` included.
+    samples : int
+        Samples in the copied messages of the sample channels (all but ``/events``).
+    channels, metadata, attachments : int
+        Channels, metadata records and attachments copied.
+    lost_bytes : int
+        Input bytes not copied: damaged stretches and the incomplete record at the end (the
+        input's indexes and summary are not counted: the copy has new ones).
+    notes : tuple of str
+        One line per problem found, naming the file and the byte offset.
+    """
+
+    path: str
+    out: str
+    truncated: bool
+    chunks: int
+    skipped_chunks: int
+    messages: int
+    samples: int
+    channels: int
+    metadata: int
+    attachments: int
+    lost_bytes: int
+    notes: tuple[str, ...]
+
+
+class _Copier:
+    """Writes the records a recovery keeps, with schema and channel ids renumbered."""
+
+    def __init__(self, file: IO[bytes], chunk_size: int, fallback: Summary | None) -> None:
+        self.writer = Writer(
+            file, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_data_crcs=True
+        )
+        self.started = False
+        self._fallback = fallback
+        self._schemas: dict[int, int] = {}  # input id -> output id
+        self._channels: dict[int, tuple[int, Channel]] = {}
+        self.timing = _Timing()
+        self.messages = self.samples = self.orphans = 0
+        self.metadata = self.attachments = 0
+        self.mismatched: set[str] = set()
+
+    def start(self, profile: str = "", library: str = f"railsim recover {SCHEMA_VERSION}") -> None:
+        if not self.started:
+            self.writer.start(profile=profile, library=library)
+            self.started = True
+
+    def record(self, record: Any) -> None:
+        if isinstance(record, Header):
+            self.start(record.profile, record.library)
+            return
+        self.start()
+        if isinstance(record, Schema):
+            self._schema(record)
+        elif isinstance(record, Channel):
+            self._channel(record)
+        elif isinstance(record, Message):
+            self._message(record)
+        elif isinstance(record, Metadata):
+            self.writer.add_metadata(record.name, dict(record.metadata))
+            self.metadata += 1
+        elif isinstance(record, Attachment):
+            self.writer.add_attachment(
+                create_time=record.create_time,
+                log_time=record.log_time,
+                name=record.name,
+                media_type=record.media_type,
+                data=record.data,
+            )
+            self.attachments += 1
+
+    def _schema(self, schema: Schema) -> int:
+        if schema.id not in self._schemas and schema.id != 0:
+            self._schemas[schema.id] = self.writer.register_schema(
+                schema.name, schema.encoding, schema.data
+            )
+        return self._schemas.get(schema.id, 0)
+
+    def _channel(self, channel: Channel) -> tuple[int, Channel] | None:
+        if channel.id in self._channels:
+            return self._channels[channel.id]
+        schema_id = 0
+        if channel.schema_id != 0:
+            if channel.schema_id not in self._schemas and self._fallback is not None:
+                schema = self._fallback.schemas.get(channel.schema_id)
+                if schema is not None:
+                    self._schema(schema)
+            if channel.schema_id not in self._schemas:
+                return None  # its schema was lost: the channel cannot be described
+            schema_id = self._schemas[channel.schema_id]
+        new = self.writer.register_channel(
+            channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
+        )
+        self._channels[channel.id] = (new, channel)
+        return self._channels[channel.id]
+
+    def _message(self, message: Message) -> None:
+        entry = self._channels.get(message.channel_id)
+        if entry is None and self._fallback is not None:
+            channel = self._fallback.channels.get(message.channel_id)
+            entry = None if channel is None else self._channel(channel)
+        if entry is None:
+            self.orphans += 1
+            return
+        new, channel = entry
+        self.writer.add_message(
+            new,
+            log_time=message.log_time,
+            data=message.data,
+            publish_time=message.publish_time,
+            sequence=message.sequence,
+        )
+        self.messages += 1
+        if channel.topic == EVENTS_TOPIC:
+            return
+        try:
+            t = _times("", channel, message)
+        except LogError:
+            self.mismatched.add(channel.topic)
+            return
+        self.samples += t.size
+        self.timing.add(channel.topic, t)
+
+    @property
+    def channels(self) -> int:
+        return len(self._channels)
+
+
+def recover_log(
+    path: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    overwrite: bool = False,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+) -> Recovery:
+    """Copy what is intact of a truncated or damaged log into a complete, indexed MCAP file.
+
+    Like ``mcap recover in.mcap -o out.mcap``: the input is read from the start, record by
+    record; the header, metadata, attachments, schemas and channels and every message of every
+    chunk that passes its CRC check are written again, in file order, with new message and
+    chunk indexes, statistics, summary and footer.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The log to recover (e.g. the file of a killed run).
+    out : str or os.PathLike
+        The file to write. It is written under a temporary name and renamed when complete, so
+        a failed recovery leaves nothing.
+    overwrite : bool
+        Replace ``out`` if it exists.
+    chunk_size : int
+        Uncompressed bytes per chunk of the copy (zstd-compressed, as the recorder writes).
+
+    Returns
+    -------
+    Recovery
+        What was copied and what was lost.
+
+    Raises
+    ------
+    LogError
+        The input is missing, empty or not MCAP, or holds no complete message.
+    FileExistsError
+        ``out`` exists and ``overwrite`` is False.
+    ValueError
+        ``out`` is the input file, or a bad ``chunk_size``.
+    OSError
+        ``out`` cannot be written.
+
+    Notes
+    -----
+    What is dropped: the record the file ends inside (a killed writer's last, incomplete
+    chunk never reached the disk, so that is the in-progress chunk at most), chunks whose CRC
+    does not match or that do not decompress, attachments whose CRC does not match, and, after
+    a record whose length or type is damaged, the bytes up to the next chunk that is intact.
+    Each is listed in ``notes``; so are sample times that are not strictly increasing and
+    gaps, which are copied as they are. Metadata records carry no CRC of their own in MCAP: in
+    a truncated file they are copied unchecked. A complete log written by :class:`Recorder`
+    with the default chunk size comes out byte for byte the same.
+    """
+    path, out = os.fspath(path), os.fspath(out)
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size <= 0:
+        raise ValueError(f"chunk_size must be a positive int (bytes), got {chunk_size!r}")
+    if os.path.exists(out):
+        if os.path.exists(path) and os.path.samefile(path, out):
+            raise ValueError(f"cannot recover {path} onto itself; write to another file")
+        if not overwrite:
+            raise FileExistsError(errno.EEXIST, "file exists (overwrite it with --force)", out)
+    with _LogFile(path) as log:
+        fallback = None
+        if log.has_footer:
+            with contextlib.suppress(_Damage):
+                fallback = _read_summary(log)
+        directory = os.path.dirname(os.path.abspath(out))
+        fd, tmp = tempfile.mkstemp(
+            dir=directory, prefix=f".{os.path.basename(out)}.", suffix=".tmp"
+        )
+        try:
+            with os.fdopen(fd, "wb") as file:
+                result = _copy(log, file, path, out, chunk_size, fallback)
+                file.flush()
+                os.fsync(file.fileno())
+            os.replace(tmp, out)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+    return result
+
+
+def _copy(
+    log: _LogFile, file: IO[bytes], path: str, out: str, chunk_size: int, fallback: Summary | None
+) -> Recovery:
+    records = _Records(log, lenient=True)
+    copier = _Copier(file, chunk_size, fallback)
+    chunks = skipped = lost = 0
+    damage: list[tuple[int, str]] = []
+    summary = False  # past the data section: the copy gets its own summary
+    for offset, record in records:
+        if summary:
+            continue  # read on only for the footer's checks
+        if isinstance(record, Chunk):
+            try:
+                inner = _chunk_records(record, offset)
+            except _Damage as exc:
+                damage.append((exc.offset, f"{exc.reason}: chunk left out"))
+                skipped += 1
+                lost += records.end - offset
+                continue
+            for item in inner:
+                copier.record(item)
+            chunks += 1
+        elif isinstance(record, DataEnd):
+            summary = True
+        else:
+            copier.record(record)
+    damage.extend(records.notes)
+    notes = [f"{path}: damaged at byte {offset}: {reason}" for offset, reason in sorted(damage)]
+    if records.skipped_bytes:
+        notes.append(f"{path}: {records.skipped_bytes} bytes skipped after damaged records")
+    lost += records.skipped_bytes
+    tail = log.size - records.end
+    if records.truncated and records.footer:
+        notes.append(f"{path}: truncated inside the closing magic, after the footer: nothing lost")
+    elif records.truncated:
+        lost += tail
+        notes.append(
+            f"{path}: truncated (no footer): {tail} bytes of an incomplete record after byte "
+            f"{records.end} left out"
+            if tail
+            else f"{path}: truncated (no footer) after the complete record ending at byte "
+            f"{records.end}"
+        )
+    if copier.orphans:
+        notes.append(
+            f"{path}: {copier.orphans} messages left out: their channel was lost with a damaged "
+            "record"
+        )
+    notes.extend(
+        f"{path}: {topic}: payload size mismatch in some messages (copied as is)"
+        for topic in sorted(copier.mismatched)
+    )
+    if copier.messages == 0:
+        raise LogError(f"{path}: nothing to recover: no complete message in the file")
+    start = min((s.min_ns for s in copier.timing.topics.values()), default=0)
+    notes.extend(copier.timing.problems(path, start, gaps=True))
+    copier.writer.finish()
+    return Recovery(
+        path=path,
+        out=out,
+        truncated=records.truncated,
+        chunks=chunks,
+        skipped_chunks=skipped,
+        messages=copier.messages,
+        samples=copier.samples,
+        channels=copier.channels,
+        metadata=copier.metadata,
+        attachments=copier.attachments,
+        lost_bytes=lost,
+        notes=tuple(notes),
+    )
