@@ -20,17 +20,20 @@ The schema (``docs/metrics.md`` has it with an example)::
     variation = ["A", "B"]       # "A" | "B"
     track = "straight"           # "straight" | "curved" (curved needs model 2)
     fs_hz = [100, 300, 500]      # > 0
-    lf = 3                       # int >= 1 (may also be given in overrides)
+    lf = 3                       # int >= 1 (or in overrides); default 3 for the paper's
+                                 # estimators, the estimator's own for the others
     duration_s = 120             # > 0
     runs = 10                    # int >= 1, default 10
     seeds = [0, 1, ...]          # distinct ints >= 0, default range(runs); len == runs
     redesign_hz = 10             # optional, > 0: LQR re-design rate
+    noise_scale = 1              # >= 0: sensor noise as a multiple of railsim's SensorNoise
     eps_min_paper = 0.08         # optional, >= 0: the paper's absolute ε_min (lae, lae-vff)
     kappa_paper = 0.08           # optional, >= 0: the paper's absolute κ (lae-vff)
     eps_min_scale = "paper"      # with a *_paper threshold: the estimator maps it to its scaling
     overrides = { mu = 0.99 }    # free-form estimator settings, passed to the registry
 
-*Sweeps*: ``variation``, ``fs_hz``, ``lf``, ``eps_min`` and ``eps_min_paper`` may be lists;
+*Sweeps*: ``variation``, ``fs_hz``, ``lf``, ``eps_min``, ``eps_min_paper`` and ``noise_scale``
+may be lists;
 a cell expands to their product (in that order). ``eps_min`` at cell level is the same as
 ``overrides.eps_min``. Known override keys are checked here: ``lf`` int >= 1, ``eps_min`` >= 0
 (lae, lae-vff), ``mu`` in (0, 1] (lse, lae), ``kappa`` >= 0, ``mu1``, ``mu2`` in (0, 1]
@@ -53,10 +56,31 @@ from typing import Any
 
 import polars as pl
 
-#: registry names accepted by default.
-KNOWN_ESTIMATORS: tuple[str, ...] = ("lse", "lae", "lae-vff")
+#: the paper's estimators (Table 1), in the paper's order.
+PAPER_ESTIMATORS: tuple[str, ...] = ("lse", "lae", "lae-vff")
+#: this project's estimators beyond the paper (``docs/structured.md``).
+STRUCTURED_ESTIMATORS: tuple[str, ...] = (
+    "structured-lse",
+    "structured-lae",
+    "structured-vff",
+    "structured-vff-fast",
+)
+#: registry names accepted by default (a user's file may pass the registry's names).
+KNOWN_ESTIMATORS: tuple[str, ...] = (*PAPER_ESTIMATORS, *STRUCTURED_ESTIMATORS, "ekf")
+#: estimators that take the LIF window ``lf``; the paper's default it to 3 (section 3.0),
+#: the others to their own default when the cell gives none.
+LIF_ESTIMATORS: tuple[str, ...] = (*PAPER_ESTIMATORS, *STRUCTURED_ESTIMATORS)
+#: the paper's l_f, for its estimators when a cell gives none.
+PAPER_LF = 3
 #: keys a cell may give as a list, expanded to the product in this order.
-SWEEPABLE: tuple[str, ...] = ("variation", "fs_hz", "lf", "eps_min", "eps_min_paper")
+SWEEPABLE: tuple[str, ...] = (
+    "variation",
+    "fs_hz",
+    "lf",
+    "eps_min",
+    "eps_min_paper",
+    "noise_scale",
+)
 #: values of ``eps_min_scale``: ``"paper"`` = the estimator maps the paper's absolute
 #: thresholds (``eps_min_paper``, ``kappa_paper``) to its own signal scaling.
 EPS_MIN_SCALES: tuple[str, ...] = ("paper",)
@@ -65,13 +89,13 @@ CELL_DEFAULTS: dict[str, Any] = {
     "model": 1,
     "track": "straight",
     "fs_hz": 300.0,
-    "lf": 3,
     "duration_s": 120.0,
+    "noise_scale": 1.0,
     "runs": 10,
 }
 #: override keys this module checks, and the estimators they apply to.
 KNOWN_OVERRIDES: dict[str, tuple[str, ...]] = {
-    "lf": KNOWN_ESTIMATORS,
+    "lf": LIF_ESTIMATORS,
     "eps_min": ("lae", "lae-vff"),
     "mu": ("lse", "lae"),
     "kappa": ("lae-vff",),
@@ -105,6 +129,7 @@ _CELL_KEYS = (
     "eps_min_paper",
     "kappa_paper",
     "eps_min_scale",
+    "noise_scale",
     "overrides",
 )
 _TOP_KEYS = ("experiment", "defaults", "cell")
@@ -122,6 +147,7 @@ DESCRIPTOR_SCHEMA: dict[str, pl.DataType] = {
     "eps_min_paper": pl.Float64(),
     "kappa_paper": pl.Float64(),
     "duration_s": pl.Float64(),
+    "noise_scale": pl.Float64(),
 }
 
 
@@ -157,7 +183,7 @@ class Cell:
     variation: str
     track: str
     fs_hz: float
-    lf: int
+    lf: int | None
     duration_s: float
     seeds: tuple[int, ...]
     overrides: tuple[tuple[str, Any], ...] = ()
@@ -166,6 +192,7 @@ class Cell:
     eps_min_paper: float | None = None
     kappa_paper: float | None = None
     eps_min_scale: str | None = None
+    noise_scale: float = 1.0
     source: str = field(default="<memory>", compare=False)
 
     @property
@@ -188,6 +215,8 @@ class Cell:
             "eps_min_paper": self.eps_min_paper,
             "kappa_paper": self.kappa_paper,
             "eps_min_scale": self.eps_min_scale,
+            # only where it differs from 1, so that the paper's run keys stay as they were
+            **({} if self.noise_scale == 1.0 else {"noise_scale": self.noise_scale}),
         }
 
     def _slug(self) -> str:
@@ -197,8 +226,11 @@ class Cell:
             self.track,
             self.variation,
             f"fs{self.fs_hz:g}",
-            f"lf{self.lf}",
         ]
+        if self.lf is not None:
+            parts.append(f"lf{self.lf}")
+        if self.noise_scale != 1.0:
+            parts.append(f"noise{self.noise_scale:g}")
         if self.eps_min_paper is not None:
             parts.append(f"eps{self.eps_min_paper:g}")
         return "_".join(parts)
@@ -218,8 +250,10 @@ class Cell:
         return f"{_slugify(self.table)}_{self._slug()}_{digest}"
 
     def estimator_options(self) -> dict[str, Any]:
-        """Settings for the estimator registry: ``lf`` and the overrides."""
-        return {"lf": self.lf, **dict(self.overrides)}
+        """Settings for the estimator registry: ``lf`` (where the cell has one) and the
+        overrides."""
+        lf = {} if self.lf is None else {"lf": self.lf}
+        return {**lf, **dict(self.overrides)}
 
     def registry_options(self) -> dict[str, Any]:
         """:meth:`estimator_options` with the paper's symbols renamed to the registry's
@@ -242,6 +276,7 @@ class Cell:
             "eps_min_paper": self.eps_min_paper,
             "kappa_paper": self.kappa_paper,
             "duration_s": self.duration_s,
+            "noise_scale": self.noise_scale,
         }
 
 
@@ -353,6 +388,7 @@ def _build_cell(where: _Where, spec: Mapping[str, Any], estimators: Sequence[str
         raise where.error("track", "'curved' needs model = 2 (Model 1 is tied to ground)")
     fs_hz = _number(where, "fs_hz", spec["fs_hz"], low=0.0, low_open=True)
     duration_s = _number(where, "duration_s", spec["duration_s"], low=0.0, low_open=True)
+    noise_scale = _number(where, "noise_scale", spec["noise_scale"], low=0.0, low_open=False)
 
     overrides = dict(spec["overrides"])
     for key, value in overrides.items():
@@ -361,7 +397,12 @@ def _build_cell(where: _Where, spec: Mapping[str, Any], estimators: Sequence[str
             raise where.error(f"overrides.{key}", f"does not apply to estimator {estimator!r}")
         if isinstance(value, Mapping | list):
             raise where.error(f"overrides.{key}", f"must be a scalar, got {value!r}")
-    lf = _integer(where, "lf", spec["lf"], low=1)
+    if spec.get("lf") is None:
+        lf = PAPER_LF if estimator in PAPER_ESTIMATORS else None
+    elif estimator not in LIF_ESTIMATORS:
+        raise where.error("lf", f"does not apply to estimator {estimator!r}")
+    else:
+        lf = _integer(where, "lf", spec["lf"], low=1)
     if spec.get("eps_min") is not None:
         if estimator not in KNOWN_OVERRIDES["eps_min"]:
             raise where.error("eps_min", f"does not apply to estimator {estimator!r}")
@@ -421,6 +462,7 @@ def _build_cell(where: _Where, spec: Mapping[str, Any], estimators: Sequence[str
         eps_min_paper=thresholds["eps_min_paper"],
         kappa_paper=thresholds["kappa_paper"],
         eps_min_scale=scale,
+        noise_scale=noise_scale,
         source=where.source,
     )
 

@@ -92,3 +92,78 @@ def estimate_figures(sweep: SweepResult, out: Path) -> list[Path]:
             )
         )
     return written
+
+
+#: the table of the structured estimators beside the paper's (analysis/experiments/paper.toml).
+BEYOND_TABLE = "Beyond the paper"
+
+
+def beyond_figures(sweep: SweepResult, out: Path) -> list[Path]:
+    """One figure per condition of the "Beyond the paper" table with a trace: every
+    estimator of that condition against truth (first seed, front wheelset; Model 2: both)."""
+    cells = [c for c in sweep.experiment.cells if c.table == BEYOND_TABLE]
+    conditions: dict[tuple[int, str, str], list] = {}
+    for c in cells:
+        if c.key in sweep.traces:
+            conditions.setdefault((c.model, c.track, c.variation), []).append(c)
+    written = []
+    for (model, track, variation), chosen in sorted(conditions.items()):
+        wheelsets = ("front",) if model == 1 else ("front", "rear")
+        traces = [
+            (f"{c.estimator} {ws}" if model == 2 else c.estimator, sweep.traces[c.key], ws)
+            for c in chosen
+            for ws in wheelsets
+        ]
+        written.append(
+            plot_traces(
+                out / f"beyond_model{model}_{track}_variation_{variation}.png",
+                f"Paper and structured estimators: Model {model}, {track} track, "
+                f"Variation {variation} (seed {chosen[0].seeds[0]})",
+                traces,
+            )
+        )
+    return written
+
+
+def degradation_figure(run_metrics: pl.DataFrame, out: Path) -> Path | None:
+    """E_m (mean over seeds, with min–max bars) of f_wheel and λ against ``noise_scale``, one
+    line per estimator and variation; None unless the runs have more than one noise level."""
+    if "noise_scale" not in run_metrics.columns or run_metrics["noise_scale"].n_unique() < 2:
+        return None
+    plt = _pyplot()
+    stats = (
+        run_metrics.filter(pl.col("parameter").is_in(["f_wheel", "conicity"]))
+        .group_by("estimator", "variation", "parameter", "noise_scale")
+        .agg(
+            pl.col("mape_pct").mean().alias("mean"),
+            pl.col("mape_pct").min().alias("lo"),
+            pl.col("mape_pct").max().alias("hi"),
+        )
+        .sort("estimator", "variation", "parameter", "noise_scale")
+    )
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), constrained_layout=True)
+    for ax, (parameter, label) in zip(
+        axes, (("f_wheel", r"$f_{wheel}$"), ("conicity", r"$\lambda$")), strict=True
+    ):
+        for (estimator, variation), group in stats.filter(
+            pl.col("parameter") == parameter
+        ).group_by("estimator", "variation", maintain_order=True):
+            x = group["noise_scale"].to_numpy()
+            # noise 0 is drawn at a tenth of the smallest non-zero level on the log axis
+            positive = x[x > 0]
+            floor = positive.min() / 10 if positive.size else 0.1
+            x = [v if v > 0 else floor for v in x]
+            y = group["mean"].to_numpy()
+            err = [y - group["lo"].to_numpy(), group["hi"].to_numpy() - y]
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=f"{estimator}, {variation}")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("sensor noise / default (leftmost point: no noise)")
+        ax.set_ylabel(f"E_m of {label} (%)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[1].legend(fontsize=8)
+    fig.suptitle("Accuracy against sensor noise (mean of the seeds, bars min–max)")
+    path = out / "noise_degradation.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

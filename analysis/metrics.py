@@ -60,6 +60,7 @@ DESCRIPTOR_COLUMNS: tuple[str, ...] = (
     "kappa_paper",
     "duration_s",
     "redesign_hz",
+    "noise_scale",
 )
 #: default share of each constant segment taken as its settled tail.
 TAIL_FRACTION = 0.25
@@ -70,6 +71,13 @@ SETTLING_BAND_PCT = 5.0
 TIME_TOLERANCE_S = 1e-9
 
 _RUN_METRIC_COLUMNS = ("samples", "missing_samples", "mape_pct", "steady_state_pct")
+#: per-run identifiability columns a sweep adds to the run metrics (``analysis.sweep``): run
+#: measurements, never cell keys.
+RUN_DIAGNOSTIC_COLUMNS = (
+    "condition_number_median",
+    "condition_number_p95",
+    "min_information_median",
+)
 _SEGMENT_COLUMNS = ("segment", "start_s", "end_s")
 
 
@@ -449,8 +457,8 @@ def cell_metrics(
     ----------
     run_metrics_df : output of :func:`run_metrics`.
     keys : descriptor columns of a cell; ``wheelset, estimator, parameter`` are always added.
-        Default: every column of ``run_metrics_df`` that is not a run id (``run_id``, ``seed``)
-        or a metric.
+        Default: every column of ``run_metrics_df`` that is not a run id (``run_id``, ``seed``),
+        a metric or a per-run diagnostic (:data:`RUN_DIAGNOSTIC_COLUMNS`).
 
     Returns
     -------
@@ -467,7 +475,7 @@ def cell_metrics(
     frame = _lazy(run_metrics_df)
     columns = frame.collect_schema().names()
     if keys is None:
-        skip = {"run_id", "seed", *_RUN_METRIC_COLUMNS}
+        skip = {"run_id", "seed", *_RUN_METRIC_COLUMNS, *RUN_DIAGNOSTIC_COLUMNS}
         keys = [c for c in columns if c not in skip]
     group = list(dict.fromkeys([*keys, "wheelset", "estimator", "parameter"]))
     _check_columns(columns, [*group, "run_id", "mape_pct", "steady_state_pct"], "run metrics")

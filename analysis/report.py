@@ -13,7 +13,12 @@ from analysis.experiments import Experiment
 from analysis.metrics import cell_metrics
 from analysis.paper import paper_values
 from analysis.sweep import SweepResult, run_sweep
-from analysis.tables import side_by_side, summary_csv_frame, tables_markdown
+from analysis.tables import (
+    identifiability_markdown,
+    side_by_side,
+    summary_csv_frame,
+    tables_markdown,
+)
 
 
 def with_runs(
@@ -67,31 +72,69 @@ def write_outputs(
     if not sweep.guard.is_empty():
         sweep.guard.write_csv(out / "guard.csv")
         written.append(out / "guard.csv")
+    written += write_tables(
+        runs,
+        out,
+        name=sweep.experiment.name,
+        elapsed_s=elapsed_s,
+        failures=sweep.failures,
+        compare_paper=compare_paper,
+    )
+    from analysis.figures import (
+        beyond_figures,
+        degradation_figure,
+        estimate_figures,
+        profile_figure,
+    )
+
+    written.append(profile_figure(out / "figure3_profiles.png"))
+    written += estimate_figures(sweep, out)
+    written += beyond_figures(sweep, out)
+    noise = degradation_figure(runs, out)
+    if noise is not None:
+        written.append(noise)
+    return written
+
+
+def write_tables(
+    runs: pl.DataFrame,
+    out: Path,
+    *,
+    name: str,
+    elapsed_s: float,
+    failures: list[tuple[str, int, str]] = (),
+    compare_paper: bool = True,
+) -> list[Path]:
+    """``summary.csv`` and ``tables.md`` from the per-run metrics (``run_metrics.parquet`` of
+    a finished sweep can be rendered again with this)."""
     cells = cell_metrics(runs)
-    both = side_by_side(cells, paper_values() if compare_paper else paper_values().clear())
+    # the paper's rows of the tables this sweep has cells in (all of them for `report paper`)
+    tables = runs.get_column("table").unique().to_list()
+    paper = paper_values().filter(pl.col("table").is_in(tables))
+    both = side_by_side(cells, paper if compare_paper else paper.clear())
     summary_csv_frame(both).write_csv(out / "summary.csv")
-    written.append(out / "summary.csv")
     header = [
-        f"# {sweep.experiment.name}: this project beside the paper",
+        f"# {name}: this project beside the paper",
         "",
         f"{runs['run_id'].n_unique()} runs, wall time {elapsed_s:.1f} s. E_m and steady-state "
         "error in %, difference in percentage points (ours − paper). Definitions: "
         "docs/metrics.md.",
         "",
     ]
-    if sweep.failures:
+    if failures:
         header += (
             ["## Failed runs", ""]
-            + [f"- `{k}` seed {s}: {e.splitlines()[-1]}" for k, s, e in sweep.failures]
+            + [f"- `{k}` seed {s}: {e.splitlines()[-1]}" for k, s, e in failures]
             + [""]
         )
-    (out / "tables.md").write_text("\n".join(header) + tables_markdown(both))
-    written.append(out / "tables.md")
-    from analysis.figures import estimate_figures, profile_figure
-
-    written.append(profile_figure(out / "figure3_profiles.png"))
-    written += estimate_figures(sweep, out)
-    return written
+    identifiability = identifiability_markdown(runs)
+    (out / "tables.md").write_text(
+        "\n".join(header)
+        + "\n"
+        + tables_markdown(both)
+        + (f"\n{identifiability}\n" if identifiability else "")
+    )
+    return [out / "summary.csv", out / "tables.md"]
 
 
 def summary_table(sweep: SweepResult) -> pl.DataFrame:

@@ -21,7 +21,7 @@ import numpy as np
 import polars as pl
 
 from analysis.experiments import Cell, Experiment, with_cell_descriptors
-from analysis.metrics import run_metrics, settling_times
+from analysis.metrics import RUN_DIAGNOSTIC_COLUMNS, run_metrics, settling_times
 
 #: The paper's ε_min = 0.08 (its Table 3 middle column, used in Table 4) was its calibrated
 #: mean a-priori error; ours, at fs = 300 Hz and l_f = 3, is the registry's DEFAULT_EPS_MIN.
@@ -87,13 +87,46 @@ def estimates_frame(result, estimator: str) -> pl.DataFrame:
     return pl.concat(frames)
 
 
+#: per-run identifiability columns of the run metrics (:func:`identifiability_frame`).
+IDENTIFIABILITY_COLUMNS = RUN_DIAGNOSTIC_COLUMNS
+
+
+def identifiability_frame(controller, wheelsets) -> pl.DataFrame:
+    """Per wheelset, the median and 95th percentile of the estimator's condition number and
+    the median of its smallest information eigenvalue over the run's re-design samples
+    (:meth:`estimators.selftuning.EstimatorBank.diagnostics`; null for a variant without
+    diagnostics)."""
+    import numpy as np
+
+    values = np.array([d for _, d in controller.identifiability], dtype=float)
+    values = values.reshape(-1, len(wheelsets), 2)
+    rows = []
+    for i, ws in enumerate(wheelsets):
+        cond, info = values[:, i, 0], values[:, i, 1]
+        finite = cond[np.isfinite(cond)]
+        rows.append(
+            {
+                "wheelset": ws,
+                "condition_number_median": float(np.median(finite)) if finite.size else None,
+                "condition_number_p95": float(np.percentile(finite, 95)) if finite.size else None,
+                "min_information_median": float(np.nanmedian(info))
+                if np.isfinite(info).any()
+                else None,
+            }
+        )
+    return pl.DataFrame(
+        rows,
+        schema={"wheelset": pl.String, **{c: pl.Float64 for c in IDENTIFIABILITY_COLUMNS}},
+    )
+
+
 def run_task(task: RunTask, keep_trace: bool = False) -> RunOutput:
     """Simulate one (cell, seed) and measure it; never raises (the error is returned)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     cell, seed = task.cell, task.seed
     try:
         from estimators.selftuning import DEFAULT_REDESIGN_HZ, SelfTuningLqr
-        from railsim.params import RunSettings
+        from railsim.params import RunSettings, SensorNoise
         from railsim.simulate import simulate
 
         settings = RunSettings(
@@ -104,6 +137,7 @@ def run_task(task: RunTask, keep_trace: bool = False) -> RunOutput:
             seed=seed,
             sample_rate_hz=cell.fs_hz,
             internal_rate_hz=cell.fs_hz * 10,
+            noise=SensorNoise.scaled(cell.noise_scale),
         )
         controller = SelfTuningLqr(
             estimator=cell.estimator,
@@ -115,7 +149,9 @@ def run_task(task: RunTask, keep_trace: bool = False) -> RunOutput:
             pl.lit(f"{cell.run_key}/{seed}").alias("run_id"), pl.lit(seed).alias("seed")
         )
         frame = with_cell_descriptors(frame, cell)
-        metrics = run_metrics(frame)
+        metrics = run_metrics(frame).join(
+            identifiability_frame(controller, settings.wheelsets), on="wheelset", how="left"
+        )
         settling = settling_times(frame)
         trace = frame.gather_every(TRACE_EVERY) if keep_trace else None
         guard = dict(controller.guard.refusals)

@@ -223,6 +223,165 @@ def _section(table: str, rows: pl.DataFrame) -> str:
     return "\n".join(lines)
 
 
+#: the table of this project's estimators beside the paper's (``analysis/experiments/paper.toml``).
+BEYOND_TABLE = "Beyond the paper"
+#: the goal of the structured estimators (issue "Beyond the paper"), %: E_m of f_wheel, E_m of
+#: λ, steady-state error of both.
+BEYOND_GOAL_PCT = {"f_wheel": 1.0, "conicity": 3.0, "steady_state": 1.0}
+_CONDITION = ("model", "track", "variation", "wheelset", "parameter")
+
+
+def _pair(e_m: pl.Expr, steady: pl.Expr) -> pl.Expr:
+    return pl.concat_str(_fixed(e_m).fill_null("—"), pl.lit(" / "), _fixed(steady).fill_null("—"))
+
+
+def beyond_markdown(side_by_side_df: pl.DataFrame, paper_df: pl.DataFrame | None = None) -> str:
+    """The "paper estimators vs structured estimators" section: one row per condition (model,
+    track, variation, wheelset) and parameter, the paper's published LAE+VFF (Table 4 for Model
+    1, Table 5 for Model 2 on curved track), then ``E_m / steady`` of every estimator of the
+    :data:`BEYOND_TABLE` cells, and how many rows each meets :data:`BEYOND_GOAL_PCT` in."""
+    rows = side_by_side_df.filter(
+        (pl.col("table") == BEYOND_TABLE)
+        & pl.col("parameter").is_in(list(PAPER_PARAMETERS))
+        & pl.col("runs").is_not_null()
+    )
+    if rows.is_empty():
+        return ""
+    paper = (
+        (paper_values() if paper_df is None else paper_df)
+        .filter((pl.col("estimator") == "lae-vff") & pl.col("table").is_in(["Table 4", "Table 5"]))
+        .sort("table")
+        .unique(subset=list(_CONDITION), keep="first", maintain_order=True)
+        .select(
+            *_CONDITION,
+            _pair(
+                pl.col("e_m_pct").cast(pl.Float64), pl.col("steady_state_pct").cast(pl.Float64)
+            ).alias("paper LAE+VFF (published)"),
+        )
+    )
+    present = rows.get_column("estimator").unique().to_list()
+    order = [e for e in KNOWN_ESTIMATORS if e in present] + sorted(
+        e for e in present if e not in KNOWN_ESTIMATORS
+    )
+    conditions = (
+        rows.select(_CONDITION)
+        .unique()
+        .sort(
+            "model",
+            "track",
+            "variation",
+            "wheelset",
+            pl.col("parameter").replace_strict({p: i for i, p in enumerate(PARAMETERS)}),
+        )
+    )
+    table = conditions.join(paper, on=list(_CONDITION), how="left", nulls_equal=True)
+    goal_lines = []
+    for estimator in order:
+        one = rows.filter(pl.col("estimator") == estimator)
+        table = table.join(
+            one.select(
+                *_CONDITION,
+                _pair(pl.col("e_m_pct"), pl.col("steady_state_pct")).alias(f"{estimator} (ours)"),
+            ),
+            on=list(_CONDITION),
+            how="left",
+            nulls_equal=True,
+        )
+        met = one.filter(
+            (pl.col("e_m_pct") <= pl.col("parameter").replace_strict(BEYOND_GOAL_PCT, default=None))
+            & (pl.col("steady_state_pct") <= BEYOND_GOAL_PCT["steady_state"])
+        ).height
+        goal_lines.append(f"- {estimator}: {met} of {one.height} rows")
+    shown = table.with_columns(
+        pl.col("model").cast(pl.String),
+        pl.col("parameter").replace(_PARAMETER_LABELS),
+        pl.all().exclude(_CONDITION).fill_null("—"),
+    )
+    with pl.Config(
+        tbl_formatting="MARKDOWN",
+        tbl_rows=-1,
+        tbl_cols=-1,
+        tbl_hide_column_data_types=True,
+        tbl_hide_dataframe_shape=True,
+        fmt_str_lengths=1000,
+        tbl_width_chars=-1,
+    ):
+        text = str(shown)
+    goal = BEYOND_GOAL_PCT
+    return "\n".join(
+        [
+            f"## {BEYOND_TABLE}: paper estimators vs structured estimators",
+            "",
+            "Each cell is `E_m % / steady-state %` over the same seeds and run length as "
+            "the paper's Table 4 (estimators: docs/estimators.md, docs/structured.md). The "
+            "paper gives its LAE+VFF for Model 1 (Table 4, steady state for Variation A "
+            "only) and for Model 2 on curved track, Variation A (Table 5, one value for both "
+            "wheelsets).",
+            "",
+            text,
+            "",
+            f"Rows meeting the goal (E_m ≤ {goal['f_wheel']:g} % on f_wheel, ≤ "
+            f"{goal['conicity']:g} % on λ, steady state ≤ {goal['steady_state']:g} %):",
+            "",
+            *goal_lines,
+        ]
+    )
+
+
+def identifiability_markdown(run_metrics_df: pl.DataFrame) -> str:
+    """The identifiability section: per cell and wheelset, the median over the runs of each
+    run's median and 95th-percentile condition number of the estimator's information matrix
+    and of its median smallest eigenvalue (``docs/structured.md``, "Identifiability"). The
+    cells of :data:`BEYOND_TABLE`, else of Table 4, else every cell."""
+    needed = ("condition_number_median", "condition_number_p95", "min_information_median")
+    if run_metrics_df.is_empty() or any(c not in run_metrics_df.columns for c in needed):
+        return ""
+    runs = run_metrics_df.unique(subset=["cell", "run_id", "wheelset"], maintain_order=True)
+    for table in (BEYOND_TABLE, "Table 4"):
+        if (runs["table"] == table).any():
+            runs = runs.filter(pl.col("table") == table)
+            break
+    keys = ["table", "estimator", "model", "track", "variation", "wheelset"]
+    stats = (
+        runs.group_by(keys, maintain_order=True)
+        .agg(
+            pl.len().alias("runs"),
+            pl.col("condition_number_median").median().alias("cond median"),
+            pl.col("condition_number_p95").median().alias("cond p95"),
+            pl.col("min_information_median").median().alias("min information"),
+        )
+        .with_columns(
+            pl.col("model").cast(pl.String),
+            *(
+                pl.col(c).map_elements(lambda v: f"{v:.3g}", return_dtype=pl.String).fill_null("—")
+                for c in ("cond median", "cond p95", "min information")
+            ),
+        )
+    )
+    with pl.Config(
+        tbl_formatting="MARKDOWN",
+        tbl_rows=-1,
+        tbl_cols=-1,
+        tbl_hide_column_data_types=True,
+        tbl_hide_dataframe_shape=True,
+        fmt_str_lengths=1000,
+        tbl_width_chars=-1,
+    ):
+        text = str(stats)
+    return "\n".join(
+        [
+            "## Identifiability",
+            "",
+            "Condition number (λ_max/λ_min) and smallest eigenvalue of each estimator's "
+            "information matrix P⁻¹ in its scaled coordinates, sampled at every LQR re-design: "
+            "a large condition number or a small information means the data cannot pin every "
+            "parameter down. Median over the runs of each run's median (and 95th percentile).",
+            "",
+            text,
+        ]
+    )
+
+
 def tables_markdown(side_by_side_df: pl.DataFrame) -> str:
     """One markdown section per table (Table 2 … Table 5, then any other table of ours).
 
@@ -234,5 +393,10 @@ def tables_markdown(side_by_side_df: pl.DataFrame) -> str:
     present = frame.get_column("table").unique().to_list()
     tables = [t for t in PAPER_TABLES if t in present]
     tables += sorted(t for t in present if t not in PAPER_TABLES and t is not None)
-    sections = [_section(t, frame.filter(pl.col("table") == t)) for t in tables]
+    sections = [
+        beyond_markdown(frame)
+        if t == BEYOND_TABLE
+        else _section(t, frame.filter(pl.col("table") == t))
+        for t in tables
+    ]
     return "\n\n".join(sections) + "\n"

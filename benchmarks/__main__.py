@@ -1,20 +1,71 @@
-"""``make bench``: every benchmark in this folder, results printed and written to results.md."""
+"""``make bench``: every benchmark, printed and written to ``benchmarks/results.md`` and the
+headline figures to ``benchmarks/results.json``.
+
+``python -m benchmarks [--smoke] [--skip-report] [--only NAME ...]``: ``--smoke`` runs tiny
+sizes and writes nothing (what ``make test`` runs so that the benchmarks cannot rot);
+``--skip-report`` leaves out the end-to-end ``railsim report paper`` (the longest by far);
+``--only`` picks benchmarks by name (estimator, lqr, simulate, end_to_end).
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
 import sys
 
-from benchmarks import bench_simulate
+from benchmarks import bench_end_to_end, bench_estimator, bench_lqr, bench_simulate, common
+
+BENCHMARKS = ("estimator", "lqr", "simulate", "end_to_end")
+#: the headline keys of results.json, in order (None where a benchmark was not run).
+HEADLINE_KEYS = (
+    "estimator_tick_samples_per_s",
+    "padasip_rls_samples_per_s",
+    "numpy_loop_samples_per_s",
+    "sim_model2_selftuning_x_realtime",
+    "forced_response_x_realtime",
+    "replay_1h_model2_s",
+    "report_paper_s",
+    "replay_peak_rss_mb",
+)
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    smoke = "--smoke" in argv
-    text = bench_simulate.main(smoke=smoke)
-    print(text)
-    if not smoke:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks")
+    parser.add_argument("--smoke", action="store_true")
+    parser.add_argument("--skip-report", action="store_true")
+    parser.add_argument("--only", nargs="+", choices=BENCHMARKS, default=list(BENCHMARKS))
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    sections, headline = [], {}
+    runners = {
+        "estimator": lambda: bench_estimator.main(smoke=args.smoke),
+        "lqr": lambda: bench_lqr.main(smoke=args.smoke),
+        "simulate": lambda: bench_simulate.main(smoke=args.smoke),
+        "end_to_end": lambda: bench_end_to_end.main(smoke=args.smoke, skip_report=args.skip_report),
+    }
+    for name in BENCHMARKS:
+        if name in args.only:
+            text, figures = runners[name]()
+            print(text + "\n", flush=True)
+            sections.append(text)
+            headline.update(figures)
+    versions = common.versions()
+    header = [
+        "# Benchmarks",
+        "",
+        f"{common.today()}, {common.machine()}; "
+        + ", ".join(f"{k} {v}" for k, v in versions.items())
+        + ". Written by `make bench` (`python -m benchmarks`).",
+        "",
+    ]
+    if not args.smoke:
         with open("benchmarks/results.md", "w") as f:
-            f.write(text + "\n")
+            f.write("\n".join(header) + "\n\n".join(sections) + "\n")
+        results = {key: headline.get(key) for key in HEADLINE_KEYS}
+        results |= {k: v for k, v in headline.items() if k not in results}
+        results |= {"machine": common.machine(), "versions": versions, "date": common.today()}
+        with open("benchmarks/results.json", "w") as f:
+            json.dump(results, f, indent=2)
+            f.write("\n")
     return 0
 
 

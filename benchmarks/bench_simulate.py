@@ -9,24 +9,18 @@ ZOH-discretised closed loop with fixed gains (the peer).
 from __future__ import annotations
 
 import os
-import platform
-import statistics
 import tempfile
-import time
-from datetime import date
-from importlib.metadata import version
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import control
+import numpy as np
 
-import control  # noqa: E402
-import numpy as np  # noqa: E402
-
-from railsim.control import LqrWeights, design_lqr  # noqa: E402
-from railsim.controllers import make_controller  # noqa: E402
-from railsim.models import model2  # noqa: E402
-from railsim.params import NOMINAL_CONTACT, RunSettings  # noqa: E402
-from railsim.run import record_run  # noqa: E402
-from railsim.simulate import simulate  # noqa: E402
+from benchmarks import common
+from railsim.control import LqrWeights, design_lqr
+from railsim.controllers import make_controller
+from railsim.models import model2
+from railsim.params import NOMINAL_CONTACT, RunSettings
+from railsim.run import record_run
+from railsim.simulate import simulate
 
 
 def forced_response_run(duration_s: float) -> None:
@@ -42,43 +36,40 @@ def forced_response_run(duration_s: float) -> None:
     control.forced_response(closed, U=w)
 
 
-def main(smoke: bool = False) -> str:
+def main(smoke: bool = False) -> tuple[str, dict[str, float]]:
     duration = 2.0 if smoke else 60.0
     repeats = 1 if smoke else 5
     cases = {
-        "oracle, compiled loop": lambda: simulate(RunSettings(model=2, duration_s=duration),
-                                                  make_controller("oracle")),
-        "oracle, Python loop": lambda: simulate(RunSettings(model=2, duration_s=duration),
-                                                make_controller("oracle"), fast=False),
+        "oracle, compiled loop": lambda: simulate(
+            RunSettings(model=2, duration_s=duration), make_controller("oracle")
+        ),
+        "oracle, Python loop": lambda: simulate(
+            RunSettings(model=2, duration_s=duration), make_controller("oracle"), fast=False
+        ),
         "oracle, recorded to MCAP": lambda: record_run(
-            RunSettings(model=2, duration_s=duration), make_controller("oracle"),
-            os.path.join(tempfile.gettempdir(), "railsim_bench.mcap"), controller_name="oracle"),
+            RunSettings(model=2, duration_s=duration),
+            make_controller("oracle"),
+            os.path.join(tempfile.gettempdir(), "railsim_bench.mcap"),
+            controller_name="oracle",
+        ),
         "self-tuning LAE+VFF": lambda: simulate(
             RunSettings(model=2, duration_s=duration),
-            make_controller("self-tuning", estimator="lae-vff")),
+            make_controller("self-tuning", estimator="lae-vff"),
+        ),
         "python-control forced_response (peer)": lambda: forced_response_run(duration),
     }
-    for fn in cases.values():  # warm-up: numba compile, imports
-        fn()
-    times: dict[str, list[float]] = {k: [] for k in cases}
-    for _ in range(repeats):
-        for name, fn in cases.items():
-            t = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t)
+    medians = common.interleaved(cases, repeats)
     lines = [
-        "# Benchmarks",
-        "",
-        f"{date.today()}, {platform.machine()} {os.cpu_count()} cores, Python "
-        f"{platform.python_version()}, numpy {version('numpy')}, scipy {version('scipy')}, "
-        f"numba {version('numba')}, control {version('control')}, mcap {version('mcap')}.",
-        "",
         f"## Closed-loop Model 2, {duration:g} s simulated, median of {repeats} interleaved runs",
         "",
         "| case | wall s | × real time |",
         "|---|---:|---:|",
     ]
-    for name, ts in times.items():
-        med = statistics.median(ts)
+    for name, med in medians.items():
         lines.append(f"| {name} | {med:.3f} | {duration / med:,.0f} |")
-    return "\n".join(lines)
+    headline = {
+        "sim_model2_selftuning_x_realtime": duration / medians["self-tuning LAE+VFF"],
+        "sim_model2_oracle_x_realtime": duration / medians["oracle, compiled loop"],
+        "forced_response_x_realtime": duration / medians["python-control forced_response (peer)"],
+    }
+    return "\n".join(lines), headline

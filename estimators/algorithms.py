@@ -323,8 +323,14 @@ def initial_state(theta0: np.ndarray, P0: np.ndarray | float) -> AlgorithmState:
 @numba.njit(cache=True)
 def _is_spd(P: np.ndarray) -> bool:
     """Cholesky test: True when P (assumed symmetric) is positive definite and finite."""
+    return _is_spd_work(P, np.zeros(P.shape))
+
+
+@numba.njit(cache=True)
+def _is_spd_work(P: np.ndarray, L: np.ndarray) -> bool:
+    """:func:`_is_spd` with the (n, n) work matrix ``L`` given (it is overwritten)."""
     n = P.shape[0]
-    L = np.zeros((n, n))
+    # every entry read below is written first (the lower triangle, column by column)
     for j in range(n):
         s = P[j, j]
         for k in range(j):
@@ -341,7 +347,7 @@ def _is_spd(P: np.ndarray) -> bool:
 
 
 @numba.njit(cache=True)
-def _step(
+def _step_work(
     theta: np.ndarray,
     P: np.ndarray,
     counters: np.ndarray,
@@ -355,11 +361,13 @@ def _step(
     exponent: float,
     trace_max: float,
     p_reset: float,
+    g: np.ndarray,
+    new_theta: np.ndarray,
+    new_P: np.ndarray,
+    L: np.ndarray,
 ) -> tuple[float, float, int]:
-    """One update of θ, P (in place) and the counters; returns (ε, γ, event).
-
-    counters = [samples, updates, skipped, held, covariance_resets, covariance_clamps].
-    """
+    """:func:`_step` with its work arrays given (``g``, ``new_theta`` (n,), ``new_P``, ``L``
+    (n, n)): the compiled estimator loop allocates nothing per sample."""
     n = theta.size
     counters[0] += 1
     # skip non-finite samples: they never reach θ or P
@@ -379,7 +387,6 @@ def _step(
         mu = mu_fast
     gamma = mu**exponent
     # g = P_(k−1) φ_k and s = φ_kᵀ P_(k−1) φ_k
-    g = np.zeros(n)
     for i in range(n):
         acc = 0.0
         for j in range(n):
@@ -415,16 +422,17 @@ def _step(
         counters[4] += 1
         return eps, gamma, 3
     # Table 1: generate the estimate θ_k = θ_(k−1) + P ξ ε / (γ + φᵀ P ξ)
-    new_theta = theta + g * (eps / den)
+    ratio = eps / den
+    for i in range(n):
+        new_theta[i] = theta[i] + g[i] * ratio
     # Table 1: update the covariance P_k = (P − P ξ φᵀ P / (γ + φᵀ P ξ)) / γ, as (P − g gᵀ/den)/γ
-    new_P = np.empty((n, n))
     for i in range(n):
         for j in range(n):
             new_P[i, j] = (P[i, j] - g[i] * g[j] / den) / gamma
     finite = True
     for i in range(n):
         finite = finite and np.isfinite(new_theta[i])
-    if not finite or not _is_spd(new_P):
+    if not finite or not _is_spd_work(new_P, L):
         for i in range(n):
             for j in range(n):
                 P[i, j] = p_reset if i == j else 0.0
@@ -445,6 +453,48 @@ def _step(
         counters[5] += 1
         return eps, gamma, 4
     return eps, gamma, 0
+
+
+@numba.njit(cache=True)
+def _step(
+    theta: np.ndarray,
+    P: np.ndarray,
+    counters: np.ndarray,
+    phi: np.ndarray,
+    y: float,
+    kind: int,
+    mu_slow: float,
+    mu_fast: float,
+    kappa: float,
+    eps_min: float,
+    exponent: float,
+    trace_max: float,
+    p_reset: float,
+) -> tuple[float, float, int]:
+    """One update of θ, P (in place) and the counters; returns (ε, γ, event).
+
+    counters = [samples, updates, skipped, held, covariance_resets, covariance_clamps].
+    """
+    n = theta.size
+    return _step_work(
+        theta,
+        P,
+        counters,
+        phi,
+        y,
+        kind,
+        mu_slow,
+        mu_fast,
+        kappa,
+        eps_min,
+        exponent,
+        trace_max,
+        p_reset,
+        np.zeros(n),
+        np.empty(n),
+        np.empty((n, n)),
+        np.zeros((n, n)),
+    )
 
 
 @numba.njit(cache=True)

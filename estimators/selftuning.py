@@ -98,6 +98,21 @@ class EstimatorBank:
     def estimates(self) -> tuple[ContactEstimate, ...]:
         return tuple(self.estimators[ws].estimate for ws in self.wheelsets)
 
+    def diagnostics(self) -> tuple[tuple[float, float], ...]:
+        """``(condition_number, min_information)`` of each wheelset's estimator, from its
+        optional ``diagnostics()`` method (NaN, NaN for a variant without one)."""
+        out = []
+        for ws in self.wheelsets:
+            method = getattr(self.estimators[ws], "diagnostics", None)
+            d = method() if callable(method) else {}
+            out.append(
+                (
+                    float(d.get("condition_number", math.nan)),
+                    float(d.get("min_information", math.nan)),
+                )
+            )
+        return tuple(out)
+
 
 class GainScheduler:
     """Re-design every ``redesign_every`` samples from the latest valid estimates."""
@@ -197,6 +212,8 @@ class SelfTuningLqr(GuardedLqr):
             ),
         )
         self._record: tuple[np.ndarray, ...] = ()
+        #: (t_s, ((condition_number, min_information) per wheelset)) at each re-design sample
+        self.identifiability: list[tuple[float, tuple[tuple[float, float], ...]]] = []
 
     def step(self, t_s: float, z: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
         K = self.guard.K
@@ -207,6 +224,8 @@ class SelfTuningLqr(GuardedLqr):
         )
         outcome = self.scheduler.after_sample(estimates)
         if outcome is not None:
+            # identifiability at the re-design rate (an eigen-decomposition per wheelset)
+            self.identifiability.append((t_s, self.bank.diagnostics()))
             ok, reason = outcome
             if ok:
                 rho = self.guard.design.sampled_spectral_radius

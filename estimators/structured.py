@@ -121,6 +121,11 @@ DEFAULT_EPS_MIN_LATERAL = 0.024
 FAST_FORGETTING = 1.0e-20
 #: ``structured-vff-fast`` thresholds: ε_min = 0.3 ε̄, κ = 2 ε̄ with ε̄ the calibrated mean
 #: |ε| of each regression (measured in ``docs/structured.md``, section "Tuning").
+#: ``structured-vff-fast``: P is reset after this many consecutive a-priori errors above
+#: ``change_reset_factor`` (6) times the calibrated mean |ε| (a step in the contact). Measured
+#: in ``docs/structured.md`` ("Tuning"): λ E_m on Model 1, Variation A, seed 0 went from 2.38 %
+#: to 1.01 %, on Model 2 curved from 4.00 % to 0.83 % (front), Variation B unchanged.
+FAST_CHANGE_RESET_SAMPLES = 10
 FAST_THRESHOLDS = {
     "eps_min_yaw": 0.008,
     "eps_min_lateral": 0.007,
@@ -496,6 +501,14 @@ class StructuredEstimatorSettings:
     hold_implausible : True (default): while the estimate is not valid after the warm-up, the
         last valid numbers are reported (with ``valid=False``), as the controller's guard keeps
         the last good gain; False: the raw numbers are reported.
+    change_reset_samples : covariance resetting on a change (Goodwin & Sin, 1984): when a
+        regression's a-priori error stays above ``change_reset_factor`` times its calibrated
+        mean |ε| (:data:`DEFAULT_EPS_MIN_YAW`, :data:`DEFAULT_EPS_MIN_LATERAL`) for this many
+        consecutive updates, its P is reset to ``p0 I`` (counted in ``covariance_resets``), so
+        that the data after a step in the parameters is not weighed against the data before
+        it. 0 (default) turns it off; ``structured-vff-fast`` uses 10 (33 ms at 300 Hz).
+    change_reset_factor : the threshold of ``change_reset_samples``, in calibrated mean |ε|
+        (default 6, three times the κ of ``structured-vff-fast``).
     """
 
     regression: StructuredRegressionSettings = field(default_factory=StructuredRegressionSettings)
@@ -507,6 +520,8 @@ class StructuredEstimatorSettings:
     plausible_f_N: tuple[float, float] = (0.5e6, 50.0e6)
     plausible_conicity: tuple[float, float] = (0.005, 2.0)
     hold_implausible: bool = True
+    change_reset_samples: int = 0
+    change_reset_factor: float = 6.0
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -543,6 +558,8 @@ class StructuredEstimatorSettings:
             )
         _positive(name, "initial_covariance", self.initial_covariance)
         _integer(name, "min_updates", self.min_updates, 0)
+        _integer(name, "change_reset_samples", self.change_reset_samples, 0)
+        _positive(name, "change_reset_factor", self.change_reset_factor)
 
 
 class StructuredState(NamedTuple):
@@ -556,6 +573,8 @@ class StructuredState(NamedTuple):
     nan_runs : (len(CHANNELS),) consecutive non-finite samples of each raw channel, up to now.
     body : 1 when the last sample had an axle position (a Model 2 wheelset), else 0.
     last_valid : (4,) the last valid (f11, f22, f_wheel, λ), NaN before the first one.
+    change_runs : (2,) consecutive updates of the yaw and lateral regression with a large
+        a-priori error (``change_reset_samples``).
     """
 
     lines: tuple[np.ndarray, ...]
@@ -565,6 +584,7 @@ class StructuredState(NamedTuple):
     nan_runs: np.ndarray
     body: int
     last_valid: np.ndarray
+    change_runs: np.ndarray
 
 
 def initial_structured_state(settings: StructuredEstimatorSettings) -> StructuredState:
@@ -580,7 +600,24 @@ def initial_structured_state(settings: StructuredEstimatorSettings) -> Structure
         nan_runs=np.zeros(len(CHANNELS), dtype=np.int64),
         body=0,
         last_valid=np.full(4, np.nan),
+        change_runs=np.zeros(2, dtype=np.int64),
     )
+
+
+def _reset_on_change(
+    alg: AlgorithmState, error: float, run: int, threshold: float, settings
+) -> tuple[AlgorithmState, int]:
+    """Count a large a-priori error; after ``change_reset_samples`` in a row, reset P."""
+    if settings.change_reset_samples == 0:
+        return alg, 0
+    run = run + 1 if abs(error) > threshold else 0
+    if run >= settings.change_reset_samples:
+        n = alg.theta.size
+        alg = alg._replace(
+            P=settings.initial_covariance * np.eye(n), covariance_resets=alg.covariance_resets + 1
+        )
+        run = 0
+    return alg, run
 
 
 def structured_step(
@@ -603,11 +640,21 @@ def structured_step(
     nan_runs = np.where(finite, 0, state.nan_runs + 1)
     samples = state.samples + 1
     yaw, lateral = state.yaw, state.lateral
+    runs = state.change_runs
     if samples > ops.warmup:
         y_yaw, phi_yaw, y_lat, phi_lat = regressions_from_lif(outputs, reg)
-        yaw, _ = update(yaw, phi_yaw, float(y_yaw), settings.yaw_algorithm)
+        yaw, out = update(yaw, phi_yaw, float(y_yaw), settings.yaw_algorithm)
+        factor = settings.change_reset_factor
+        yaw, run_yaw = _reset_on_change(
+            yaw, out.error, int(runs[0]), factor * DEFAULT_EPS_MIN_YAW, settings
+        )
+        run_lat = int(runs[1])
         if reg.uses_lateral:
-            lateral, _ = update(lateral, phi_lat, float(y_lat), settings.lateral_algorithm)
+            lateral, out = update(lateral, phi_lat, float(y_lat), settings.lateral_algorithm)
+            lateral, run_lat = _reset_on_change(
+                lateral, out.error, run_lat, factor * DEFAULT_EPS_MIN_LATERAL, settings
+            )
+        runs = np.array([run_yaw, run_lat], dtype=np.int64)
     new = StructuredState(
         lines=tuple(lines),
         yaw=yaw,
@@ -616,6 +663,7 @@ def structured_step(
         nan_runs=nan_runs,
         body=int(not math.isnan(sample.axle_position_m)),
         last_valid=state.last_valid,
+        change_runs=runs,
     )
     estimate = estimate_of(new, settings)
     if estimate.valid:
@@ -778,6 +826,7 @@ class StructuredEstimator:
             "nan_runs": s.nan_runs.copy(),
             "body": s.body,
             "last_valid": s.last_valid.copy(),
+            "change_runs": s.change_runs.copy(),
         }
         return out
 
@@ -815,6 +864,7 @@ class StructuredEstimator:
             nan_runs=arrays["nan_runs"],
             body=int(state["body"]),
             last_valid=arrays["last_valid"],
+            change_runs=arrays["change_runs"],
         )
         self._estimate = estimate_of(self._state, self._settings)
 
@@ -833,6 +883,8 @@ _ESTIMATOR_FIELDS = {
     "plausible_f_N",
     "plausible_conicity",
     "hold_implausible",
+    "change_reset_samples",
+    "change_reset_factor",
 }
 _THRESHOLDS = ("eps_min_yaw", "kappa_yaw", "eps_min_lateral", "kappa_lateral")
 #: trace(P) bound of the registry's settings: ten times trace(P0), as for the LIF estimators.
@@ -937,8 +989,13 @@ def structured_vff(*, vehicle: VehicleParams, sample_rate_hz: float, **overrides
 
 def structured_vff_fast(*, vehicle: VehicleParams, sample_rate_hz: float, **overrides: Any):
     """Structured regressions + LAE+VFF tuned for fast tracking (not the paper's settings):
-    μ1 = :data:`FAST_FORGETTING`, μ2 = 0.99, ε_min and κ of :data:`FAST_THRESHOLDS`."""
-    settings = {"forgetting_fast": FAST_FORGETTING, **FAST_THRESHOLDS}
+    μ1 = :data:`FAST_FORGETTING`, μ2 = 0.99, ε_min and κ of :data:`FAST_THRESHOLDS`, and
+    covariance resetting after :data:`FAST_CHANGE_RESET_SAMPLES` large errors in a row."""
+    settings = {
+        "forgetting_fast": FAST_FORGETTING,
+        "change_reset_samples": FAST_CHANGE_RESET_SAMPLES,
+        **FAST_THRESHOLDS,
+    }
     settings.update(overrides)
     return structured_estimator(
         LaeVffSettings, vehicle=vehicle, sample_rate_hz=sample_rate_hz, **settings

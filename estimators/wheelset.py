@@ -65,15 +65,17 @@ import numpy as np
 
 from estimators.algorithms import (
     AlgorithmState,
-    Event,
     LaeSettings,
     LaeVffSettings,
     LseSettings,
+    _args,
+    _pack,
+    _step_work,
+    _unpack,
     initial_state,
-    run,
-    update,
 )
 from estimators.base import ContactEstimate, WheelsetSample
+from estimators.fast import lif_estimator_run
 from estimators.lif import LifBank
 from railsim.models import yaw_rate_transfer_coefficients
 from railsim.params import NOMINAL_CONTACT, ContactParams, VehicleParams
@@ -461,11 +463,19 @@ class LifEstimator:
         theta0 = scale_theta(
             theta_from_contact(s.regression.vehicle, s.initial_contact), s.regression
         )
-        self._algorithm = initial_state(theta0, s.initial_covariance)
+        self._set_algorithm(initial_state(theta0, s.initial_covariance))
         self._yaw_line = self._yaw_bank.initial_state()
         self._torque_line = self._torque_bank.initial_state()
         self._samples = 0
         self._estimate = self._map(self._algorithm)
+
+    # The algorithm state lives in three arrays the compiled kernel updates in place.
+    def _set_algorithm(self, state: AlgorithmState) -> None:
+        self._theta, self._P, self._counters = _unpack(state)
+
+    @property
+    def _algorithm(self) -> AlgorithmState:
+        return _pack(self._theta.copy(), self._P.copy(), self._counters)
 
     def _map(self, state: AlgorithmState) -> ContactEstimate:
         s = self._settings
@@ -475,15 +485,70 @@ class LifEstimator:
         ready = self._samples > self._warmup and state.updates >= self._settings.min_updates
         return estimate._replace(valid=estimate.valid and ready)
 
+    def _kernel_args(self) -> tuple:
+        """The constant arguments of :func:`estimators.fast.lif_estimator_run`."""
+        args = getattr(self, "_constant_args", None)
+        if args is None:
+            s, reg = self._settings, self._settings.regression
+            ws, vehicle = reg.vehicle.wheelset, reg.vehicle
+            c = theta_scale(reg)
+            args = (
+                np.ascontiguousarray(self._yaw_bank.taps),
+                np.ascontiguousarray(self._torque_bank.taps),
+                c / reg.output_scale,
+                float(reg.output_scale),
+                _args(s.algorithm),
+                (
+                    float(ws.mass_kg),
+                    float(ws.yaw_inertia_kg_m2),
+                    float(ws.half_gauge_m),
+                    float(ws.rolling_radius_m),
+                    float(vehicle.speed_m_s),
+                    float(vehicle.suspension.lateral_damping_N_s_m),
+                ),
+                c,
+                s.b_normalisation == "known",
+            )
+            self._constant_args = args
+        return args
+
+    def _run(self, yaw: np.ndarray, torque: np.ndarray) -> np.ndarray:
+        """N samples through the compiled kernel; (N, 5) estimates after each."""
+        yaw_taps, torque_taps, weight, s_y, algorithm, vehicle, c, known_b = self._kernel_args()
+        out = np.empty((yaw.size, 5))
+        lif_estimator_run(
+            yaw,
+            torque,
+            self._yaw_line,
+            self._torque_line,
+            yaw_taps,
+            torque_taps,
+            weight,
+            s_y,
+            self._theta,
+            self._P,
+            self._counters,
+            algorithm,
+            self._samples,
+            self._warmup,
+            self._settings.min_updates,
+            vehicle,
+            c,
+            known_b,
+            out,
+        )
+        self._samples += yaw.size
+        return out
+
     def update(self, sample: WheelsetSample) -> ContactEstimate:
         """Take one sample; return the current estimate."""
-        self._yaw_line, yaw_out = self._yaw_bank.step(self._yaw_line, sample.yaw_rate_rad_s)
-        self._torque_line, torque_out = self._torque_bank.step(self._torque_line, sample.torque_N_m)
-        self._samples += 1
-        if self._samples > self._warmup:
-            y, phi = regression_from_lif(yaw_out, torque_out, self._settings.regression)
-            self._algorithm, _ = update(self._algorithm, phi, y, self._settings.algorithm)
-        self._estimate = self._map(self._algorithm)
+        out = self._run(
+            np.array([sample.yaw_rate_rad_s], dtype=float),
+            np.array([sample.torque_N_m], dtype=float),
+        )[0]
+        self._estimate = ContactEstimate(
+            float(out[0]), float(out[1]), float(out[2]), float(out[3]), bool(out[4])
+        )
         return self._estimate
 
     def update_many(self, yaw_rate_rad_s: np.ndarray, torque_N_m: np.ndarray) -> ContactEstimates:
@@ -503,35 +568,15 @@ class LifEstimator:
             raise ValueError(
                 f"yaw_rate_rad_s {yaw.shape} and torque_N_m {torque.shape} differ in length"
             )
-        reg = self._settings.regression
-        yaw_out, self._yaw_line = self._yaw_bank.filter(yaw, self._yaw_line)
-        torque_out, self._torque_line = self._torque_bank.filter(torque, self._torque_line)
-        first = self._samples
-        self._samples += yaw.size
-        # rows whose sample index (1-based) exceeds the warm-up
-        start = min(max(self._warmup - first, 0), yaw.size)
-        theta = np.repeat(self._algorithm.theta[None, :], yaw.size, axis=0)
-        updates = np.full(yaw.size, self._algorithm.updates)
-        if start < yaw.size:
-            y, phi = regression_from_lif(yaw_out[start:], torque_out[start:], reg)
-            self._algorithm, out = run(self._algorithm, phi, y, self._settings.algorithm)
-            theta[start:] = out.theta
-            updates[start:] = updates[start] + np.cumsum(
-                np.isin(out.event, (Event.UPDATED, Event.CLAMPED))
-            )
-        arrays = contact_arrays(
-            unscale_theta(theta, reg), reg.vehicle, self._settings.b_normalisation
+        if yaw.size == 0:
+            empty = np.empty(0)
+            return ContactEstimates(empty, empty, empty, empty, np.empty(0, dtype=bool))
+        out = self._run(np.ascontiguousarray(yaw), np.ascontiguousarray(torque))
+        last = out[-1]
+        self._estimate = ContactEstimate(
+            float(last[0]), float(last[1]), float(last[2]), float(last[3]), bool(last[4])
         )
-        index = first + 1 + np.arange(yaw.size)
-        ready = (index > self._warmup) & (updates >= self._settings.min_updates)
-        self._estimate = self._map(self._algorithm)
-        return ContactEstimates(
-            arrays["f11_hat_N"],
-            arrays["f22_hat_N"],
-            arrays["f_wheel_hat_N"],
-            arrays["conicity_hat"],
-            arrays["valid"] & ready,
-        )
+        return ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] > 0.5)
 
     @property
     def estimate(self) -> ContactEstimate:
@@ -560,7 +605,7 @@ class LifEstimator:
 
     def diagnostics(self) -> dict[str, float]:
         """Identifiability of θ̃ now: :func:`information_diagnostics` of the 8×8 P."""
-        return information_diagnostics(self._algorithm.P)
+        return information_diagnostics(self._P)
 
     @property
     def updates(self) -> int:
@@ -628,5 +673,52 @@ class LifEstimator:
         self._yaw_line = arrays["yaw_rate_line"]
         self._torque_line = arrays["torque_line"]
         self._samples = int(state["lif_samples"])
-        self._algorithm = AlgorithmState(theta=arrays["theta"], P=arrays["P"], **counters)
+        self._set_algorithm(AlgorithmState(theta=arrays["theta"], P=arrays["P"], **counters))
         self._estimate = self._map(self._algorithm)
+
+
+class ReferenceLifEstimator(LifEstimator):
+    """:class:`LifEstimator` spelled out step by step, the oracle of the compiled path.
+
+    Each sample goes through :meth:`LifBank.step` (the LIF delay lines),
+    :func:`regression_from_lif` (Eq. 10 with its scaling), the Table 1 update run as plain
+    Python (``_step_work.py_func``, the source of the compiled kernel, interpreted) and
+    :func:`contact_from_theta`. Slow (tens of µs a sample); for tests and for reading.
+    """
+
+    def update(self, sample: WheelsetSample) -> ContactEstimate:
+        """Take one sample; return the current estimate."""
+        self._yaw_line, yaw_out = self._yaw_bank.step(self._yaw_line, sample.yaw_rate_rad_s)
+        self._torque_line, torque_out = self._torque_bank.step(self._torque_line, sample.torque_N_m)
+        self._samples += 1
+        if self._samples > self._warmup:
+            y, phi = regression_from_lif(yaw_out, torque_out, self._settings.regression)
+            n = self._theta.size
+            _step_work.py_func(
+                self._theta,
+                self._P,
+                self._counters,
+                phi,
+                float(y),
+                *_args(self._settings.algorithm),
+                np.zeros(n),
+                np.empty(n),
+                np.empty((n, n)),
+                np.empty((n, n)),
+            )
+        self._estimate = self._map(self._algorithm)
+        return self._estimate
+
+    def update_many(self, yaw_rate_rad_s: np.ndarray, torque_N_m: np.ndarray) -> ContactEstimates:
+        """:meth:`update` sample by sample."""
+        rows = [
+            self.update(WheelsetSample(t_s=0.0, yaw_rate_rad_s=w, torque_N_m=u))
+            for w, u in zip(
+                np.asarray(yaw_rate_rad_s, dtype=float),
+                np.asarray(torque_N_m, dtype=float),
+                strict=True,
+            )
+        ]
+        cols = np.array([r[:4] for r in rows], dtype=float).reshape(-1, 4)
+        valid = np.array([r.valid for r in rows], dtype=bool)
+        return ContactEstimates(cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3], valid)

@@ -181,6 +181,52 @@ def design_lqr(
     )
 
 
+def care_newton(
+    A: np.ndarray,
+    B: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    P0: np.ndarray,
+    *,
+    rtol: float = 1e-12,
+    max_iter: int = 30,
+) -> tuple[np.ndarray, int]:
+    """The continuous algebraic Riccati equation by Newton–Kleinman, warm-started at ``P0``.
+
+    Each iteration solves one Lyapunov equation,
+    ``(A − B K_i)ᵀ P_(i+1) + P_(i+1) (A − B K_i) = −(Q + K_iᵀ R K_i)``, ``K_i = R⁻¹ Bᵀ P_i``; it
+    converges quadratically when ``A − B K_0`` is stable, e.g. from the solution for slightly
+    different parameters (a re-design after a small change of the estimates).
+
+    Returns
+    -------
+    (P, iterations) once ``max |P_(i+1) − P_i| <= rtol · max |P_(i+1)|``.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError : no convergence within ``max_iter`` iterations, or a non-finite
+        iterate (``A − B K_0`` not stable).
+
+    References
+    ----------
+    D. L. Kleinman, "On an iterative technique for Riccati equation computations", IEEE TAC
+    13(1), 1968.
+    """
+    P = np.asarray(P0, dtype=float)
+    R_inv_Bt = np.linalg.solve(R, B.T)
+    for i in range(1, max_iter + 1):
+        K = R_inv_Bt @ P
+        closed = A - B @ K
+        P_new = scipy.linalg.solve_continuous_lyapunov(closed.T, -(Q + K.T @ R @ K))
+        P_new = 0.5 * (P_new + P_new.T)
+        if not np.all(np.isfinite(P_new)):
+            raise np.linalg.LinAlgError("Newton-Kleinman iterate is not finite")
+        if np.max(np.abs(P_new - P)) <= rtol * np.max(np.abs(P_new)):
+            return P_new, i
+        P = P_new
+    raise np.linalg.LinAlgError(f"Newton-Kleinman did not converge in {max_iter} iterations")
+
+
 @dataclass(frozen=True)
 class GuardSettings:
     """What the guard accepts before a gain may reach the actuator.

@@ -175,6 +175,12 @@ class SensorNoise:
     def none(cls) -> SensorNoise:
         return cls(0.0, 0.0, 0.0, 0.0)
 
+    @classmethod
+    def scaled(cls, factor: float) -> SensorNoise:
+        """The default noise with every standard deviation multiplied by ``factor`` (>= 0)."""
+        base = cls()
+        return cls(*(factor * getattr(base, f.name) for f in fields(cls)))
+
 
 @dataclass(frozen=True)
 class TrackSettings:

@@ -68,6 +68,11 @@ class ReplayResult:
     events: list[dict[str, Any]]
     streams: Streams
 
+    @property
+    def warnings(self) -> list[str]:
+        """Messages of the ``warning`` events (an estimator short of a channel it needs)."""
+        return [e["message"] for e in self.events if e["kind"] == "warning"]
+
 
 def measured_state(streams: Streams) -> np.ndarray:
     """(N, n_s) measured stabilisable state, NaN where a signal is missing."""
@@ -106,29 +111,37 @@ def replay_streams(
     nan = np.full(N, np.nan)
     body = {s: streams.signals.get(f"body.{s}", nan) for s in STATE_SIGNALS}
     axles = dict(zip(ws_list, axle_positions(ws_list, settings.vehicle), strict=True))
-    samples = [
-        [
-            WheelsetSample(
-                t_s=float(t_s[k]),
-                yaw_rate_rad_s=float(d["yaw_rate"][k]),
-                torque_N_m=float(d["torque"][k]),
-                lateral_displacement_m=float(
-                    (d["lateral_displacement"] if d["lateral_displacement"] is not None else nan)[k]
-                ),
-                lateral_velocity_m_s=float(
-                    (d["lateral_velocity"] if d["lateral_velocity"] is not None else nan)[k]
-                ),
-                yaw_angle_rad=float((d["yaw_angle"] if d["yaw_angle"] is not None else nan)[k]),
-                body_lateral_velocity_m_s=float(body["lateral_velocity"][k]),
-                body_lateral_displacement_m=float(body["lateral_displacement"][k]),
-                body_yaw_rate_rad_s=float(body["yaw_rate"][k]),
-                body_yaw_angle_rad=float(body["yaw_angle"][k]),
-                axle_position_m=axles[ws],
-            )
-            for ws, d in per_ws.items()
+
+    def per_sample_inputs() -> list[list[WheelsetSample]]:
+        return [
+            [
+                WheelsetSample(
+                    t_s=float(t_s[k]),
+                    yaw_rate_rad_s=float(d["yaw_rate"][k]),
+                    torque_N_m=float(d["torque"][k]),
+                    lateral_displacement_m=float(
+                        (
+                            d["lateral_displacement"]
+                            if d["lateral_displacement"] is not None
+                            else nan
+                        )[k]
+                    ),
+                    lateral_velocity_m_s=float(
+                        (d["lateral_velocity"] if d["lateral_velocity"] is not None else nan)[k]
+                    ),
+                    yaw_angle_rad=float((d["yaw_angle"] if d["yaw_angle"] is not None else nan)[k]),
+                    body_lateral_velocity_m_s=float(body["lateral_velocity"][k]),
+                    body_lateral_displacement_m=float(body["lateral_displacement"][k]),
+                    body_yaw_rate_rad_s=float(body["yaw_rate"][k]),
+                    body_yaw_angle_rad=float(body["yaw_angle"][k]),
+                    axle_position_m=axles[ws],
+                )
+                for ws, d in per_ws.items()
+            ]
+            for k in range(N)
         ]
-        for k in range(N)
-    ]
+
+    samples: list[list[WheelsetSample]] | None = None
     frames: list[pl.DataFrame] = []
     events: list[dict[str, Any]] = []
     every = redesign_every(fs, settings.redesign_hz)
@@ -150,26 +163,56 @@ def replay_streams(
         est = np.empty((len(ws_list), N, 5))
         gains = np.empty((N, n_u, n_s))
         implied = np.empty((N, n_u))
-        for k in range(N):
+        # identifiability at the re-design rate, held between re-designs
+        diag = np.full((len(ws_list), N, 2), np.nan)
+        held = np.full((len(ws_list), 2), np.nan)
+        blockwise = all(hasattr(e, "update_many") for e in bank.estimators.values())
+        if not blockwise and samples is None:
+            samples = per_sample_inputs()
+        # Between two re-design samples the gain is constant: a block-capable estimator takes
+        # the whole block at once (the same numbers as sample by sample), the others one
+        # sample at a time; the scheduler sees the last estimate of each block.
+        b = 0
+        while b < N:
+            e = min(N, b + every - scheduler.samples % every)
             K = guard.K
-            gains[k] = K
-            implied[k] = -(K @ z_all[k])
-            estimates = bank.update(samples[k])
-            for i, e in enumerate(estimates):
-                est[i, k] = e
+            gains[b:e] = K
+            implied[b:e] = -(z_all[b:e] @ K.T)
+            if blockwise:
+                for i, ws in enumerate(ws_list):
+                    out = bank.estimators[ws].update_many(
+                        per_ws[ws]["yaw_rate"][b:e], per_ws[ws]["torque"][b:e]
+                    )
+                    est[i, b:e] = np.column_stack(out)
+                estimates = bank.estimates
+                scheduler.samples += e - b - 1
+            else:
+                for k in range(b, e - 1):
+                    for i, x in enumerate(bank.update(samples[k])):
+                        est[i, k] = x
+                    scheduler.samples += 1
+                estimates = bank.update(samples[e - 1])
+                for i, x in enumerate(estimates):
+                    est[i, e - 1] = x
             outcome = scheduler.after_sample(estimates)
+            if outcome is not None:
+                held = np.array(bank.diagnostics())
+            diag[:, e - 1] = held
+            if e - 1 > b:
+                diag[:, b : e - 1] = diag[:, b - 1 : b] if b > 0 else np.nan
             if outcome is not None and not outcome[0] and outcome[1] != "estimate not valid":
                 events.append(
                     {
-                        "t_ns": int(streams.t_ns[k]),
+                        "t_ns": int(streams.t_ns[e - 1]),
                         "kind": "guard",
                         "wheelset": None,
                         "estimator": name,
                         "message": f"{name}: gain refused: {outcome[1]}; last good gain kept",
                     }
                 )
-            if progress is not None and (k + 1) % 3000 == 0:
-                progress(e_i * N + k + 1, len(settings.estimators) * N)
+            if progress is not None and (e // 3000) > (b // 3000):
+                progress(e_i * N + e, len(settings.estimators) * N)
+            b = e
         for i, ws in enumerate(ws_list):
             cols: dict[str, Any] = {
                 "t_s": t_s,
@@ -186,12 +229,30 @@ def replay_streams(
                 cols["f11_N"] = streams.signals[f"{ws}.f11"]
                 cols["f22_N"] = streams.signals[f"{ws}.f22"]
                 cols["conicity"] = streams.signals[f"{ws}.conicity"]
+            cols["condition_number"] = diag[i, :, 0]
+            cols["min_information"] = diag[i, :, 1]
             cols["gain_norm"] = np.linalg.norm(gains[:, i, :], axis=1)
             for c in range(n_s):
                 cols[f"k_{c}"] = gains[:, i, c]
             cols["implied_torque_N_m"] = implied[:, i]
             cols["recorded_torque_N_m"] = per_ws[ws]["torque"]
             frames.append(pl.DataFrame(cols))
+        for ws in ws_list:
+            check = getattr(bank.estimators[ws], "missing_channels", None)
+            missing = check() if callable(check) else ()
+            if missing:
+                events.append(
+                    {
+                        "t_ns": int(streams.t_ns[-1]),
+                        "kind": "warning",
+                        "wheelset": ws,
+                        "estimator": name,
+                        "message": f"{name} ({ws}) needs the channel(s) "
+                        f"{', '.join(missing)}, not in the log (map them with --map "
+                        f"{ws + '.' if len(ws_list) > 1 else ''}{missing[0]}=TOPIC); "
+                        "its estimates stay invalid",
+                    }
+                )
         events.append(
             {
                 "t_ns": int(streams.t_ns[-1]),

@@ -61,7 +61,7 @@ TORQUE = "torque_N_m"
 IMPLIED_TORQUE = "implied_torque_N_m"
 EVENT_KEYS = ("t_ns", "kind", "wheelset", "message")
 #: TextLog level per event kind; any other kind is INFO.
-EVENT_LEVELS = {"guard": "WARN", "fault": "ERROR", "redesign": "INFO"}
+EVENT_LEVELS = {"guard": "WARN", "warning": "WARN", "fault": "ERROR", "redesign": "INFO"}
 WHEELSET_ORDER = ("front", "rear")
 
 TRUTH_COLOR = (230, 230, 230)

@@ -1,8 +1,32 @@
 """The benchmarks run in smoke mode (tiny sizes) so they cannot rot; no timing is asserted."""
 
-from benchmarks import bench_simulate
+from benchmarks import bench_end_to_end, bench_estimator, bench_lqr, bench_simulate
 
 
 def test_simulation_benchmark_smoke():
-    text = bench_simulate.main(smoke=True)
+    text, headline = bench_simulate.main(smoke=True)
     assert "forced_response" in text and "× real time" in text
+    assert headline["sim_model2_selftuning_x_realtime"] > 0
+
+
+def test_estimator_benchmark_smoke():
+    text, headline = bench_estimator.main(smoke=True)
+    assert "padasip" in text and "numpy" in text
+    assert set(headline) >= {
+        "estimator_tick_samples_per_s", "padasip_rls_samples_per_s", "numpy_loop_samples_per_s"
+    }  # fmt: skip
+
+
+def test_lqr_benchmark_smoke():
+    text, headline = bench_lqr.main(smoke=True)
+    # the warm-started Newton iteration lands on scipy's CARE solution
+    line = next(ln for ln in text.splitlines() if ln.startswith("Newton"))
+    difference = float(line.rsplit(" ", 1)[1].rstrip("."))
+    assert difference < 1e-8
+    assert all(v > 0 for v in headline.values())
+
+
+def test_end_to_end_benchmark_smoke():
+    text, headline = bench_end_to_end.main(smoke=True)
+    assert "replay 10 s, parquet + rrd" in text and "sweep of 2 runs" in text
+    assert headline["replay_1h_model2_s"] is None  # smoke sizes report no headline

@@ -47,7 +47,7 @@ variation = "A"
 def test_paper_toml_has_every_cell_of_tables_2_to_5() -> None:
     exp = paper_experiment()
     assert exp.name == "paper"
-    assert exp.tables() == tuple(PAPER_TABLES)
+    assert exp.tables() == (*PAPER_TABLES, "Beyond the paper")
     count = {t: sum(c.table == t for c in exp.cells) for t in PAPER_TABLES}
     # Table 2: 5 (fs, l_f) columns x 2 variations; Table 3: 3 eps_min x 2; Table 4: 3 x 2;
     # Table 5: Model 1 straight, Model 2 curved
@@ -62,7 +62,7 @@ def test_paper_toml_has_every_cell_of_tables_2_to_5() -> None:
     assert t3 == {(e, v) for e in (0.8, 0.08, 0.008) for v in "AB"}
     assert all(c.eps_min_scale == "paper" for c in exp.cells if c.table == "Table 3")
     t4 = {(c.estimator, c.variation) for c in exp.cells if c.table == "Table 4"}
-    assert t4 == {(e, v) for e in experiments.KNOWN_ESTIMATORS for v in "AB"}
+    assert t4 == {(e, v) for e in experiments.PAPER_ESTIMATORS for v in "AB"}
     t5 = {(c.model, c.track, c.variation) for c in exp.cells if c.table == "Table 5"}
     assert t5 == {(1, "straight", "A"), (2, "curved", "A")}
     assert all(c.runs == 10 and c.seeds == tuple(range(10)) for c in exp.cells)
@@ -74,6 +74,7 @@ def test_paper_cells_and_paper_values_match_one_to_one() -> None:
     cells = {
         (c.table, c.estimator, c.model, c.variation, c.track, c.fs_hz, c.lf, c.eps_min_paper)
         for c in exp.cells
+        if c.table in PAPER_TABLES
     }
     values = {
         tuple(r) for r in paper_values().select(*CELL_DESCRIPTORS, "eps_min_paper").iter_rows()
@@ -395,3 +396,82 @@ def test_tables_markdown_shows_every_paper_value_beside_ours() -> None:
     assert "| λ " in text and "| f_wheel " in text
     assert "printed eps_min = 0.02" in text
     assert "| 33.119 " in text
+
+
+# ---- estimators beyond the paper, noise levels -------------------------------------------
+
+
+def test_lf_defaults_to_the_papers_3_only_for_the_papers_estimators(tmp_path) -> None:
+    text = BASE.replace('estimator = "lae"', 'estimator = "structured-vff-fast"')
+    cell = load_experiment(_write(tmp_path, text)).cells[0]
+    assert cell.lf is None and "lf" not in cell.registry_options()
+    assert "_lf" not in cell.key
+    given = load_experiment(_write(tmp_path, text + "lf = 10\n")).cells[0]
+    assert given.lf == 10 and given.registry_options()["lf"] == 10
+    assert load_experiment(_write(tmp_path, BASE)).cells[0].registry_options()["lf"] == 3
+    ekf = BASE.replace('estimator = "lae"', 'estimator = "ekf"') + "lf = 3\n"
+    with pytest.raises(ExperimentError, match="lf.*does not apply to estimator 'ekf'"):
+        load_experiment(_write(tmp_path, ekf))
+
+
+def test_noise_scale_sweeps_and_leaves_the_default_keys_alone(tmp_path) -> None:
+    plain = load_experiment(_write(tmp_path, BASE)).cells[0]
+    one = load_experiment(_write(tmp_path, BASE + "noise_scale = 1\n")).cells[0]
+    assert one.run_key == plain.run_key and one.noise_scale == 1.0
+    swept = load_experiment(_write(tmp_path, BASE + "noise_scale = [0, 3]\n")).cells
+    assert [c.noise_scale for c in swept] == [0.0, 3.0]
+    assert len({c.run_key for c in (plain, *swept)}) == 3
+    assert "noise3" in swept[1].key
+    assert swept[1].descriptors()["noise_scale"] == 3.0
+    with pytest.raises(ExperimentError, match="noise_scale"):
+        load_experiment(_write(tmp_path, BASE + "noise_scale = -1\n"))
+
+
+def test_packaged_noise_experiment_loads() -> None:
+    from importlib import resources
+
+    text = resources.files("analysis").joinpath("experiments", "noise.toml").read_text()
+    exp = experiments.loads_experiment(text, "noise.toml")
+    assert {c.estimator for c in exp.cells} == {"structured-vff-fast", "ekf", "lae-vff"}
+    assert sorted({c.noise_scale for c in exp.cells}) == [0.0, 0.3, 1.0, 3.0, 10.0, 30.0]
+
+
+def test_beyond_table_cells_cover_every_model_track_and_variation() -> None:
+    cells = [c for c in paper_experiment().cells if c.table == "Beyond the paper"]
+    conditions = {(1, "straight"), (2, "straight"), (2, "curved")}
+    for estimator in ("lae-vff", "structured-vff", "structured-vff-fast", "ekf"):
+        got = {(c.model, c.track, c.variation) for c in cells if c.estimator == estimator}
+        assert got == {(m, t, v) for m, t in conditions for v in "AB"}, estimator
+    # the paper's estimator keeps its Table 4 runs (same run keys, shared)
+    table4 = {c.run_key for c in paper_experiment().cells if c.table == "Table 4"}
+    ours = {c.run_key for c in cells if c.estimator == "lae-vff" and c.model == 1}
+    assert ours <= table4
+    assert all(c.lf is None for c in cells if c.estimator != "lae-vff")
+
+
+def test_beyond_markdown_puts_the_published_lae_vff_beside_each_estimator() -> None:
+    from analysis.tables import BEYOND_TABLE, beyond_markdown
+
+    rows = []
+    for estimator, e_m, steady in (("lae-vff", 120.0, 110.0), ("structured-vff-fast", 0.5, 0.4)):
+        for model, track in ((1, "straight"), (2, "curved")):
+            for ws in ("front",) if model == 1 else ("front", "rear"):
+                for parameter, scale in (("f_wheel", 1.0), ("conicity", 5.0)):
+                    rows.append(
+                        {
+                            "table": BEYOND_TABLE, "estimator": estimator, "model": model,
+                            "variation": "A", "track": track, "wheelset": ws,
+                            "parameter": parameter, "runs": 10, "e_m_pct": e_m * scale,
+                            "steady_state_pct": steady,
+                        }
+                    )  # fmt: skip
+    text = beyond_markdown(pl.DataFrame(rows))
+    lines = [ln for ln in text.splitlines() if ln.startswith("| 1 ") or ln.startswith("| 2 ")]
+    assert len(lines) == 6
+    m1_f = next(ln for ln in lines if "| 1 " in ln and "f_wheel" in ln)
+    assert "| 4.90 / 7.35 " in m1_f and "| 120.00 / 110.00 " in m1_f and "| 0.50 / 0.40 " in m1_f
+    m2_rear_lam = next(ln for ln in lines if "rear" in ln and "λ" in ln)
+    assert "| 12.24 / 3.42 " in m2_rear_lam and "| 2.50 / 0.40 " in m2_rear_lam
+    # f_wheel 0.5 % and λ 2.5 % with 0.4 % steady state meet the goal; LAE+VFF does not
+    assert "- structured-vff-fast: 6 of 6 rows" in text
+    assert "- lae-vff: 0 of 6 rows" in text

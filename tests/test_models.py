@@ -2,9 +2,9 @@
 
 import dataclasses
 
-import control
 import numpy as np
 import pytest
+import scipy.signal
 
 from railsim.models import model1, model2, yaw_rate_transfer_coefficients
 from railsim.params import (
@@ -21,10 +21,12 @@ VEHICLE = VehicleParams()
 
 @pytest.mark.parametrize("contact", GRID)
 def test_ss2tf_equals_closed_form_eq9(contact):
-    sys = model1(VEHICLE, contact).statespace()
-    tf = control.ss2tf(sys[2, 0])  # yaw rate / torque
-    num = np.atleast_1d(np.squeeze(tf.num[0][0]))
-    den = np.atleast_1d(np.squeeze(tf.den[0][0]))
+    sys = model1(VEHICLE, contact).statespace()[2, 0]  # yaw rate / torque
+    # scipy's ss2tf (through eigenvalues; python-control's ss2tf with slycot installed would
+    # return a minimal realisation without the pole at s = 0)
+    num, den = scipy.signal.ss2tf(sys.A, sys.B, sys.C, sys.D)
+    num = np.trim_zeros(np.atleast_1d(np.squeeze(num)), "f")
+    den = np.atleast_1d(np.squeeze(den))
     num, den = num / den[0], den / den[0]
     c = yaw_rate_transfer_coefficients(VEHICLE, contact)
     expected_den = np.array([1.0, c["a4"], c["a3"], c["a2"], c["a1"], c["a0"]])

@@ -37,9 +37,14 @@ def test_replay_reproduces_the_recorded_self_tuning_estimates(self_tuning_log):
         recorded = result.records[f"/{ws}/estimate"]
         for j, col in enumerate(("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat")):
             np.testing.assert_array_equal(rows[col].to_numpy(), recorded[:, j])
-        # the implied torque of the replayed gain is the torque the controller applied
-        np.testing.assert_array_equal(
-            rows["implied_torque_N_m"].to_numpy(), rows["recorded_torque_N_m"].to_numpy()
+        # the implied torque of the replayed gain is the torque the controller applied (the
+        # replay forms −z Kᵀ for a block of samples, the controller −K z per sample: the same
+        # sums in another order, equal to the last bits)
+        np.testing.assert_allclose(
+            rows["implied_torque_N_m"].to_numpy(),
+            rows["recorded_torque_N_m"].to_numpy(),
+            rtol=1e-12,
+            atol=1e-9,
         )
 
 
@@ -226,3 +231,29 @@ def test_replay_of_an_empty_log_fails_with_one_line(tmp_path):
     proc = run_cli("replay", str(log), "--out", str(tmp_path / "e.parquet"), "--quiet")
     assert proc.returncode == 1
     assert "no samples" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_a_structured_estimator_names_the_state_channels_a_field_log_lacks(tmp_path):
+    log = tmp_path / "field.mcap"
+    _json_log(log, truth=False)
+    mapping = parse_map(["yaw_rate=/imu/data.angular_velocity.z", "torque=/actuator/front/torque"])
+    out = replay_log(log, estimators=["lae-vff", "structured-vff-fast"], mapping=mapping)
+    (warning,) = out.warnings
+    assert "structured-vff-fast (front)" in warning and "lateral_velocity" in warning
+    assert "yaw_angle" in warning and "--map" in warning
+    rows = out.table.filter(pl.col("estimator") == "structured-vff-fast")
+    assert not rows["valid"].any()
+    # the paper's estimator runs on (u, ψ̇) alone
+    assert out.table.filter(pl.col("estimator") == "lae-vff")["valid"].any()
+
+
+def test_estimates_table_carries_the_identifiability_diagnostic(self_tuning_log):
+    out = replay_log(self_tuning_log[0], estimators=["lae-vff", "structured-vff-fast"])
+    for (name, ws), rows in out.table.group_by("estimator", "wheelset", maintain_order=True):
+        cond = rows["condition_number"].to_numpy()
+        info = rows["min_information"].to_numpy()
+        # NaN only before the first re-design, then held between re-designs
+        first = np.argmax(np.isfinite(cond))
+        assert first > 0 and np.isfinite(cond[first:]).all() and (cond[first:] >= 1).all()
+        assert (info[first:] > 0).all()
+        assert len(np.unique(cond[first:])) > 1, (name, ws)

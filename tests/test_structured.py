@@ -174,8 +174,9 @@ def test_self_tuning_loop_recovers_the_contact_exactly_without_noise(self_tuning
 
 
 def test_accuracy_on_a_short_fixed_seed_run_with_default_noise():
-    # measured on this run: steady state 0.72 % (f_wheel) / 0.42 % (λ), whole run 1.41 % /
-    # 11.8 % (the 7.5 s segments weigh each step transient four times more than a 120 s run)
+    # measured on this run: steady state 0.71 % (f_wheel) / 0.43 % (λ), whole run 1.08 % /
+    # 2.91 % (the 7.5 s segments weigh each step transient four times more than a 120 s run;
+    # 1.41 % / 11.8 % before the covariance resetting)
     r = simulate(
         RunSettings(model=1, duration_s=30.0, seed=0),
         SelfTuningLqr(estimator="structured-vff-fast"),
@@ -184,7 +185,7 @@ def test_accuracy_on_a_short_fixed_seed_run_with_default_noise():
     assert f_wheel < 1.0 and conicity < 0.7
     est, truth = r.records["/front/estimate"], r.truth[:, 0]
     mape = np.mean(np.abs(est[:, [2, 3]] - truth[:, [0, 2]]) / truth[:, [0, 2]], axis=0) * 100
-    assert mape[0] < 2.0 and mape[1] < 16.0
+    assert mape[0] < 1.5 and mape[1] < 4.5
 
 
 def test_non_finite_samples_are_skipped_counted_and_do_not_reach_theta(oracle_runs):
@@ -345,3 +346,26 @@ def test_default_thresholds_are_the_calibration_of_the_simulator():
     yaw, lateral = np.mean(means, axis=0)
     assert yaw == pytest.approx(S.DEFAULT_EPS_MIN_YAW, rel=0.03)
     assert lateral == pytest.approx(S.DEFAULT_EPS_MIN_LATERAL, rel=0.03)
+
+
+def test_covariance_resetting_after_a_step_speeds_the_conicity_up():
+    # the Variation A step of λ 0.4 -> 0.05 at 15 s (30 s run, 7.5 s segments): with the reset
+    # P restarts from p0 I after 10 large errors in a row; measured on this run: one reset per
+    # step, and the mean λ error of the second after the step 57 % against 158 % without
+    settings = RunSettings(model=1, duration_s=30.0, seed=0)
+    with_reset = SelfTuningLqr(estimator="structured-vff-fast")
+    without = SelfTuningLqr(
+        estimator="structured-vff-fast", estimator_options={"change_reset_samples": 0}
+    )
+    errors = []
+    for controller in (with_reset, without):
+        r = simulate(settings, controller)
+        est, truth = r.records["/front/estimate"], r.truth[:, 0]
+        after = (r.t_s >= 15.0) & (r.t_s < 16.0)
+        errors.append(np.mean(np.abs(est[after, 3] / truth[after, 2] - 1)))
+        yaw = controller.bank.estimators["front"].yaw_state
+        if controller is with_reset:
+            assert yaw.covariance_resets >= 3  # one at least per step
+        else:
+            assert yaw.covariance_resets == 0
+    assert errors[0] < 0.5 * errors[1], errors

@@ -87,5 +87,50 @@ def test_report_writes_every_cell_of_tables_2_to_5_beside_the_paper(tmp_path):
     assert summary["paper_e_m_pct"].drop_nulls().len() >= paper["e_m_pct"].drop_nulls().len()
     assert summary["e_m_pct"].null_count() == 0
     for name in ("run_metrics.csv", "run_metrics.parquet", "figure3_profiles.png",
-                 "figure4_table4_variation_A.png", "figure6_table5_models.png"):
+                 "figure4_table4_variation_A.png", "figure6_table5_models.png",
+                 "beyond_model2_curved_variation_A.png"):
         assert (tmp_path / name).exists(), name
+    assert "## Beyond the paper: paper estimators vs structured estimators" in text
+    assert "## Identifiability" in text
+
+
+NOISE = """
+[experiment]
+name = "noise"
+[defaults]
+duration_s = 3
+runs = 1
+variation = "B"
+noise_scale = [0, 10]
+[[cell]]
+table = "Sensor noise"
+estimator = "structured-vff-fast"
+"""
+
+
+def test_noise_sweep_scales_the_sensor_noise_and_draws_the_degradation(tmp_path):
+    exp = loads_experiment(NOISE)
+    outcome = write_report(exp, tmp_path, workers=1, compare_paper=False)
+    assert not outcome["failures"]
+    runs = pl.read_parquet(tmp_path / "run_metrics.parquet").filter(
+        pl.col("parameter") == "f_wheel"
+    )
+    by_noise = dict(zip(runs["noise_scale"], runs["mape_pct"], strict=True))
+    assert by_noise[10.0] > by_noise[0.0]  # noise costs accuracy
+    assert (tmp_path / "noise_degradation.png").exists()
+    assert runs["condition_number_median"].null_count() == 0
+    assert (runs["condition_number_median"] >= 1.0).all()
+    text = (tmp_path / "tables.md").read_text()
+    assert "## Identifiability" in text and "## Table 2" not in text
+
+
+def test_per_run_diagnostics_do_not_split_the_cells():
+    from analysis.metrics import cell_metrics
+
+    exp = loads_experiment(SMALL)
+    sweep = run_sweep(exp, workers=1)
+    assert "condition_number_median" in sweep.run_metrics.columns
+    cells = cell_metrics(sweep.run_metrics)
+    # one row per cell, wheelset and parameter, over both seeds
+    assert (cells["runs"] == 2).all()
+    assert cells.select("cell", "wheelset", "parameter").is_unique().all()

@@ -11,6 +11,7 @@ import control
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.signal
 
 import estimators
 from estimators import algorithms as al
@@ -88,8 +89,8 @@ def test_mapping_round_trip_with_the_closed_form_coefficients():
 def test_theta_matches_ss2tf_of_model1():
     """θ of Eq. 9 against the transfer function ψ̇/u of the Model 1 state space."""
     model = models.model1(VEHICLE, TRUE)
-    tf = control.ss2tf(model.A, model.B_u, np.eye(5)[[2]], np.zeros((1, 1)))
-    num, den = np.ravel(tf.num[0][0]), np.ravel(tf.den[0][0])
+    num, den = scipy.signal.ss2tf(model.A, model.B_u, np.eye(5)[[2]], np.zeros((1, 1)))
+    num, den = np.trim_zeros(np.ravel(num), "f"), np.ravel(den)
     num, den = np.pad(num, (5 - len(num), 0)) / den[0], den / den[0]
     theta = W.theta_from_contact(VEHICLE, TRUE)
     np.testing.assert_allclose(den[1:], theta[:5], rtol=1e-8, atol=1e-6 * theta[3])

@@ -1,0 +1,86 @@
+"""The compiled estimator path against its step-by-step reference (estimators/fast.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from estimators import registry
+from estimators.base import WheelsetSample
+from estimators.wheelset import LifEstimator, ReferenceLifEstimator
+from railsim.controllers import OracleLqr
+from railsim.params import RunSettings, VehicleParams
+from railsim.simulate import simulate
+
+VEHICLE = VehicleParams()
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """Closed-loop data of both models (oracle LQR: the estimators do not steer the run)."""
+    out = {}
+    for model in (1, 2):
+        r = simulate(RunSettings(model=model, duration_s=6.0, seed=4), OracleLqr())
+        for ws in r.settings.wheelsets:
+            i = r.wheelset_index(ws)
+            out[(model, ws)] = (r.measured(ws)[:, 2], r.u[:, i])
+    return out
+
+
+def _pair(name: str, **options):
+    fast = registry.create(name, vehicle=VEHICLE, sample_rate_hz=300.0, **options)
+    assert type(fast) is LifEstimator
+    reference = ReferenceLifEstimator(fast.settings)
+    return fast, reference
+
+
+def _norm_rel(a: np.ndarray, b: np.ndarray) -> float:
+    """max |a − b| / max |b|."""
+    return float(np.max(np.abs(np.asarray(a) - b)) / np.max(np.abs(b)))
+
+
+@pytest.mark.parametrize("name", ["lse", "lae", "lae-vff"])
+@pytest.mark.parametrize("key", [(1, "front"), (2, "front"), (2, "rear")])
+def test_compiled_path_equals_the_reference(runs, name, key):
+    yaw, torque = runs[key]
+    fast, reference = _pair(name)
+    got = fast.update_many(yaw, torque)
+    want = reference.update_many(yaw, torque)
+    # θ̃ and P agree to about 1e-15 (measured); the estimates to 2.2e-11 at worst (LSE, rear),
+    # because the map θ -> λ divides differences of nearly equal coefficients and amplifies
+    # the last-bit differences of the two summation orders of the LIF dot products
+    assert _norm_rel(fast.theta_scaled, reference.theta_scaled) < 1e-12
+    assert _norm_rel(fast.P, reference.P) < 1e-12
+    for a, b in zip(got[:4], want[:4], strict=True):
+        assert _norm_rel(a, b) < 1e-10
+    np.testing.assert_array_equal(got.valid, want.valid)
+    assert fast.updates == reference.updates and fast.held == reference.held
+    # P stays exactly symmetric on the compiled path
+    np.testing.assert_array_equal(fast.P, fast.P.T)
+
+
+def test_per_sample_and_block_calls_give_identical_numbers(runs):
+    yaw, torque = runs[(2, "rear")]
+    block, single = _pair("lae-vff")[0], _pair("lae-vff")[0]
+    out = block.update_many(yaw[:700], torque[:700])
+    rest = block.update_many(yaw[700:], torque[700:])
+    per = [
+        single.update(WheelsetSample(t_s=k / 300, yaw_rate_rad_s=w, torque_N_m=u))
+        for k, (w, u) in enumerate(zip(yaw, torque, strict=True))
+    ]
+    f11 = np.concatenate([out.f11_hat_N, rest.f11_hat_N])
+    np.testing.assert_array_equal(f11, [e.f11_hat_N for e in per])
+    np.testing.assert_array_equal(block.P, single.P)
+
+
+def test_non_finite_samples_are_skipped_on_both_paths(runs):
+    yaw, torque = runs[(1, "front")]
+    yaw = yaw.copy()
+    yaw[400] = np.nan
+    torque = torque.copy()
+    torque[900] = np.inf
+    fast, reference = _pair("lae")
+    got, want = fast.update_many(yaw, torque), reference.update_many(yaw, torque)
+    assert fast.skipped == reference.skipped > 0
+    assert np.isfinite(fast.P).all() and np.isfinite(got.f11_hat_N).all()
+    assert _norm_rel(got.f11_hat_N, want.f11_hat_N) < 1e-10
