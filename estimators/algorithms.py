@@ -600,6 +600,36 @@ def update(
     return _pack(theta, P, counters), StepOutput(float(eps), float(gamma), int(event))
 
 
+def update_scaled(
+    state: AlgorithmState,
+    phi: np.ndarray,
+    y: float,
+    settings: AlgorithmSettings,
+    threshold_scale: float,
+) -> tuple[AlgorithmState, StepOutput]:
+    """:func:`update` with ε_min and κ multiplied by ``threshold_scale`` (> 0) for this sample:
+    thresholds that follow a measured noise floor (no effect on LSE)."""
+    theta, P, counters = _unpack(state)
+    phi = _check_phi(phi, theta.size)
+    kind, mu_slow, mu_fast, kappa, eps_min, exponent, trace_max, p_reset = _args(settings)
+    eps, gamma, event = _step(
+        theta,
+        P,
+        counters,
+        phi,
+        float(y),
+        kind,
+        mu_slow,
+        mu_fast,
+        kappa * threshold_scale,
+        eps_min * threshold_scale,
+        exponent,
+        trace_max,
+        p_reset,
+    )
+    return _pack(theta, P, counters), StepOutput(float(eps), float(gamma), int(event))
+
+
 def lse_update(
     state: AlgorithmState, phi: np.ndarray, y: float, settings: LseSettings
 ) -> tuple[AlgorithmState, StepOutput]:

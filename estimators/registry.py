@@ -261,6 +261,7 @@ register("structured-lse", "estimators.structured:structured_lse")
 register("structured-lae", "estimators.structured:structured_lae")
 register("structured-vff", "estimators.structured:structured_vff")
 register("structured-vff-fast", "estimators.structured:structured_vff_fast")
+register("structured-vff-adaptive", "estimators.structured:structured_vff_adaptive")
 register("ekf", "estimators.ekf:ekf")
 
 

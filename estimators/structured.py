@@ -81,7 +81,7 @@ from estimators.algorithms import (
     LaeVffSettings,
     LseSettings,
     initial_state,
-    update,
+    update_scaled,
 )
 from estimators.base import ContactEstimate, WheelsetSample
 from estimators.lif import LifBank, lif_taps, lif_taps_zoh
@@ -509,6 +509,12 @@ class StructuredEstimatorSettings:
         it. 0 (default) turns it off; ``structured-vff-fast`` uses 10 (33 ms at 300 Hz).
     change_reset_factor : the threshold of ``change_reset_samples``, in calibrated mean |ε|
         (default 6, three times the κ of ``structured-vff-fast``).
+    noise_floor_time_s : 0 (default): the thresholds (ε_min, κ, the reset threshold) are the
+        fixed numbers calibrated for the default sensor noise. > 0: they follow the noise of
+        the data: each regression tracks its noise floor ε̂, an exponentially weighted mean of
+        ``min(|ε|, change_reset_factor · ε̂)`` with this time constant (the clip keeps a step
+        in the parameters from raising it), starting at the calibrated mean |ε|, and every
+        threshold is scaled by ε̂ / (calibrated mean |ε|). ``structured-vff-adaptive`` uses 5 s.
     """
 
     regression: StructuredRegressionSettings = field(default_factory=StructuredRegressionSettings)
@@ -522,6 +528,7 @@ class StructuredEstimatorSettings:
     hold_implausible: bool = True
     change_reset_samples: int = 0
     change_reset_factor: float = 6.0
+    noise_floor_time_s: float = 0.0
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -560,6 +567,10 @@ class StructuredEstimatorSettings:
         _integer(name, "min_updates", self.min_updates, 0)
         _integer(name, "change_reset_samples", self.change_reset_samples, 0)
         _positive(name, "change_reset_factor", self.change_reset_factor)
+        if not (isinstance(self.noise_floor_time_s, int | float) and self.noise_floor_time_s >= 0):
+            raise ValueError(
+                f"{name}.noise_floor_time_s must be >= 0, got {self.noise_floor_time_s!r}"
+            )
 
 
 class StructuredState(NamedTuple):
@@ -575,6 +586,7 @@ class StructuredState(NamedTuple):
     last_valid : (4,) the last valid (f11, f22, f_wheel, λ), NaN before the first one.
     change_runs : (2,) consecutive updates of the yaw and lateral regression with a large
         a-priori error (``change_reset_samples``).
+    noise_floor : (2,) ε̂ of the yaw and lateral regression (``noise_floor_time_s``).
     """
 
     lines: tuple[np.ndarray, ...]
@@ -585,6 +597,7 @@ class StructuredState(NamedTuple):
     body: int
     last_valid: np.ndarray
     change_runs: np.ndarray
+    noise_floor: np.ndarray
 
 
 def initial_structured_state(settings: StructuredEstimatorSettings) -> StructuredState:
@@ -601,6 +614,7 @@ def initial_structured_state(settings: StructuredEstimatorSettings) -> Structure
         body=0,
         last_valid=np.full(4, np.nan),
         change_runs=np.zeros(2, dtype=np.int64),
+        noise_floor=np.array([DEFAULT_EPS_MIN_YAW, DEFAULT_EPS_MIN_LATERAL]),
     )
 
 
@@ -640,21 +654,33 @@ def structured_step(
     nan_runs = np.where(finite, 0, state.nan_runs + 1)
     samples = state.samples + 1
     yaw, lateral = state.yaw, state.lateral
-    runs = state.change_runs
+    runs, floor = state.change_runs, state.noise_floor
     if samples > ops.warmup:
         y_yaw, phi_yaw, y_lat, phi_lat = regressions_from_lif(outputs, reg)
-        yaw, out = update(yaw, phi_yaw, float(y_yaw), settings.yaw_algorithm)
         factor = settings.change_reset_factor
+        adaptive = settings.noise_floor_time_s > 0
+        alpha = reg.sample_period_s / settings.noise_floor_time_s if adaptive else 0.0
+        calibrated = (DEFAULT_EPS_MIN_YAW, DEFAULT_EPS_MIN_LATERAL)
+        scale = floor / np.array(calibrated) if adaptive else np.ones(2)
+        new_floor = floor.copy()
+        yaw, out = update_scaled(yaw, phi_yaw, float(y_yaw), settings.yaw_algorithm, scale[0])
         yaw, run_yaw = _reset_on_change(
-            yaw, out.error, int(runs[0]), factor * DEFAULT_EPS_MIN_YAW, settings
+            yaw, out.error, int(runs[0]), factor * calibrated[0] * scale[0], settings
         )
+        if adaptive and math.isfinite(out.error):
+            new_floor[0] += alpha * (min(abs(out.error), factor * floor[0]) - floor[0])
         run_lat = int(runs[1])
         if reg.uses_lateral:
-            lateral, out = update(lateral, phi_lat, float(y_lat), settings.lateral_algorithm)
-            lateral, run_lat = _reset_on_change(
-                lateral, out.error, run_lat, factor * DEFAULT_EPS_MIN_LATERAL, settings
+            lateral, out = update_scaled(
+                lateral, phi_lat, float(y_lat), settings.lateral_algorithm, scale[1]
             )
+            lateral, run_lat = _reset_on_change(
+                lateral, out.error, run_lat, factor * calibrated[1] * scale[1], settings
+            )
+            if adaptive and math.isfinite(out.error):
+                new_floor[1] += alpha * (min(abs(out.error), factor * floor[1]) - floor[1])
         runs = np.array([run_yaw, run_lat], dtype=np.int64)
+        floor = new_floor
     new = StructuredState(
         lines=tuple(lines),
         yaw=yaw,
@@ -664,6 +690,7 @@ def structured_step(
         body=int(not math.isnan(sample.axle_position_m)),
         last_valid=state.last_valid,
         change_runs=runs,
+        noise_floor=floor,
     )
     estimate = estimate_of(new, settings)
     if estimate.valid:
@@ -827,6 +854,7 @@ class StructuredEstimator:
             "body": s.body,
             "last_valid": s.last_valid.copy(),
             "change_runs": s.change_runs.copy(),
+            "noise_floor": s.noise_floor.copy(),
         }
         return out
 
@@ -865,6 +893,7 @@ class StructuredEstimator:
             body=int(state["body"]),
             last_valid=arrays["last_valid"],
             change_runs=arrays["change_runs"],
+            noise_floor=arrays["noise_floor"],
         )
         self._estimate = estimate_of(self._state, self._settings)
 
@@ -885,6 +914,7 @@ _ESTIMATOR_FIELDS = {
     "hold_implausible",
     "change_reset_samples",
     "change_reset_factor",
+    "noise_floor_time_s",
 }
 _THRESHOLDS = ("eps_min_yaw", "kappa_yaw", "eps_min_lateral", "kappa_lateral")
 #: trace(P) bound of the registry's settings: ten times trace(P0), as for the LIF estimators.
@@ -1000,3 +1030,16 @@ def structured_vff_fast(*, vehicle: VehicleParams, sample_rate_hz: float, **over
     return structured_estimator(
         LaeVffSettings, vehicle=vehicle, sample_rate_hz=sample_rate_hz, **settings
     )
+
+
+#: ``structured-vff-adaptive``: time constant of the noise floor its thresholds follow.
+ADAPTIVE_NOISE_FLOOR_S = 5.0
+
+
+def structured_vff_adaptive(*, vehicle: VehicleParams, sample_rate_hz: float, **overrides: Any):
+    """``structured-vff-fast`` whose thresholds follow the noise floor of the data
+    (``noise_floor_time_s`` = :data:`ADAPTIVE_NOISE_FLOOR_S`) instead of the fixed calibration
+    for the default sensor noise."""
+    settings = {"noise_floor_time_s": ADAPTIVE_NOISE_FLOOR_S}
+    settings.update(overrides)
+    return structured_vff_fast(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **settings)

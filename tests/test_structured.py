@@ -21,7 +21,14 @@ from railsim.simulate import simulate
 from replay.run import replay_log
 
 VEHICLE = VehicleParams()
-NAMES = ("structured-lse", "structured-lae", "structured-vff", "structured-vff-fast", "ekf")
+NAMES = (
+    "structured-lse",
+    "structured-lae",
+    "structured-vff",
+    "structured-vff-fast",
+    "structured-vff-adaptive",
+    "ekf",
+)
 
 
 def scaled_noise(k: float) -> SensorNoise:
@@ -369,3 +376,25 @@ def test_covariance_resetting_after_a_step_speeds_the_conicity_up():
         else:
             assert yaw.covariance_resets == 0
     assert errors[0] < 0.5 * errors[1], errors
+
+
+def test_adaptive_thresholds_follow_the_noise_floor(oracle_runs):
+    # the noise floor ε̂ of each regression starts at the calibrated mean |ε| (default noise)
+    # and follows the data: ten times the noise raises it, and the fixed-threshold variant
+    # keeps its calibration
+    floors = {}
+    for k in (1.0, 10.0):
+        est = estimators.create(
+            "structured-vff-adaptive", vehicle=VEHICLE, sample_rate_hz=300.0
+        )
+        for sample in samples(oracle_runs[k]):
+            est.update(sample)
+        floors[k] = est.get_state()["noise_floor"]
+        assert np.all(np.isfinite(est.theta_yaw)) and np.all(np.isfinite(est.theta_lateral))
+    calibrated = np.array([S.DEFAULT_EPS_MIN_YAW, S.DEFAULT_EPS_MIN_LATERAL])
+    assert np.all(floors[10.0] > 3.0 * floors[1.0])
+    assert np.all(np.abs(floors[1.0] / calibrated - 1.0) < 0.5)
+    fixed = estimators.create("structured-vff-fast", vehicle=VEHICLE, sample_rate_hz=300.0)
+    for sample in samples(oracle_runs[10.0])[:600]:
+        fixed.update(sample)
+    np.testing.assert_array_equal(fixed.get_state()["noise_floor"], calibrated)
