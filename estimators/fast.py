@@ -97,6 +97,8 @@ def lif_estimator_run(
     theta_scale: np.ndarray,
     known_b: bool,
     out: np.ndarray,
+    snapshot_every: int,
+    snapshots: np.ndarray,
 ) -> None:
     """Run N samples; state arrays (lines, θ̃, P, counters) are updated in place.
 
@@ -116,6 +118,9 @@ def lif_estimator_run(
     theta_scale : (8,) c, θ = θ̃ c.
     known_b : the ``"known"`` b normalisation.
     out : (N, 5) estimates after each sample (``valid`` as 0.0 / 1.0).
+    snapshot_every, snapshots : when ``snapshot_every`` > 0, P after every sample whose
+        1-based index (counted from the first sample ever) is a multiple of it goes to
+        ``snapshots[j]``, j = 0, 1, … in order (the caller sizes it).
     """
     kind, mu_slow, mu_fast, kappa, eps_min, exponent, trace_max, p_reset = algorithm
     mass, inertia, half_gauge, radius, speed, damping = vehicle
@@ -126,6 +131,7 @@ def lif_estimator_run(
     new_theta = np.empty(8)
     new_P = np.empty((8, 8))
     work = np.empty((8, 8))
+    j_snap = 0
     for k in range(yaw_rate.size):
         _push(yaw_line, yaw_rate[k], yaw_taps, yaw_out)
         _push(torque_line, torque[k], torque_taps, torque_out)
@@ -160,3 +166,6 @@ def lif_estimator_run(
         )
         ready = sample > warmup and counters[1] >= min_updates
         out[k, 4] = 1.0 if (ok and ready) else 0.0
+        if snapshot_every > 0 and sample % snapshot_every == 0:
+            snapshots[j_snap] = P
+            j_snap += 1

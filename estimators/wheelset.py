@@ -417,6 +417,21 @@ def information_diagnostics(P: np.ndarray) -> dict[str, float]:
     return {"condition_number": float(eig[-1] / eig[0]), "min_information": float(1.0 / eig[-1])}
 
 
+def information_diagnostics_many(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`information_diagnostics` of a stack of P, (M, n, n): (condition_number,
+    min_information), arrays of (M,), with the same conventions (inf and 0 where a P is not
+    positive definite)."""
+    P = np.asarray(P, dtype=float)
+    if P.shape[0] == 0:
+        return np.empty(0), np.empty(0)
+    eig = np.linalg.eigvalsh(0.5 * (P + np.swapaxes(P, -1, -2)))
+    good = np.all(np.isfinite(eig), axis=-1) & (eig[:, 0] > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = np.where(good, eig[:, -1] / eig[:, 0], np.inf)
+        info = np.where(good, 1.0 / eig[:, -1], 0.0)
+    return cond, info
+
+
 class ContactEstimates(NamedTuple):
     """Estimates for a block of samples (:meth:`LifEstimator.update_many`), arrays of (N,)."""
 
@@ -512,10 +527,17 @@ class LifEstimator:
             self._constant_args = args
         return args
 
-    def _run(self, yaw: np.ndarray, torque: np.ndarray) -> np.ndarray:
-        """N samples through the compiled kernel; (N, 5) estimates after each."""
+    def _run(
+        self, yaw: np.ndarray, torque: np.ndarray, snapshot_every: int = 0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """N samples through the compiled kernel: (N, 5) estimates after each, and the P
+        snapshots (see :func:`~estimators.fast.lif_estimator_run`)."""
         yaw_taps, torque_taps, weight, s_y, algorithm, vehicle, c, known_b = self._kernel_args()
         out = np.empty((yaw.size, 5))
+        n_snap = 0
+        if snapshot_every > 0:
+            n_snap = (self._samples + yaw.size) // snapshot_every - self._samples // snapshot_every
+        snapshots = np.empty((n_snap, *self._P.shape))
         lif_estimator_run(
             yaw,
             torque,
@@ -536,16 +558,18 @@ class LifEstimator:
             c,
             known_b,
             out,
+            snapshot_every,
+            snapshots,
         )
         self._samples += yaw.size
-        return out
+        return out, snapshots
 
     def update(self, sample: WheelsetSample) -> ContactEstimate:
         """Take one sample; return the current estimate."""
         out = self._run(
             np.array([sample.yaw_rate_rad_s], dtype=float),
             np.array([sample.torque_N_m], dtype=float),
-        )[0]
+        )[0][0]
         self._estimate = ContactEstimate(
             float(out[0]), float(out[1]), float(out[2]), float(out[3]), bool(out[4])
         )
@@ -562,6 +586,20 @@ class LifEstimator:
         -------
         :class:`ContactEstimates`, the estimate after each sample.
         """
+        return self.update_block(yaw_rate_rad_s, torque_N_m)[0]
+
+    def update_block(
+        self, yaw_rate_rad_s: np.ndarray, torque_N_m: np.ndarray, snapshot_every: int = 0
+    ) -> tuple[ContactEstimates, np.ndarray]:
+        """:meth:`update_many`, and P after every sample whose index (counted from the first
+        sample since :meth:`reset`, 1-based) is a multiple of ``snapshot_every`` (> 0): what
+        the replay needs for the identifiability at each re-design, without a call per block.
+
+        Returns
+        -------
+        (estimates, snapshots) : snapshots of shape (M, 8, 8), M = 0 when ``snapshot_every``
+        is 0.
+        """
         yaw = np.asarray(yaw_rate_rad_s, dtype=float).reshape(-1)
         torque = np.asarray(torque_N_m, dtype=float).reshape(-1)
         if yaw.shape != torque.shape:
@@ -570,13 +608,18 @@ class LifEstimator:
             )
         if yaw.size == 0:
             empty = np.empty(0)
-            return ContactEstimates(empty, empty, empty, empty, np.empty(0, dtype=bool))
-        out = self._run(np.ascontiguousarray(yaw), np.ascontiguousarray(torque))
+            return ContactEstimates(empty, empty, empty, empty, np.empty(0, dtype=bool)), np.empty(
+                (0, *self._P.shape)
+            )
+        out, snapshots = self._run(
+            np.ascontiguousarray(yaw), np.ascontiguousarray(torque), int(snapshot_every)
+        )
         last = out[-1]
         self._estimate = ContactEstimate(
             float(last[0]), float(last[1]), float(last[2]), float(last[3]), bool(last[4])
         )
-        return ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] > 0.5)
+        estimates = ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] > 0.5)
+        return estimates, snapshots
 
     @property
     def estimate(self) -> ContactEstimate:

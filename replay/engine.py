@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from estimators.base import WheelsetSample
+from estimators.base import ContactEstimate, WheelsetSample
 from estimators.selftuning import (
     DEFAULT_REDESIGN_HZ,
     EstimatorBank,
@@ -25,6 +25,7 @@ from estimators.selftuning import (
     axle_positions,
     redesign_every,
 )
+from estimators.wheelset import information_diagnostics_many
 from railsim.control import GainGuard, LqrWeights
 from railsim.params import NOMINAL_CONTACT, VehicleParams
 from replay.reader import Streams
@@ -83,6 +84,30 @@ def measured_state(streams: Streams) -> np.ndarray:
             key = f"{g}.{s}"
             cols.append(streams.signals.get(key, np.full(len(streams.t_ns), np.nan)))
     return np.column_stack(cols)
+
+
+def self_paced(
+    bank, scheduler, guard, samples, est, gains, implied, diag, z_all
+) -> list[tuple[int, str]]:
+    """The per-sample path (estimators without ``update_block``): each sample through the
+    bank, a re-design on every re-design sample. Fills the arrays in place and returns the
+    refusals as (sample index, message)."""
+    held = np.full((est.shape[0], 2), np.nan)
+    queued = []
+    for k, per_wheelset in enumerate(samples):
+        K = guard.K
+        gains[k] = K
+        implied[k] = -(K @ z_all[k])
+        estimates = bank.update(per_wheelset)
+        for i, x in enumerate(estimates):
+            est[i, k] = x
+        outcome = scheduler.after_sample(estimates)
+        if outcome is not None:
+            held = np.array(bank.diagnostics())
+            if not outcome[0] and outcome[1] != "estimate not valid":
+                queued.append((k, f"gain refused: {outcome[1]}; last good gain kept"))
+        diag[:, k] = held
+    return queued
 
 
 def replay_streams(
@@ -165,54 +190,70 @@ def replay_streams(
         implied = np.empty((N, n_u))
         # identifiability at the re-design rate, held between re-designs
         diag = np.full((len(ws_list), N, 2), np.nan)
-        held = np.full((len(ws_list), 2), np.nan)
-        blockwise = all(hasattr(e, "update_many") for e in bank.estimators.values())
-        if not blockwise and samples is None:
-            samples = per_sample_inputs()
-        # Between two re-design samples the gain is constant: a block-capable estimator takes
-        # the whole block at once (the same numbers as sample by sample), the others one
-        # sample at a time; the scheduler sees the last estimate of each block.
-        b = 0
-        while b < N:
-            e = min(N, b + every - scheduler.samples % every)
-            K = guard.K
-            gains[b:e] = K
-            implied[b:e] = -(z_all[b:e] @ K.T)
-            if blockwise:
-                for i, ws in enumerate(ws_list):
-                    out = bank.estimators[ws].update_many(
-                        per_ws[ws]["yaw_rate"][b:e], per_ws[ws]["torque"][b:e]
+        blockwise = all(hasattr(e, "update_block") for e in bank.estimators.values())
+        if blockwise:
+            # The estimators see only the recorded samples, never the gain: a block-capable
+            # estimator takes the whole stream in one call (the same numbers as sample by
+            # sample), with P at every re-design sample; the scheduler then visits the
+            # re-design samples only.
+            snap_diag = []
+            for i, ws in enumerate(ws_list):
+                out, snaps = bank.estimators[ws].update_block(
+                    per_ws[ws]["yaw_rate"], per_ws[ws]["torque"], snapshot_every=every
+                )
+                est[i] = np.column_stack(out)
+                snap_diag.append(information_diagnostics_many(snaps))
+            b = 0
+            for j, r in enumerate(range(every - 1, N, every)):
+                K = guard.K
+                gains[b : r + 1] = K
+                implied[b : r + 1] = -(z_all[b : r + 1] @ K.T)
+                estimates = tuple(
+                    ContactEstimate(*(float(v) for v in est[i, r, :4]), bool(est[i, r, 4]))
+                    for i in range(len(ws_list))
+                )
+                scheduler.samples = r
+                outcome = scheduler.after_sample(estimates)
+                for i in range(len(ws_list)):
+                    diag[i, r] = (snap_diag[i][0][j], snap_diag[i][1][j])
+                    if b > 0:
+                        diag[i, b:r] = diag[i, b - 1]
+                if not outcome[0] and outcome[1] != "estimate not valid":
+                    events.append(
+                        {
+                            "t_ns": int(streams.t_ns[r]),
+                            "kind": "guard",
+                            "wheelset": None,
+                            "estimator": name,
+                            "message": f"{name}: gain refused: {outcome[1]}; last good gain kept",
+                        }
                     )
-                    est[i, b:e] = np.column_stack(out)
-                estimates = bank.estimates
-                scheduler.samples += e - b - 1
-            else:
-                for k in range(b, e - 1):
-                    for i, x in enumerate(bank.update(samples[k])):
-                        est[i, k] = x
-                    scheduler.samples += 1
-                estimates = bank.update(samples[e - 1])
-                for i, x in enumerate(estimates):
-                    est[i, e - 1] = x
-            outcome = scheduler.after_sample(estimates)
-            if outcome is not None:
-                held = np.array(bank.diagnostics())
-            diag[:, e - 1] = held
-            if e - 1 > b:
-                diag[:, b : e - 1] = diag[:, b - 1 : b] if b > 0 else np.nan
-            if outcome is not None and not outcome[0] and outcome[1] != "estimate not valid":
+                if progress is not None and (r + 1) // 30000 > b // 30000:
+                    progress(e_i * N + r + 1, len(settings.estimators) * N)
+                b = r + 1
+            if b < N:
+                K = guard.K
+                gains[b:] = K
+                implied[b:] = -(z_all[b:] @ K.T)
+                if b > 0:
+                    diag[:, b:] = diag[:, b - 1 : b]
+                scheduler.samples = N
+        else:
+            if samples is None:
+                samples = per_sample_inputs()
+            refusals = self_paced(bank, scheduler, guard, samples, est, gains, implied, diag, z_all)
+            for k, message in refusals:
                 events.append(
                     {
-                        "t_ns": int(streams.t_ns[e - 1]),
+                        "t_ns": int(streams.t_ns[k]),
                         "kind": "guard",
                         "wheelset": None,
                         "estimator": name,
-                        "message": f"{name}: gain refused: {outcome[1]}; last good gain kept",
+                        "message": f"{name}: {message}",
                     }
                 )
-            if progress is not None and (e // 3000) > (b // 3000):
-                progress(e_i * N + e, len(settings.estimators) * N)
-            b = e
+            if progress is not None:
+                progress((e_i + 1) * N, len(settings.estimators) * N)
         for i, ws in enumerate(ws_list):
             cols: dict[str, Any] = {
                 "t_s": t_s,
