@@ -123,6 +123,10 @@ def lif_estimator_run(
         ``snapshots[j]``, j = 0, 1, … in order (the caller sizes it).
     """
     kind, mu_slow, mu_fast, kappa, eps_min, exponent, trace_max, p_reset = algorithm
+    # γ = μ^T once per block instead of once per sample: passed as μ with the exponent 1, for
+    # which pow returns its argument exactly, so the numbers do not change
+    gamma_slow = mu_slow**exponent
+    gamma_fast = mu_fast**exponent
     mass, inertia, half_gauge, radius, speed, damping = vehicle
     yaw_out = np.empty(yaw_taps.shape[0])
     torque_out = np.empty(torque_taps.shape[0])
@@ -149,11 +153,11 @@ def lif_estimator_run(
                 phi,
                 yaw_out[0] / output_scale,
                 kind,
-                mu_slow,
-                mu_fast,
+                gamma_slow,
+                gamma_fast,
                 kappa,
                 eps_min,
-                exponent,
+                1.0,
                 trace_max,
                 p_reset,
                 g,
