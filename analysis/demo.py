@@ -7,13 +7,14 @@ from pathlib import Path
 
 import polars as pl
 
-DEMO_ESTIMATORS = ("lse", "lae", "lae-vff")
+#: the three paper estimators, and this project's structured estimator beside them.
+DEMO_ESTIMATORS = ("lse", "lae", "lae-vff", "structured-vff-fast")
 
 
 def run_demo(out_dir: str | Path = "out", quiet: bool = False, duration_s: float = 60.0) -> int:
     """One Model 2 run with the self-tuning LQR (LAE+VFF) on Variation A, recorded, replayed
-    through the three paper estimators, with a Rerun recording, the estimates table, a
-    one-run report and a figure in ``out_dir``."""
+    through the three paper estimators and ``structured-vff-fast``, with a Rerun recording,
+    the estimates table, a one-run report and a figure in ``out_dir``."""
     from analysis.figures import plot_traces
     from analysis.metrics import run_metrics
     from railsim.controllers import make_controller
@@ -68,7 +69,8 @@ def run_demo(out_dir: str | Path = "out", quiet: bool = False, duration_s: float
     report.write_text(
         "# railsim demo: one Model 2 run, Variation A\n\n"
         f"Self-tuning LQR driven by LAE+VFF, {duration_s:g} s at 300 Hz, seed 1; replayed through "
-        "the three paper estimators. MAPE (Λ) and steady-state error in % (docs/metrics.md).\n\n"
+        "the three paper estimators and this project's structured-vff-fast "
+        "(docs/structured.md). MAPE (Λ) and steady-state error in % (docs/metrics.md).\n\n"
         + body
         + "\n\nLQR guard during the replay:\n\n"
         + "\n".join(f"- {g}" for g in guard)

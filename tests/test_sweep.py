@@ -47,8 +47,9 @@ def test_dask_local_cluster_gives_the_same_results():
     distributed = pytest.importorskip("distributed")
     exp = loads_experiment(SMALL, "small.toml")
     local = run_sweep(exp, workers=1)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  host="127.0.0.1", dashboard_address=None) as cluster:
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
         dask = run_sweep(exp, scheduler=cluster.scheduler_address)
     assert not dask.failures
     assert_frame_equal(dask.run_metrics, local.run_metrics)
@@ -78,17 +79,33 @@ def test_report_writes_every_cell_of_tables_2_to_5_beside_the_paper(tmp_path):
         assert f"## {table}" in text
     summary = pl.read_csv(tmp_path / "summary.csv")
     assert summary.columns == [
-        "table", "estimator", "model", "variation", "track", "wheelset", "fs_hz", "lf",
-        "parameter", "runs", "e_m_pct", "steady_state_pct", "paper_e_m_pct",
+        "table",
+        "estimator",
+        "model",
+        "variation",
+        "track",
+        "wheelset",
+        "fs_hz",
+        "lf",
+        "parameter",
+        "runs",
+        "e_m_pct",
+        "steady_state_pct",
+        "paper_e_m_pct",
         "paper_steady_state_pct",
     ]
     # every published number has a row with our value beside it
     paper = paper_values()
     assert summary["paper_e_m_pct"].drop_nulls().len() >= paper["e_m_pct"].drop_nulls().len()
     assert summary["e_m_pct"].null_count() == 0
-    for name in ("run_metrics.csv", "run_metrics.parquet", "figure3_profiles.png",
-                 "figure4_table4_variation_A.png", "figure6_table5_models.png",
-                 "beyond_model2_curved_variation_A.png"):
+    for name in (
+        "run_metrics.csv",
+        "run_metrics.parquet",
+        "figure3_profiles.png",
+        "figure4_table4_variation_A.png",
+        "figure6_table5_models.png",
+        "beyond_model2_curved_variation_A.png",
+    ):
         assert (tmp_path / name).exists(), name
     assert "## Beyond the paper: paper estimators vs structured estimators" in text
     assert "## Identifiability" in text
@@ -134,3 +151,28 @@ def test_per_run_diagnostics_do_not_split_the_cells():
     # one row per cell, wheelset and parameter, over both seeds
     assert (cells["runs"] == 2).all()
     assert cells.select("cell", "wheelset", "parameter").is_unique().all()
+
+
+def test_demo_writes_every_output_and_the_structured_estimator_tracks(tmp_path):
+    from analysis.demo import DEMO_ESTIMATORS, run_demo
+
+    assert run_demo(tmp_path, quiet=True, duration_s=8.0) == 0
+    for name in (
+        "demo.mcap",
+        "demo.rrd",
+        "demo_estimates.parquet",
+        "demo_report.md",
+        "demo_estimates.png",
+    ):
+        assert (tmp_path / name).stat().st_size > 0, name
+    table = pl.read_parquet(tmp_path / "demo_estimates.parquet")
+    assert set(table["estimator"]) == set(DEMO_ESTIMATORS)
+    report = (tmp_path / "demo_report.md").read_text()
+    assert all(est in report for est in DEMO_ESTIMATORS)
+    # the structured estimator follows the truth on both wheelsets: the settled second
+    # half of the third segment (Variation A over 8 s: steps at 2, 4 and 6 s)
+    late = table.filter(
+        (pl.col("estimator") == "structured-vff-fast") & pl.col("t_s").is_between(5.0, 5.99)
+    )
+    error = ((late["f_wheel_hat_N"] - late["f11_N"]).abs() / late["f11_N"]).mean()
+    assert error < 0.05  # measured 2.8 % (1 s of data, 1 s after the start of the segment)
