@@ -1533,6 +1533,15 @@ def _read(
     return {topic: _concatenate(topic, parts[topic], fields[topic]) for topic in names}
 
 
+def log_topics(path: str | os.PathLike) -> tuple[list[str], int | None]:
+    """The topics of a log and its earliest log time, cheaply: from the summary of a complete
+    file (no message is decoded), from one scan of a truncated one. What
+    :func:`log_info` gives in full; the readers' errors (:class:`LogError`) apply."""
+    with _Log(path, keep=lambda topic: False) as log:
+        topics = [channel.topic for channel, _ in log.channels.values()]
+        return topics, log.start_ns
+
+
 def read_log(
     path: str | os.PathLike,
     *,

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from railsim.recording import LogError, log_info, read_log
+from railsim.recording import LogError, log_topics, read_log
 
 WHEELSET_SIGNALS = {
     "yaw_rate": ("yaw_rate", "yaw_rate_rad_s"),
@@ -189,11 +189,10 @@ def read_streams(
         mapped topic or field is not there, the clock is not usable, or nothing is left.
     LogError : the file is not a readable log.
     """
-    info = log_info(path)
-    topics = [c["topic"] for c in info["channels"]]
-    if not topics or info.get("start_ns") is None:
+    topics, start = log_topics(path)
+    if not topics or start is None:
         raise ReplayInputError(f"{path}: the log holds no samples")
-    t0 = int(info["start_ns"])
+    t0 = int(start)
     sources = default_sources(topics)
     for key, src in (mapping or {}).items():
         if src.topic not in topics:

@@ -525,7 +525,8 @@ FAULTS = {
     "flip in chunk length": {
         "info": (1, "error: .*damaged at byte \\d+: chunk record of \\d+ bytes runs past the end"),
         "export": (1, "error: .*damaged at byte \\d+: the chunk index does not point at a chunk"),
-        "replay": (1, "error: .*damaged at byte \\d+: chunk record of \\d+ bytes runs past"),
+        # replay reads through the index, as export does
+        "replay": (1, "error: .*damaged at byte \\d+: the chunk index does not point at a chunk"),
         "recover": (0, "warning: .*bytes skipped after damaged records"),
     },
     "flip in message index": {
