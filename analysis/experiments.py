@@ -64,6 +64,7 @@ STRUCTURED_ESTIMATORS: tuple[str, ...] = (
     "structured-lae",
     "structured-vff",
     "structured-vff-fast",
+    "structured-vff-adaptive",
 )
 #: registry names accepted by default (a user's file may pass the registry's names).
 KNOWN_ESTIMATORS: tuple[str, ...] = (*PAPER_ESTIMATORS, *STRUCTURED_ESTIMATORS, "ekf")
