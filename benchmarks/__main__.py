@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from benchmarks import bench_end_to_end, bench_estimator, bench_lqr, bench_simulate, common
@@ -56,10 +57,16 @@ def main(argv: list[str] | None = None) -> int:
         + ", ".join(f"{k} {v}" for k, v in versions.items())
         + ". Written by `make bench` (`python -m benchmarks`).",
         "",
+        f"Load average at the end: {', '.join(f'{v:.2f}' for v in os.getloadavg())} "
+        f"(on {os.cpu_count()} cores; above 1 the other core was busy, and the numbers are "
+        "lower than an idle machine gives).",
+        "",
     ]
+    if args.skip_report and "end_to_end" in args.only:
+        header += ["`railsim report paper` was not run (`--skip-report`).", ""]
     if not args.smoke:
         with open("benchmarks/results.md", "w") as f:
-            f.write("\n".join(header) + "\n\n".join(sections) + "\n")
+            f.write("\n".join(header) + "\n" + "\n\n".join(sections) + "\n")
         results = {key: headline.get(key) for key in HEADLINE_KEYS}
         results |= {k: v for k, v in headline.items() if k not in results}
         results |= {"machine": common.machine(), "versions": versions, "date": common.today()}
