@@ -97,11 +97,22 @@ def _apply_params(settings, overrides: Sequence[str]):
     return settings
 
 
+def _parse_faults(specs: Sequence[str]) -> tuple:
+    """``--fault KIND:CHANNEL:KEY=VALUE,...`` (repeatable) as :mod:`railsim.faults` faults."""
+    from railsim.faults import parse_spec
+
+    try:
+        return tuple(parse_spec(text) for text in specs)
+    except ValueError as exc:
+        raise UsageError(f"--fault: {exc}") from None
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from railsim.controllers import make_controller
     from railsim.params import ContactParams, RunSettings, SensorNoise
     from railsim.run import record_run, summary
 
+    fault_list = _parse_faults(args.fault)
     try:
         settings = RunSettings(
             model=args.model,
@@ -111,6 +122,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             seed=args.seed,
             sample_rate_hz=args.fs,
             internal_rate_hz=args.internal_rate if args.internal_rate else args.fs * 10,
+            faults=fault_list,
         )
         if args.noise_free:
             settings = _dc_replace(settings, noise=SensorNoise.none())
@@ -153,6 +165,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             f"controller {args.controller}, seed {settings.seed}"
         )
         print("  " + ", ".join(f"{k} {v:.3g}" for k, v in stats.items()))
+        if settings.faults:
+            from railsim.faults import to_spec
+
+            changed = ", ".join(
+                f"{to_spec(f)} {n}"
+                for f, n in zip(settings.faults, result.fault_samples, strict=True)
+            )
+            print(f"  samples changed by faults: {changed}")
+            print(f"  torque commands not applied (not finite): {int(result.held_commands.sum())}")
         print(f"  look at it: railsim info {args.out}")
     return 0
 
@@ -433,6 +454,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="KEY=VALUE",
         help="override a setting, e.g. vehicle.wheelset.mass_kg=1300 (repeatable)",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="inject a fault (repeatable): KIND:CHANNEL:KEY=VALUE,... with KIND dropout "
+        "(start, end), spike (rate, size, start, end), stuck (start, end), bias (value, start, "
+        "end) or saturation (limit, start, end); CHANNEL front|rear|body.lateral_velocity|"
+        "lateral_displacement|yaw_rate|yaw_angle, or torque|front.torque|rear.torque for "
+        "saturation; e.g. dropout:front.yaw_rate:start=10,end=12",
     )
     p.add_argument("--out", required=True, metavar="RUN.mcap")
     p.add_argument("--quiet", action="store_true")

@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
+from railsim.faults import Fault, check_faults
+
 #: Operating speed stated in the paper (about 300 km/h).
 PAPER_SPEED_M_S = 83.0
 #: Ranges of the true parameters stated in the paper's text.
@@ -274,6 +276,7 @@ class RunSettings:
         the plant re-discretised; steps (Variation A) are applied at their exact sample.
     block_s : samples are handed to the sink in blocks of this length (the recorder writes one
         message per topic and block).
+    faults : sensor and actuator faults injected into the run (:mod:`railsim.faults`).
     """
 
     model: int = 1
@@ -289,6 +292,7 @@ class RunSettings:
     track_settings: TrackSettings = field(default_factory=TrackSettings)
     curve: CurveSettings = field(default_factory=CurveSettings)
     noise: SensorNoise = field(default_factory=SensorNoise)
+    faults: tuple[Fault, ...] = ()
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -323,6 +327,7 @@ class RunSettings:
             raise ValueError(
                 f"RunSettings.duration_s ({self.duration_s}) gives fewer than 2 samples"
             )
+        check_faults(self.faults, self.model, self.duration_s)
 
     @property
     def oversample(self) -> int:

@@ -18,8 +18,12 @@ from railsim.simulate import RunResult, simulate
 
 
 def settings_dict(settings: RunSettings) -> dict[str, Any]:
-    """Every setting and parameter, nested as in the dataclasses."""
-    return dataclasses.asdict(settings)
+    """Every setting and parameter, nested as in the dataclasses (each fault with its kind)."""
+    from railsim import faults
+
+    d = dataclasses.asdict(settings)
+    d["faults"] = [faults.to_dict(f) for f in settings.faults]
+    return d
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, str]:
@@ -36,7 +40,7 @@ def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, str]:
 
 def settings_from_dict(d: dict[str, Any]) -> RunSettings:
     """Inverse of :func:`settings_dict` (for a configuration read back from a log)."""
-    from railsim import params
+    from railsim import faults, params
 
     def build(cls: type, values: dict[str, Any]) -> Any:
         kwargs = {}
@@ -44,6 +48,9 @@ def settings_from_dict(d: dict[str, Any]) -> RunSettings:
             if f.name not in values:
                 continue
             v = values[f.name]
+            if f.name == "faults" and cls is RunSettings:
+                kwargs["faults"] = tuple(faults.from_dict(x) for x in v)
+                continue
             sub = {
                 "vehicle": params.VehicleParams,
                 "wheelset": params.WheelsetParams,

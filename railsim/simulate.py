@@ -14,6 +14,17 @@ matrix-vector product, the sensor read-out and the controller call.
 
 Everything random comes from one :class:`numpy.random.Generator` seeded with the run's seed:
 the track irregularity first, then the sensor noise, so the same settings give the same run.
+The spikes of a fault come from a stream of their own (:func:`railsim.faults.fault_rng`).
+
+Sensing and actuation
+---------------------
+At sample k the controller sees ``z_k = x_k[stab] + n_k`` with the faults of
+:mod:`railsim.faults` applied (dropout, spikes and bias are folded into ``n``; a stuck
+channel repeats its previous value), and returns the command ``u_cmd,k``. The actuator holds
+the applied torque over the sample: a non-finite command (``u = −K z`` of a NaN reading) is
+not applied and the previous applied torque is held instead; then a torque saturation clips
+it to ``±limit``. The controller is given the applied torque of the previous sample. Both
+loops, the compiled one and the Python one, do exactly this.
 """
 
 from __future__ import annotations
@@ -26,7 +37,7 @@ import numba
 import numpy as np
 import scipy.linalg
 
-from railsim import scenarios, track
+from railsim import faults, scenarios, track
 from railsim.controllers import Controller, Event
 from railsim.models import (
     BODY_OFFSET,
@@ -61,11 +72,16 @@ class RunResult:
     x : (N, n) true state at each sample.
     z : (N, n_s) measured stabilisable state (what the controller saw).
     u : (N, n_u) torque applied over [t_k, t_k + T).
+    u_command : (N, n_u) torque commanded by the controller (differs from ``u`` only under a
+        torque saturation, or where the command was not finite and the last torque was held).
     truth : (N, n_ws, 3) true f11_N, f22_N, conicity of each wheelset.
     track_velocity : (N, n_ws) mean track lateral velocity over the sample (m/s).
     curve : (N, n_ws, 2) curvature (1/m) and cant (rad) at each wheelset.
     records : controller channels, topic -> (N, n_fields).
-    events : controller events.
+    events : controller events, then the fault and actuator events, block by block.
+    fault_samples : (n_faults,) samples each fault of ``settings.faults`` changed: dropped,
+        spiked, held or biased readings, clipped torques.
+    held_commands : (n_u,) samples at which a non-finite command was not applied.
     """
 
     settings: RunSettings
@@ -77,8 +93,11 @@ class RunResult:
     truth: np.ndarray
     track_velocity: np.ndarray
     curve: np.ndarray
+    u_command: np.ndarray
     records: dict[str, np.ndarray] = field(default_factory=dict)
     events: list[Event] = field(default_factory=list)
+    fault_samples: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    held_commands: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
     def wheelset_index(self, wheelset: str) -> int:
         return self.settings.wheelsets.index(wheelset)
@@ -244,11 +263,19 @@ def simulate(
     starts, values = contact_schedule(settings)
     ends = np.append(starts[1:], N)
 
-    # Sensor noise (drawn second).
+    # Sensor noise (drawn second), with the additive sensor faults folded in.
     plant0 = build_model(model, vehicle, _contacts(values[0]))
     stab = np.asarray(plant0.stabilisable)
     sigma = _noise_vector(settings, len(stab))
     noise = rng.standard_normal((N, len(stab))) * sigma
+    plan = faults.plan(
+        settings.faults,
+        noise,
+        sample_rate_hz=settings.sample_rate_hz,
+        seed=settings.seed,
+        z_index=_z_index(settings),
+        u_index={ws: i for i, ws in enumerate(settings.wheelsets)},
+    )
 
     n = plant0.n_states
     x = np.zeros(n)
@@ -258,12 +285,17 @@ def simulate(
     X = np.empty((N, n))
     Z = np.empty((N, len(stab)))
     U = np.empty((N, n_u))
+    U_cmd = np.empty((N, n_u))
     truth = np.empty((N, n_ws, 3))
     controller.start(settings)
     records = {ch.topic: np.empty((N, len(ch.fields))) for ch in controller.channels}
     events: list[Event] = []
     writer = _BlockWriter(settings, controller, sink) if sink is not None else None
+    notes = _FaultEvents(settings, plan, n_u)
     u = np.zeros(n_u)
+    z_last = np.zeros(len(stab))  # the reading of the previous sample (a stuck channel's)
+    clipped = np.zeros(len(plan.limits), dtype=np.int64)
+    held = np.zeros(n_u, dtype=np.int64)
     block = max(1, round(settings.block_s * settings.sample_rate_hz))
     next_flush = block
 
@@ -281,27 +313,51 @@ def simulate(
             if gain is not None:
                 # compiled path: u = −K z until the next parameter change (oracle, nominal)
                 x, u = _fixed_gain_loop(
-                    x, Phi, Gamma_u, gain, stab, noise, exo, X, Z, U, s0, k, k_end
+                    x,
+                    u,
+                    z_last,
+                    Phi,
+                    Gamma_u,
+                    gain,
+                    stab,
+                    noise,
+                    exo,
+                    X,
+                    Z,
+                    U,
+                    U_cmd,
+                    plan.holds,
+                    plan.saturation,
+                    plan.limits,
+                    clipped,
+                    held,
+                    s0,
+                    k,
+                    k_end,
                 )
             else:
                 for j in range(k, k_end):
                     zk = x[stab] + noise[j]
-                    u = np.asarray(controller.step(j * T, zk, u), dtype=float).reshape(n_u)
+                    _hold(zk, z_last, plan.holds, j)
+                    command = np.asarray(controller.step(j * T, zk, u), dtype=float).reshape(n_u)
+                    u = _actuate(command, u, plan.saturation, plan.limits, clipped, held, j)
                     X[j] = x
                     Z[j] = zk
                     U[j] = u
+                    U_cmd[j] = command
+                    z_last[:] = zk
                     for topic, value in zip(records, controller.record(), strict=True):
                         records[topic][j] = value
                     # exact ZOH update over one sample
                     x = Phi @ x + Gamma_u @ u + exo[j - s0]
             k = k_end
             if k == next_flush or k == N:
-                new_events = controller.drain_events()
+                a = next_flush - block
+                new_events = controller.drain_events() + notes.between(a, k, U_cmd, clipped)
+                new_events.sort(key=lambda ev: ev.t_s)
                 events.extend(new_events)
                 if writer is not None:
-                    writer.flush(
-                        next_flush - block, k, X, Z, U, truth, irr, curve_int, records, new_events
-                    )
+                    writer.flush(a, k, X, Z, U, U_cmd, truth, irr, curve_int, records, new_events)
                 if progress is not None:
                     progress(k, N)
                 next_flush += block
@@ -309,6 +365,8 @@ def simulate(
     t_s = np.arange(N) * T
     track_velocity = irr.velocity_m_s[:, : N * M].reshape(n_ws, N, M).mean(axis=2).T
     curve = np.stack([np.column_stack([c[0][::M], c[1][::M]]) for c in curve_int], axis=1)[:N]
+    fault_samples = plan.changed.copy()
+    np.add.at(fault_samples, plan.saturation_fault, clipped)
     return RunResult(
         settings=settings,
         t_s=t_s,
@@ -319,8 +377,11 @@ def simulate(
         truth=truth,
         track_velocity=track_velocity,
         curve=curve,
+        u_command=U_cmd,
         records=records,
         events=events,
+        fault_samples=fault_samples,
+        held_commands=held,
     )
 
 
@@ -335,22 +396,72 @@ def fixed_gain(controller: Controller) -> np.ndarray | None:
 
 
 @numba.njit(cache=True)
-def _fixed_gain_loop(x, Phi, Gamma_u, K, stab, noise, exo, X, Z, U, s0, k0, k1):  # pragma: no cover
+def _hold(z, z_last, holds, k):  # pragma: no cover
+    """A stuck channel repeats its previous reading: ``z[i] = z_last[i]`` on ``a <= k < b``."""
+    for h in range(holds.shape[0]):
+        if holds[h, 1] <= k < holds[h, 2]:
+            z[holds[h, 0]] = z_last[holds[h, 0]]
+
+
+@numba.njit(cache=True)
+def _actuate(command, u_prev, saturation, limits, clipped, held, k):  # pragma: no cover
+    """The applied torque: a non-finite command holds the previous torque, then the clip."""
+    u = command.copy()
+    for r in range(u.shape[0]):
+        if not np.isfinite(u[r]):
+            u[r] = u_prev[r]
+            held[r] += 1
+    for s in range(saturation.shape[0]):
+        r = saturation[s, 0]
+        if saturation[s, 1] <= k < saturation[s, 2] and abs(u[r]) > limits[s]:
+            u[r] = limits[s] if u[r] > 0 else -limits[s]
+            clipped[s] += 1
+    return u
+
+
+@numba.njit(cache=True)
+def _fixed_gain_loop(
+    x,
+    u,
+    z_last,
+    Phi,
+    Gamma_u,
+    K,
+    stab,
+    noise,
+    exo,
+    X,
+    Z,
+    U,
+    U_cmd,
+    holds,
+    saturation,
+    limits,
+    clipped,
+    held,
+    s0,
+    k0,
+    k1,
+):  # pragma: no cover
     n, n_u, n_s = x.shape[0], K.shape[0], stab.shape[0]
     x = x.copy()
-    u = np.zeros(n_u)
+    command = np.empty(n_u)
     z = np.empty(n_s)
     for k in range(k0, k1):
         for i in range(n_s):
             z[i] = x[stab[i]] + noise[k, i]
+        _hold(z, z_last, holds, k)
         for r in range(n_u):
             acc = 0.0
             for i in range(n_s):
                 acc -= K[r, i] * z[i]
-            u[r] = acc
+            command[r] = acc
+        u = _actuate(command, u, saturation, limits, clipped, held, k)
         X[k] = x
         Z[k] = z
         U[k] = u
+        U_cmd[k] = command
+        z_last[:] = z
         xn = np.empty(n)
         for r in range(n):
             acc = exo[k - s0, r]
@@ -379,6 +490,84 @@ def _noise_vector(settings: RunSettings, n_s: int) -> np.ndarray:
     return np.array(per * (n_s // 4))
 
 
+def _z_index(settings: RunSettings) -> dict[str, int]:
+    """Fault channel name (``front.yaw_rate``) → index in the measured state z."""
+    offsets = {ws: WHEELSET_OFFSET[ws] for ws in settings.wheelsets}
+    if settings.model == 2:
+        offsets["body"] = BODY_OFFSET
+    return {
+        f"{part}.{signal}": o + j
+        for part, o in offsets.items()
+        for j, signal in enumerate(faults.SIGNALS)
+    }
+
+
+class _FaultEvents:
+    """The events of a run's faults (start, end) and of its actuator (commands not applied).
+
+    A fault has an event ``fault`` at its first active sample (``phase="start"``) and one at
+    the first sample after it (``phase="end"``, with the samples it changed), or at the last
+    sample of the run if it is still active then. A run of non-finite torque commands of a
+    wheelset has an event ``actuator`` at its first sample and one at the first finite command
+    after it.
+    """
+
+    def __init__(self, settings: RunSettings, plan: faults.FaultPlan, n_u: int) -> None:
+        self.settings, self.plan = settings, plan
+        N = settings.n_samples
+        marks = []
+        for j, (k0, k1) in enumerate(plan.windows):
+            marks.append((int(k0), j, "start"))
+            marks.append((min(int(k1), N - 1), j, "end"))
+        self.marks = sorted(marks)
+        self.not_applied_since = [-1] * n_u
+
+    def between(self, a: int, b: int, U_cmd: np.ndarray, clipped: np.ndarray) -> list[Event]:
+        """The events of the samples ``a <= k < b`` (after those samples ran)."""
+        s, plan, fs = self.settings, self.plan, self.settings.sample_rate_hz
+        out = []
+        for k, j, phase in self.marks:
+            if not a <= k < b:
+                continue
+            fault = s.faults[j]
+            part = fault.part if fault.part in s.wheelsets else None
+            extra: dict[str, float | str] = {
+                "fault": fault.kind,
+                "channel": fault.channel,
+                "phase": phase,
+                "spec": faults.to_spec(fault),
+            }
+            if phase == "start":
+                message = f"{fault.kind} on {fault.channel} starts"
+            else:
+                changed = int(plan.changed[j] + clipped[plan.saturation_fault == j].sum())
+                extra["samples"] = changed
+                ended = plan.windows[j][1] < s.n_samples
+                message = f"{fault.kind} on {fault.channel} " + (
+                    f"ends: {changed} samples changed"
+                    if ended
+                    else f"still active at the end of the run: {changed} samples changed"
+                )
+            out.append(Event(k / fs, "fault", message, part, extra))
+        for r, ws in enumerate(s.wheelsets):
+            bad = ~np.isfinite(U_cmd[a:b, r])
+            # samples whose command is finite where the previous one was not, or the reverse
+            before = np.concatenate(([self.not_applied_since[r] >= 0], bad[:-1]))
+            for c in np.flatnonzero(bad != before):
+                k = a + int(c)
+                if bad[c]:
+                    self.not_applied_since[r] = k
+                    message = "torque command not finite: the last applied torque is held"
+                    out.append(Event(k / fs, "actuator", message, ws, {"phase": "start"}))
+                else:
+                    n_held = k - self.not_applied_since[r]
+                    self.not_applied_since[r] = -1
+                    message = f"torque command finite again after {n_held} samples"
+                    extra = {"phase": "end", "samples": n_held}
+                    out.append(Event(k / fs, "actuator", message, ws, extra))
+        return out
+
+
 class _BlockWriter:
     """Hands each block of samples to the sink, topic by topic."""
 
@@ -392,6 +581,8 @@ class _BlockWriter:
                 f"/{ws}/states", ("lateral_velocity_m_s", "lateral_displacement_m", "yaw_angle_rad")
             )
             sink.add_topic(f"/{ws}/torque", ("torque_N_m",))
+            if settings.faults:
+                sink.add_topic(f"/{ws}/torque_command", ("commanded_torque_N_m",))
             sink.add_topic(f"/{ws}/track", ("track_irregularity_m", "track_velocity_m_s"))
             sink.add_topic(f"/{ws}/truth", ("f11_N", "f22_N", "conicity"))
             sink.add_topic(f"/{ws}/true_states", tuple(f"true_{f}" for f in STATE_FIELDS))
@@ -403,7 +594,7 @@ class _BlockWriter:
         for ch in controller.channels:
             sink.add_topic(ch.topic, ch.fields)
 
-    def flush(self, a, b, X, Z, U, truth, irr, curve_int, records, events) -> None:
+    def flush(self, a, b, X, Z, U, U_cmd, truth, irr, curve_int, records, events) -> None:
         s, sink, t = self.settings, self.sink, self.t_ns[a:b]
         M, n = s.oversample, X.shape[1]
         n_ws = len(s.wheelsets)
@@ -420,6 +611,8 @@ class _BlockWriter:
                 },
             )
             sink.write(f"/{ws}/torque", t, {"torque_N_m": U[a:b, i]})
+            if s.faults:
+                sink.write(f"/{ws}/torque_command", t, {"commanded_torque_N_m": U_cmd[a:b, i]})
             vel = irr.velocity_m_s[i, a * M : b * M].reshape(b - a, M).mean(axis=1)
             sink.write(
                 f"/{ws}/track",
