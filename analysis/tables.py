@@ -183,6 +183,20 @@ def _as_printed(expr: pl.Expr) -> pl.Expr:
     )
 
 
+def markdown_table(frame: pl.DataFrame) -> str:
+    """``frame`` as a whole markdown table: every row and column, no types, no shape."""
+    with pl.Config(
+        tbl_formatting="MARKDOWN",
+        tbl_rows=-1,
+        tbl_cols=-1,
+        tbl_hide_column_data_types=True,
+        tbl_hide_dataframe_shape=True,
+        fmt_str_lengths=1000,
+        tbl_width_chars=-1,
+    ):
+        return str(frame)
+
+
 def _section(table: str, rows: pl.DataFrame) -> str:
     constant = [c for c in (*_DESCRIPTORS, "eps_min_paper") if rows.get_column(c).n_unique() == 1]
     varying = [c for c in (*_DESCRIPTORS, "eps_min_paper") if c not in constant]
@@ -208,16 +222,7 @@ def _section(table: str, rows: pl.DataFrame) -> str:
     lines = [f"## {table}" + (f": {title}" if title else ""), ""]
     if fixed:
         lines += ["All rows: " + ", ".join(fixed) + ".", ""]
-    with pl.Config(
-        tbl_formatting="MARKDOWN",
-        tbl_rows=-1,
-        tbl_cols=-1,
-        tbl_hide_column_data_types=True,
-        tbl_hide_dataframe_shape=True,
-        fmt_str_lengths=1000,
-        tbl_width_chars=-1,
-    ):
-        lines.append(str(shown))
+    lines.append(markdown_table(shown))
     if notes:
         lines += [""] + [f"Note: {n}." for n in notes]
     return "\n".join(lines)
@@ -297,16 +302,7 @@ def beyond_markdown(side_by_side_df: pl.DataFrame, paper_df: pl.DataFrame | None
         pl.col("parameter").replace(_PARAMETER_LABELS),
         pl.all().exclude(_CONDITION).fill_null("—"),
     )
-    with pl.Config(
-        tbl_formatting="MARKDOWN",
-        tbl_rows=-1,
-        tbl_cols=-1,
-        tbl_hide_column_data_types=True,
-        tbl_hide_dataframe_shape=True,
-        fmt_str_lengths=1000,
-        tbl_width_chars=-1,
-    ):
-        text = str(shown)
+    text = markdown_table(shown)
     goal = BEYOND_GOAL_PCT
     return "\n".join(
         [
@@ -358,16 +354,7 @@ def identifiability_markdown(run_metrics_df: pl.DataFrame) -> str:
             ),
         )
     )
-    with pl.Config(
-        tbl_formatting="MARKDOWN",
-        tbl_rows=-1,
-        tbl_cols=-1,
-        tbl_hide_column_data_types=True,
-        tbl_hide_dataframe_shape=True,
-        fmt_str_lengths=1000,
-        tbl_width_chars=-1,
-    ):
-        text = str(stats)
+    text = markdown_table(stats)
     return "\n".join(
         [
             "## Identifiability",
