@@ -96,7 +96,6 @@ def identifiability_frame(controller, wheelsets) -> pl.DataFrame:
     the median of its smallest information eigenvalue over the run's re-design samples
     (:meth:`estimators.selftuning.EstimatorBank.diagnostics`; null for a variant without
     diagnostics)."""
-    import numpy as np
 
     values = np.array([d for _, d in controller.identifiability], dtype=float)
     values = values.reshape(-1, len(wheelsets), 2)

@@ -594,10 +594,7 @@ def update(
     new_state : :class:`AlgorithmState` (new arrays).
     output : :class:`StepOutput` (a-priori error, γ, event).
     """
-    theta, P, counters = _unpack(state)
-    phi = _check_phi(phi, theta.size)
-    eps, gamma, event = _step(theta, P, counters, phi, float(y), *_args(settings))
-    return _pack(theta, P, counters), StepOutput(float(eps), float(gamma), int(event))
+    return update_scaled(state, phi, y, settings, 1.0)
 
 
 def update_scaled(
@@ -608,7 +605,8 @@ def update_scaled(
     threshold_scale: float,
 ) -> tuple[AlgorithmState, StepOutput]:
     """:func:`update` with ε_min and κ multiplied by ``threshold_scale`` (> 0) for this sample:
-    thresholds that follow a measured noise floor (no effect on LSE)."""
+    thresholds that follow a measured noise floor (no effect on LSE; 1 is :func:`update`,
+    exactly)."""
     theta, P, counters = _unpack(state)
     phi = _check_phi(phi, theta.size)
     kind, mu_slow, mu_fast, kappa, eps_min, exponent, trace_max, p_reset = _args(settings)

@@ -43,6 +43,7 @@ IEEE TAC 23(3), 1978 (integrals of the matrix exponential).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -470,19 +471,8 @@ class EkfEstimator:
         self._estimate = contact_of(self._state, self._settings)
 
 
-_FIELDS = {
-    "sensor_noise",
-    "track_velocity_psd_m2_s",
-    "force_walk_N",
-    "moment_walk_N_m",
-    "force_rate_walk_N_s",
-    "moment_rate_walk_N_m_s",
-    "parameter_walk",
-    "acceleration_noise",
-    "initial_contact",
-    "initial_parameter_std",
-    "min_samples",
-}
+#: the overrides the registry factory accepts: every setting but the two it is given.
+_FIELDS = {f.name for f in dataclasses.fields(EkfSettings)} - {"vehicle", "sample_rate_hz"}
 
 
 def ekf(*, vehicle: VehicleParams, sample_rate_hz: float, **overrides: Any) -> EkfEstimator:

@@ -411,10 +411,8 @@ def information_diagnostics(P: np.ndarray) -> dict[str, float]:
     ``condition_number`` (λ_max / λ_min of P⁻¹; inf when P is not positive definite) and
     ``min_information`` (λ_min of P⁻¹ = 1 / λ_max(P); 0 when P is not positive definite).
     """
-    eig = np.linalg.eigvalsh(0.5 * (P + P.T))
-    if not (np.all(np.isfinite(eig)) and eig[0] > 0):
-        return {"condition_number": math.inf, "min_information": 0.0}
-    return {"condition_number": float(eig[-1] / eig[0]), "min_information": float(1.0 / eig[-1])}
+    cond, info = information_diagnostics_many(np.asarray(P, dtype=float)[None])
+    return {"condition_number": float(cond[0]), "min_information": float(info[0])}
 
 
 def information_diagnostics_many(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -433,7 +433,10 @@ def test_packaged_noise_experiment_loads() -> None:
     text = resources.files("analysis").joinpath("experiments", "noise.toml").read_text()
     exp = experiments.loads_experiment(text, "noise.toml")
     assert {c.estimator for c in exp.cells} == {
-        "structured-vff-fast", "structured-vff-adaptive", "ekf", "lae-vff"
+        "structured-vff-fast",
+        "structured-vff-adaptive",
+        "ekf",
+        "lae-vff",
     }
     assert sorted({c.noise_scale for c in exp.cells}) == [0.0, 0.3, 1.0, 3.0, 10.0, 30.0]
 

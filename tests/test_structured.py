@@ -384,9 +384,7 @@ def test_adaptive_thresholds_follow_the_noise_floor(oracle_runs):
     # keeps its calibration
     floors = {}
     for k in (1.0, 10.0):
-        est = estimators.create(
-            "structured-vff-adaptive", vehicle=VEHICLE, sample_rate_hz=300.0
-        )
+        est = estimators.create("structured-vff-adaptive", vehicle=VEHICLE, sample_rate_hz=300.0)
         for sample in samples(oracle_runs[k]):
             est.update(sample)
         floors[k] = est.get_state()["noise_floor"]
