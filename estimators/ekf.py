@@ -108,6 +108,13 @@ class EkfSettings:
         contact.
     initial_parameter_std : prior standard deviation of each scaled θ (default 0.5).
     min_samples : the estimate is ``valid`` after this many measurement updates (default 30).
+    innovation_gate : a measured channel whose innovation exceeds this many standard deviations
+        of its predicted spread (``|y_i| > gate √S_ii``) is left out of the update and counted
+        in ``rejected`` (default 6: one false rejection in about 5e8 channel-samples of
+        Gaussian noise); ``math.inf`` turns the gate off.
+    gate_release_samples : a channel rejected this many samples in a row is taken again (its
+        level has changed — a bias step, a released stuck sensor, a parameter step — rather
+        than spiked), counted in ``gate_releases`` (default 3: a spike is one sample).
     """
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
@@ -123,6 +130,8 @@ class EkfSettings:
     initial_contact: ContactParams = NOMINAL_CONTACT
     initial_parameter_std: float = 0.5
     min_samples: int = 30
+    innovation_gate: float = 6.0
+    gate_release_samples: int = 3
 
     def __post_init__(self) -> None:
         for name in (
@@ -153,6 +162,12 @@ class EkfSettings:
             raise ValueError(
                 f"EkfSettings.min_samples must be an integer >= 0, got {self.min_samples!r}"
             )
+        gate = self.innovation_gate
+        if not (isinstance(gate, int | float) and not math.isnan(gate) and gate > 0):
+            raise ValueError(f"EkfSettings.innovation_gate must be positive, got {gate!r}")
+        n = self.gate_release_samples
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"EkfSettings.gate_release_samples must be an integer >= 1, got {n!r}")
 
     @property
     def sample_period_s(self) -> float:
@@ -160,7 +175,15 @@ class EkfSettings:
 
 
 class EkfState(NamedTuple):
-    """Learned state: scaled x (9,), its covariance P (9, 9), counters and NaN runs."""
+    """Learned state: scaled x (11,), its covariance P (11, 11), counters and runs.
+
+    ``skipped`` counts samples that gave no measurement update (every channel missing or
+    rejected) or no prediction (non-finite torque or body velocity); ``rejected`` the
+    channel-samples the innovation gate left out; ``gate_runs`` the consecutive rejections
+    of each measured channel; ``gate_releases`` the times a channel was taken again after
+    ``gate_release_samples`` rejections; ``recoveries`` the samples whose update failed
+    numerically (singular S, non-finite x or P), after which x and P were kept as they were.
+    """
 
     x: np.ndarray
     P: np.ndarray
@@ -169,6 +192,10 @@ class EkfState(NamedTuple):
     skipped: int
     nan_runs: np.ndarray
     started: int
+    rejected: int
+    gate_runs: np.ndarray
+    gate_releases: int
+    recoveries: int
 
 
 class _Model(NamedTuple):
@@ -291,6 +318,10 @@ def initial_ekf_state(settings: EkfSettings) -> EkfState:
         skipped=0,
         nan_runs=np.zeros(len(MEASURED) + 2, dtype=np.int64),
         started=0,
+        rejected=0,
+        gate_runs=np.zeros(len(MEASURED), dtype=np.int64),
+        gate_releases=0,
+        recoveries=0,
     )
 
 
@@ -315,48 +346,100 @@ def ekf_step(
     state: EkfState, sample: WheelsetSample, settings: EkfSettings, model: _Model
 ) -> EkfState:
     """Measurement update with the sample's states, then prediction over the sample with its
-    held torque. Non-finite measurements are left out of the update; a non-finite torque or
-    body velocity skips the sample (counted) and keeps x, P."""
+    held torque.
+
+    Non-finite measurements are left out of the update, and so are outliers (the innovation
+    gate of :class:`EkfSettings`); a sample with nothing left to update from, or with a
+    non-finite torque or body velocity (no prediction), is counted in ``skipped``. An update
+    that fails numerically keeps x and P as they were (``recoveries``): nothing non-finite
+    ever enters the state.
+    """
     z, v = _inputs(sample)
     D = STATE_SCALE[:4]
     finite = np.isfinite(z)
     nan_runs = np.where(np.append(finite, np.isfinite(v)), 0, state.nan_runs + 1)
-    x, P = state.x.copy(), state.P.copy()
+    x, P = state.x, state.P
     samples, updates, started = state.samples + 1, state.updates, state.started
+    skipped, rejected, releases = state.skipped, state.rejected, state.gate_releases
+    recoveries = state.recoveries
+    gate_runs = state.gate_runs.copy()
+    counted = False  # this sample already counted in skipped
     if not started and np.all(finite):
         # first complete sample: start the measured states at their measurements
+        x = x.copy()
         x[:4] = z / D
         started = 1
-    elif started and np.any(finite):
-        rows = np.flatnonzero(finite)
-        H = np.zeros((rows.size, N))
-        H[np.arange(rows.size), rows] = 1.0
-        R = np.diag(model.R[rows])
-        # innovation y = z − H x⁻, S = H P⁻ Hᵀ + R
-        y = z[rows] / D[rows] - x[rows]
-        S = P[np.ix_(rows, rows)] + R
-        # Kalman gain K = P⁻ Hᵀ S⁻¹
-        K = np.linalg.solve(S, P[rows, :]).T
-        # x = x⁻ + K y
-        x = x + K @ y
-        # Joseph form: P = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ
-        I_KH = np.eye(N) - K @ H
-        P = I_KH @ P @ I_KH.T + K @ R @ K.T
-        updates += 1
+    elif started:
+        y_all = np.where(finite, z, 0.0) / D - x[:4]
+        spread = np.sqrt(np.diag(P)[:4] + model.R)
+        inlier = finite & (np.abs(y_all) <= settings.innovation_gate * spread)
+        outlier = finite & ~inlier
+        release = outlier & (gate_runs + 1 >= settings.gate_release_samples)
+        releases += int(np.count_nonzero(release))
+        rejected += int(np.count_nonzero(outlier & ~release))
+        gate_runs = np.where(outlier & ~release, gate_runs + 1, 0)
+        rows = np.flatnonzero(inlier | release)
+        updated = None
+        if rows.size:
+            updated = _measurement_update(x, P, y_all[rows], rows, model.R[rows])
+            if updated is None:
+                recoveries += 1
+            else:
+                x, P = updated
+                updates += 1
+        if not rows.size or updated is None:
+            skipped += 1
+            counted = True
     if not (started and np.all(np.isfinite(v))):
-        skipped = state.skipped + (1 if started else 0)
-        return EkfState(x, P, samples, updates, skipped, nan_runs, started)
+        if started and not counted:
+            skipped += 1  # updated, but no prediction over this sample
+        return EkfState(
+            x, P, samples, updates, skipped, nan_runs, started, rejected, gate_runs, releases,
+            recoveries,
+        )  # fmt: skip
     # prediction: x⁻ = f(x, u), P⁻ = F P Fᵀ + Q
     xi, J, Q_dyn = _transition(model, x[N_DYN:], x[:N_DYN], v, settings.sample_period_s)
     F = np.eye(N)
     F[:N_DYN, :] = J
-    x = np.concatenate((xi, x[N_DYN:]))
     Q = np.zeros((N, N))
     Q[:N_DYN, :N_DYN] = Q_dyn
     Q[N_DYN:, N_DYN:] = model.q_theta * np.eye(N_PAR)
-    P = F @ P @ F.T + Q
-    P = 0.5 * (P + P.T)
-    return EkfState(x, P, samples, updates, state.skipped, nan_runs, started)
+    x_new = np.concatenate((xi, x[N_DYN:]))
+    P_new = F @ P @ F.T + Q
+    P_new = 0.5 * (P_new + P_new.T)
+    if np.all(np.isfinite(x_new)) and np.all(np.isfinite(P_new)):
+        x, P = x_new, P_new
+    else:
+        recoveries += 1
+    return EkfState(
+        x, P, samples, updates, skipped, nan_runs, started, rejected, gate_runs, releases,
+        recoveries,
+    )  # fmt: skip
+
+
+def _measurement_update(
+    x: np.ndarray, P: np.ndarray, y: np.ndarray, rows: np.ndarray, r: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Kalman update of (x, P) with the innovations ``y`` of the measured ``rows`` (Joseph
+    form); None if it fails numerically."""
+    H = np.zeros((rows.size, N))
+    H[np.arange(rows.size), rows] = 1.0
+    R = np.diag(r)
+    # S = H P⁻ Hᵀ + R
+    S = P[np.ix_(rows, rows)] + R
+    try:
+        # Kalman gain K = P⁻ Hᵀ S⁻¹
+        K = np.linalg.solve(S, P[rows, :]).T
+    except np.linalg.LinAlgError:
+        return None
+    # x = x⁻ + K y
+    x_new = x + K @ y
+    # Joseph form: P = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ
+    I_KH = np.eye(N) - K @ H
+    P_new = I_KH @ P @ I_KH.T + K @ R @ K.T
+    if not (np.all(np.isfinite(x_new)) and np.all(np.isfinite(P_new))):
+        return None
+    return x_new, P_new
 
 
 def contact_of(state: EkfState, settings: EkfSettings) -> ContactEstimate:
@@ -400,7 +483,9 @@ class EkfEstimator:
         self._estimate = contact_of(self._state, self._settings)
 
     def update(self, sample: WheelsetSample) -> ContactEstimate:
-        self._state = ekf_step(self._state, sample, self._settings, self._model)
+        # an overflow is caught by the finiteness checks of ekf_step (``recoveries``)
+        with np.errstate(over="ignore", invalid="ignore"):
+            self._state = ekf_step(self._state, sample, self._settings, self._model)
         self._estimate = contact_of(self._state, self._settings)
         return self._estimate
 
@@ -415,7 +500,18 @@ class EkfEstimator:
 
     @property
     def skipped(self) -> int:
+        """Samples without a measurement update or without a prediction (see EkfState)."""
         return self._state.skipped
+
+    @property
+    def rejected(self) -> int:
+        """Channel-samples the innovation gate left out of the update."""
+        return self._state.rejected
+
+    @property
+    def recoveries(self) -> int:
+        """Samples whose update failed numerically; x and P were kept."""
+        return self._state.recoveries
 
     def missing_channels(self) -> tuple[str, ...]:
         """Channels non-finite for the last :data:`MISSING_AFTER_SAMPLES` samples."""
@@ -434,18 +530,15 @@ class EkfEstimator:
         (scaled θ), the filter's counterpart of the regression information."""
         return information_diagnostics(self._state.P[N_DYN:, N_DYN:])
 
+    def information_covariance(self) -> np.ndarray:
+        """A copy of the P_θθ whose :func:`information_diagnostics` is :meth:`diagnostics`."""
+        return self._state.P[N_DYN:, N_DYN:].copy()
+
     def get_state(self) -> dict[str, Any]:
-        """A copy: ``x`` (scaled), ``P``, ``samples``, ``updates``, ``skipped``, ``nan_runs``,
-        ``started``."""
-        s = self._state
+        """A copy of every field of :class:`EkfState` (``x`` scaled)."""
         return {
-            "x": s.x.copy(),
-            "P": s.P.copy(),
-            "samples": s.samples,
-            "updates": s.updates,
-            "skipped": s.skipped,
-            "nan_runs": s.nan_runs.copy(),
-            "started": s.started,
+            k: (v.copy() if isinstance(v, np.ndarray) else v)
+            for k, v in self._state._asdict().items()
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -454,20 +547,20 @@ class EkfEstimator:
             raise ValueError(f"state lacks {missing}")
         x, P = np.array(state["x"], dtype=float), np.array(state["P"], dtype=float)
         runs = np.array(state["nan_runs"], dtype=np.int64)
-        if x.shape != (N,) or P.shape != (N, N) or runs.shape != self._state.nan_runs.shape:
+        gates = np.array(state["gate_runs"], dtype=np.int64)
+        shapes = ((N,), (N, N), self._state.nan_runs.shape, self._state.gate_runs.shape)
+        if (x.shape, P.shape, runs.shape, gates.shape) != shapes:
             raise ValueError(
-                f"state x, P, nan_runs must have shapes {(N,)}, {(N, N)}, "
-                f"{self._state.nan_runs.shape}; got {x.shape}, {P.shape}, {runs.shape}"
+                f"state x, P, nan_runs, gate_runs must have shapes {shapes}; "
+                f"got {(x.shape, P.shape, runs.shape, gates.shape)}"
             )
-        self._state = EkfState(
-            x,
-            P,
-            int(state["samples"]),
-            int(state["updates"]),
-            int(state["skipped"]),
-            runs,
-            int(state["started"]),
-        )
+        ints = {
+            k: int(state[k])
+            for k in EkfState._fields
+            if k not in ("x", "P", "nan_runs", "gate_runs")
+        }
+        ints.update(nan_runs=runs, gate_runs=gates)
+        self._state = EkfState(x=x, P=P, **ints)
         self._estimate = contact_of(self._state, self._settings)
 
 

@@ -23,8 +23,9 @@ import numpy as np
 
 from estimators import registry
 from estimators.base import ContactEstimate, Estimator, WheelsetSample
-from railsim.control import GainGuard, LqrWeights
-from railsim.controllers import Channel, Event, GuardedLqr
+from estimators.wheelset import information_diagnostics, information_diagnostics_many
+from railsim.control import GainGuard, GuardSettings, LqrWeights
+from railsim.controllers import Channel, Event, GuardedLqr, control_law
 from railsim.models import BODY_OFFSET, WHEELSET_OFFSET
 from railsim.params import NOMINAL_CONTACT, ContactParams, RunSettings, VehicleParams
 
@@ -33,6 +34,16 @@ from railsim.params import NOMINAL_CONTACT, ContactParams, RunSettings, VehicleP
 #: μ1 = 0.8, is about 4.5 s), so 10 Hz is used, and ``redesign_hz = fs`` gives per-sample.
 DEFAULT_REDESIGN_HZ = 10.0
 ESTIMATE_FIELDS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
+#: The protective actions an estimator may count (attributes of the built-in ones): samples
+#: skipped, P reset or its trace clamped, EKF channel-samples gated out and failed updates.
+COUNTERS = (
+    "skipped",
+    "held",
+    "covariance_resets",
+    "covariance_clamps",
+    "rejected",
+    "recoveries",
+)
 
 
 def wheelset_sample(
@@ -98,20 +109,99 @@ class EstimatorBank:
     def estimates(self) -> tuple[ContactEstimate, ...]:
         return tuple(self.estimators[ws].estimate for ws in self.wheelsets)
 
+    def update_block(
+        self,
+        t_s: np.ndarray,
+        z: np.ndarray,
+        u: np.ndarray,
+        offsets: Sequence[int],
+        axles: Sequence[float],
+    ) -> tuple[np.ndarray, ...]:
+        """Feed a block of samples (measured ``z`` (N, n_s), applied ``u`` (N, n_u)) to each
+        wheelset's estimator; the estimates after each sample, (N, 5) per wheelset as
+        :data:`ESTIMATE_FIELDS`. An estimator with ``update_many`` (ψ̇, u) takes the block in one
+        call (the same numbers as sample by sample); any other takes it sample by sample."""
+        out = []
+        for i, (ws, o) in enumerate(zip(self.wheelsets, offsets, strict=True)):
+            est = self.estimators[ws]
+            many = getattr(est, "update_many", None)
+            if callable(many):
+                e = many(z[:, o + 2], u[:, i])
+                rows = np.column_stack(
+                    (e.f11_hat_N, e.f22_hat_N, e.f_wheel_hat_N, e.conicity_hat, e.valid)
+                ).astype(float)
+            else:
+                rows = np.array(
+                    [
+                        est.update(wheelset_sample(float(t), z[j], o, float(u[j, i]), axles[i]))
+                        for j, t in enumerate(t_s)
+                    ],
+                    dtype=float,
+                ).reshape(-1, 5)
+            out.append(rows)
+        return tuple(out)
+
+    def counters(self) -> tuple[dict[str, int], ...]:
+        """The :data:`COUNTERS` each wheelset's estimator has, by name."""
+        return tuple(
+            {
+                name: int(getattr(self.estimators[ws], name))
+                for name in COUNTERS
+                if isinstance(getattr(self.estimators[ws], name, None), int)
+            }
+            for ws in self.wheelsets
+        )
+
+    def diagnostics_record(self) -> tuple[Any, ...]:
+        """What :meth:`diagnostics` needs, taken now and decomposed later by
+        :func:`diagnostics_of`: per wheelset a copy of P from ``information_covariance()``
+        where the estimator has one, else its ``(condition_number, min_information)``."""
+        out: list[Any] = []
+        for ws in self.wheelsets:
+            est = self.estimators[ws]
+            cov = getattr(est, "information_covariance", None)
+            out.append(cov() if callable(cov) else self._diagnostics_of(est))
+        return tuple(out)
+
+    @staticmethod
+    def _diagnostics_of(est: Estimator) -> tuple[float, float]:
+        method = getattr(est, "diagnostics", None)
+        d = method() if callable(method) else {}
+        return (
+            float(d.get("condition_number", math.nan)),
+            float(d.get("min_information", math.nan)),
+        )
+
     def diagnostics(self) -> tuple[tuple[float, float], ...]:
         """``(condition_number, min_information)`` of each wheelset's estimator, from its
         optional ``diagnostics()`` method (NaN, NaN for a variant without one)."""
-        out = []
-        for ws in self.wheelsets:
-            method = getattr(self.estimators[ws], "diagnostics", None)
-            d = method() if callable(method) else {}
-            out.append(
-                (
-                    float(d.get("condition_number", math.nan)),
-                    float(d.get("min_information", math.nan)),
-                )
+        return tuple(self._diagnostics_of(self.estimators[ws]) for ws in self.wheelsets)
+
+
+def diagnostics_of(
+    records: Sequence[tuple[Any, ...]],
+) -> list[tuple[tuple[float, float], ...]]:
+    """:meth:`EstimatorBank.diagnostics` of each :meth:`EstimatorBank.diagnostics_record`, the
+    covariances of one wheelset decomposed in one batch (the same numbers as one at a time)."""
+    if not records:
+        return []
+    n_ws = len(records[0])
+    columns = []
+    for i in range(n_ws):
+        items = [r[i] for r in records]
+        if all(isinstance(x, np.ndarray) for x in items):
+            cond, info = information_diagnostics_many(np.stack(items))
+            columns.append(list(zip(cond.tolist(), info.tolist(), strict=True)))
+        else:
+            columns.append(
+                [
+                    x
+                    if not isinstance(x, np.ndarray)
+                    else tuple(information_diagnostics(x).values())
+                    for x in items
+                ]
             )
-        return tuple(out)
+    return [tuple(col[j] for col in columns) for j in range(len(records))]
 
 
 class GainScheduler:
@@ -159,14 +249,20 @@ class SelfTuningLqr(GuardedLqr):
     redesign_hz : re-design rate (default :data:`DEFAULT_REDESIGN_HZ`).
     estimator_options : settings passed to the estimator factory.
     initial : contact parameters of the first design, before any estimate (default nominal).
-    weights, method : as for :class:`~railsim.control.GainGuard`.
+    weights, method, guard, predict_missing : as for
+        :class:`~railsim.controllers.GuardedLqr` (``guard`` sets the plausible ranges).
 
     Notes
     -----
-    At sample k the torque u_k = −K z_k uses the gain in force; then each estimator takes
-    (ψ̇_k, u_k) and, on a re-design sample, the guard tries the gain the new estimates imply
-    for the samples from k + 1 on. Estimates are recorded on ``/<wheelset>/estimate`` and the
-    gain on ``/controller/gain``; re-designs and refusals are events.
+    At sample k the torque u_k = −K z_k uses the gain in force (a missing reading predicted,
+    :mod:`railsim.controllers`); then, once the actuator has applied it (``applied``), each
+    estimator takes the measured z_k — never a prediction — and the *applied* torque, and, on
+    a re-design sample, the guard tries the gain the new estimates imply for the samples from
+    k + 1 on. Fed the applied torque, the estimators see the torque that moved the wheelset
+    even when the actuator saturates. A driver that never calls ``applied`` gets the same
+    through ``step``'s ``u_applied`` (the previous sample's), one sample later. Estimates are
+    recorded on ``/<wheelset>/estimate`` and the gain on ``/controller/gain``; re-designs and
+    refusals are events.
     """
 
     def __init__(
@@ -177,8 +273,10 @@ class SelfTuningLqr(GuardedLqr):
         initial: ContactParams = NOMINAL_CONTACT,
         weights: LqrWeights | None = None,
         method: str = "continuous",
+        guard: GuardSettings | None = None,
+        predict_missing: bool = True,
     ) -> None:
-        super().__init__(weights, method)
+        super().__init__(weights, method, guard, predict_missing)
         self.estimator_name = estimator or "lae-vff"
         registry.resolve(self.estimator_name)
         self.redesign_hz = float(redesign_hz)
@@ -204,7 +302,8 @@ class SelfTuningLqr(GuardedLqr):
         )
         c = self.initial
         if not self.redesign(0.0, ((c.f11_N, c.f22_N, c.conicity),) * len(wheelsets)):
-            raise ValueError(f"the initial parameters {c} give no stable LQR design")
+            reason = self._events[-1].message.removeprefix("gain refused: ").split(";")[0]
+            raise ValueError(f"the initial parameters {c} are refused by the guard: {reason}")
         n_u, n_s = self.guard.K.shape
         self.channels = tuple(Channel(f"/{ws}/estimate", ESTIMATE_FIELDS) for ws in wheelsets) + (
             Channel(
@@ -212,20 +311,46 @@ class SelfTuningLqr(GuardedLqr):
             ),
         )
         self._record: tuple[np.ndarray, ...] = ()
-        #: (t_s, ((condition_number, min_information) per wheelset)) at each re-design sample
-        self.identifiability: list[tuple[float, tuple[tuple[float, float], ...]]] = []
+        self._identifiability_t: list[float] = []
+        self._identifiability_raw: list[tuple[Any, ...]] = []
+        self._pending: tuple[float, np.ndarray, np.ndarray] | None = None
+        #: samples the simulator ran in its compiled loop and handed over in blocks
+        self.compiled_samples = 0
+        self._counters = self.bank.counters()
 
     def step(self, t_s: float, z: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
+        if self._pending is not None:
+            # the driver did not call applied(): the previous sample's torque is u_applied
+            self.applied(self._pending[0], u_applied)
         K = self.guard.K
+        z = np.array(z, dtype=float)
         # Eq. 13 with the gain in force
-        u = -(K @ z)
+        u = control_law(K, self.reading(z, u_applied), np.empty(K.shape[0]))
+        self._pending = (t_s, z, K)
+        return u
+
+    def applied(self, t_s: float, u_applied: np.ndarray) -> None:
+        """The actuator applied ``u_applied`` at the sample of the last :meth:`step`: feed the
+        estimators, and re-design when due."""
+        if self._pending is None:
+            raise RuntimeError("applied() needs a step() first")
+        t_s, z, K = self._pending
+        self._pending = None
+        u = np.asarray(u_applied, dtype=float).reshape(-1)
         estimates = self.bank.update(
             [wheelset_sample(t_s, z, o, u[i], self.axles[i]) for i, o in enumerate(self.offsets)]
         )
+        self._after_estimates(t_s, estimates)
+        self._record = tuple(np.array(e, dtype=float) for e in estimates) + (K.ravel(),)
+
+    def _after_estimates(self, t_s: float, estimates: Sequence[ContactEstimate]) -> None:
+        """Count the sample; on a re-design sample, propose the gain and log the outcome."""
         outcome = self.scheduler.after_sample(estimates)
         if outcome is not None:
-            # identifiability at the re-design rate (an eigen-decomposition per wheelset)
-            self.identifiability.append((t_s, self.bank.diagnostics()))
+            # identifiability at the re-design rate (decomposed when asked for)
+            self._identifiability_t.append(t_s)
+            self._identifiability_raw.append(self.bank.diagnostics_record())
+            self._log_counters(t_s)
             ok, reason = outcome
             if ok:
                 rho = self.guard.design.sampled_spectral_radius
@@ -236,8 +361,56 @@ class SelfTuningLqr(GuardedLqr):
                 self._events.append(
                     Event(t_s, "guard", f"gain refused: {reason}; last good gain kept")
                 )
-        self._record = tuple(np.array(e, dtype=float) for e in estimates) + (K.ravel(),)
-        return u
+
+    @property
+    def identifiability(self) -> list[tuple[float, tuple[tuple[float, float], ...]]]:
+        """``(t_s, ((condition_number, min_information) per wheelset))`` at each re-design
+        sample (:meth:`EstimatorBank.diagnostics` then)."""
+        values = diagnostics_of(self._identifiability_raw)
+        return list(zip(self._identifiability_t, values, strict=True))
+
+    def block_gain(self) -> tuple[np.ndarray, int] | None:
+        """``(K, n)``: the gain in force and the samples it stays in force for (to the next
+        re-design). The simulator may run those samples in its compiled fixed-gain loop and
+        hand them to :meth:`observe_block`; the numbers are those of :meth:`step` and
+        :meth:`applied` sample by sample."""
+        if self._pending is not None:
+            return None
+        every = self.scheduler.redesign_every
+        return self.guard.K, every - self.scheduler.samples % every
+
+    def observe_block(
+        self, t_s: np.ndarray, z: np.ndarray, u_applied: np.ndarray
+    ) -> tuple[np.ndarray, ...]:
+        """Samples run with the gain of :meth:`block_gain` (at most its ``n``): feed the
+        estimators the measured ``z`` and applied ``u_applied``, re-design if the block ends
+        on a re-design sample, and return the channel values of every sample (as
+        :meth:`record` per sample)."""
+        n = len(t_s)
+        K = self.guard.K
+        every = self.scheduler.redesign_every
+        if n < 1 or n > every - self.scheduler.samples % every:
+            raise ValueError(f"a block must end at or before the next re-design, got {n}")
+        rows = self.bank.update_block(t_s, z, u_applied, self.offsets, self.axles)
+        self.compiled_samples += n
+        self.scheduler.samples += n - 1
+        last = tuple(self.bank.estimates)
+        self._after_estimates(float(t_s[-1]), last)
+        self._record = tuple(r[-1] for r in rows) + (K.ravel(),)
+        return (*rows, np.broadcast_to(K.ravel(), (n, K.size)))
+
+    def _log_counters(self, t_s: float) -> None:
+        """An ``estimator`` event per wheelset whose protective counters moved since the last
+        re-design (skipped samples, P resets and clamps, gated channels, failed updates)."""
+        now = self.bank.counters()
+        for ws, before, after in zip(self.bank.wheelsets, self._counters, now, strict=True):
+            moved = {k: after[k] - before.get(k, 0) for k in after if after[k] != before.get(k)}
+            if moved:
+                text = ", ".join(f"{k} +{v}" for k, v in moved.items())
+                self._events.append(
+                    Event(t_s, "estimator", f"{ws} {self.estimator_name}: {text}", ws, moved)
+                )
+        self._counters = now
 
     def record(self) -> tuple[np.ndarray, ...]:
         return self._record

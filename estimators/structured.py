@@ -800,6 +800,16 @@ class StructuredEstimator:
         return self._state.yaw.skipped + self._state.lateral.skipped
 
     @property
+    def covariance_resets(self) -> int:
+        """Times P was reset (both regressions)."""
+        return self._state.yaw.covariance_resets + self._state.lateral.covariance_resets
+
+    @property
+    def covariance_clamps(self) -> int:
+        """Times the trace of P was clamped (both regressions)."""
+        return self._state.yaw.covariance_clamps + self._state.lateral.covariance_clamps
+
+    @property
     def yaw_state(self) -> AlgorithmState:
         return self._state.yaw
 

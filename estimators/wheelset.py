@@ -648,30 +648,36 @@ class LifEstimator:
         """Identifiability of θ̃ now: :func:`information_diagnostics` of the 8×8 P."""
         return information_diagnostics(self._P)
 
+    def information_covariance(self) -> np.ndarray:
+        """A copy of the P whose :func:`information_diagnostics` is :meth:`diagnostics` (lets
+        a caller record it now and decompose many at once later)."""
+        return self._P.copy()
+
+    # counters: [samples, updates, skipped, held, covariance_resets, covariance_clamps]
     @property
     def updates(self) -> int:
         """Updates of θ and P."""
-        return self._algorithm.updates
+        return int(self._counters[1])
 
     @property
     def skipped(self) -> int:
         """Regression samples skipped because they were not finite."""
-        return self._algorithm.skipped
+        return int(self._counters[2])
 
     @property
     def held(self) -> int:
         """LAE samples with ``|ε̃| < ε_min`` (θ and P kept)."""
-        return self._algorithm.held
+        return int(self._counters[3])
 
     @property
     def covariance_resets(self) -> int:
         """Times P was reset (bad denominator or lost positive definiteness)."""
-        return self._algorithm.covariance_resets
+        return int(self._counters[4])
 
     @property
     def covariance_clamps(self) -> int:
         """Times trace(P) was clamped."""
-        return self._algorithm.covariance_clamps
+        return int(self._counters[5])
 
     def get_state(self) -> dict[str, Any]:
         """A copy of the learned state (arrays and ints; e.g. for ``np.savez``).

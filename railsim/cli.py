@@ -107,6 +107,28 @@ def _parse_faults(specs: Sequence[str]) -> tuple:
         raise UsageError(f"--fault: {exc}") from None
 
 
+def _range(text: str, flag: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"{flag} takes MIN,MAX (two numbers), got {text!r}") from None
+    return lo, hi
+
+
+def _guard_settings(args: argparse.Namespace):
+    """GuardSettings from --plausible-f / --plausible-conicity / --max-radius, or None."""
+    from railsim.control import GuardSettings
+
+    changes: dict[str, object] = {}
+    if args.plausible_f:
+        changes["f_range_N"] = _range(args.plausible_f, "--plausible-f")
+    if args.plausible_conicity:
+        changes["conicity_range"] = _range(args.plausible_conicity, "--plausible-conicity")
+    if args.max_radius is not None:
+        changes["max_spectral_radius"] = args.max_radius
+    return GuardSettings(**changes) if changes else None
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from railsim.controllers import make_controller
     from railsim.params import ContactParams, RunSettings, SensorNoise
@@ -135,6 +157,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                 args.nominal_f_wheel or NOMINAL_CONTACT.f11_N,
                 args.nominal_conicity or NOMINAL_CONTACT.conicity,
             )
+        guard = _guard_settings(args)
+        if guard is not None:
+            options["guard"] = guard
+        if args.no_predict:
+            options["predict_missing"] = False
         if args.controller == "self-tuning":
             options["estimator"] = args.estimator
             if args.redesign_hz:
@@ -441,6 +468,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", default="oracle", help="oracle, nominal, self-tuning, ...")
     p.add_argument("--estimator", default=None, help="estimator of the self-tuning controller")
     p.add_argument("--redesign-hz", type=float, default=None, help="self-tuning re-design rate")
+    p.add_argument(
+        "--plausible-f",
+        metavar="MIN,MAX",
+        help="guard: plausible f11 and f22, N (default 2.5e6,2e7)",
+    )
+    p.add_argument(
+        "--plausible-conicity", metavar="MIN,MAX", help="guard: plausible λ (default 0.01,1)"
+    )
+    p.add_argument(
+        "--max-radius",
+        type=float,
+        default=None,
+        metavar="R",
+        help="guard: largest sampled closed-loop pole radius a gain may have (default 0.999)",
+    )
+    p.add_argument(
+        "--no-predict",
+        action="store_true",
+        help="pass a missing reading to the control law instead of predicting it",
+    )
     p.add_argument("--fs", type=float, default=300.0, help="sensor and controller rate, Hz")
     p.add_argument(
         "--internal-rate", type=float, default=None, help="plant update rate, Hz (default 10 fs)"

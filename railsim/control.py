@@ -75,12 +75,16 @@ class LqrDesign:
     continuous_poles : eigenvalues of A − B K of the design plant (1/s).
     sampled_poles : eigenvalues of Φ − Γ K with the torque held over T (dimensionless).
     method : ``"continuous"`` or ``"sampled"``.
+    Phi, Gamma : the design plant sampled with the torque held over T,
+        ``x_s,k+1 = Φ x_s,k + Γ u_k`` (the controllers predict a missing reading with it).
     """
 
     K: np.ndarray
     continuous_poles: np.ndarray
     sampled_poles: np.ndarray
     method: str
+    Phi: np.ndarray
+    Gamma: np.ndarray
 
     @property
     def sampled_spectral_radius(self) -> float:
@@ -178,6 +182,8 @@ def design_lqr(
         continuous_poles=np.linalg.eigvals(A - B @ K),
         sampled_poles=np.linalg.eigvals(Phi - Gamma @ K),
         method=method,
+        Phi=Phi,
+        Gamma=Gamma,
     )
 
 

@@ -3,6 +3,18 @@
 A controller sees, at every sample k, the measured stabilisable state ``z_k`` (noisy
 [ẏ, y − y_t, ψ̇, ψ] of each wheelset, plus the body's for Model 2) and the torque that was
 actually applied at the previous sample, and returns the torque to hold over the next sample.
+A controller that defines ``applied(t_s, u)`` is then told the torque the actuator applied at
+this sample (after a saturation, or the held torque of a non-finite command): the self-tuning
+controller feeds that, not its command, to its estimators.
+
+Missing readings
+----------------
+A non-finite entry of ``z_k`` (a dropout) would make ``u = −K z`` non-finite, the actuator
+would hold the last torque, and the open-loop hunting mode would grow unchecked. The LQR
+controllers here replace it by its one-step prediction from the design plant,
+``ẑ_k = Φ z_(k−1) + Γ u_(k−1)`` (the sampled model the gain was designed for, with the
+reading used at the previous sample and the applied torque), and count the replaced
+channel-samples in ``predicted``. Estimators are never given the predictions.
 ``railsim`` itself ships two: ``oracle`` (LQR from the true parameters, re-designed whenever
 they change) and ``nominal`` (LQR from fixed nominal parameters). The self-tuning controller
 comes from the ``estimators`` package through :func:`register_controller`; ``railsim`` never
@@ -15,9 +27,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+import numba
 import numpy as np
 
-from railsim.control import GainGuard, LqrWeights
+from railsim.control import GainGuard, GuardSettings, LqrWeights
 from railsim.params import NOMINAL_CONTACT, ContactParams, RunSettings
 
 
@@ -63,16 +76,68 @@ class Controller(Protocol):
         """Events since the last call."""
 
 
+@numba.njit(cache=True)
+def fill_missing(z, z_prev, Phi, Gamma, u_prev):  # pragma: no cover
+    """Replace each non-finite ``z[i]`` by ``(Φ z_prev + Γ u_prev)[i]``, in place; returns
+    the number replaced. An empty Φ replaces nothing."""
+    if Phi.shape[0] == 0:
+        return 0
+    n = 0
+    for i in range(z.shape[0]):
+        if not np.isfinite(z[i]):
+            acc = 0.0
+            for c in range(z_prev.shape[0]):
+                acc += Phi[i, c] * z_prev[c]
+            for c in range(u_prev.shape[0]):
+                acc += Gamma[i, c] * u_prev[c]
+            z[i] = acc
+            n += 1
+    return n
+
+
+@numba.njit(cache=True)
+def control_law(K, z, out):  # pragma: no cover
+    """Eq. 13, ``out = −K z``, summed in index order: the compiled loop and the Python loop
+    form the torque with this one function, so they give the same bits."""
+    for r in range(K.shape[0]):
+        acc = 0.0
+        for i in range(K.shape[1]):
+            acc -= K[r, i] * z[i]
+        out[r] = acc
+    return out
+
+
 class GuardedLqr:
-    """Shared part of the LQR controllers: a :class:`GainGuard` and ``u = −K z``."""
+    """Shared part of the LQR controllers: a :class:`GainGuard` and ``u = −K z``.
+
+    Parameters
+    ----------
+    weights : LQR weights (default the paper's for the run's model).
+    method : ``"continuous"`` (the paper) or ``"sampled"``.
+    guard : what a gain must pass before it reaches the actuator (plausible ranges, spectral
+        radius margin); default :class:`~railsim.control.GuardSettings`.
+    predict_missing : replace a non-finite reading by its one-step prediction (module notes);
+        False passes it through (u becomes non-finite and the actuator holds the last torque).
+    """
 
     channels: tuple[Channel, ...] = ()
 
-    def __init__(self, weights: LqrWeights | None = None, method: str = "continuous") -> None:
+    def __init__(
+        self,
+        weights: LqrWeights | None = None,
+        method: str = "continuous",
+        guard: GuardSettings | None = None,
+        predict_missing: bool = True,
+    ) -> None:
+        if guard is not None and not isinstance(guard, GuardSettings):
+            raise TypeError(f"guard must be GuardSettings, got {type(guard).__name__}")
         self.weights = weights
         self.method = method
+        self.guard_settings = guard or GuardSettings()
+        self.predict_missing = bool(predict_missing)
         self.guard: GainGuard | None = None
         self._events: list[Event] = []
+        self.predicted = 0
 
     def start(self, settings: RunSettings) -> None:
         self.guard = GainGuard(
@@ -81,8 +146,30 @@ class GuardedLqr:
             sample_period_s=settings.sample_period_s,
             weights=self.weights or LqrWeights.paper(settings.model),
             method=self.method,
+            settings=self.guard_settings,
         )
         self._events = []
+        self.predicted = 0
+        self._z_prev: np.ndarray | None = None
+
+    def reading(self, z: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
+        """The reading the control law uses: ``z`` with its non-finite entries predicted."""
+        z = np.array(z, dtype=float)
+        if self._z_prev is None:
+            self._z_prev = np.zeros_like(z)
+        if self.predict_missing and not np.all(np.isfinite(z)):
+            Phi, Gamma = self.predictor()
+            self.predicted += fill_missing(
+                z, self._z_prev, Phi, Gamma, np.asarray(u_applied, dtype=float)
+            )
+        self._z_prev = z
+        return z
+
+    def predictor(self) -> tuple[np.ndarray, np.ndarray]:
+        """(Φ, Γ) of the design plant of the gain in force; empty when not predicting."""
+        if not self.predict_missing:
+            return np.zeros((0, 0)), np.zeros((0, 0))
+        return self.guard.design.Phi, self.guard.design.Gamma
 
     def redesign(self, t_s: float, values: tuple[tuple[float, float, float], ...]) -> bool:
         """Propose a gain from (f11, f22, λ) per wheelset; log the outcome as an event."""
@@ -101,7 +188,8 @@ class GuardedLqr:
 
     def step(self, t_s: float, z: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
         # Eq. 13: u = −K x
-        return -(self.guard.K @ z)
+        K = self.guard.K
+        return control_law(K, self.reading(z, u_applied), np.empty(K.shape[0]))
 
     def fixed_gain(self) -> np.ndarray:
         """u = −K z with this K until the next parameter change (lets the loop run compiled)."""
@@ -119,7 +207,12 @@ class OracleLqr(GuardedLqr):
     """LQR designed from the true parameters, re-designed at every change of them."""
 
     def on_parameters(self, t_s: float, contacts: tuple[ContactParams, ...]) -> None:
-        self.redesign(t_s, tuple((c.f11_N, c.f22_N, c.conicity) for c in contacts))
+        ok = self.redesign(t_s, tuple((c.f11_N, c.f22_N, c.conicity) for c in contacts))
+        if not ok and self.guard.design is None:
+            reason = self._events[-1].message.removeprefix("gain refused: ").split(";")[0]
+            raise ValueError(
+                f"the true parameters at t = {t_s:g} s are refused by the guard: {reason}"
+            )
 
 
 class NominalLqr(GuardedLqr):
@@ -130,8 +223,10 @@ class NominalLqr(GuardedLqr):
         nominal: ContactParams = NOMINAL_CONTACT,
         weights: LqrWeights | None = None,
         method: str = "continuous",
+        guard: GuardSettings | None = None,
+        predict_missing: bool = True,
     ) -> None:
-        super().__init__(weights, method)
+        super().__init__(weights, method, guard, predict_missing)
         self.nominal = nominal
 
     def start(self, settings: RunSettings) -> None:

@@ -23,8 +23,10 @@ At sample k the controller sees ``z_k = x_k[stab] + n_k`` with the faults of
 channel repeats its previous value), and returns the command ``u_cmd,k``. The actuator holds
 the applied torque over the sample: a non-finite command (``u = −K z`` of a NaN reading) is
 not applied and the previous applied torque is held instead; then a torque saturation clips
-it to ``±limit``. The controller is given the applied torque of the previous sample. Both
-loops, the compiled one and the Python one, do exactly this.
+it to ``±limit``. The controller is given the applied torque of the previous sample, and a
+controller with an ``applied(t_s, u)`` method is told the applied torque of this sample right
+after the actuator. Both loops, the compiled one and the Python one, do exactly this,
+including the controllers' prediction of a missing reading (:mod:`railsim.controllers`).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import numpy as np
 import scipy.linalg
 
 from railsim import faults, scenarios, track
-from railsim.controllers import Controller, Event
+from railsim.controllers import Controller, Event, control_law, fill_missing
 from railsim.models import (
     BODY_OFFSET,
     WHEELSET_OFFSET,
@@ -228,9 +230,12 @@ def simulate(
     sink : optional, receives the samples block by block while the run goes (see
         ``docs/log-format.md`` for the topics); a run killed midway leaves every block written.
     progress : optional ``progress(done_samples, total_samples)`` callback, called per block.
-    fast : run fixed-gain stretches (a controller whose :func:`fixed_gain` is not None) in the
-        compiled loop; ``False`` keeps the plain Python loop, the reference the compiled one is
-        tested against.
+    fast : run fixed-gain stretches in the compiled loop: the whole run of a controller whose
+        :func:`fixed_gain` is not None (oracle, nominal), and, for a controller with
+        ``block_gain()`` / ``observe_block()`` (the self-tuning LQR), the samples between two
+        of its re-designs, after which it takes the block's readings and applied torques.
+        ``False`` keeps the plain Python loop, the reference the compiled one is tested
+        against.
     """
     rng = np.random.default_rng(settings.seed)
     vehicle, model = settings.vehicle, settings.model
@@ -296,6 +301,10 @@ def simulate(
     z_last = np.zeros(len(stab))  # the reading of the previous sample (a stuck channel's)
     clipped = np.zeros(len(plan.limits), dtype=np.int64)
     held = np.zeros(n_u, dtype=np.int64)
+    z_used = np.zeros(len(stab))  # the reading the compiled control law used last
+    n_predicted = np.zeros(1, dtype=np.int64)
+    notify = getattr(controller, "applied", None)
+    block_gain = getattr(controller, "block_gain", None)
     block = max(1, round(settings.block_s * settings.sample_rate_hz))
     next_flush = block
 
@@ -310,12 +319,24 @@ def simulate(
         while k < s1:
             k_end = min(s1, next_flush)
             gain = fixed_gain(controller) if fast else None
+            blockwise = None
+            if gain is None and fast and block_gain is not None:
+                # a controller whose gain changes only at its re-designs: compiled between them
+                blockwise = block_gain()
+                if blockwise is not None:
+                    gain, n_fixed = blockwise
+                    k_end = min(k_end, k + n_fixed)
             if gain is not None:
                 # compiled path: u = −K z until the next parameter change (oracle, nominal)
+                Phi_p, Gamma_p = predictor(controller)
                 x, u = _fixed_gain_loop(
                     x,
                     u,
                     z_last,
+                    z_used,
+                    Phi_p,
+                    Gamma_p,
+                    n_predicted,
                     Phi,
                     Gamma_u,
                     gain,
@@ -335,12 +356,20 @@ def simulate(
                     k,
                     k_end,
                 )
+                if blockwise is not None:
+                    values = controller.observe_block(
+                        np.arange(k, k_end) * T, Z[k:k_end], U[k:k_end]
+                    )
+                    for topic, value in zip(records, values, strict=True):
+                        records[topic][k:k_end] = value
             else:
                 for j in range(k, k_end):
                     zk = x[stab] + noise[j]
                     _hold(zk, z_last, plan.holds, j)
                     command = np.asarray(controller.step(j * T, zk, u), dtype=float).reshape(n_u)
                     u = _actuate(command, u, plan.saturation, plan.limits, clipped, held, j)
+                    if notify is not None:
+                        notify(j * T, u.copy())
                     X[j] = x
                     Z[j] = zk
                     U[j] = u
@@ -349,7 +378,7 @@ def simulate(
                     for topic, value in zip(records, controller.record(), strict=True):
                         records[topic][j] = value
                     # exact ZOH update over one sample
-                    x = Phi @ x + Gamma_u @ u + exo[j - s0]
+                    x = plant_step(Phi, Gamma_u, x, u, exo[j - s0])
             k = k_end
             if k == next_flush or k == N:
                 a = next_flush - block
@@ -362,6 +391,8 @@ def simulate(
                     progress(k, N)
                 next_flush += block
 
+    if n_predicted[0] and hasattr(controller, "predicted"):
+        controller.predicted += int(n_predicted[0])
     t_s = np.arange(N) * T
     track_velocity = irr.velocity_m_s[:, : N * M].reshape(n_ws, N, M).mean(axis=2).T
     curve = np.stack([np.column_stack([c[0][::M], c[1][::M]]) for c in curve_int], axis=1)[:N]
@@ -395,6 +426,16 @@ def fixed_gain(controller: Controller) -> np.ndarray | None:
     return None if getter is None else getter()
 
 
+def predictor(controller: Controller) -> tuple[np.ndarray, np.ndarray]:
+    """(Φ, Γ) a fixed-gain controller predicts a missing reading with (``predictor()``);
+    empty arrays (no prediction) for a controller without one."""
+    getter = getattr(controller, "predictor", None)
+    if getter is None:
+        return np.zeros((0, 0)), np.zeros((0, 0))
+    Phi, Gamma = getter()
+    return np.ascontiguousarray(Phi, dtype=float), np.ascontiguousarray(Gamma, dtype=float)
+
+
 @numba.njit(cache=True)
 def _hold(z, z_last, holds, k):  # pragma: no cover
     """A stuck channel repeats its previous reading: ``z[i] = z_last[i]`` on ``a <= k < b``."""
@@ -424,6 +465,10 @@ def _fixed_gain_loop(
     x,
     u,
     z_last,
+    z_used,
+    Phi_p,
+    Gamma_p,
+    n_predicted,
     Phi,
     Gamma_u,
     K,
@@ -443,35 +488,44 @@ def _fixed_gain_loop(
     k0,
     k1,
 ):  # pragma: no cover
-    n, n_u, n_s = x.shape[0], K.shape[0], stab.shape[0]
+    n_u, n_s = K.shape[0], stab.shape[0]
     x = x.copy()
     command = np.empty(n_u)
     z = np.empty(n_s)
+    zc = np.empty(n_s)
     for k in range(k0, k1):
         for i in range(n_s):
             z[i] = x[stab[i]] + noise[k, i]
         _hold(z, z_last, holds, k)
-        for r in range(n_u):
-            acc = 0.0
-            for i in range(n_s):
-                acc -= K[r, i] * z[i]
-            command[r] = acc
+        # the reading the law uses: a missing entry predicted from the design plant
+        zc[:] = z
+        n_predicted[0] += fill_missing(zc, z_used, Phi_p, Gamma_p, u)
+        z_used[:] = zc
+        control_law(K, zc, command)
         u = _actuate(command, u, saturation, limits, clipped, held, k)
         X[k] = x
         Z[k] = z
         U[k] = u
         U_cmd[k] = command
         z_last[:] = z
-        xn = np.empty(n)
-        for r in range(n):
-            acc = exo[k - s0, r]
-            for c in range(n):
-                acc += Phi[r, c] * x[c]
-            for c in range(n_u):
-                acc += Gamma_u[r, c] * u[c]
-            xn[r] = acc
-        x = xn
+        x = plant_step(Phi, Gamma_u, x, u, exo[k - s0])
     return x, u
+
+
+@numba.njit(cache=True)
+def plant_step(Phi, Gamma_u, x, u, exo):  # pragma: no cover
+    """The exact ZOH update over one sample, ``Φ x + Γ_u u + exo``, summed in index order
+    (both loops use it, so they give the same bits)."""
+    n = x.shape[0]
+    xn = np.empty(n)
+    for r in range(n):
+        acc = exo[r]
+        for c in range(n):
+            acc += Phi[r, c] * x[c]
+        for c in range(u.shape[0]):
+            acc += Gamma_u[r, c] * u[c]
+        xn[r] = acc
+    return xn
 
 
 def sample_times_ns(settings: RunSettings) -> np.ndarray:

@@ -145,3 +145,29 @@ def test_simulate_self_tuning_records_estimates_gains_and_events(tmp_path):
     assert len(data["/controller/gain"].columns) == 4
     kinds = {e["kind"] for e in read_events(out)}
     assert "redesign" in kinds
+
+
+def test_guard_options_reach_the_controller(tmp_path, capsys):
+    from railsim.recording import read_attachments
+
+    out = tmp_path / "g.mcap"
+    argv = ["simulate", "--duration", "1", "--out", str(out), "--quiet"]
+    assert (
+        main(
+            argv
+            + [
+                "--plausible-conicity",
+                "0.5",
+            ]
+        )
+        == 2
+    )
+    assert "--plausible-conicity takes MIN,MAX" in capsys.readouterr().err
+    # the run's true λ (0.4) is outside the range: the oracle's first design is refused
+    assert main(argv + ["--plausible-conicity", "0.5,1"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("refused by the guard: implausible conicity") and "\n" not in err
+    assert main(argv + ["--plausible-f", "1e6,3e7", "--max-radius", "0.9995", "--no-predict"]) == 0
+    options = json.loads(read_attachments(out)["config.json"])["controller"]
+    assert "f_range_N=(1000000.0, 30000000.0)" in options["guard"]
+    assert options["predict_missing"] == "False"

@@ -84,3 +84,56 @@ def test_non_finite_samples_are_skipped_on_both_paths(runs):
     assert fast.skipped == reference.skipped > 0
     assert np.isfinite(fast.P).all() and np.isfinite(got.f11_hat_N).all()
     assert _norm_rel(got.f11_hat_N, want.f11_hat_N) < 1e-10
+
+
+#: a short run with every fault kind the loops treat (dropout, spikes, saturation)
+CLOSED_LOOP_FAULTS = (
+    "dropout:front.yaw_rate:start=0.8,end=0.9",
+    "spike:front.lateral_displacement:rate=10,size=1e-3",
+    "saturation:torque:limit=9e3",
+)
+
+
+@pytest.mark.parametrize("model", [1, 2])
+@pytest.mark.parametrize(
+    "estimator",
+    [
+        "lse",
+        "lae",
+        "lae-vff",
+        "structured-lse",
+        "structured-lae",
+        "structured-vff",
+        "structured-vff-fast",
+        "structured-vff-adaptive",
+        "ekf",
+    ],
+)
+def test_self_tuning_closed_loop_compiled_equals_python_loop(model, estimator):
+    """The self-tuning LQR run in the compiled fixed-gain loop between re-designs, the block
+    handed to the estimators, against the plain Python loop (``step`` and ``applied`` every
+    sample): the same bits, events and re-designs."""
+    from railsim import faults as F
+    from railsim.controllers import make_controller
+
+    s = RunSettings(
+        model=model,
+        variation="A",
+        duration_s=2.0,
+        seed=6,
+        faults=tuple(F.parse_spec(t) for t in CLOSED_LOOP_FAULTS),
+    )
+    ca = make_controller("self-tuning", estimator=estimator)
+    cb = make_controller("self-tuning", estimator=estimator)
+    a, b = simulate(s, ca, fast=True), simulate(s, cb, fast=False)
+    for x, y in ((a.x, b.x), (a.u, b.u), (a.u_command, b.u_command)):
+        np.testing.assert_array_equal(x, y)
+    assert a.records.keys() == b.records.keys()
+    for topic in a.records:
+        np.testing.assert_array_equal(a.records[topic], b.records[topic])
+    assert [(e.t_s, e.kind, e.message) for e in a.events] == [
+        (e.t_s, e.kind, e.message) for e in b.events
+    ]
+    assert ca.guard.accepted == cb.guard.accepted and ca.predicted == cb.predicted > 0
+    assert ca.identifiability == cb.identifiability
+    assert (ca.compiled_samples, cb.compiled_samples) == (s.n_samples, 0)

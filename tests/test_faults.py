@@ -1,6 +1,7 @@
 """Sensor and actuator faults: specs, settings round trip, both simulator loops, the log, and
 the estimators fed faulty signals."""
 
+import dataclasses
 import json
 import math
 
@@ -9,7 +10,7 @@ import pytest
 
 from railsim import faults as F
 from railsim.controllers import make_controller
-from railsim.models import WHEELSET_OFFSET
+from railsim.models import MODEL1_STABILISABLE, MODEL2_STABILISABLE, WHEELSET_OFFSET
 from railsim.params import RunSettings, SensorNoise
 from railsim.run import record_run, settings_dict, settings_from_dict
 from railsim.simulate import simulate
@@ -113,13 +114,24 @@ MIXED = (
 )
 
 
+@pytest.mark.parametrize("predict", [True, False], ids=["predicted", "held"])
 @pytest.mark.parametrize("model", [1, 2])
-def test_compiled_loop_equals_python_loop_with_faults(model):
+def test_compiled_loop_equals_python_loop_with_faults(model, predict):
     s = RunSettings(model=model, variation="A", duration_s=8.0, seed=3, faults=MIXED)
-    fast = simulate(s, make_controller("oracle"), fast=True)
-    ref = simulate(s, make_controller("oracle"), fast=False)
-    # every fault path ran: commands not applied during the dropout, torques clipped
-    assert fast.held_commands.min() == k_of(1.1) - k_of(1.0)
+    c_fast = make_controller("oracle", predict_missing=predict)
+    c_ref = make_controller("oracle", predict_missing=predict)
+    fast = simulate(s, c_fast, fast=True)
+    ref = simulate(s, c_ref, fast=False)
+    dropout = k_of(1.1) - k_of(1.0)
+    if predict:
+        # the dropped ψ̇ is predicted from the design plant: every command is finite
+        assert c_fast.predicted == c_ref.predicted == dropout
+        assert fast.held_commands.max() == 0
+    else:
+        # the NaN reading makes the command NaN: the actuator holds the last torque
+        assert c_fast.predicted == c_ref.predicted == 0
+        assert fast.held_commands.min() == dropout
+    # torques clipped
     assert fast.fault_samples[-1] > 0
     np.testing.assert_array_equal(fast.fault_samples, ref.fault_samples)
     np.testing.assert_array_equal(fast.held_commands, ref.held_commands)
@@ -168,7 +180,10 @@ def quiet(**kw) -> RunSettings:
 
 
 def test_dropout_delivers_nan_and_the_actuator_holds_the_last_torque():
-    r = simulate(quiet(faults=(F.Dropout("front.yaw_rate", 4.0, 4.2),)), make_controller("oracle"))
+    r = simulate(
+        quiet(faults=(F.Dropout("front.yaw_rate", 4.0, 4.2),)),
+        make_controller("oracle", predict_missing=False),
+    )
     err, z, _ = reading_error(r, "front.yaw_rate")
     k0, k1 = k_of(4.0), k_of(4.2)
     assert np.isnan(z[k0:k1]).all() and np.isfinite(np.delete(z, np.s_[k0:k1])).all()
@@ -179,6 +194,29 @@ def test_dropout_delivers_nan_and_the_actuator_holds_the_last_torque():
     kinds = [(e.kind, e.extra.get("phase"), round(e.t_s * FS)) for e in r.events]
     assert ("fault", "start", k0) in kinds and ("fault", "end", k1) in kinds
     assert ("actuator", "start", k0) in kinds and ("actuator", "end", k1) in kinds
+
+
+@pytest.mark.parametrize("model", [1, 2])
+def test_a_missing_reading_is_predicted_from_the_design_plant(model):
+    """During a dropout the command follows the one from the true state closely (the one-step
+    prediction uses the other channels at every sample), and the plant stays bounded."""
+    s = RunSettings(
+        model=model, duration_s=6.0, seed=2, faults=(F.Dropout("front.yaw_rate", 2.0, 4.0),)
+    )
+    c = make_controller("oracle")
+    r = simulate(s, c)
+    k0, k1 = k_of(2.0), k_of(4.0)
+    assert c.predicted == k1 - k0 and r.held_commands.max() == 0
+    K = c.guard.K
+    stab = np.array(MODEL1_STABILISABLE if model == 1 else MODEL2_STABILISABLE)
+    ideal = -(r.x[:, stab] @ K.T)  # the command from the true (noise-free) state
+    err = np.abs(r.u_command[k0:k1] - ideal[k0:k1]).max()
+    # compare with what the sensor noise alone does outside the dropout
+    noise_err = np.abs(r.u_command[:k0] - ideal[:k0]).max()
+    assert err < 3 * noise_err
+    # bounded: the states stay as large as they are without the fault
+    clean = simulate(dataclasses.replace(s, faults=()), make_controller("oracle"))
+    assert np.abs(r.x).max() < 1.5 * np.abs(clean.x).max()
 
 
 def test_spikes_are_of_the_given_size_rate_and_seed():

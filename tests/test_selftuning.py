@@ -65,3 +65,53 @@ def test_redesign_rate():
     assert redesign_every(300.0, 1000.0) == 1
     with pytest.raises(ValueError, match="redesign_hz"):
         redesign_every(300.0, 0.0)
+
+
+@pytest.mark.parametrize("estimator", ["structured-vff-fast", "ekf", "lae-vff"])
+def test_protective_actions_of_the_estimators_are_logged_as_events(estimator):
+    """Skipped samples, P resets and clamps, gated channels: each change is an ``estimator``
+    event, and the events add up to the estimators' own counters at the last re-design."""
+    from railsim import faults as F
+
+    s = RunSettings(
+        duration_s=6.0,
+        seed=4,
+        faults=(
+            F.Dropout("front.yaw_rate", 1.0, 1.2),
+            F.Spikes("front.lateral_displacement", 10.0, 1e-3, 2.0, 4.0),
+        ),
+    )
+    c = make_controller("self-tuning", estimator=estimator)
+    r = simulate(s, c)
+    events = [e for e in r.events if e.kind == "estimator"]
+    assert events and all(e.wheelset == "front" for e in events)
+    totals: dict[str, int] = {}
+    for e in events:
+        for k, v in e.extra.items():
+            totals[k] = totals.get(k, 0) + v
+    last = {k: v for k, v in c._counters[0].items() if v}
+    assert totals == last
+    if estimator == "ekf":  # the spikes are gated out; the dropout leaves three channels
+        assert totals.get("rejected", 0) >= 20
+    else:  # the dropout spoils every regression window that holds it
+        assert totals.get("skipped", 0) >= 60
+
+
+def test_the_plausible_range_is_set_from_the_controller():
+    """A conicity range that excludes the run's first λ (0.4) but holds the nominal one: the
+    estimates of λ are refused by name, which they are not with the default range."""
+    from railsim.control import GuardSettings
+
+    s = RunSettings(duration_s=4.0, seed=4)
+    narrow = make_controller(
+        "self-tuning",
+        estimator="structured-vff-fast",
+        guard=GuardSettings(conicity_range=(0.01, 0.3)),
+    )
+    simulate(s, narrow)
+    assert narrow.guard.refusals.get("implausible conicity", 0) > 10
+    default = make_controller("self-tuning", estimator="structured-vff-fast")
+    simulate(s, default)
+    assert "implausible conicity" not in default.guard.refusals
+    with pytest.raises(ValueError, match="implausible conicity"):
+        simulate(s, make_controller("self-tuning", guard=GuardSettings(conicity_range=(0.5, 1))))

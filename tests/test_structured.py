@@ -281,6 +281,50 @@ def test_ekf_converges_on_noise_free_data(oracle_runs):
     assert np.abs(errors).max() < 0.03 and e.valid
 
 
+def _ekf_final(stream, **overrides):
+    est = estimators.create("ekf", vehicle=VEHICLE, sample_rate_hz=300.0, **overrides)
+    for sample in stream:
+        est.update(sample)
+    assert np.isfinite(est.get_state()["x"]).all() and np.isfinite(est.get_state()["P"]).all()
+    return est
+
+
+@pytest.mark.parametrize("size", [0.5, 5.0, 500.0, 1e300])
+def test_the_ekf_gate_keeps_yaw_rate_spikes_out(oracle_runs, size):
+    """±size rad/s on every 60th ψ̇ reading (5/s, the plant does not see them): the gated EKF
+    ends where the EKF of the clean signals ends, and counts each spike as rejected."""
+    result = oracle_runs[1.0]
+    clean = samples(result)
+    spiked = [
+        s._replace(yaw_rate_rad_s=s.yaw_rate_rad_s + (size if (k // 60) % 2 else -size))
+        if k % 60 == 30
+        else s
+        for k, s in enumerate(clean)
+    ]
+    n_spikes = len(clean) // 60
+    ref, est = _ekf_final(clean), _ekf_final(spiked)
+    # each spike is rejected (the two filters' own rejections, ~30, differ by a few)
+    assert abs(est.rejected - ref.rejected - n_spikes) <= 3 and est.recoveries == 0
+    for a, b in zip(est.estimate[:4], ref.estimate[:4], strict=True):
+        assert abs(a / b - 1) < 2e-3
+    if size == 0.5:  # without the gate the same spikes move the estimate by far more
+        ungated = _ekf_final(spiked, innovation_gate=math.inf)
+        assert abs(ungated.estimate.f11_hat_N / ref.estimate.f11_hat_N - 1) > 0.05
+
+
+def test_the_ekf_survives_absurd_readings_and_counts_them(oracle_runs):
+    """0.1 s of ±1e308 readings: the updates that overflow are refused and x, P kept
+    (``recoveries``); the state never becomes non-finite and the filter recovers after."""
+    stream = samples(oracle_runs[1.0])[:1800]
+    bad = [s._replace(lateral_velocity_m_s=1e308, yaw_rate_rad_s=-1e308) for s in stream[300:330]]
+    ref = _ekf_final(stream)
+    for gate in (6.0, math.inf):
+        est = _ekf_final(stream[:300] + bad + stream[330:], innovation_gate=gate)
+        assert est.recoveries > 0 and est.estimate.valid
+        assert abs(est.estimate.f_wheel_hat_N / ref.estimate.f_wheel_hat_N - 1) < 0.02
+        assert abs(est.estimate.conicity_hat / ref.estimate.conicity_hat - 1) < 0.02
+
+
 def test_wheelset_sample_carries_the_body_of_model_2():
     z = np.arange(12.0)
     s = wheelset_sample(0.0, z, 4, 5.0, -4.5)
@@ -307,6 +351,25 @@ def test_replay_reproduces_a_structured_self_tuning_run(tmp_path):
         recorded = result.records[f"/{ws}/estimate"]
         np.testing.assert_array_equal(rows["f22_hat_N"].to_numpy(), recorded[:, 1])
         np.testing.assert_array_equal(rows["conicity_hat"].to_numpy(), recorded[:, 3])
+
+
+def test_the_estimators_of_a_saturated_self_tuning_run_see_the_applied_torque(tmp_path):
+    """The log's torque is the applied one: a replay through the same estimator reproduces
+    the recorded estimates only if the controller fed its estimators the applied torque."""
+    from railsim import faults as F
+
+    path = tmp_path / "sat.mcap"
+    s = RunSettings(model=1, duration_s=3.0, seed=5, faults=(F.TorqueSaturation("torque", 5e3),))
+    name = "structured-vff-fast"
+    result = record_run(
+        s, make_controller("self-tuning", estimator=name), path, controller_name="self-tuning"
+    )
+    clipped = np.abs(result.u_command[:, 0]) > 5e3
+    assert clipped.sum() > 100  # the saturation was active
+    rows = replay_log(path, estimators=[name]).table
+    recorded = result.records["/front/estimate"]
+    np.testing.assert_array_equal(rows["f11_hat_N"].to_numpy(), recorded[:, 0])
+    np.testing.assert_array_equal(rows["conicity_hat"].to_numpy(), recorded[:, 3])
 
 
 def test_theta_round_trip_and_mapping():
