@@ -66,6 +66,13 @@ def scenarios(model: int) -> dict[str, tuple[F.Fault, ...]]:
         "dropout ψ̇ 0.1 s": ["dropout:front.yaw_rate:start=10,end=10.1"],
         "dropout ψ̇ 0.5 s": ["dropout:front.yaw_rate:start=10,end=10.5"],
         "dropout ψ̇ 2 s": ["dropout:front.yaw_rate:start=10,end=12"],
+        "dropout ψ̇ 20 s": ["dropout:front.yaw_rate:start=10,end=30"],
+        "dropout all front channels 0.1 s": [
+            f"dropout:{c}:start=10,end=10.1" for c in DROPOUT_CHANNELS
+        ],
+        "dropout all front channels 0.5 s": [
+            f"dropout:{c}:start=10,end=10.5" for c in DROPOUT_CHANNELS
+        ],
         "dropout y 0.1 s": ["dropout:front.lateral_displacement:start=10,end=10.1"],
         "spikes ψ̇ 5/s ±0.5 rad/s": ["spike:front.yaw_rate:rate=5,size=0.5"],
         "spikes y 5/s ±1 mm": ["spike:front.lateral_displacement:rate=5,size=1e-3"],
@@ -119,6 +126,8 @@ def estimator_state(est: Any) -> dict[str, Any]:
             "resets": None,
             "clamps": None,
             "updates": state["updates"],
+            "gated": state["rejected"],
+            "recovered": state["recoveries"],
         }
     return {
         "finite": bool(np.isfinite(est.theta).all() and np.isfinite(est.P).all()),
@@ -137,10 +146,10 @@ def survival(duration_s: float, seed: int, models: Sequence[int]) -> str:
     """Two tables: bounded or not per scenario and controller, and the counts of each run."""
     outcome: dict[tuple[str, int, str], str] = {}
     detail = [
-        "| model | scenario | controller | samples changed by the fault | commands not applied | "
-        "gains accepted | refused by the guard | estimate not valid | "
+        "| model | scenario | controller | samples changed by the fault | readings predicted | "
+        "commands not applied | gains accepted | refused by the guard | estimate not valid | "
         "estimator end: θ, P finite / skipped / P resets |",
-        "|---|---|---|---:|---:|---:|---|---:|---|",
+        "|---|---|---|---:|---:|---:|---:|---|---:|---|",
     ]
     specs: dict[str, list[str]] = {}
     for model in models:
@@ -179,6 +188,7 @@ def survival(duration_s: float, seed: int, models: Sequence[int]) -> str:
                 changed = "+".join(str(int(n)) for n in result.fault_samples) or "0"
                 detail.append(
                     f"| {model} | {name} | {controller_name} | {changed} | "
+                    f"{controller.predicted} | "
                     f"{int(result.held_commands.sum())} | {accepted} | {refused} | "
                     f"{not_ready} | {est_text} |"
                 )
@@ -207,8 +217,9 @@ def estimators_table(duration_s: float, seed: int, models: Sequence[int]) -> str
 
     rows = [
         "| model | scenario | estimator | θ, P finite at every check | skipped | P resets | "
-        "P clamps | updates | valid at the end | f error at the end % | λ error at the end % |",
-        "|---|---|---|---|---:|---:|---:|---:|---|---:|---:|",
+        "P clamps | EKF gated / recovered | updates | valid at the end | "
+        "f error at the end % | λ error at the end % |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---|---:|---:|",
     ]
     for model in models:
         for name, fault_list in scenarios(model).items():
@@ -245,6 +256,11 @@ def estimators_table(duration_s: float, seed: int, models: Sequence[int]) -> str
                 def col(key: str, states=states) -> str:
                     return "+".join("–" if s[key] is None else str(s[key]) for s in states)
 
+                ekf_col = (
+                    "+".join(f"{s['gated']} / {s['recovered']}" for s in states)
+                    if "gated" in states[0]
+                    else "–"
+                )
                 valid = "+".join("yes" if e.estimate.valid else "no" for e in ests.values())
                 f_err, lam_err = [], []
                 for i, e in enumerate(ests.values()):
@@ -254,7 +270,7 @@ def estimators_table(duration_s: float, seed: int, models: Sequence[int]) -> str
                 rows.append(
                     f"| {model} | {name} | {est_name} | "
                     f"{'yes' if finite_always else '**no**'}{raised} | {col('skipped')} | "
-                    f"{col('resets')} | {col('clamps')} | {col('updates')} | {valid} | "
+                    f"{col('resets')} | {col('clamps')} | {ekf_col} | {col('updates')} | {valid} | "
                     f"{' / '.join(f_err)} | {' / '.join(lam_err)} |"
                 )
                 print(f"{rows[-1]} {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
@@ -284,8 +300,8 @@ def thresholds(duration_s: float, seed: int, models: Sequence[int]) -> str:
         for name in CONTROLLERS:
             longest = []
             for channel in DROPOUT_CHANNELS:
-                lo, hi = 0.0, 2.0  # survived, not survived (s): bisection to 10 ms
-                if _bounded(model, (F.Dropout(channel, 10.0, 12.0),), name, duration_s, seed):
+                lo, hi = 0.0, 30.0  # survived, not survived (s): bisection to 10 ms
+                if _bounded(model, (F.Dropout(channel, 10.0, 40.0),), name, duration_s, seed):
                     lo = hi = math.inf
                 while hi - lo > 0.01:
                     mid = round(0.5 * (lo + hi), 4)
@@ -294,7 +310,7 @@ def thresholds(duration_s: float, seed: int, models: Sequence[int]) -> str:
                         lo = mid
                     else:
                         hi = mid
-                longest.append("≥ 2" if math.isinf(lo) else f"{lo:.2f}")
+                longest.append("≥ 30" if math.isinf(lo) else f"{lo:.2f}")
             lo_kn, hi_kn = 0.0, 40.0  # not survived, survived (kN m): to 0.5 kN m
             if not _bounded(model, (F.TorqueSaturation("torque", 4e4),), name, duration_s, seed):
                 lo_kn = hi_kn = math.inf

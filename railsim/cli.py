@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import warnings
 from collections.abc import Callable, Sequence
@@ -313,6 +314,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         realtime = float(args.realtime)
         if realtime <= 0:
             raise UsageError(f"--realtime must be a positive rate, got {args.realtime}")
+    if not (math.isfinite(args.window) and args.window >= 0):
+        raise UsageError(f"--window must be 0 or a positive number of seconds, got {args.window}")
     update, close = _progress("replay", not args.quiet)
     try:
         result = replay_log(
@@ -322,6 +325,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             start_s=start,
             end_s=end,
             redesign_hz=args.redesign_hz,
+            window_s=args.window or None,
             outputs=Outputs(
                 table=args.out,
                 rrd=args.rrd,
@@ -344,14 +348,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     for warning in result.warnings:
         print(f"warning: {warning}", file=sys.stderr)
     if not args.quiet:
-        s = result.streams
         print(
-            f"replayed {args.log}: {len(s.t_ns)} samples at {s.sample_rate_hz:g} Hz, "
-            f"wheelsets {', '.join(s.wheelsets)}, estimators {', '.join(estimators)}"
-            + ("" if s.has_truth else " (no truth in the log)")
+            f"replayed {args.log}: {result.samples} samples at {result.sample_rate_hz:g} Hz, "
+            f"wheelsets {', '.join(result.wheelsets)}, estimators {', '.join(estimators)}"
+            + ("" if result.has_truth else " (no truth in the log)")
         )
         if args.out:
-            print(f"wrote {args.out}: {result.table.height} rows")
+            print(f"wrote {args.out}: {result.rows} rows")
         if args.rrd:
             print(f"wrote {args.rrd}; open it with: rerun {args.rrd}")
     return 0
@@ -561,6 +564,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", type=float, default=None, help="seconds from the log start")
     p.add_argument("--end", type=float, default=None, help="seconds from the log start")
     p.add_argument("--redesign-hz", type=float, default=None)
+    p.add_argument(
+        "--window",
+        type=float,
+        default=60.0,
+        metavar="SECONDS",
+        help="stream the log this many seconds at a time, memory flat in its length "
+        "(0: read it whole; default 60)",
+    )
     p.add_argument("--out", default=None, metavar="EST.parquet")
     p.add_argument("--rrd", default=None, metavar="OUT.rrd")
     p.add_argument("--spawn", action="store_true", help="open a live Rerun viewer")

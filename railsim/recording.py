@@ -663,6 +663,7 @@ _RECORD_READERS: dict[int, Callable[[ReadDataStream], Any]] = {
     Opcode.DATA_END: DataEnd.read,
 }
 _MESSAGE_HEAD_SIZE = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
 
 
 def _decode_record(opcode: int, body: bytes, offset: int) -> Any:
@@ -753,7 +754,23 @@ def _chunk_records(chunk: Chunk, offset: int) -> list[Any]:
                 f"chunk: {_opcode_name(opcode)} record of {length} bytes at byte {pos} "
                 f"runs past the chunk's {size} bytes",
             )
-        if opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
+        if opcode == Opcode.MESSAGE:
+            # the fixed head unpacked at once (what Message.read does field by field)
+            if length < _MESSAGE_HEAD_SIZE:
+                raise _Damage(offset, "malformed message record")
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(
+                data, pos + 9
+            )
+            records.append(
+                Message(
+                    channel_id=channel_id,
+                    sequence=sequence,
+                    log_time=log_time,
+                    publish_time=publish_time,
+                    data=data[pos + 9 + _MESSAGE_HEAD_SIZE : end],
+                )
+            )
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
             records.append(_decode_record(opcode, data[pos + 9 : end], offset))
         pos = end
     return records
@@ -801,6 +818,22 @@ class _LogFile:
             return None
         opcode, length = _RECORD_HEAD.unpack_from(self.buf, offset)
         return (opcode, length) if offset + 9 + length <= self.size else None
+
+    def release(self, offset: int, length: int) -> None:
+        """Let the kernel drop the pages of ``[offset, offset + length)`` (read, not needed
+        again soon) so that a long read keeps a flat resident size; a later access reads them
+        from the file again, so this never changes what is read."""
+        advice = getattr(mmap, "MADV_DONTNEED", None)
+        if advice is None:
+            return
+        page = mmap.PAGESIZE
+        lo = (offset // page) * page
+        hi = min(self.size, offset + length)
+        if hi > lo:
+            try:
+                self.buf.madvise(advice, lo, hi - lo)
+            except (OSError, ValueError):  # advice is only advice
+                pass
 
     def close(self) -> None:
         self.buf.close()
@@ -1038,6 +1071,7 @@ class _Log:
         self.chunks = 0
         self.samples = 0
         self.start_ns: int | None = None
+        self.end_ns: int | None = None  # log time of the last message
         self.channels: dict[int, tuple[Channel, Schema | None]] = {}
         self._index: list[ChunkIndex] | None = None
         self._salvaged: list[tuple[Channel, Message]] = []
@@ -1063,6 +1097,7 @@ class _Log:
         }
         self.chunks = len(summary.chunk_indexes)
         self.start_ns = min(index.message_start_time for index in summary.chunk_indexes)
+        self.end_ns = max(index.message_end_time for index in summary.chunk_indexes)
         self._index = sorted(
             summary.chunk_indexes, key=lambda i: (i.message_start_time, i.chunk_start_offset)
         )
@@ -1089,6 +1124,8 @@ class _Log:
                     )
                 if self.start_ns is None or record.log_time < self.start_ns:
                     self.start_ns = record.log_time
+                if self.end_ns is None or record.log_time > self.end_ns:
+                    self.end_ns = record.log_time
                 if entry[0].topic != EVENTS_TOPIC:
                     self.samples += _sample_count(entry[0], record)
                 if keep(entry[0].topic):
@@ -1163,7 +1200,9 @@ class _Log:
             if head is None or head[0] != Opcode.CHUNK or 9 + head[1] != index.chunk_length:
                 raise _Damage(offset, "the chunk index does not point at a chunk record")
             body = self._file.buf[offset + 9 : offset + 9 + head[1]]
-            return _chunk_records(_decode_record(Opcode.CHUNK, body, offset), offset)
+            records = _chunk_records(_decode_record(Opcode.CHUNK, body, offset), offset)
+            self._file.release(offset, 9 + head[1])
+            return records
         except _Damage as exc:
             raise _damage_error(self.path, exc) from None
 
@@ -1540,6 +1579,25 @@ def log_topics(path: str | os.PathLike) -> tuple[list[str], int | None]:
     with _Log(path, keep=lambda topic: False) as log:
         topics = [channel.topic for channel, _ in log.channels.values()]
         return topics, log.start_ns
+
+
+def log_time_span(path: str | os.PathLike) -> tuple[int | None, int | None]:
+    """The log times of the first and the last message (ns), as cheaply as :func:`log_topics`
+    (``None, None`` for a log without messages); the last message of a batched topic holds
+    samples up to one batch later."""
+    with _Log(path, keep=lambda topic: False) as log:
+        return log.start_ns, log.end_ns
+
+
+def concatenate_batches(
+    topic: str, parts: Sequence[tuple[np.ndarray, Mapping[str, np.ndarray]]]
+) -> TopicData:
+    """Batches of one topic (as :func:`iter_batches` yields them) as one :class:`TopicData`:
+    the fields of every batch (NaN where a batch lacks one), sorted by time if they were not."""
+    fields: dict[str, None] = {}
+    for _, columns in parts:
+        fields.update(dict.fromkeys(columns))
+    return _concatenate(topic, list(parts), fields)
 
 
 def read_log(

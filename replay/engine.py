@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from estimators.base import ContactEstimate, WheelsetSample
+from estimators.base import WheelsetSample
 from estimators.selftuning import (
     DEFAULT_REDESIGN_HZ,
     EstimatorBank,
@@ -63,11 +63,30 @@ class ReplaySettings:
 
 @dataclass
 class ReplayResult:
-    """The estimates table and the events of a replay."""
+    """The estimates table and the events of a replay.
 
-    table: pl.DataFrame
+    A replay streamed window by window (``replay_log(..., window_s=...)``) keeps neither the
+    table (it went to the outputs) nor the streams: ``table`` and ``streams`` are None, and
+    the counts below say what was replayed.
+    """
+
+    table: pl.DataFrame | None
     events: list[dict[str, Any]]
-    streams: Streams
+    streams: Streams | None
+    samples: int = 0
+    sample_rate_hz: float = 0.0
+    wheelsets: tuple[str, ...] = ()
+    has_truth: bool = False
+    rows: int = 0
+
+    def __post_init__(self) -> None:
+        if self.streams is not None:
+            self.samples = len(self.streams.t_ns)
+            self.sample_rate_hz = self.streams.sample_rate_hz
+            self.wheelsets = self.streams.wheelsets
+            self.has_truth = self.streams.has_truth
+        if self.table is not None:
+            self.rows = self.table.height
 
     @property
     def warnings(self) -> list[str]:
@@ -87,12 +106,12 @@ def measured_state(streams: Streams) -> np.ndarray:
 
 
 def self_paced(
-    bank, scheduler, guard, samples, est, gains, implied, diag, z_all
+    bank, scheduler, guard, samples, est, gains, implied, diag, z_all, held
 ) -> list[tuple[int, str]]:
     """The per-sample path (estimators without ``update_block``): each sample through the
-    bank, a re-design on every re-design sample. Fills the arrays in place and returns the
-    refusals as (sample index, message)."""
-    held = np.full((est.shape[0], 2), np.nan)
+    bank, a re-design on every re-design sample. Fills the arrays in place (``held``: the
+    identifiability of the last re-design, (n_ws, 2), updated in place) and returns the
+    refusals as (sample index in the block, message)."""
     queued = []
     for k, per_wheelset in enumerate(samples):
         K = guard.K
@@ -103,78 +122,60 @@ def self_paced(
             est[i, k] = x
         outcome = scheduler.after_sample(estimates)
         if outcome is not None:
-            held = np.array(bank.diagnostics())
+            held[:] = np.array(bank.diagnostics())
             if not outcome[0] and outcome[1] != "estimate not valid":
                 queued.append((k, f"gain refused: {outcome[1]}; last good gain kept"))
         diag[:, k] = held
     return queued
 
 
-def replay_streams(
-    streams: Streams,
-    settings: ReplaySettings,
-    progress: Callable[[int, int], None] | None = None,
-) -> ReplayResult:
-    """Run every requested estimator over the streams (see the module notes)."""
-    model = 1 if len(streams.wheelsets) == 1 else 2
-    fs = streams.sample_rate_hz
+def _per_sample_inputs(streams: Streams, axles: Mapping[str, float]) -> list[list[WheelsetSample]]:
+    """The WheelsetSample of every wheelset at every sample of ``streams``."""
     N = len(streams.t_ns)
-    z_all = measured_state(streams)
-    t_s = streams.t_s
-    ws_list = streams.wheelsets
-    per_ws = {
-        ws: {
-            "yaw_rate": streams.signals[f"{ws}.yaw_rate"],
-            "torque": streams.signals[f"{ws}.torque"],
-            **{
-                s: streams.signals.get(f"{ws}.{s}")
-                for s in ("lateral_displacement", "lateral_velocity", "yaw_angle")
-            },
-        }
-        for ws in ws_list
-    }
     nan = np.full(N, np.nan)
-    body = {s: streams.signals.get(f"body.{s}", nan) for s in STATE_SIGNALS}
-    axles = dict(zip(ws_list, axle_positions(ws_list, settings.vehicle), strict=True))
-
-    def per_sample_inputs() -> list[list[WheelsetSample]]:
-        return [
-            [
-                WheelsetSample(
-                    t_s=float(t_s[k]),
-                    yaw_rate_rad_s=float(d["yaw_rate"][k]),
-                    torque_N_m=float(d["torque"][k]),
-                    lateral_displacement_m=float(
-                        (
-                            d["lateral_displacement"]
-                            if d["lateral_displacement"] is not None
-                            else nan
-                        )[k]
-                    ),
-                    lateral_velocity_m_s=float(
-                        (d["lateral_velocity"] if d["lateral_velocity"] is not None else nan)[k]
-                    ),
-                    yaw_angle_rad=float((d["yaw_angle"] if d["yaw_angle"] is not None else nan)[k]),
-                    body_lateral_velocity_m_s=float(body["lateral_velocity"][k]),
-                    body_lateral_displacement_m=float(body["lateral_displacement"][k]),
-                    body_yaw_rate_rad_s=float(body["yaw_rate"][k]),
-                    body_yaw_angle_rad=float(body["yaw_angle"][k]),
-                    axle_position_m=axles[ws],
-                )
-                for ws, d in per_ws.items()
-            ]
-            for k in range(N)
+    sig = streams.signals
+    t_s = streams.t_s
+    cols = {
+        ws: [
+            sig.get(f"{ws}.{s}", nan)
+            for s in ("yaw_rate", "torque", "lateral_displacement", "lateral_velocity", "yaw_angle")
         ]
+        for ws in streams.wheelsets
+    }
+    body = [sig.get(f"body.{s}", nan) for s in STATE_SIGNALS]
+    return [
+        [
+            WheelsetSample(
+                t_s=float(t_s[k]),
+                yaw_rate_rad_s=float(c[0][k]),
+                torque_N_m=float(c[1][k]),
+                lateral_displacement_m=float(c[2][k]),
+                lateral_velocity_m_s=float(c[3][k]),
+                yaw_angle_rad=float(c[4][k]),
+                body_lateral_velocity_m_s=float(body[0][k]),
+                body_lateral_displacement_m=float(body[1][k]),
+                body_yaw_rate_rad_s=float(body[2][k]),
+                body_yaw_angle_rad=float(body[3][k]),
+                axle_position_m=axles[ws],
+            )
+            for ws, c in cols.items()
+        ]
+        for k in range(N)
+    ]
 
-    samples: list[list[WheelsetSample]] | None = None
-    frames: list[pl.DataFrame] = []
-    events: list[dict[str, Any]] = []
-    every = redesign_every(fs, settings.redesign_hz)
-    for e_i, name in enumerate(settings.estimators):
-        bank = EstimatorBank(
-            name, ws_list, settings.vehicle, fs, settings.estimator_options.get(name)
+
+class _Lane:
+    """One estimator's replay: its bank, guard and scheduler, carried from block to block."""
+
+    def __init__(
+        self, name: str, settings: ReplaySettings, wheelsets: tuple[str, ...], fs: float
+    ) -> None:
+        model = 1 if len(wheelsets) == 1 else 2
+        self.name = name
+        self.bank = EstimatorBank(
+            name, wheelsets, settings.vehicle, fs, settings.estimator_options.get(name)
         )
-        guard = GainGuard(
+        self.guard = GainGuard(
             model=model,
             vehicle=settings.vehicle,
             sample_period_s=1.0 / fs,
@@ -182,84 +183,152 @@ def replay_streams(
             method=settings.method,
         )
         c = NOMINAL_CONTACT
-        guard.propose(((c.f11_N, c.f22_N, c.conicity),) * len(ws_list))
-        scheduler = GainScheduler(guard, every)
-        n_u, n_s = guard.K.shape
-        est = np.empty((len(ws_list), N, 5))
-        gains = np.empty((N, n_u, n_s))
-        implied = np.empty((N, n_u))
-        # identifiability at the re-design rate, held between re-designs
-        diag = np.full((len(ws_list), N, 2), np.nan)
-        blockwise = all(hasattr(e, "update_block") for e in bank.estimators.values())
-        if blockwise:
-            # The estimators see only the recorded samples, never the gain: a block-capable
-            # estimator takes the whole stream in one call (the same numbers as sample by
-            # sample), with P at every re-design sample; the scheduler then visits the
-            # re-design samples only.
-            snap_diag = []
-            for i, ws in enumerate(ws_list):
-                out, snaps = bank.estimators[ws].update_block(
-                    per_ws[ws]["yaw_rate"], per_ws[ws]["torque"], snapshot_every=every
-                )
-                est[i] = np.column_stack(out)
-                snap_diag.append(information_diagnostics_many(snaps))
-            b = 0
-            for j, r in enumerate(range(every - 1, N, every)):
-                K = guard.K
-                gains[b : r + 1] = K
-                implied[b : r + 1] = -(z_all[b : r + 1] @ K.T)
-                estimates = tuple(
-                    ContactEstimate(*(float(v) for v in est[i, r, :4]), bool(est[i, r, 4]))
-                    for i in range(len(ws_list))
-                )
-                scheduler.samples = r
-                outcome = scheduler.after_sample(estimates)
-                for i in range(len(ws_list)):
-                    diag[i, r] = (snap_diag[i][0][j], snap_diag[i][1][j])
-                    if b > 0:
-                        diag[i, b:r] = diag[i, b - 1]
-                if not outcome[0] and outcome[1] != "estimate not valid":
-                    events.append(
-                        {
-                            "t_ns": int(streams.t_ns[r]),
-                            "kind": "guard",
-                            "wheelset": None,
-                            "estimator": name,
-                            "message": f"{name}: gain refused: {outcome[1]}; last good gain kept",
-                        }
-                    )
-                if progress is not None and (r + 1) // 30000 > b // 30000:
-                    progress(e_i * N + r + 1, len(settings.estimators) * N)
-                b = r + 1
-            if b < N:
-                K = guard.K
-                gains[b:] = K
-                implied[b:] = -(z_all[b:] @ K.T)
-                if b > 0:
-                    diag[:, b:] = diag[:, b - 1 : b]
-                scheduler.samples = N
-        else:
-            if samples is None:
-                samples = per_sample_inputs()
-            refusals = self_paced(bank, scheduler, guard, samples, est, gains, implied, diag, z_all)
+        self.guard.propose(((c.f11_N, c.f22_N, c.conicity),) * len(wheelsets))
+        self.every = redesign_every(fs, settings.redesign_hz)
+        self.scheduler = GainScheduler(self.guard, self.every)
+        self.blockwise = all(hasattr(e, "update_block") for e in self.bank.estimators.values())
+        #: identifiability of the last re-design, held until the next (NaN before the first)
+        self.held = np.full((len(wheelsets), 2), np.nan)
+        self.done = 0  # samples replayed so far
+
+
+class Replayer:
+    """The replay of a stream that comes in consecutive blocks (the windows of
+    :func:`replay.reader.iter_streams`): every estimator's state, gain and re-design count
+    carry over from one block to the next, so the blocks' tables put end to end are the table
+    of the whole stream replayed at once (tested).
+
+    Parameters
+    ----------
+    settings : what to replay.
+    wheelsets, sample_rate_hz : of the stream (those of its first block).
+    """
+
+    def __init__(
+        self, settings: ReplaySettings, wheelsets: tuple[str, ...], sample_rate_hz: float
+    ) -> None:
+        self.settings = settings
+        self.wheelsets = tuple(wheelsets)
+        self.fs = sample_rate_hz
+        self.axles = dict(
+            zip(self.wheelsets, axle_positions(self.wheelsets, settings.vehicle), strict=True)
+        )
+        self.lanes = [
+            _Lane(n, settings, self.wheelsets, sample_rate_hz) for n in settings.estimators
+        ]
+        self.last_t_ns: int | None = None
+        self.samples = 0
+
+    def feed(self, streams: Streams) -> tuple[pl.DataFrame, list[dict[str, Any]]]:
+        """Replay one block: its estimates table (rows by estimator, then wheelset, then
+        time) and the guard's refusals in it."""
+        if streams.wheelsets != self.wheelsets:
+            raise ValueError(f"a block has wheelsets {streams.wheelsets}, not {self.wheelsets}")
+        N = len(streams.t_ns)
+        z_all = measured_state(streams)
+        cache: list[list[list[WheelsetSample]]] = []
+
+        def samples() -> list[list[WheelsetSample]]:
+            # built once per block, for the first estimator that goes sample by sample
+            if not cache:
+                cache.append(_per_sample_inputs(streams, self.axles))
+            return cache[0]
+
+        frames: list[pl.DataFrame] = []
+        events: list[dict[str, Any]] = []
+        for lane in self.lanes:
+            est, gains, implied, diag, refusals = self._run_lane(lane, streams, z_all, samples)
             for k, message in refusals:
                 events.append(
                     {
                         "t_ns": int(streams.t_ns[k]),
                         "kind": "guard",
                         "wheelset": None,
-                        "estimator": name,
-                        "message": f"{name}: {message}",
+                        "estimator": lane.name,
+                        "message": f"{lane.name}: {message}",
                     }
                 )
-            if progress is not None:
-                progress((e_i + 1) * N, len(settings.estimators) * N)
-        for i, ws in enumerate(ws_list):
+            frames.extend(self._frames(lane.name, streams, est, gains, implied, diag))
+            lane.done += N
+        self.samples += N
+        self.last_t_ns = int(streams.t_ns[-1])
+        return pl.concat(frames, how="vertical"), events
+
+    def _run_lane(
+        self,
+        lane: _Lane,
+        streams: Streams,
+        z_all: np.ndarray,
+        samples: Callable[[], list[list[WheelsetSample]]],
+    ):
+        N = len(streams.t_ns)
+        n_ws = len(self.wheelsets)
+        n_u, n_s = lane.guard.K.shape
+        est = np.empty((n_ws, N, 5))
+        gains = np.empty((N, n_u, n_s))
+        implied = np.empty((N, n_u))
+        diag = np.empty((n_ws, N, 2))
+        refusals: list[tuple[int, str]] = []
+        guard, scheduler, every, off = lane.guard, lane.scheduler, lane.every, lane.done
+        if lane.blockwise:
+            # The estimators see only the recorded samples, never the gain: a block-capable
+            # estimator takes the block in one call (the same numbers as sample by sample),
+            # with P at every re-design sample; the scheduler then visits the re-design
+            # samples only.
+            snap_diag = []
+            for i, ws in enumerate(self.wheelsets):
+                out, snaps = lane.bank.estimators[ws].update_block(
+                    streams.signals[f"{ws}.yaw_rate"],
+                    streams.signals[f"{ws}.torque"],
+                    snapshot_every=every,
+                )
+                est[i] = np.column_stack(out)
+                snap_diag.append(information_diagnostics_many(snaps))
+            # re-design samples: absolute index r with (r + 1) a multiple of `every`
+            first = (every - 1 - off) % every
+            redesigns = np.arange(first, N, every)
+            valid = np.all(est[:, redesigns, 4] > 0.5, axis=0)
+            # GainScheduler.after_sample at each re-design sample: a re-design without valid
+            # estimates only counts (not_ready); the others propose their gain to the guard
+            scheduler.not_ready += int(np.count_nonzero(~valid))
+            switches = [(0, guard.K)]  # (first sample, gain in force from it)
+            for j in np.flatnonzero(valid):
+                r = int(redesigns[j])
+                ok, reason = guard.propose(
+                    tuple((est[i, r, 0], est[i, r, 1], est[i, r, 3]) for i in range(n_ws))
+                )
+                if ok:
+                    switches.append((r + 1, guard.K))
+                else:
+                    refusals.append((r, f"gain refused: {reason}; last good gain kept"))
+            scheduler.samples = off + N
+            for (a, K), (b, _) in zip(switches, [*switches[1:], (N, None)], strict=True):
+                if b > a:
+                    gains[a:b] = K
+                    implied[a:b] = -(z_all[a:b] @ K.T)
+            # identifiability: that of the last re-design at or before each sample
+            for i in range(n_ws):
+                values = np.column_stack(snap_diag[i])  # (len(redesigns), 2)
+                values = np.vstack((lane.held[i][None, :], values))
+                which = np.searchsorted(redesigns, np.arange(N), side="right")
+                diag[i] = values[which]
+                lane.held[i] = values[-1]
+        else:
+            refusals = self_paced(
+                lane.bank, scheduler, guard, samples(), est, gains, implied, diag, z_all, lane.held
+            )
+        return est, gains, implied, diag, refusals
+
+    def _frames(self, name, streams, est, gains, implied, diag) -> list[pl.DataFrame]:
+        n_s = gains.shape[2]
+        out = []
+        t_s = streams.t_s
+        for i, ws in enumerate(self.wheelsets):
             cols: dict[str, Any] = {
                 "t_s": t_s,
                 "t_ns": streams.t_ns,
-                "wheelset": [ws] * N,
-                "estimator": [name] * N,
+                "wheelset": ws,  # a literal, repeated (a Python list of N strings is slow)
+                "estimator": name,
                 "f11_hat_N": est[i, :, 0],
                 "f22_hat_N": est[i, :, 1],
                 "f_wheel_hat_N": est[i, :, 2],
@@ -276,38 +345,67 @@ def replay_streams(
             for c in range(n_s):
                 cols[f"k_{c}"] = gains[:, i, c]
             cols["implied_torque_N_m"] = implied[:, i]
-            cols["recorded_torque_N_m"] = per_ws[ws]["torque"]
-            frames.append(pl.DataFrame(cols))
-        for ws in ws_list:
-            check = getattr(bank.estimators[ws], "missing_channels", None)
-            missing = check() if callable(check) else ()
-            if missing:
-                events.append(
-                    {
-                        "t_ns": int(streams.t_ns[-1]),
-                        "kind": "warning",
-                        "wheelset": ws,
-                        "estimator": name,
-                        "message": f"{name} ({ws}) needs the channel(s) "
-                        f"{', '.join(missing)}, not in the log (map them with --map "
-                        f"{ws + '.' if len(ws_list) > 1 else ''}{missing[0]}=TOPIC); "
-                        "its estimates stay invalid",
-                    }
-                )
-        events.append(
-            {
-                "t_ns": int(streams.t_ns[-1]),
-                "kind": "summary",
-                "wheelset": None,
-                "estimator": name,
-                "message": f"{name}: {guard.accepted} gains accepted, {guard.refused} refused "
-                f"({', '.join(f'{k} {v}' for k, v in guard.refusals.items()) or 'none'}), "
-                f"{scheduler.not_ready} re-designs waited for a valid estimate",
-            }
-        )
+            cols["recorded_torque_N_m"] = streams.signals[f"{ws}.torque"]
+            arrays = {k: v for k, v in cols.items() if not isinstance(v, str)}
+            frame = pl.DataFrame(arrays).with_columns(
+                pl.lit(ws).alias("wheelset"), pl.lit(name).alias("estimator")
+            )
+            out.append(frame.select(list(cols)))
+        return out
+
+    def finish(self) -> list[dict[str, Any]]:
+        """The closing events: a warning per estimator short of a channel it needs, and each
+        estimator's summary (gains accepted, refused, re-designs that waited)."""
+        events: list[dict[str, Any]] = []
+        t_end = self.last_t_ns if self.last_t_ns is not None else 0
+        n_ws = len(self.wheelsets)
+        for lane in self.lanes:
+            name = lane.name
+            for ws in self.wheelsets:
+                check = getattr(lane.bank.estimators[ws], "missing_channels", None)
+                missing = check() if callable(check) else ()
+                if missing:
+                    events.append(
+                        {
+                            "t_ns": t_end,
+                            "kind": "warning",
+                            "wheelset": ws,
+                            "estimator": name,
+                            "message": f"{name} ({ws}) needs the channel(s) "
+                            f"{', '.join(missing)}, not in the log (map them with --map "
+                            f"{ws + '.' if n_ws > 1 else ''}{missing[0]}=TOPIC); "
+                            "its estimates stay invalid",
+                        }
+                    )
+            guard = lane.guard
+            refusals = ", ".join(f"{k} {v}" for k, v in guard.refusals.items()) or "none"
+            events.append(
+                {
+                    "t_ns": t_end,
+                    "kind": "summary",
+                    "wheelset": None,
+                    "estimator": name,
+                    "message": f"{name}: {guard.accepted} gains accepted, {guard.refused} "
+                    f"refused ({refusals}), {lane.scheduler.not_ready} re-designs waited for "
+                    "a valid estimate",
+                }
+            )
+        return events
+
+
+def replay_streams(
+    streams: Streams,
+    settings: ReplaySettings,
+    progress: Callable[[int, int], None] | None = None,
+) -> ReplayResult:
+    """Run every requested estimator over the streams (see the module notes)."""
+    replayer = Replayer(settings, streams.wheelsets, streams.sample_rate_hz)
+    table, events = replayer.feed(streams)
+    events += replayer.finish()
     if progress is not None:
-        progress(len(settings.estimators) * N, len(settings.estimators) * N)
-    return ReplayResult(table=pl.concat(frames, how="vertical"), events=events, streams=streams)
+        n = len(settings.estimators) * len(streams.t_ns)
+        progress(n, n)
+    return ReplayResult(table=table, events=events, streams=streams)
 
 
 def estimator_settings_from_log(config: Mapping[str, Any] | None) -> dict[str, Any]:

@@ -25,17 +25,32 @@ a message naming the topic and the time (a gap, a duplicate, a jump back). The s
 Every other signal is taken at each clock sample as its latest value at or before that time
 (sample and hold, which is exact for the held torque); a signal that has no value yet at a
 clock sample is NaN there, and the estimators skip NaN samples.
+
+Windows
+-------
+:func:`iter_streams` reads the same streams as :func:`read_streams` window by window (clock
+samples in ``[w, w + window)``), in one pass over the file with the chunks decompressed as the
+time reaches them, so memory holds one window whatever the log's length. The values held
+across a window boundary and the clock steps across it are carried over: the windows put end to
+end are exactly what :func:`read_streams` returns (the sample rate is that of the first window,
+and every later step is checked against its step).
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from railsim.recording import LogError, log_topics, read_log
+from railsim.recording import (
+    TopicData,
+    concatenate_batches,
+    iter_batches,
+    log_topics,
+    read_log,
+)
 
 WHEELSET_SIGNALS = {
     "yaw_rate": ("yaw_rate", "yaw_rate_rad_s"),
@@ -168,6 +183,54 @@ def default_sources(topics: Sequence[str]) -> dict[str, Source]:
     return out
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """What a read needs: the signal sources, the wheelsets, the topics and the range."""
+
+    sources: dict[str, Source]
+    wheelsets: tuple[str, ...]
+    topics: list[str]
+    t0: int
+    start_ns: int | None
+    end_ns: int | None
+
+
+def _plan(
+    path: str | os.PathLike,
+    mapping: Mapping[str, Source] | None,
+    start_s: float | None,
+    end_s: float | None,
+) -> _Plan:
+    topics, start = log_topics(path)
+    if not topics or start is None:
+        raise ReplayInputError(f"{path}: the log holds no samples")
+    t0 = int(start)
+    sources = default_sources(topics)
+    for key, src in (mapping or {}).items():
+        if src.topic not in topics:
+            raise ReplayInputError(
+                f"--map {key}={src.topic}: no topic {src.topic!r} in {path} "
+                f"(topics: {', '.join(sorted(topics))})"
+            )
+        sources[key] = src
+    for signal in REQUIRED:
+        if f"front.{signal}" not in sources:
+            raise ReplayInputError(
+                f"{path}: no channel for the front {signal.replace('_', ' ')} "
+                f"(expected /front/{WHEELSET_SIGNALS[signal][0]}, or give --map {signal}=TOPIC); "
+                f"the log has: {', '.join(sorted(topics))}"
+            )
+    wheelsets = ("front", "rear") if all(f"rear.{s}" in sources for s in REQUIRED) else ("front",)
+    return _Plan(
+        sources=sources,
+        wheelsets=wheelsets,
+        topics=sorted({src.topic for src in sources.values()}),
+        t0=t0,
+        start_ns=None if start_s is None else t0 + int(round(start_s * 1e9)),
+        end_ns=None if end_s is None else t0 + int(round(end_s * 1e9)),
+    )
+
+
 def read_streams(
     path: str | os.PathLike,
     *,
@@ -189,50 +252,147 @@ def read_streams(
         mapped topic or field is not there, the clock is not usable, or nothing is left.
     LogError : the file is not a readable log.
     """
-    topics, start = log_topics(path)
-    if not topics or start is None:
-        raise ReplayInputError(f"{path}: the log holds no samples")
-    t0 = int(start)
-    sources = default_sources(topics)
-    for key, src in (mapping or {}).items():
-        if src.topic not in topics:
-            raise ReplayInputError(
-                f"--map {key}={src.topic}: no topic {src.topic!r} in {path} "
-                f"(topics: {', '.join(sorted(topics))})"
-            )
-        sources[key] = src
-    for signal in REQUIRED:
-        if f"front.{signal}" not in sources:
-            raise ReplayInputError(
-                f"{path}: no channel for the front {signal.replace('_', ' ')} "
-                f"(expected /front/{WHEELSET_SIGNALS[signal][0]}, or give --map {signal}=TOPIC); "
-                f"the log has: {', '.join(sorted(topics))}"
-            )
-    wheelsets = ("front", "rear") if all(f"rear.{s}" in sources for s in REQUIRED) else ("front",)
-    start_ns = None if start_s is None else t0 + int(round(start_s * 1e9))
-    end_ns = None if end_s is None else t0 + int(round(end_s * 1e9))
-    needed = sorted({src.topic for src in sources.values()})
-    try:
-        data = read_log(path, topics=needed, start_ns=start_ns, end_ns=end_ns)
-    except LogError:
-        raise
-    clock_src = sources["front.yaw_rate"]
+    plan = _plan(path, mapping, start_s, end_s)
+    data = read_log(path, topics=plan.topics, start_ns=plan.start_ns, end_ns=plan.end_ns)
+    clock_src = plan.sources["front.yaw_rate"]
     t_ns, _ = _column(data, clock_src, "front.yaw_rate")
     if len(t_ns) < 2:
         raise ReplayInputError(
             f"{path}: fewer than 2 samples of {clock_src.topic} in the selected time range"
         )
-    fs = _check_clock(t_ns, clock_src.topic, t0)
+    fs = _check_clock(t_ns, clock_src.topic, plan.t0)
     signals: dict[str, np.ndarray] = {}
-    for key, src in sources.items():
+    for key, src in plan.sources.items():
         ts, values = _column(data, src, key)
         signals[key] = _hold_onto(t_ns, ts, values)
-    return Streams(t_ns=t_ns, t0_ns=t0, sample_rate_hz=fs, wheelsets=wheelsets, signals=signals)
+    return Streams(
+        t_ns=t_ns, t0_ns=plan.t0, sample_rate_hz=fs, wheelsets=plan.wheelsets, signals=signals
+    )
+
+
+def iter_streams(
+    path: str | os.PathLike,
+    *,
+    mapping: Mapping[str, Source] | None = None,
+    start_s: float | None = None,
+    end_s: float | None = None,
+    window_s: float = 60.0,
+) -> Iterator[Streams]:
+    """:func:`read_streams` window by window (module notes, Windows): each :class:`Streams`
+    holds the clock samples of ``window_s`` seconds of log time; empty windows are skipped.
+
+    Raises
+    ------
+    ReplayInputError, LogError : as :func:`read_streams`, when the window that holds the
+        problem is reached (the mapping and the required channels are checked before the
+        first window).
+    """
+    if not (np.isfinite(window_s) and window_s > 0):
+        raise ValueError(f"window_s must be a positive number of seconds, got {window_s!r}")
+    plan = _plan(path, mapping, start_s, end_s)
+    window_ns = int(round(window_s * 1e9))
+    buffers: dict[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]] = {
+        t: [] for t in plan.topics
+    }
+    state = _WindowState(plan, os.fspath(path))
+    edge = (plan.start_ns if plan.start_ns is not None else plan.t0) + window_ns
+    for topic, t, columns in iter_batches(
+        path, topics=plan.topics, start_ns=plan.start_ns, end_ns=plan.end_ns
+    ):
+        # batches come in log-time order (a batch's first sample): every sample before `edge`
+        # has been seen once a batch starts at or after it
+        while t.size and t[0] >= edge:
+            window = state.take(buffers, edge)
+            if window is not None:
+                yield window
+            edge += window_ns
+        buffers[topic].append((np.asarray(t), {k: np.asarray(v) for k, v in columns.items()}))
+    window = state.take(buffers, None)
+    if window is not None:
+        yield window
+    if state.clock_last is None or state.samples < 2:
+        clock = plan.sources["front.yaw_rate"].topic
+        raise ReplayInputError(
+            f"{path}: fewer than 2 samples of {clock} in the selected time range"
+        )
+
+
+class _WindowState:
+    """What :func:`iter_streams` carries from one window to the next."""
+
+    def __init__(self, plan: _Plan, path: str) -> None:
+        self.plan = plan
+        self.path = path
+        self.step: float | None = None
+        self.fs = 0.0
+        self.clock_last: int | None = None
+        self.samples = 0
+        #: per signal, the last (t_ns, value) before the current window
+        self.carry: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def take(
+        self, buffers: dict[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]], edge: int | None
+    ) -> Streams | None:
+        """The window of samples before ``edge`` (all that is buffered for None); what is at
+        or after ``edge`` stays in ``buffers``."""
+        data: dict[str, TopicData] = {}
+        for topic, parts in buffers.items():
+            if not parts:
+                continue
+            whole = concatenate_batches(topic, parts)
+            n = whole.t_ns.size if edge is None else int(np.searchsorted(whole.t_ns, edge))
+            head = {k: v[:n] for k, v in whole.columns.items()}
+            data[topic] = TopicData(topic, whole.t_ns[:n], head)
+            rest = whole.t_ns.size - n
+            buffers[topic] = (
+                [(whole.t_ns[n:], {k: v[n:] for k, v in whole.columns.items()})] if rest else []
+            )
+        plan = self.plan
+        clock_src = plan.sources["front.yaw_rate"]
+        t_ns, _ = _column(data, clock_src, "front.yaw_rate")
+        if t_ns.size == 0:
+            self._carry(data)
+            return None
+        if self.step is None:
+            if t_ns.size < 2:
+                raise ReplayInputError(
+                    f"{self.path}: fewer than 2 samples of {clock_src.topic} in the first "
+                    "window; give a longer window"
+                )
+            self.fs = _check_clock(t_ns, clock_src.topic, plan.t0)
+            self.step = float(np.median(np.diff(t_ns)))
+        else:
+            _check_clock(
+                np.concatenate(([self.clock_last], t_ns)), clock_src.topic, plan.t0, self.step
+            )
+        signals: dict[str, np.ndarray] = {}
+        for key, src in plan.sources.items():
+            ts, values = _column(data, src, key)
+            before = self.carry.get(key)
+            if before is not None:
+                ts, values = np.concatenate((before[0], ts)), np.concatenate((before[1], values))
+            signals[key] = _hold_onto(t_ns, ts, values)
+        self._carry(data)
+        self.clock_last = int(t_ns[-1])
+        self.samples += t_ns.size
+        return Streams(
+            t_ns=t_ns,
+            t0_ns=plan.t0,
+            sample_rate_hz=self.fs,
+            wheelsets=plan.wheelsets,
+            signals=signals,
+        )
+
+    def _carry(self, data: Mapping[str, TopicData]) -> None:
+        for key, src in self.plan.sources.items():
+            ts, values = _column(data, src, key)
+            if ts.size:
+                self.carry[key] = (ts[-1:].copy(), values[-1:].copy())
 
 
 def _column(data, src: Source, key: str) -> tuple[np.ndarray, np.ndarray]:
     topic = data.get(src.topic)
-    if topic is None:
+    if topic is None or (topic.t_ns.size == 0 and not topic.columns):
         return np.empty(0, np.int64), np.empty(0)
     fields = list(topic.columns)
     if src.field is None:
@@ -251,7 +411,9 @@ def _column(data, src: Source, key: str) -> tuple[np.ndarray, np.ndarray]:
     return topic.t_ns, np.asarray(topic.columns[field], dtype=float)
 
 
-def _check_clock(t_ns: np.ndarray, topic: str, t0: int) -> float:
+def _check_clock(t_ns: np.ndarray, topic: str, t0: int, step: float | None = None) -> float:
+    """The sample rate of the clock ``t_ns``; refuses disorder and uneven steps (against
+    ``step`` when given, else the median step)."""
     dt = np.diff(t_ns)
     bad = np.flatnonzero(dt <= 0)
     if bad.size:
@@ -261,7 +423,7 @@ def _check_clock(t_ns: np.ndarray, topic: str, t0: int) -> float:
             f"{topic}: {what} timestamp at t = {(t_ns[k + 1] - t0) / 1e9:.6f} s; "
             "replay needs strictly increasing sample times"
         )
-    step = float(np.median(dt))
+    step = float(np.median(dt)) if step is None else step
     off = np.flatnonzero(np.abs(dt - step) > STEP_TOLERANCE * step)
     if off.size:
         k = off[0]

@@ -16,7 +16,7 @@ from railsim.params import RunSettings
 from railsim.recording import read_log
 from railsim.run import record_run
 from replay.reader import ReplayInputError, parse_map, read_streams
-from replay.run import replay_log
+from replay.run import Outputs, replay_log
 
 
 @pytest.fixture(scope="module")
@@ -257,3 +257,100 @@ def test_estimates_table_carries_the_identifiability_diagnostic(self_tuning_log)
         assert first > 0 and np.isfinite(cond[first:]).all() and (cond[first:] >= 1).all()
         assert (info[first:] > 0).all()
         assert len(np.unique(cond[first:])) > 1, (name, ws)
+
+
+def _in_order(table: pl.DataFrame, estimators) -> pl.DataFrame:
+    order = {name: i for i, name in enumerate(estimators)}
+    return (
+        table.with_columns(_o=pl.col("estimator").replace_strict(order))
+        .sort("_o", "wheelset", "t_ns")
+        .drop("_o")
+    )
+
+
+@pytest.mark.parametrize("window_s", [0.35, 1.0, 2.5, 100.0])
+def test_windows_put_end_to_end_are_the_whole_log(self_tuning_log, window_s):
+    """iter_streams against read_streams: the same clock, the same held signals, with the
+    windows' edges inside batches of samples (0.35 s) or on them (1 s), also in a range."""
+    from replay.reader import iter_streams
+
+    path, _ = self_tuning_log
+    for rng in ((None, None), (0.4, 3.3)):
+        whole = read_streams(path, start_s=rng[0], end_s=rng[1])
+        parts = list(iter_streams(path, start_s=rng[0], end_s=rng[1], window_s=window_s))
+        np.testing.assert_array_equal(np.concatenate([p.t_ns for p in parts]), whole.t_ns)
+        assert {p.sample_rate_hz for p in parts} == {whole.sample_rate_hz}
+        for key, values in whole.signals.items():
+            joined = np.concatenate([p.signals[key] for p in parts])
+            np.testing.assert_array_equal(joined, values)
+
+
+def test_windows_of_a_field_log_hold_values_across_their_edges(tmp_path):
+    """One-sample JSON messages, the torque at a tenth of the clock's rate: a window that
+    starts between two torque samples holds the last one from the window before."""
+    from replay.reader import iter_streams
+
+    log = tmp_path / "field.mcap"
+    rng = np.random.default_rng(1)
+    with open(log, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("S", "jsonschema", b"{}")
+        imu = w.register_channel("/imu", "json", sid)
+        act = w.register_channel("/tq", "json", sid)
+        for k in range(3000):
+            t = int(round(k * 1e9 / 300))
+            w.add_message(imu, log_time=t, publish_time=t, data=json.dumps(
+                {"z": float(rng.normal())}).encode())  # fmt: skip
+            if k % 10 == 3:
+                w.add_message(act, log_time=t, publish_time=t, data=json.dumps(
+                    {"value": float(k)}).encode())  # fmt: skip
+        w.finish()
+    mapping = parse_map(["yaw_rate=/imu", "torque=/tq"])
+    whole = read_streams(log, mapping=mapping)
+    parts = list(iter_streams(log, mapping=mapping, window_s=0.77))
+    assert len(parts) > 10
+    torque = np.concatenate([p.signals["front.torque"] for p in parts])
+    np.testing.assert_array_equal(torque, whole.signals["front.torque"])
+    assert np.isnan(torque[:3]).all() and torque[3] == 3.0 and torque[-1] == 2993.0
+
+
+def test_a_clock_step_across_a_window_edge_is_refused(tmp_path):
+    from replay.reader import iter_streams
+
+    log = tmp_path / "gap.mcap"
+    _json_log(log, truth=False, jitter=lambda k: 50_000_000 if k >= 600 else 0)
+    mapping = parse_map(["yaw_rate=/imu/data.angular_velocity.z", "torque=/actuator/front/torque"])
+    with pytest.raises(ReplayInputError, match="uneven sampling at t = 1.99"):
+        list(iter_streams(log, mapping=mapping, window_s=2.0))  # the jump is at the edge
+
+
+@pytest.mark.parametrize("window_s", [0.9, 3.0])
+def test_a_streamed_replay_equals_the_replay_in_memory(self_tuning_log, tmp_path, window_s):
+    """The same table (rows reordered window by window), the same events, for block and
+    per-sample estimators, with the parquet written window by window."""
+    path, _ = self_tuning_log
+    names = ["lse", "lae-vff", "structured-vff-fast", "ekf"]
+    whole = replay_log(path, estimators=names)
+    out = tmp_path / "est.parquet"
+    streamed = replay_log(path, estimators=names, window_s=window_s, outputs=Outputs(table=out))
+    assert streamed.table is None and streamed.rows == whole.table.height
+    assert (streamed.samples, streamed.wheelsets) == (len(whole.streams.t_ns), ("front", "rear"))
+    from polars.testing import assert_frame_equal
+
+    assert_frame_equal(_in_order(pl.read_parquet(out), names), _in_order(whole.table, names))
+    key = lambda e: (e["t_ns"], e["kind"], e["message"])  # noqa: E731
+    assert sorted(map(key, streamed.events)) == sorted(map(key, whole.events))
+    assert not (tmp_path / "est.parquet.partial").exists()
+
+
+def test_a_failed_streamed_replay_leaves_no_table(tmp_path):
+    log = tmp_path / "gap.mcap"
+    _json_log(log, truth=False, jitter=lambda k: 50_000_000 if k > 700 else 0)
+    out = tmp_path / "est.parquet"
+    mapping = parse_map(["yaw_rate=/imu/data.angular_velocity.z", "torque=/actuator/front/torque"])
+    with pytest.raises(ReplayInputError, match="uneven sampling"):
+        replay_log(
+            log, estimators=["lse"], mapping=mapping, window_s=1.0, outputs=Outputs(table=out)
+        )
+    assert list(tmp_path.iterdir()) == [log]
