@@ -2,7 +2,8 @@
 
 Interleaved repeats in one process, medians reported: a 60 s Model 2 run with the oracle LQR
 (the compiled fixed-gain loop), the same run in the plain Python loop, the same run recorded to
-MCAP, the self-tuning LQR with LAE+VFF, and python-control's ``forced_response`` on the
+MCAP, the self-tuning LQR with LAE+VFF (compiled between re-designs, and in the Python loop)
+and with structured-vff-fast, and python-control's ``forced_response`` on the
 ZOH-discretised closed loop with fixed gains (the peer).
 """
 
@@ -55,6 +56,15 @@ def main(smoke: bool = False) -> tuple[str, dict[str, float]]:
         "self-tuning LAE+VFF": lambda: simulate(
             RunSettings(model=2, duration_s=duration),
             make_controller("self-tuning", estimator="lae-vff"),
+        ),
+        "self-tuning LAE+VFF, Python loop": lambda: simulate(
+            RunSettings(model=2, duration_s=duration),
+            make_controller("self-tuning", estimator="lae-vff"),
+            fast=False,
+        ),
+        "self-tuning structured-vff-fast": lambda: simulate(
+            RunSettings(model=2, duration_s=duration),
+            make_controller("self-tuning", estimator="structured-vff-fast"),
         ),
         "python-control forced_response (peer)": lambda: forced_response_run(duration),
     }

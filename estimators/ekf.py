@@ -109,9 +109,15 @@ class EkfSettings:
     initial_parameter_std : prior standard deviation of each scaled θ (default 0.5).
     min_samples : the estimate is ``valid`` after this many measurement updates (default 30).
     innovation_gate : a measured channel whose innovation exceeds this many standard deviations
-        of its predicted spread (``|y_i| > gate √S_ii``) is left out of the update and counted
-        in ``rejected`` (default 6: one false rejection in about 5e8 channel-samples of
-        Gaussian noise); ``math.inf`` turns the gate off.
+        of its spread is left out of the update and counted in ``rejected`` (default 6: one
+        false rejection in about 5e8 channel-samples of Gaussian noise); ``math.inf`` turns
+        the gate off. The spread is the predicted ``√S_ii`` times ``√max(1, s_i)``, with
+        ``s_i`` a running mean of the channel's normalised squared innovation ``y_i² / S_ii``
+        (each sample's contribution clipped at the gate): if the sensor is noisier than
+        ``sensor_noise`` says, or the model is off for a while, the gate widens with it
+        instead of rejecting every sample, while a rare spike moves it little.
+    gate_memory_samples : samples of that running mean (an exponential mean with weight
+        ``1 / gate_memory_samples``; default 100).
     gate_release_samples : a channel rejected this many samples in a row is taken again (its
         level has changed — a bias step, a released stuck sensor, a parameter step — rather
         than spiked), counted in ``gate_releases`` (default 3: a spike is one sample).
@@ -132,6 +138,7 @@ class EkfSettings:
     min_samples: int = 30
     innovation_gate: float = 6.0
     gate_release_samples: int = 3
+    gate_memory_samples: int = 100
 
     def __post_init__(self) -> None:
         for name in (
@@ -165,9 +172,10 @@ class EkfSettings:
         gate = self.innovation_gate
         if not (isinstance(gate, int | float) and not math.isnan(gate) and gate > 0):
             raise ValueError(f"EkfSettings.innovation_gate must be positive, got {gate!r}")
-        n = self.gate_release_samples
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"EkfSettings.gate_release_samples must be an integer >= 1, got {n!r}")
+        for name in ("gate_release_samples", "gate_memory_samples"):
+            n = getattr(self, name)
+            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+                raise ValueError(f"EkfSettings.{name} must be an integer >= 1, got {n!r}")
 
     @property
     def sample_period_s(self) -> float:
@@ -182,7 +190,9 @@ class EkfState(NamedTuple):
     channel-samples the innovation gate left out; ``gate_runs`` the consecutive rejections
     of each measured channel; ``gate_releases`` the times a channel was taken again after
     ``gate_release_samples`` rejections; ``recoveries`` the samples whose update failed
-    numerically (singular S, non-finite x or P), after which x and P were kept as they were.
+    numerically (singular S, non-finite x or P), after which x and P were kept as they were;
+    ``innovation_scale`` the running mean normalised squared innovation of each measured
+    channel (the gate's width, :class:`EkfSettings`).
     """
 
     x: np.ndarray
@@ -196,6 +206,7 @@ class EkfState(NamedTuple):
     gate_runs: np.ndarray
     gate_releases: int
     recoveries: int
+    innovation_scale: np.ndarray
 
 
 class _Model(NamedTuple):
@@ -322,6 +333,7 @@ def initial_ekf_state(settings: EkfSettings) -> EkfState:
         gate_runs=np.zeros(len(MEASURED), dtype=np.int64),
         gate_releases=0,
         recoveries=0,
+        innovation_scale=np.ones(len(MEASURED)),
     )
 
 
@@ -363,6 +375,7 @@ def ekf_step(
     skipped, rejected, releases = state.skipped, state.rejected, state.gate_releases
     recoveries = state.recoveries
     gate_runs = state.gate_runs.copy()
+    scale = state.innovation_scale
     counted = False  # this sample already counted in skipped
     if not started and np.all(finite):
         # first complete sample: start the measured states at their measurements
@@ -371,9 +384,12 @@ def ekf_step(
         started = 1
     elif started:
         y_all = np.where(finite, z, 0.0) / D - x[:4]
-        spread = np.sqrt(np.diag(P)[:4] + model.R)
-        inlier = finite & (np.abs(y_all) <= settings.innovation_gate * spread)
+        r2 = y_all**2 / (np.diag(P)[:4] + model.R)  # normalised squared innovation
+        limit = settings.innovation_gate**2 * np.maximum(1.0, scale)
+        inlier = finite & (r2 <= limit)
         outlier = finite & ~inlier
+        a = 1.0 / settings.gate_memory_samples
+        scale = np.where(finite, (1.0 - a) * scale + a * np.minimum(r2, limit), scale)
         release = outlier & (gate_runs + 1 >= settings.gate_release_samples)
         releases += int(np.count_nonzero(release))
         rejected += int(np.count_nonzero(outlier & ~release))
@@ -395,7 +411,7 @@ def ekf_step(
             skipped += 1  # updated, but no prediction over this sample
         return EkfState(
             x, P, samples, updates, skipped, nan_runs, started, rejected, gate_runs, releases,
-            recoveries,
+            recoveries, scale,
         )  # fmt: skip
     # prediction: x⁻ = f(x, u), P⁻ = F P Fᵀ + Q
     xi, J, Q_dyn = _transition(model, x[N_DYN:], x[:N_DYN], v, settings.sample_period_s)
@@ -413,7 +429,7 @@ def ekf_step(
         recoveries += 1
     return EkfState(
         x, P, samples, updates, skipped, nan_runs, started, rejected, gate_runs, releases,
-        recoveries,
+        recoveries, scale,
     )  # fmt: skip
 
 
@@ -548,19 +564,17 @@ class EkfEstimator:
         x, P = np.array(state["x"], dtype=float), np.array(state["P"], dtype=float)
         runs = np.array(state["nan_runs"], dtype=np.int64)
         gates = np.array(state["gate_runs"], dtype=np.int64)
+        scale = np.array(state["innovation_scale"], dtype=float)
         shapes = ((N,), (N, N), self._state.nan_runs.shape, self._state.gate_runs.shape)
-        if (x.shape, P.shape, runs.shape, gates.shape) != shapes:
+        got = (x.shape, P.shape, runs.shape, gates.shape)
+        if got != shapes or scale.shape != gates.shape:
             raise ValueError(
-                f"state x, P, nan_runs, gate_runs must have shapes {shapes}; "
-                f"got {(x.shape, P.shape, runs.shape, gates.shape)}"
+                "state x, P, nan_runs, gate_runs, innovation_scale must have shapes "
+                f"{(*shapes, gates.shape)}; got {(*got, scale.shape)}"
             )
-        ints = {
-            k: int(state[k])
-            for k in EkfState._fields
-            if k not in ("x", "P", "nan_runs", "gate_runs")
-        }
-        ints.update(nan_runs=runs, gate_runs=gates)
-        self._state = EkfState(x=x, P=P, **ints)
+        arrays = {"x": x, "P": P, "nan_runs": runs, "gate_runs": gates, "innovation_scale": scale}
+        ints = {k: int(state[k]) for k in EkfState._fields if k not in arrays}
+        self._state = EkfState(**arrays, **ints)
         self._estimate = contact_of(self._state, self._settings)
 
 

@@ -303,13 +303,25 @@ def test_the_ekf_gate_keeps_yaw_rate_spikes_out(oracle_runs, size):
     ]
     n_spikes = len(clean) // 60
     ref, est = _ekf_final(clean), _ekf_final(spiked)
-    # each spike is rejected (the two filters' own rejections, ~30, differ by a few)
-    assert abs(est.rejected - ref.rejected - n_spikes) <= 3 and est.recoveries == 0
+    # the spikes are rejected, but for a few in the first second, while the filter's spread
+    # is still wide (the two filters' own rejections, ~15, also differ by a few)
+    assert n_spikes - 6 <= est.rejected - ref.rejected <= n_spikes + 3 and est.recoveries == 0
     for a, b in zip(est.estimate[:4], ref.estimate[:4], strict=True):
         assert abs(a / b - 1) < 2e-3
     if size == 0.5:  # without the gate the same spikes move the estimate by far more
         ungated = _ekf_final(spiked, innovation_gate=math.inf)
         assert abs(ungated.estimate.f11_hat_N / ref.estimate.f11_hat_N - 1) > 0.05
+
+
+@pytest.mark.parametrize("noise", [10.0, 100.0])
+def test_the_ekf_gate_widens_with_a_noisier_sensor_than_it_assumes(oracle_runs, noise):
+    """Sensors 10× and 100× noisier than the EKF's R: the gate follows the innovations'
+    running spread, so it rejects almost nothing and the estimate is the ungated one."""
+    stream = samples(oracle_runs[noise])
+    gated, ungated = _ekf_final(stream), _ekf_final(stream, innovation_gate=math.inf)
+    assert gated.rejected < 0.005 * 4 * len(stream)  # mostly while the spread adapts
+    for a, b in zip(gated.estimate[:4], ungated.estimate[:4], strict=True):
+        assert abs(a / b - 1) < 0.01
 
 
 def test_the_ekf_survives_absurd_readings_and_counts_them(oracle_runs):
