@@ -33,6 +33,8 @@ from railsim.params import NOMINAL_CONTACT, ContactParams, RunSettings, VehicleP
 #: its rate is not stated; the estimates move by well under 1 % in 0.1 s (the fastest memory,
 #: μ1 = 0.8, is about 4.5 s), so 10 Hz is used, and ``redesign_hz = fs`` gives per-sample.
 DEFAULT_REDESIGN_HZ = 10.0
+#: Identical consecutive readings after which a channel counts as stuck (17 ms at 300 Hz).
+DEFAULT_STUCK_AFTER = 5
 ESTIMATE_FIELDS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
 #: The protective actions an estimator may count (attributes of the built-in ones): samples
 #: skipped, P reset or its trace clamped, EKF channel-samples gated out and failed updates.
@@ -77,6 +79,46 @@ def axle_positions(wheelsets: Sequence[str], vehicle: VehicleParams) -> tuple[fl
         return (math.nan,)
     l_b = vehicle.body.semi_wheelbase_m
     return tuple(l_b if ws == "front" else -l_b for ws in wheelsets)
+
+
+class StuckChannels:
+    """Marks a channel stuck once it has repeated the very same value ``after`` times in a row
+    (a live sensor's noise never repeats a float exactly); its readings are then NaN until it
+    changes, so that the estimators skip them (a NaN spoils every window that holds it).
+
+    Parameters
+    ----------
+    n_channels : width of z.
+    after : identical consecutive readings that make a channel stuck (≥ 2).
+    """
+
+    def __init__(self, n_channels: int, after: int) -> None:
+        if isinstance(after, bool) or not isinstance(after, int) or after < 2:
+            raise ValueError(f"stuck_after must be an integer >= 2 samples, got {after!r}")
+        self.after = after
+        self.last = np.full(n_channels, np.nan)
+        self.runs = np.zeros(n_channels, dtype=np.int64)
+        self.masked = 0  # channel-samples set to NaN
+
+    def mask(self, z: np.ndarray) -> np.ndarray:
+        """``z`` (N, n) with the stuck readings as NaN (a copy when any is); the same for a
+        block as sample by sample."""
+        z = np.asarray(z, dtype=float)
+        if z.shape[0] == 0:
+            return z
+        # same[j] = z[j] == z[j − 1] (NaN never equals: a dropout ends a run)
+        same = np.vstack((z[:1] == self.last, z[1:] == z[:-1]))
+        j = np.arange(z.shape[0])[:, None]
+        # run length: 1 + samples since the last change, or carried on from the last block
+        changed_at = np.maximum.accumulate(np.where(same, -1, j), axis=0)
+        runs = np.where(changed_at < 0, self.runs + j + 1, j - changed_at + 1)
+        self.runs = runs[-1].copy()
+        self.last = z[-1].copy()
+        stuck = runs >= self.after
+        if not stuck.any():
+            return z
+        self.masked += int(np.count_nonzero(stuck))
+        return np.where(stuck, np.nan, z)
 
 
 class EstimatorBank:
@@ -251,6 +293,9 @@ class SelfTuningLqr(GuardedLqr):
     initial : contact parameters of the first design, before any estimate (default nominal).
     weights, method, guard, predict_missing : as for
         :class:`~railsim.controllers.GuardedLqr` (``guard`` sets the plausible ranges).
+    stuck_after : a channel that repeats the same value this many samples in a row is stuck
+        and its readings reach the estimators as NaN (:class:`StuckChannels`; default 5, None
+        turns it off). The control law still uses them.
 
     Notes
     -----
@@ -275,8 +320,12 @@ class SelfTuningLqr(GuardedLqr):
         method: str = "continuous",
         guard: GuardSettings | None = None,
         predict_missing: bool = True,
+        stuck_after: int | None = DEFAULT_STUCK_AFTER,
     ) -> None:
         super().__init__(weights, method, guard, predict_missing)
+        if stuck_after is not None:
+            StuckChannels(1, stuck_after)  # validate early
+        self.stuck_after = stuck_after
         self.estimator_name = estimator or "lae-vff"
         registry.resolve(self.estimator_name)
         self.redesign_hz = float(redesign_hz)
@@ -314,6 +363,8 @@ class SelfTuningLqr(GuardedLqr):
         self._identifiability_t: list[float] = []
         self._identifiability_raw: list[tuple[Any, ...]] = []
         self._pending: tuple[float, np.ndarray, np.ndarray] | None = None
+        n_s = self.guard.K.shape[1]
+        self.stuck = None if self.stuck_after is None else StuckChannels(n_s, self.stuck_after)
         #: samples the simulator ran in its compiled loop and handed over in blocks
         self.compiled_samples = 0
         self._counters = self.bank.counters()
@@ -336,6 +387,8 @@ class SelfTuningLqr(GuardedLqr):
             raise RuntimeError("applied() needs a step() first")
         t_s, z, K = self._pending
         self._pending = None
+        if self.stuck is not None:
+            z = self.stuck.mask(z[None, :])[0]
         u = np.asarray(u_applied, dtype=float).reshape(-1)
         estimates = self.bank.update(
             [wheelset_sample(t_s, z, o, u[i], self.axles[i]) for i, o in enumerate(self.offsets)]
@@ -391,6 +444,8 @@ class SelfTuningLqr(GuardedLqr):
         every = self.scheduler.redesign_every
         if n < 1 or n > every - self.scheduler.samples % every:
             raise ValueError(f"a block must end at or before the next re-design, got {n}")
+        if self.stuck is not None:
+            z = self.stuck.mask(z)
         rows = self.bank.update_block(t_s, z, u_applied, self.offsets, self.axles)
         self.compiled_samples += n
         self.scheduler.samples += n - 1

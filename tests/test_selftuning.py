@@ -115,3 +115,40 @@ def test_the_plausible_range_is_set_from_the_controller():
     assert "implausible conicity" not in default.guard.refusals
     with pytest.raises(ValueError, match="implausible conicity"):
         simulate(s, make_controller("self-tuning", guard=GuardSettings(conicity_range=(0.5, 1))))
+
+
+def test_stuck_channels_are_found_the_same_in_blocks_as_sample_by_sample():
+    from estimators.selftuning import StuckChannels
+
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(200, 3))
+    z[20:40, 0] = z[19, 0]  # stuck for 21 samples
+    z[50:53, 1] = z[49, 1]  # 4 repeats: not stuck at after=5
+    z[100:, 2] = 7.0  # stuck to the end, across block edges
+    z[150, 2] = np.nan  # a dropout ends the run
+    one, blocks = StuckChannels(3, 5), StuckChannels(3, 5)
+    a = np.vstack([one.mask(z[k : k + 1]) for k in range(200)])
+    b = np.vstack([blocks.mask(z[k : k + 30]) for k in range(0, 200, 30)])
+    np.testing.assert_array_equal(a, b)
+    stuck = np.isnan(a) & ~np.isnan(z)
+    assert np.flatnonzero(stuck[:, 0]).tolist() == list(range(23, 40))
+    assert not stuck[:, 1].any()
+    assert np.flatnonzero(stuck[:, 2]).tolist() == list(range(104, 150)) + list(range(155, 200))
+    assert one.masked == blocks.masked == stuck.sum()
+
+
+def test_a_stuck_sensor_is_kept_from_the_estimators():
+    """ψ̇ stuck for 5 s (Model 1, seed 0): without the detector the structured estimator is
+    misled and the loop is lost; with it the estimator skips those readings and the plant is
+    bounded."""
+    from railsim import faults as F
+
+    s = RunSettings(duration_s=60.0, seed=0, faults=(F.Stuck("front.yaw_rate", 20.0, 25.0),))
+    kept = make_controller("self-tuning", estimator="structured-vff-fast")
+    r = simulate(s, kept)
+    assert kept.stuck.masked == round(5.0 * 300) - 4
+    assert kept.bank.estimators["front"].skipped > 5.0 * 300
+    assert np.abs(r.state("front")[:, 1]).max() < 0.01
+    fooled = make_controller("self-tuning", estimator="structured-vff-fast", stuck_after=None)
+    r = simulate(s, fooled)
+    assert not np.abs(r.state("front")[:, 1]).max() < 0.01
