@@ -4,7 +4,10 @@ headline figures to ``benchmarks/results.json``.
 ``python -m benchmarks [--smoke] [--skip-report] [--only NAME ...]``: ``--smoke`` runs tiny
 sizes and writes nothing (what ``make test`` runs so that the benchmarks cannot rot);
 ``--skip-report`` leaves out the end-to-end ``railsim report paper`` (the longest by far);
-``--only`` picks benchmarks by name (estimator, lqr, simulate, end_to_end).
+``--only`` picks benchmarks by name (estimator, lqr, simulate, end_to_end);
+``--report-s SECONDS`` records the wall time of a ``railsim report paper`` run measured
+outside (the one that wrote ``docs/results/paper``) as ``report_paper_s``, with
+``--skip-report``, and says so in results.md.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--smoke", action="store_true")
     parser.add_argument("--skip-report", action="store_true")
     parser.add_argument("--only", nargs="+", choices=BENCHMARKS, default=list(BENCHMARKS))
+    parser.add_argument("--report-s", type=float, default=None, metavar="SECONDS")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     sections, headline = [], {}
     runners = {
@@ -62,7 +66,14 @@ def main(argv: list[str] | None = None) -> int:
         "lower than an idle machine gives).",
         "",
     ]
-    if args.skip_report and "end_to_end" in args.only:
+    if args.report_s is not None:
+        headline["report_paper_s"] = args.report_s
+        header += [
+            f"`railsim report paper` was not run here: its {args.report_s:.0f} s are the wall "
+            "time of the run that wrote `docs/results/paper` (`--report-s`).",
+            "",
+        ]
+    elif args.skip_report and "end_to_end" in args.only:
         header += ["`railsim report paper` was not run (`--skip-report`).", ""]
     if not args.smoke:
         with open("benchmarks/results.md", "w") as f:

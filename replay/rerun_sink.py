@@ -1,13 +1,15 @@
 """Rerun sink: one replay's estimates, truth, sensors, events and metadata as a Rerun recording.
 
 This is the only module of the project that imports ``rerun`` (rerun-sdk 0.41). Everything
-else hands it plain numpy / polars data in a :class:`RerunSources`.
+else hands it plain numpy / polars data: a whole replay in a :class:`RerunSources` to
+:func:`write_recording`, or a streaming replay window by window to a :class:`RecordingWriter`.
 
-Every time series is one entity, sent with ``send_columns`` (one call per ``CHUNK_ROWS`` rows,
-never one per sample) on the ``sim_time`` duration timeline: ``sim_time = t_ns - t0_ns`` as
-``timedelta64[ns]`` (plain integers would be read as seconds). Each series gets its name,
-colour and width once, as a static ``SeriesLines``. The blueprint is built in one place,
-:func:`_blueprint`. Entity paths and the layout are documented in ``docs/rerun.md``.
+Every time series is one entity, sent with ``send_columns`` (one call per window, or per
+``CHUNK_ROWS`` rows of it, never one per sample) on the ``sim_time`` duration timeline:
+``sim_time = t_ns - t0_ns`` as ``timedelta64[ns]`` (plain integers would be read as seconds).
+Each series gets its name, colour and width once, as a static ``SeriesLines``. The blueprint is
+built in one place, :func:`_blueprint`. Entity paths and the layout are documented in
+``docs/rerun.md``.
 """
 
 from __future__ import annotations
@@ -19,10 +21,12 @@ from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from types import TracebackType
 from urllib.parse import urlsplit
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -133,16 +137,27 @@ class RerunSources:
     metadata: Mapping[str, Mapping[str, str]]
 
     def __post_init__(self) -> None:
-        _require_columns("estimates", self.estimates, ESTIMATE_COLUMNS)
-        _require_columns("sensors", self.sensors, ("t_ns", "wheelset"))
-        if self.truth is not None:
-            _require_columns("truth", self.truth, TRUTH_COLUMNS)
-        for i, event in enumerate(self.events):
-            missing = [k for k in EVENT_KEYS if k not in event]
-            if missing:
-                raise ValueError(
-                    f"events[{i}] lacks key(s) {missing}; each needs {list(EVENT_KEYS)}"
-                )
+        _check_tables(self.estimates, self.truth, self.sensors, self.events)
+
+
+def _check_tables(
+    estimates: pl.DataFrame | None,
+    truth: pl.DataFrame | None,
+    sensors: pl.DataFrame | None,
+    events: Sequence[Mapping[str, object]],
+) -> None:
+    """The column and event-key contracts of :class:`RerunSources` (``None``: no table)."""
+    for table, frame, columns in (
+        ("estimates", estimates, ESTIMATE_COLUMNS),
+        ("sensors", sensors, ("t_ns", "wheelset")),
+        ("truth", truth, TRUTH_COLUMNS),
+    ):
+        if frame is not None:
+            _require_columns(table, frame, columns)
+    for i, event in enumerate(events):
+        missing = [k for k in EVENT_KEYS if k not in event]
+        if missing:
+            raise ValueError(f"events[{i}] lacks key(s) {missing}; each needs {list(EVENT_KEYS)}")
 
 
 def _require_columns(table: str, frame: pl.DataFrame, columns: Sequence[str]) -> None:
@@ -153,7 +168,11 @@ def _require_columns(table: str, frame: pl.DataFrame, columns: Sequence[str]) ->
 
 @dataclass(frozen=True, eq=False)
 class Series:
-    """One time-series entity: sorted times (int ns, absolute) and values, with its style."""
+    """One time-series entity: sorted times (int ns, absolute) and values, with its style.
+
+    The series of one table group share one ``t_ns`` array (the same object) unless NaN rows
+    were dropped, so that :func:`_send_slice` makes one time column of it.
+    """
 
     path: str
     t_ns: np.ndarray
@@ -172,6 +191,252 @@ class Events:
     level: list[str]
 
 
+class RecordingWriter:
+    """Opens the sinks and sends the blueprint and run metadata once; then takes the replay
+    window by window.
+
+    Parameters
+    ----------
+    run_name : recording name shown in the viewer.
+    t0_ns : the log's first timestamp, int ns; ``sim_time = t_ns - t0_ns``.
+    wheelsets : every wheelset the windows hold, in plot order (it fixes the sensor colours).
+    estimators : every estimator the windows hold; the order fixes their colours.
+    signals : the sensor channels (keys of ``SENSOR_SIGNALS``) the windows hold; one plot each
+        in the "Sensors" tab.
+    metadata : MCAP metadata records, ``name -> {key: value}``.
+    rrd : write the recording to this ``.rrd`` file (overwritten); the file is complete, footer
+        included, once :meth:`close` returns.
+    spawn : spawn a viewer on port 9876 (or reuse the one there) and stream to it.
+    connect : stream to a running viewer or server at this gRPC URL,
+        e.g. ``"rerun+http://127.0.0.1:9876/proxy"``.
+    application_id : Rerun application id; the blueprint applies to every recording of it.
+    realtime : if given, send the data in time-ordered slices of ``SLICE_WALL_S`` wall seconds,
+        paced so the viewer fills at ``realtime`` × wall clock (1.0 = wall clock) from the first
+        window on; otherwise each window at once.
+    strict : raise on any non-loggable data instead of warning (Rerun strict mode, set during
+        each call).
+
+    Raises
+    ------
+    ValueError
+        If no output is given, ``realtime`` is not a positive finite number, or a signal is not
+        a key of ``SENSOR_SIGNALS``.
+    ConnectionError
+        If nothing listens at ``connect``, or the spawned viewer did not start listening (no
+        display, say), both raised before anything is written.
+
+    Notes
+    -----
+    Windows come in increasing time order; pacing relies on it, the recording does not. Each
+    entity's ``SeriesLines`` style is sent once, with the first window that holds the entity.
+    The run's metadata document says whether the log has truth, so it goes out with the first
+    window (or on :meth:`close` if there was none), and again, static, if truth only turns up
+    later.
+    Without an ``f_wheel_N`` column the ``f_wheel`` truth is ``f11_N`` as long as every truth
+    row so far had ``f11_N == f22_N`` (the paper's f11 = f22); from the first window where they
+    differ on there is none, and what was sent before stays.
+    """
+
+    def __init__(
+        self,
+        *,
+        run_name: str,
+        t0_ns: int,
+        wheelsets: Sequence[str],
+        estimators: Sequence[str],
+        signals: Sequence[str],
+        metadata: Mapping[str, Mapping[str, str]],
+        rrd: str | Path | None = None,
+        spawn: bool = False,
+        connect: str | None = None,
+        application_id: str = "railsim",
+        realtime: float | None = None,
+        strict: bool = False,
+    ) -> None:
+        if rrd is None and not spawn and connect is None:
+            raise ValueError(
+                "a Rerun recording needs an output: rrd=PATH, spawn=True or connect=URL"
+            )
+        if realtime is not None and not (np.isfinite(realtime) and realtime > 0):
+            raise ValueError(
+                f"realtime must be a positive rate (1.0 = wall clock), got {realtime!r}"
+            )
+        unknown = [s for s in signals if s not in SENSOR_SIGNALS]
+        if unknown:
+            raise ValueError(f"signals {unknown} are not among {list(SENSOR_SIGNALS)}")
+        if connect is not None:
+            _check_listening(connect, "no Rerun viewer or server listening")
+        self._t0_ns = int(t0_ns)
+        self._wheelsets = list(wheelsets)
+        self._estimators = list(estimators)
+        self._colors = {name: PALETTE[i % len(PALETTE)] for i, name in enumerate(estimators)}
+        self._signals = list(signals)
+        self._run_name = run_name
+        self._metadata = {name: dict(record) for name, record in metadata.items()}
+        self._realtime = realtime
+        self._strict = strict
+        self._streaming = spawn or connect is not None
+        # State: the entities whose style was sent; whether the f_wheel truth still comes from
+        # f11; the pacing anchor (a sim time in ns, and the monotonic time in s it was due at);
+        # the truth the metadata document states (None: not sent yet).
+        self._styled: set[str] = set()
+        self._f_wheel_from_f11 = True
+        self._anchor: tuple[int, float] | None = None
+        self._truth_stated: bool | None = None
+        with _strict_mode(strict):
+            rec = rr.RecordingStream(application_id)
+            try:
+                if spawn:
+                    rr.spawn(
+                        port=SPAWN_PORT, connect=False, executable_path=_rerun_cli(), recording=rec
+                    )
+                    _check_listening(
+                        SPAWN_URL, "the spawned Rerun viewer is not listening (no display?)"
+                    )
+                rec.set_sinks(*_sinks(rrd, spawn, connect))
+                rec.send_blueprint(
+                    _blueprint(self._wheelsets, self._signals, follow=realtime is not None)
+                )
+                _send_run(rec, run_name, self._metadata)
+            except BaseException:
+                rec.disconnect()
+                raise
+        self._rec: rr.RecordingStream | None = rec
+
+    def send(
+        self,
+        estimates: pl.DataFrame | None,
+        truth: pl.DataFrame | None,
+        sensors: pl.DataFrame | None,
+        events: Sequence[Mapping[str, object]],
+    ) -> None:
+        """Send one window; windows come in increasing time order.
+
+        Parameters
+        ----------
+        estimates, truth, sensors, events : the window's rows, with the columns and keys of
+            :class:`RerunSources`; ``None`` for a table without rows in this window (the
+            closing events alone, say). Rows need not be sorted; null and NaN values are not
+            sent.
+
+        Raises
+        ------
+        RuntimeError
+            If the writer is closed.
+        ValueError
+            If a required column or event key is missing, or the window holds a wheelset,
+            estimator or sensor channel not declared at construction, naming it. Nothing of the
+            window is sent then.
+        """
+        if self._rec is None:
+            raise RuntimeError("the RecordingWriter is closed: send() after close()")
+        _check_tables(estimates, truth, sensors, events)
+        channels = [] if sensors is None else sensors.columns
+        undeclared = [s for s in SENSOR_SIGNALS if s in channels and s not in self._signals]
+        if undeclared:
+            raise ValueError(f"sensors hold {undeclared}, not among signals={self._signals}")
+        series, f_wheel_from_f11 = self._series(estimates, truth, sensors)
+        log = _events(events)
+        self._f_wheel_from_f11 = f_wheel_from_f11
+        with _strict_mode(self._strict):
+            if self._truth_stated is None or (truth is not None and not self._truth_stated):
+                self._send_document(has_truth=truth is not None)
+            for s in series:
+                if s.path not in self._styled:
+                    _send_style(self._rec, s, self._strict)
+                    self._styled.add(s.path)
+            for lo_ns, hi_ns in self._slices(series, log):
+                _send_slice(self._rec, series, log, self._t0_ns, lo_ns, hi_ns, self._strict)
+
+    def close(self) -> None:
+        """Wait until every sink has the data, then disconnect (the ``.rrd`` is then complete).
+        Closing a closed writer does nothing.
+
+        Raises
+        ------
+        ConnectionError
+            If a viewer did not take all the data within ``GRPC_FLUSH_TIMEOUT_S`` (the
+            ``.rrd``, if any, is still complete).
+        """
+        if self._rec is None:
+            return
+        try:
+            if self._truth_stated is None:
+                with _strict_mode(self._strict):
+                    self._send_document(has_truth=False)
+            _flush(self._rec, streaming=self._streaming)
+        finally:
+            rec, self._rec = self._rec, None
+            rec.disconnect()
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def _send_document(self, *, has_truth: bool) -> None:
+        """``/run/metadata``, static: the run, stating ``has_truth``."""
+        document = _metadata_markdown(
+            self._run_name,
+            self._t0_ns,
+            has_truth,
+            self._metadata,
+            self._wheelsets,
+            self._estimators,
+        )
+        markdown = rr.TextDocument(document, media_type=rr.MediaType.MARKDOWN)
+        self._rec.log("/run/metadata", markdown, static=True, strict=self._strict)
+        self._truth_stated = has_truth
+
+    def _series(
+        self,
+        estimates: pl.DataFrame | None,
+        truth: pl.DataFrame | None,
+        sensors: pl.DataFrame | None,
+    ) -> tuple[list[Series], bool]:
+        """The window's series, and whether the ``f_wheel`` truth still comes from ``f11_N``."""
+        derive = truth is not None and "f_wheel_N" not in truth.columns
+        from_f11 = self._f_wheel_from_f11 and (
+            not derive or bool((truth["f11_N"] == truth["f22_N"]).all())
+        )
+        if derive and from_f11:
+            truth = truth.with_columns(f_wheel_N=pl.col("f11_N"))
+        wheelsets = {"wheelset": self._wheelsets}
+        est = _groups("estimates", estimates, {**wheelsets, "estimator": self._estimators})
+        sens = _groups("sensors", sensors, wheelsets)
+        tru = _groups("truth", truth, wheelsets)
+        series = [
+            *_parameter_series(est, tru, self._colors),
+            *_sensor_series(sens, self._wheelsets),
+            *_torque_series(sens, est, self._colors),
+            *_gain_series(est, self._colors),
+        ]
+        return series, from_f11
+
+    def _slices(
+        self, series: Sequence[Series], events: Events
+    ) -> Iterator[tuple[int | None, int | None]]:
+        """One unbounded slice without ``realtime``; else the window's paced slices, on the
+        anchor the first window with data set."""
+        if self._realtime is None:
+            yield None, None
+            return
+        times = [t for t in (*(s.t_ns for s in series), events.t_ns) if len(t)]
+        if not times:
+            return
+        first = min(int(t[0]) for t in times)
+        last = max(int(t[-1]) for t in times)
+        if self._anchor is None:
+            self._anchor = (min(first, self._t0_ns), time.monotonic())
+        yield from _paced(first, last, *self._anchor, self._realtime)
+
+
 def write_recording(
     sources: RerunSources,
     *,
@@ -182,21 +447,14 @@ def write_recording(
     realtime: float | None = None,
     strict: bool = False,
 ) -> None:
-    """Turn one replay into a Rerun recording with its blueprint.
+    """Turn one replay into a Rerun recording with its blueprint: a :class:`RecordingWriter`
+    that takes all of ``sources`` in one window.
 
     Parameters
     ----------
     sources : the data, see :class:`RerunSources`.
-    rrd : write the recording to this ``.rrd`` file (overwritten); the file is complete, footer
-        included, when the function returns.
-    spawn : spawn a viewer on port 9876 (or reuse the one there) and stream to it.
-    connect : stream to a running viewer or server at this gRPC URL,
-        e.g. ``"rerun+http://127.0.0.1:9876/proxy"``.
-    application_id : Rerun application id; the blueprint applies to every recording of it.
-    realtime : if given, send the data in time-ordered slices of ``SLICE_WALL_S`` wall seconds,
-        paced so the viewer fills at ``realtime`` × wall clock (1.0 = wall clock); otherwise
-        everything at once.
-    strict : raise on any non-loggable data instead of warning (Rerun strict mode).
+    rrd, spawn, connect, application_id, realtime, strict : as for :class:`RecordingWriter`;
+        the ``.rrd`` is complete when the function returns.
 
     Raises
     ------
@@ -207,53 +465,21 @@ def write_recording(
         display, say), both raised before anything is written; or if a viewer did not take all
         the data within ``GRPC_FLUSH_TIMEOUT_S`` (the ``.rrd``, if any, is still complete).
     """
-    if rrd is None and not spawn and connect is None:
-        raise ValueError("write_recording needs an output: rrd=PATH, spawn=True or connect=URL")
-    if realtime is not None and not (np.isfinite(realtime) and realtime > 0):
-        raise ValueError(f"realtime must be a positive rate (1.0 = wall clock), got {realtime!r}")
-    if connect is not None:
-        _check_listening(connect, "no Rerun viewer or server listening")
-
-    wheelsets = _wheelsets(sources)
-    estimators = _estimators(sources)
-    colors = {name: PALETTE[i % len(PALETTE)] for i, name in enumerate(estimators)}
-    estimates = _groups(sources.estimates, ("wheelset", "estimator"))
-    sensors = _groups(sources.sensors, ("wheelset",))
-    truth = (
-        {} if sources.truth is None else _groups(_with_f_wheel_truth(sources.truth), ("wheelset",))
-    )
-    series = [
-        *_parameter_series(estimates, truth, colors),
-        *_sensor_series(sensors, wheelsets),
-        *_torque_series(sensors, estimates, colors),
-        *_gain_series(estimates, colors),
-    ]
-    events = _events(sources)
-    signals = [s for s in SENSOR_SIGNALS if s in sources.sensors.columns]
-    blueprint = _blueprint(wheelsets, signals, follow=realtime is not None)
-
-    with _strict_mode(strict):
-        rec = rr.RecordingStream(application_id)
-        try:
-            if spawn:
-                rr.spawn(
-                    port=SPAWN_PORT, connect=False, executable_path=_rerun_cli(), recording=rec
-                )
-                _check_listening(
-                    SPAWN_URL, "the spawned Rerun viewer is not listening (no display?)"
-                )
-            rec.set_sinks(*_sinks(rrd, spawn, connect))
-            rec.send_blueprint(blueprint)
-            _send_run(rec, sources, wheelsets, estimators, strict)
-            for s in series:
-                _send_style(rec, s, strict)
-            for lo_ns, hi_ns in _slices(sources.t0_ns, series, events, realtime):
-                for s in series:
-                    _send_series(rec, s, sources.t0_ns, lo_ns, hi_ns, strict)
-                _send_events(rec, events, sources.t0_ns, lo_ns, hi_ns, strict)
-            _flush(rec, streaming=spawn or connect is not None)
-        finally:
-            rec.disconnect()
+    with RecordingWriter(
+        run_name=sources.run_name,
+        t0_ns=sources.t0_ns,
+        wheelsets=_wheelsets(sources),
+        estimators=_estimators(sources),
+        signals=[s for s in SENSOR_SIGNALS if s in sources.sensors.columns],
+        metadata=sources.metadata,
+        rrd=rrd,
+        spawn=spawn,
+        connect=connect,
+        application_id=application_id,
+        realtime=realtime,
+        strict=strict,
+    ) as writer:
+        writer.send(sources.estimates, sources.truth, sources.sensors, sources.events)
 
 
 def _flush(rec: rr.RecordingStream, *, streaming: bool) -> None:
@@ -313,8 +539,12 @@ def _wheelsets(sources: RerunSources) -> list[str]:
     frames = [sources.estimates, sources.sensors]
     if sources.truth is not None:
         frames.append(sources.truth)
-    seen = pl.concat([f.select(pl.col("wheelset").cast(pl.String)) for f in frames])
-    found = seen.get_column("wheelset").unique(maintain_order=True).to_list()
+    found = [
+        w
+        for f in frames
+        for w in f.get_column("wheelset").cast(pl.String).unique(maintain_order=True)
+    ]
+    found = list(dict.fromkeys(found))
     return [w for w in WHEELSET_ORDER if w in found] + [w for w in found if w not in WHEELSET_ORDER]
 
 
@@ -328,35 +558,58 @@ def _path(*parts: str) -> str:
     return str(rr.new_entity_path(list(parts)))
 
 
-Groups = dict[tuple[str, ...], pl.DataFrame]
+@dataclass(frozen=True, eq=False)
+class Group:
+    """The rows of one key (a wheelset, or a wheelset and an estimator), sorted by time: their
+    times (int ns, absolute, as numpy) and the table."""
+
+    t_ns: np.ndarray
+    frame: pl.DataFrame
 
 
-def _groups(frame: pl.DataFrame, keys: Sequence[str]) -> Groups:
-    """``frame`` split by ``keys`` (in order of appearance), each group sorted by ``t_ns``."""
-    parts = frame.partition_by(list(keys), as_dict=True, maintain_order=True)
-    return {key: group.sort("t_ns", maintain_order=True) for key, group in parts.items()}
+Groups = dict[tuple[str, ...], Group]
 
 
-def _column(group: pl.DataFrame, column: str) -> tuple[np.ndarray, np.ndarray]:
-    """Times and values of one column, without null/NaN rows (no sample, no point)."""
-    valid = group.select("t_ns", column).filter(
-        pl.col(column).is_not_null() & pl.col(column).cast(pl.Float64).is_not_nan()
-    )
-    return (
-        valid.get_column("t_ns").cast(pl.Int64).to_numpy(),
-        valid.get_column(column).cast(pl.Float64).to_numpy(),
-    )
+def _groups(table: str, frame: pl.DataFrame | None, keys: Mapping[str, Sequence[str]]) -> Groups:
+    """``frame`` split by the ``keys`` columns (groups in order of appearance), each group
+    sorted by ``t_ns``; none for no frame.
+
+    Raises
+    ------
+    ValueError
+        If a key column holds a value not among its declared ones, naming it.
+    """
+    if frame is None:
+        return {}
+    parts = {
+        tuple(str(k) for k in key): group
+        for key, group in frame.partition_by(list(keys), as_dict=True, maintain_order=True).items()
+    }
+    for i, (column, values) in enumerate(keys.items()):
+        unknown = sorted({key[i] for key in parts} - set(values))
+        if unknown:
+            raise ValueError(f"{table} hold {column} {unknown}, not among {list(values)}")
+    out = {}
+    for key, part in parts.items():
+        group = part.sort("t_ns", maintain_order=True)
+        out[key] = Group(group.get_column("t_ns").cast(pl.Int64).to_numpy(), group)
+    return out
 
 
 def _series(
     path: str,
-    group: pl.DataFrame,
+    group: Group,
     column: str,
     name: str,
     color: tuple[int, int, int],
     width: float,
 ) -> list[Series]:
-    t_ns, values = _column(group, column)
+    """One column of a group, without null/NaN rows (no sample, no point); none if all are."""
+    values = group.frame.get_column(column).cast(pl.Float64).to_numpy()
+    t_ns = group.t_ns
+    valid = ~np.isnan(values)
+    if not valid.all():
+        t_ns, values = t_ns[valid], values[valid]
     return [Series(path, t_ns, values, name, color, width)] if len(t_ns) else []
 
 
@@ -371,17 +624,10 @@ def _parameter_series(
             out += _series(path, group, p.estimate, estimator, colors[estimator], LINE_WIDTH)
     for (wheelset,), group in truth.items():
         for p in PARAMETERS:
-            if p.truth in group.columns:
+            if p.truth in group.frame.columns:
                 path = _path("params", p.key, wheelset, "truth")
                 out += _series(path, group, p.truth, "truth", TRUTH_COLOR, TRUTH_WIDTH)
     return out
-
-
-def _with_f_wheel_truth(truth: pl.DataFrame) -> pl.DataFrame:
-    """Truth with ``f_wheel_N``: given, or f11 where the paper's f11 = f22 holds on every row."""
-    if "f_wheel_N" in truth.columns or not (truth["f11_N"] == truth["f22_N"]).all():
-        return truth
-    return truth.with_columns(f_wheel_N=pl.col("f11_N"))
 
 
 def _sensor_series(sensors: Groups, wheelsets: Sequence[str]) -> list[Series]:
@@ -389,7 +635,7 @@ def _sensor_series(sensors: Groups, wheelsets: Sequence[str]) -> list[Series]:
     out = []
     for (wheelset,), group in sensors.items():
         color = PALETTE[wheelsets.index(wheelset) % len(PALETTE)]
-        for signal in (s for s in SENSOR_SIGNALS if s in group.columns):
+        for signal in (s for s in SENSOR_SIGNALS if s in group.frame.columns):
             path = _path("sensors", wheelset, signal)
             out += _series(path, group, signal, wheelset, color, LINE_WIDTH)
     return out
@@ -401,11 +647,11 @@ def _torque_series(
     """``/control/<wheelset>/torque/recorded`` and the torque each estimator's LQR implies."""
     out = []
     for (wheelset,), group in sensors.items():
-        if TORQUE in group.columns:
+        if TORQUE in group.frame.columns:
             path = _path("control", wheelset, "torque", "recorded")
             out += _series(path, group, TORQUE, "recorded", TRUTH_COLOR, TRUTH_WIDTH)
     for (wheelset, estimator), group in estimates.items():
-        if IMPLIED_TORQUE in group.columns:
+        if IMPLIED_TORQUE in group.frame.columns:
             path = _path("control", wheelset, "torque", estimator)
             out += _series(path, group, IMPLIED_TORQUE, estimator, colors[estimator], LINE_WIDTH)
     return out
@@ -420,9 +666,9 @@ def _gain_series(estimates: Groups, colors: Mapping[str, tuple[int, int, int]]) 
     return out
 
 
-def _events(sources: RerunSources) -> Events:
+def _events(events: Sequence[Mapping[str, object]]) -> Events:
     """``/events``: ``"<wheelset> <kind>: <message>"`` at the level its kind maps to."""
-    ordered = sorted(sources.events, key=lambda e: int(e["t_ns"]))
+    ordered = sorted(events, key=lambda e: int(e["t_ns"]))
     return Events(
         t_ns=np.array([int(e["t_ns"]) for e in ordered], dtype=np.int64),
         text=[_event_text(e) for e in ordered],
@@ -436,16 +682,21 @@ def _event_text(event: Mapping[str, object]) -> str:
 
 
 def _metadata_markdown(
-    sources: RerunSources, wheelsets: Sequence[str], estimators: Sequence[str]
+    run_name: str,
+    t0_ns: int,
+    has_truth: bool,
+    metadata: Mapping[str, Mapping[str, str]],
+    wheelsets: Sequence[str],
+    estimators: Sequence[str],
 ) -> str:
     """``/run/metadata``: the run in one line, then one table per MCAP metadata record."""
     lines = [
-        f"# {sources.run_name}",
+        f"# {run_name}",
         "",
         f"wheelsets: {', '.join(wheelsets) or '—'} · estimators: {', '.join(estimators) or '—'} · "
-        f"truth: {'yes' if sources.truth is not None else 'no'} · t0_ns: {sources.t0_ns}",
+        f"truth: {'yes' if has_truth else 'no'} · t0_ns: {t0_ns}",
     ]
-    for name, record in sources.metadata.items():
+    for name, record in metadata.items():
         lines += ["", f"## {name}", "", "| key | value |", "| --- | --- |"]
         lines += [f"| {_cell(k)} | {_cell(v)} |" for k, v in record.items()]
     return "\n".join(lines) + "\n"
@@ -459,21 +710,13 @@ def _cell(value: object) -> str:
 
 
 def _send_run(
-    rec: rr.RecordingStream,
-    sources: RerunSources,
-    wheelsets: Sequence[str],
-    estimators: Sequence[str],
-    strict: bool,
+    rec: rr.RecordingStream, run_name: str, metadata: Mapping[str, Mapping[str, str]]
 ) -> None:
-    """Recording name, one property per metadata record, and the metadata document (static)."""
-    rec.send_recording_name(sources.run_name)
-    for name, record in sources.metadata.items():
+    """Recording name, and one property per metadata record."""
+    rec.send_recording_name(run_name)
+    for name, record in metadata.items():
         if record:
             rec.send_property(name, rr.AnyValues(**{str(k): str(v) for k, v in record.items()}))
-    document = rr.TextDocument(
-        _metadata_markdown(sources, wheelsets, estimators), media_type=rr.MediaType.MARKDOWN
-    )
-    rec.log("/run/metadata", document, static=True, strict=strict)
 
 
 def _send_style(rec: rr.RecordingStream, s: Series, strict: bool) -> None:
@@ -482,43 +725,59 @@ def _send_style(rec: rr.RecordingStream, s: Series, strict: bool) -> None:
 
 
 def _sim_time(t_ns: np.ndarray, t0_ns: int) -> rr.TimeColumn:
-    return rr.TimeColumn(TIMELINE, duration=(t_ns - np.int64(t0_ns)).astype("timedelta64[ns]"))
+    return rr.TimeColumn(TIMELINE, duration=(t_ns - np.int64(t0_ns)).view("timedelta64[ns]"))
 
 
-def _send_series(
+@dataclass(frozen=True, eq=False)
+class _Float64s:
+    """A float64 array as a Rerun ``ComponentBatchLike``: the arrow array over the numpy
+    buffer, without the copy ``rr.components.ScalarBatch`` makes."""
+
+    values: np.ndarray
+
+    def as_arrow_array(self) -> pa.Array:
+        return pa.array(self.values, type=pa.float64())
+
+
+def _scalars(values: np.ndarray, offsets: np.ndarray) -> rr.ComponentColumn:
+    """``values`` (float64) as a ``Scalars`` column, one scalar per row given ``offsets`` =
+    ``0, 1, …, len(values)`` (int32): what ``rr.Scalars.columns`` builds, without its copies."""
+    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), _Float64s(values), offsets=offsets)
+
+
+def _send_slice(
     rec: rr.RecordingStream,
-    s: Series,
+    series: Sequence[Series],
+    events: Events,
     t0_ns: int,
     lo_ns: int | None,
     hi_ns: int | None,
     strict: bool,
 ) -> None:
-    """The samples with ``lo_ns <= t_ns < hi_ns`` (None: all), one ``send_columns`` call per
-    ``CHUNK_ROWS`` of them."""
-    i, j = _bounds(s.t_ns, lo_ns, hi_ns)
-    for k in range(i, j, CHUNK_ROWS):
-        rec.send_columns(
-            s.path,
-            indexes=[_sim_time(s.t_ns[k : min(k + CHUNK_ROWS, j)], t0_ns)],
-            columns=rr.Scalars.columns(scalars=s.values[k : min(k + CHUNK_ROWS, j)]),
-            strict=strict,
-        )
-
-
-def _send_events(
-    rec: rr.RecordingStream,
-    e: Events,
-    t0_ns: int,
-    lo_ns: int | None,
-    hi_ns: int | None,
-    strict: bool,
-) -> None:
-    i, j = _bounds(e.t_ns, lo_ns, hi_ns)
+    """The samples with ``lo_ns <= t_ns < hi_ns`` (None: all) of every series, one
+    ``send_columns`` call per ``CHUNK_ROWS`` of them, and the events in the same window."""
+    # Time column and list offsets per (times array, start, stop): series share them.
+    shared: dict[tuple[int, int, int], tuple[rr.TimeColumn, np.ndarray]] = {}
+    for s in series:
+        i, j = _bounds(s.t_ns, lo_ns, hi_ns)
+        for k in range(i, j, CHUNK_ROWS):
+            m = min(k + CHUNK_ROWS, j)
+            key = (id(s.t_ns), k, m)
+            if key not in shared:
+                shared[key] = _sim_time(s.t_ns[k:m], t0_ns), np.arange(m - k + 1, dtype=np.int32)
+            sim_time, offsets = shared[key]
+            rec.send_columns(
+                s.path,
+                indexes=[sim_time],
+                columns=[_scalars(s.values[k:m], offsets)],
+                strict=strict,
+            )
+    i, j = _bounds(events.t_ns, lo_ns, hi_ns)
     if i < j:
         rec.send_columns(
             "/events",
-            indexes=[_sim_time(e.t_ns[i:j], t0_ns)],
-            columns=rr.TextLog.columns(text=e.text[i:j], level=e.level[i:j]),
+            indexes=[_sim_time(events.t_ns[i:j], t0_ns)],
+            columns=rr.TextLog.columns(text=events.text[i:j], level=events.level[i:j]),
             strict=strict,
         )
 
@@ -529,24 +788,17 @@ def _bounds(t_ns: np.ndarray, lo_ns: int | None, hi_ns: int | None) -> tuple[int
     return i, j
 
 
-def _slices(
-    t0_ns: int, series: Sequence[Series], events: Events, realtime: float | None
-) -> Iterator[tuple[int | None, int | None]]:
-    """Absolute ``[lo, hi)`` time windows to send, sleeping so window k ends on the wall clock
-    at ``(hi - t0) / realtime``; a single unbounded window when ``realtime`` is None."""
-    if realtime is None:
-        yield None, None
-        return
-    times = [s.t_ns for s in series if len(s.t_ns)] + ([events.t_ns] if len(events.t_ns) else [])
-    if not times:
-        return
-    first = min(min(int(t[0]) for t in times), t0_ns)
-    last = max(int(t[-1]) for t in times)
+def _paced(
+    first_ns: int, last_ns: int, anchor_ns: int, anchor_s: float, realtime: float
+) -> Iterator[tuple[int, int]]:
+    """Absolute ``[lo, hi)`` windows of ``SLICE_WALL_S`` × ``realtime`` covering
+    ``first_ns..last_ns`` on a grid from ``anchor_ns``, sleeping after each so that it ends on
+    the monotonic clock at ``anchor_s + (hi - anchor_ns) / realtime``."""
     step_ns = max(1, round(SLICE_WALL_S * realtime * 1e9))
-    start = time.monotonic()
-    for lo in range(first, last + 1, step_ns):
+    start = anchor_ns + (first_ns - anchor_ns) // step_ns * step_ns
+    for lo in range(start, last_ns + 1, step_ns):
         yield lo, lo + step_ns
-        delay = start + (lo + step_ns - first) / (realtime * 1e9) - time.monotonic()
+        delay = anchor_s + (lo + step_ns - anchor_ns) / (realtime * 1e9) - time.monotonic()
         if delay > 0:
             time.sleep(delay)
 

@@ -1,5 +1,7 @@
 """Rerun sink: write synthetic sources to an .rrd, verify it headless, read it back."""
 
+import dataclasses
+import itertools
 import re
 import socket
 import subprocess
@@ -12,10 +14,11 @@ import numpy as np
 import polars as pl
 import pytest
 import rerun as rr
+from polars.testing import assert_frame_equal
 from rerun.chunk import RrdReader
 
 from replay import rerun_sink
-from replay.rerun_sink import RerunSources, write_recording
+from replay.rerun_sink import RecordingWriter, RerunSources, write_recording
 
 RERUN_CLI = Path(sys.executable).with_name("rerun")
 T0_NS = 1_700_000_000_000_000_000
@@ -296,3 +299,205 @@ def test_missing_column_is_named():
     s = _sources()
     with pytest.raises(ValueError, match="gain_norm"):
         RerunSources(s.run_name, s.t0_ns, s.estimates.drop("gain_norm"), None, s.sensors, [], {})
+
+
+# --- window by window -------------------------------------------------------------------------
+
+
+def _window(sources: RerunSources, lo: int, hi: int) -> tuple:
+    """The rows of ``sources`` from sample ``lo`` up to (not including) ``hi``: one send."""
+    lo_ns, hi_ns = T0_NS + lo * DT_NS, T0_NS + hi * DT_NS
+
+    def cut(frame: pl.DataFrame) -> pl.DataFrame:
+        return frame.filter(pl.col("t_ns") >= lo_ns, pl.col("t_ns") < hi_ns)
+
+    truth = None if sources.truth is None else cut(sources.truth)
+    events = [e for e in sources.events if lo_ns <= e["t_ns"] < hi_ns]
+    return cut(sources.estimates), truth, cut(sources.sensors), events
+
+
+def _writer(path: Path, sources: RerunSources, **settings) -> RecordingWriter:
+    """A writer declared as ``write_recording`` declares it for ``sources`` (estimators in order
+    of first appearance, the estimates being shuffled; front before rear), or as ``settings``
+    say."""
+    estimators = sources.estimates.get_column("estimator").unique(maintain_order=True).to_list()
+    declared = {
+        "run_name": sources.run_name,
+        "t0_ns": sources.t0_ns,
+        "wheelsets": list(WHEELSETS),
+        "estimators": estimators,
+        "signals": list(SIGNALS),
+        "metadata": sources.metadata,
+        "rrd": path,
+        "strict": True,
+    }
+    return RecordingWriter(**(declared | settings))
+
+
+def _write_windows(path: Path, sources: RerunSources, cuts: tuple[int, ...]) -> Path:
+    """``sources`` cut at the samples ``cuts``, one send per window."""
+    with _writer(path, sources) as writer:
+        for lo, hi in itertools.pairwise([0, *cuts, N]):
+            writer.send(*_window(sources, lo, hi))
+    return path
+
+
+def _seen(path: Path) -> tuple[dict[str, pl.DataFrame], dict[str, dict]]:
+    """What a reader of the recording sees: per entity its rows on the timeline (``sim_time`` and
+    every component, in time order) and its static components (the last value of each). Row ids
+    and the recording's start time differ from one recording to the next and are left out."""
+    temporal: dict[str, list[pl.DataFrame]] = {}
+    static: dict[str, dict] = {}
+    for chunk in RrdReader(path).stream():
+        frame = pl.from_arrow(chunk.to_record_batch()).drop(
+            "rerun.controls.RowId", "RecordingInfo:start_time", strict=False
+        )
+        if chunk.is_static:
+            static.setdefault(chunk.entity_path, {}).update(frame.tail(1).to_dicts()[0])
+        else:
+            temporal.setdefault(chunk.entity_path, []).append(frame)
+    rows = {e: pl.concat(f).sort("sim_time", maintain_order=True) for e, f in temporal.items()}
+    return rows, static
+
+
+def test_windows_hold_what_one_send_holds(tmp_path):
+    # nan_rows=40: the LSE conicity has no point in the first window and starts in the second.
+    sources = _sources(nan_rows=40)
+    whole = _write(tmp_path, sources)
+    whole_rows, whole_static = _seen(whole)
+    path = _write_windows(tmp_path / "windows.rrd", sources, cuts=(30, 151, 211))
+    rows, static = _seen(path)
+    assert sorted(rows) == sorted(whole_rows)
+    for entity, frame in whole_rows.items():
+        assert_frame_equal(rows[entity], frame, check_row_order=True)
+    assert static == whole_static
+    assert _views(path) == _views(whole)
+
+    chunks, styles = Counter(), Counter()  # temporal chunks and static rows per entity
+    for c in RrdReader(path).stream():
+        if c.is_static:
+            styles[c.entity_path] += c.num_rows
+        else:
+            chunks[c.entity_path] += 1
+    gain = _ep("control", "front", "gain_norm", "LAE")
+    late = _ep("params", "conicity", "front", "LSE")
+    assert chunks[gain] == 4 and chunks[late] == 3  # the windows are really there
+    assert all(styles[e] == 1 for e in rows if e != "/events")  # one style each, late one too
+    result = subprocess.run([str(RERUN_CLI), "rrd", "verify", str(path)], capture_output=True)
+    assert result.returncode == 0, result.stderr.decode()
+
+
+def test_send_after_close_raises(tmp_path):
+    sources = _sources()
+    path = tmp_path / "closed.rrd"
+    writer = _writer(path, sources)
+    writer.send(*_window(sources, 0, N))
+    writer.close()
+    writer.close()  # a second close does nothing
+    with pytest.raises(RuntimeError, match="closed"):
+        writer.send(*_window(sources, 0, N))
+    assert _rows(path)[0] == _rows(_write(tmp_path, sources))[0]
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def test_error_inside_the_with_block_leaves_a_complete_rrd(tmp_path):
+    sources = _sources()
+    path = tmp_path / "interrupted.rrd"
+    with pytest.raises(_Interrupted), _writer(path, sources) as writer:
+        writer.send(*_window(sources, 0, 150))
+        raise _Interrupted
+    result = subprocess.run([str(RERUN_CLI), "rrd", "verify", str(path)], capture_output=True)
+    assert result.returncode == 0, result.stderr.decode()  # verify also wants the footer
+    rows, static = _rows(path)
+    assert rows[_ep("control", "rear", "gain_norm", "LAE")] == 150
+    assert rows["/events"] == 1 and "/run/metadata" in static
+
+
+def test_pacing_runs_on_across_windows(tmp_path):
+    """At realtime 1 the second half of the data is due 0.5 s after the first: a window that
+    comes late is sent at once to catch up, not paced from its own start."""
+    sources = _sources()
+    path = tmp_path / "paced.rrd"
+    span_s = (N - 1) * DT_NS / 1e9
+    start = time.monotonic()
+    with _writer(path, sources, realtime=1.0) as writer:
+        writer.send(*_window(sources, 0, 150))
+        time.sleep(0.4)  # computing the next window took a while
+        writer.send(*_window(sources, 150, N))
+    elapsed = time.monotonic() - start
+    assert span_s - 0.05 <= elapsed < span_s + 0.3  # paced afresh: at least span + 0.4 s
+    assert _rows(path)[0] == _rows(_write(tmp_path, sources))[0]
+
+
+def test_f_wheel_truth_stops_where_f11_and_f22_part(tmp_path):
+    sources = _sources()
+    # f22 != f11 in the second window only: the third has no f_wheel truth either.
+    second = pl.col("t_ns").is_between(T0_NS + 150 * DT_NS, T0_NS + 240 * DT_NS, closed="left")
+    truth = sources.truth.with_columns(
+        f22_N=pl.when(second).then(pl.col("f22_N") + 1.0).otherwise(pl.col("f22_N"))
+    )
+    sources = dataclasses.replace(sources, truth=truth)
+    rows, _ = _rows(_write_windows(tmp_path / "windows.rrd", sources, cuts=(150, 240)))
+    for w in WHEELSETS:
+        assert rows[_ep("params", "f_wheel", w, "truth")] == len(range(0, 150, 3))
+        assert rows[_ep("params", "f11", w, "truth")] == len(range(0, N, 3))
+    whole, _ = _rows(_write(tmp_path, sources))
+    assert not [e for e in whole if e.startswith("/params/f_wheel/") and e.endswith("/truth")]
+
+
+@pytest.mark.parametrize(
+    ("change", "declared", "named"),
+    [
+        (lambda e, t, s: (e.drop("gain_norm"), t, s), {}, "gain_norm"),
+        (lambda e, t, s: (e.with_columns(estimator=pl.lit("RLS")), t, s), {}, "RLS"),
+        (lambda e, t, s: (e, t, s.with_columns(wheelset=pl.lit("middle"))), {}, "middle"),
+        (lambda e, t, s: (e, t.with_columns(wheelset=pl.lit("middle")), s), {}, "middle"),
+        (lambda e, t, s: (e, t, s), {"signals": SIGNALS[1:]}, SIGNALS[0]),
+    ],
+)
+def test_a_window_off_the_declaration_is_refused_whole(tmp_path, change, declared, named):
+    sources = _sources()
+    path = tmp_path / "refused.rrd"
+    estimates, truth, sensors, events = _window(sources, 0, N)
+    with _writer(path, sources, **declared) as writer:
+        with pytest.raises(ValueError, match=re.escape(named)):
+            writer.send(*change(estimates, truth, sensors), events)
+    rows, static = _rows(path)
+    assert not rows and not [e for e in static if e.startswith(("/params", "/sensors"))]
+
+
+def test_writer_rejects_an_unknown_signal(tmp_path):
+    with pytest.raises(ValueError, match="speed_m_s"):
+        _writer(tmp_path / "x.rrd", _sources(), signals=["yaw_rate_rad_s", "speed_m_s"])
+    assert not (tmp_path / "x.rrd").exists()
+
+
+def test_a_window_of_events_alone(tmp_path):
+    sources = _sources()
+    path = tmp_path / "closing.rrd"
+    with _writer(path, sources) as writer:
+        writer.send(*_window(sources, 0, 150))  # holds the event at sample 100
+        writer.send(None, None, None, [EVENTS[2]])  # the closing events only
+    rows, _ = _rows(path)
+    assert rows["/events"] == 2 and rows[_ep("control", "rear", "gain_norm", "LAE")] == 150
+
+
+def test_the_run_document_states_the_truth_the_windows_hold(tmp_path):
+    sources = _sources()
+    empty = tmp_path / "empty.rrd"
+    _writer(empty, sources).close()  # no window at all: the document still goes out
+    result = subprocess.run([str(RERUN_CLI), "rrd", "verify", str(empty)], capture_output=True)
+    assert result.returncode == 0, result.stderr.decode()
+    assert "truth: no" in _seen(empty)[1]["/run/metadata"]["TextDocument:text"][0]
+
+    late = tmp_path / "late.rrd"
+    with _writer(late, sources) as writer:
+        estimates, _, sensors, events = _window(sources, 0, 150)
+        writer.send(estimates, None, sensors, events)
+        writer.send(*_window(sources, 150, N))
+    (document,) = _seen(late)[1]["/run/metadata"]["TextDocument:text"]  # what the viewer shows
+    assert "truth: yes" in document
+    assert len(_column(_rows(late)[1]["/run/metadata"], "TextDocument:text")) == 2
