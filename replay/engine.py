@@ -10,6 +10,7 @@ a self-tuning run through its own estimator therefore reproduces its recorded es
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,8 +21,10 @@ import polars as pl
 from estimators.base import WheelsetSample
 from estimators.selftuning import (
     DEFAULT_REDESIGN_HZ,
+    DEFAULT_STUCK_AFTER,
     EstimatorBank,
     GainScheduler,
+    StuckChannels,
     axle_positions,
     redesign_every,
 )
@@ -45,6 +48,9 @@ class ReplaySettings:
     estimator_options : per estimator name, settings passed to its factory.
     weights : LQR weights (default: the paper's for the model).
     method : LQR design method.
+    stuck_after : a state channel that repeats the same value this many samples in a row
+        reaches the estimators as NaN, as in the self-tuning LQR
+        (:class:`~estimators.selftuning.StuckChannels`; None: off).
     """
 
     estimators: tuple[str, ...] = ("lse", "lae", "lae-vff")
@@ -53,6 +59,7 @@ class ReplaySettings:
     estimator_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     weights: LqrWeights | None = None
     method: str = "continuous"
+    stuck_after: int | None = DEFAULT_STUCK_AFTER
 
     def __post_init__(self) -> None:
         if not self.estimators:
@@ -127,6 +134,24 @@ def self_paced(
                 queued.append((k, f"gain refused: {outcome[1]}; last good gain kept"))
         diag[:, k] = held
     return queued
+
+
+def _without_stuck(streams: Streams, z_all: np.ndarray, stuck: StuckChannels) -> Streams:
+    """The streams with the stuck readings of the measured states ``z_all`` as NaN (the
+    recorded torque and the truth untouched)."""
+    masked = stuck.mask(z_all)
+    if masked is z_all:
+        return streams
+    groups = list(streams.wheelsets) + (["body"] if len(streams.wheelsets) == 2 else [])
+    signals = dict(streams.signals)
+    c = 0
+    for g in groups:
+        for name in STATE_SIGNALS:
+            key = f"{g}.{name}"
+            if key in signals:
+                signals[key] = masked[:, c]
+            c += 1
+    return dataclasses.replace(streams, signals=signals)
 
 
 def _per_sample_inputs(streams: Streams, axles: Mapping[str, float]) -> list[list[WheelsetSample]]:
@@ -218,6 +243,7 @@ class Replayer:
         ]
         self.last_t_ns: int | None = None
         self.samples = 0
+        self.stuck: StuckChannels | None = None
 
     def feed(self, streams: Streams) -> tuple[pl.DataFrame, list[dict[str, Any]]]:
         """Replay one block: its estimates table (rows by estimator, then wheelset, then
@@ -226,6 +252,11 @@ class Replayer:
             raise ValueError(f"a block has wheelsets {streams.wheelsets}, not {self.wheelsets}")
         N = len(streams.t_ns)
         z_all = measured_state(streams)
+        if self.settings.stuck_after is not None:
+            if self.stuck is None:
+                self.stuck = StuckChannels(z_all.shape[1], self.settings.stuck_after)
+            # the estimators get the stuck readings as NaN; the implied torque uses them
+            streams = _without_stuck(streams, z_all, self.stuck)
         cache: list[list[list[WheelsetSample]]] = []
 
         def samples() -> list[list[WheelsetSample]]:

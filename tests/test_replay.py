@@ -354,3 +354,26 @@ def test_a_failed_streamed_replay_leaves_no_table(tmp_path):
             log, estimators=["lse"], mapping=mapping, window_s=1.0, outputs=Outputs(table=out)
         )
     assert list(tmp_path.iterdir()) == [log]
+
+
+def test_replay_reproduces_a_self_tuning_run_with_a_stuck_sensor(tmp_path):
+    """The replay keeps a stuck channel from its estimators as the controller does, so it
+    reproduces the run's estimates, streamed or not."""
+    from railsim import faults as F
+
+    path = tmp_path / "stuck.mcap"
+    s = RunSettings(model=2, duration_s=3.0, seed=5, faults=(F.Stuck("front.yaw_rate", 1.0, 2.0),))
+    c = make_controller("self-tuning", estimator="structured-vff-fast")
+    result = record_run(s, c, path, controller_name="self-tuning")
+    assert c.stuck.masked > 250
+    for window in (None, 0.8):
+        out = tmp_path / "est.parquet"
+        replay_log(
+            path, estimators=["structured-vff-fast"], window_s=window, outputs=Outputs(table=out)
+        )
+        table = pl.read_parquet(out)
+        for ws in ("front", "rear"):
+            rows = table.filter(pl.col("wheelset") == ws).sort("t_ns")
+            recorded = result.records[f"/{ws}/estimate"]
+            np.testing.assert_array_equal(rows["f11_hat_N"].to_numpy(), recorded[:, 0])
+            np.testing.assert_array_equal(rows["conicity_hat"].to_numpy(), recorded[:, 3])
