@@ -33,6 +33,8 @@ from railsim.params import NOMINAL_CONTACT, ContactParams, RunSettings, VehicleP
 #: its rate is not stated; the estimates move by well under 1 % in 0.1 s (the fastest memory,
 #: μ1 = 0.8, is about 4.5 s), so 10 Hz is used, and ``redesign_hz = fs`` gives per-sample.
 DEFAULT_REDESIGN_HZ = 10.0
+#: Re-designs whose covariances are kept before they are decomposed in one batch.
+IDENTIFIABILITY_BATCH = 256
 #: Identical consecutive readings after which a channel counts as stuck (17 ms at 300 Hz).
 DEFAULT_STUCK_AFTER = 5
 ESTIMATE_FIELDS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
@@ -361,6 +363,7 @@ class SelfTuningLqr(GuardedLqr):
         )
         self._record: tuple[np.ndarray, ...] = ()
         self._identifiability_t: list[float] = []
+        self._identifiability: list[tuple[tuple[float, float], ...]] = []
         self._identifiability_raw: list[tuple[Any, ...]] = []
         self._pending: tuple[float, np.ndarray, np.ndarray] | None = None
         n_s = self.guard.K.shape[1]
@@ -403,6 +406,8 @@ class SelfTuningLqr(GuardedLqr):
             # identifiability at the re-design rate (decomposed when asked for)
             self._identifiability_t.append(t_s)
             self._identifiability_raw.append(self.bank.diagnostics_record())
+            if len(self._identifiability_raw) >= IDENTIFIABILITY_BATCH:
+                self._decompose()
             self._log_counters(t_s)
             ok, reason = outcome
             if ok:
@@ -419,8 +424,14 @@ class SelfTuningLqr(GuardedLqr):
     def identifiability(self) -> list[tuple[float, tuple[tuple[float, float], ...]]]:
         """``(t_s, ((condition_number, min_information) per wheelset))`` at each re-design
         sample (:meth:`EstimatorBank.diagnostics` then)."""
-        values = diagnostics_of(self._identifiability_raw)
-        return list(zip(self._identifiability_t, values, strict=True))
+        self._decompose()
+        return list(zip(self._identifiability_t, self._identifiability, strict=True))
+
+    def _decompose(self) -> None:
+        """The pending covariances of the identifiability record, decomposed in one batch
+        (so that the record holds two numbers per wheelset and re-design, not a P)."""
+        self._identifiability += diagnostics_of(self._identifiability_raw)
+        self._identifiability_raw = []
 
     def block_gain(self) -> tuple[np.ndarray, int] | None:
         """``(K, n)``: the gain in force and the samples it stays in force for (to the next
