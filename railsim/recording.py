@@ -758,9 +758,7 @@ def _chunk_records(chunk: Chunk, offset: int) -> list[Any]:
             # the fixed head unpacked at once (what Message.read does field by field)
             if length < _MESSAGE_HEAD_SIZE:
                 raise _Damage(offset, "malformed message record")
-            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(
-                data, pos + 9
-            )
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos + 9)
             records.append(
                 Message(
                     channel_id=channel_id,
