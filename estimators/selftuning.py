@@ -23,7 +23,7 @@ import numpy as np
 
 from estimators import registry
 from estimators.base import ContactEstimate, Estimator, WheelsetSample
-from estimators.wheelset import information_diagnostics, information_diagnostics_many
+from estimators.wheelset import information_diagnostics_many
 from railsim.control import GainGuard, GuardSettings, LqrWeights
 from railsim.controllers import Channel, Event, GuardedLqr, control_law
 from railsim.models import BODY_OFFSET, WHEELSET_OFFSET
@@ -233,18 +233,10 @@ def diagnostics_of(
     columns = []
     for i in range(n_ws):
         items = [r[i] for r in records]
-        if all(isinstance(x, np.ndarray) for x in items):
+        if isinstance(items[0], np.ndarray):  # one wheelset: one estimator, one kind
             cond, info = information_diagnostics_many(np.stack(items))
-            columns.append(list(zip(cond.tolist(), info.tolist(), strict=True)))
-        else:
-            columns.append(
-                [
-                    x
-                    if not isinstance(x, np.ndarray)
-                    else tuple(information_diagnostics(x).values())
-                    for x in items
-                ]
-            )
+            items = list(zip(cond.tolist(), info.tolist(), strict=True))
+        columns.append(items)
     return [tuple(col[j] for col in columns) for j in range(len(records))]
 
 

@@ -328,6 +328,7 @@ def simulate(
                     k_end = min(k_end, k + n_fixed)
             if gain is not None:
                 # compiled path: u = −K z until the next parameter change (oracle, nominal)
+                # or the next re-design (self-tuning)
                 Phi_p, Gamma_p = predictor(controller)
                 x, u = _fixed_gain_loop(
                     x,

@@ -214,7 +214,6 @@ class _Lane:
         self.blockwise = all(hasattr(e, "update_block") for e in self.bank.estimators.values())
         #: identifiability of the last re-design, held until the next (NaN before the first)
         self.held = np.full((len(wheelsets), 2), np.nan)
-        self.done = 0  # samples replayed so far
 
 
 class Replayer:
@@ -280,7 +279,6 @@ class Replayer:
                     }
                 )
             frames.extend(self._frames(lane.name, streams, est, gains, implied, diag))
-            lane.done += N
         self.samples += N
         self.last_t_ns = int(streams.t_ns[-1])
         return pl.concat(frames, how="vertical"), events
@@ -300,7 +298,8 @@ class Replayer:
         implied = np.empty((N, n_u))
         diag = np.empty((n_ws, N, 2))
         refusals: list[tuple[int, str]] = []
-        guard, scheduler, every, off = lane.guard, lane.scheduler, lane.every, lane.done
+        # every lane has replayed the same samples before this block
+        guard, scheduler, every, off = lane.guard, lane.scheduler, lane.every, self.samples
         if lane.blockwise:
             # The estimators see only the recorded samples, never the gain: a block-capable
             # estimator takes the block in one call (the same numbers as sample by sample),

@@ -348,10 +348,11 @@ class _WindowState:
                 [(whole.t_ns[n:], {k: v[n:] for k, v in whole.columns.items()})] if rest else []
             )
         plan = self.plan
+        columns = {key: _column(data, src, key) for key, src in plan.sources.items()}
         clock_src = plan.sources["front.yaw_rate"]
-        t_ns, _ = _column(data, clock_src, "front.yaw_rate")
+        t_ns, _ = columns["front.yaw_rate"]
         if t_ns.size == 0:
-            self._carry(data)
+            self._carry(columns)
             return None
         if self.step is None:
             if t_ns.size < 2:
@@ -366,13 +367,12 @@ class _WindowState:
                 np.concatenate(([self.clock_last], t_ns)), clock_src.topic, plan.t0, self.step
             )
         signals: dict[str, np.ndarray] = {}
-        for key, src in plan.sources.items():
-            ts, values = _column(data, src, key)
+        for key, (ts, values) in columns.items():
             before = self.carry.get(key)
             if before is not None:
                 ts, values = np.concatenate((before[0], ts)), np.concatenate((before[1], values))
             signals[key] = _hold_onto(t_ns, ts, values)
-        self._carry(data)
+        self._carry(columns)
         self.clock_last = int(t_ns[-1])
         self.samples += t_ns.size
         return Streams(
@@ -383,9 +383,9 @@ class _WindowState:
             signals=signals,
         )
 
-    def _carry(self, data: Mapping[str, TopicData]) -> None:
-        for key, src in self.plan.sources.items():
-            ts, values = _column(data, src, key)
+    def _carry(self, columns: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        """Keep each signal's last (t_ns, value) of this window for the next."""
+        for key, (ts, values) in columns.items():
             if ts.size:
                 self.carry[key] = (ts[-1:].copy(), values[-1:].copy())
 
