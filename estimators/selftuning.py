@@ -28,6 +28,7 @@ from railsim.control import GainGuard, GuardSettings, LqrWeights
 from railsim.controllers import Channel, Event, GuardedLqr, control_law
 from railsim.models import BODY_OFFSET, WHEELSET_OFFSET
 from railsim.params import NOMINAL_CONTACT, ContactParams, RunSettings, VehicleParams
+from railsim.topics import ESTIMATE, GAIN_TOPIC, gain_fields
 
 #: Re-design rate when none is given. The paper's K(t) follows the estimates continuously but
 #: its rate is not stated; the estimates move by well under 1 % in 0.1 s (the fastest memory,
@@ -37,7 +38,6 @@ DEFAULT_REDESIGN_HZ = 10.0
 IDENTIFIABILITY_BATCH = 256
 #: Identical consecutive readings after which a channel counts as stuck (17 ms at 300 Hz).
 DEFAULT_STUCK_AFTER = 5
-ESTIMATE_FIELDS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
 #: The protective actions an estimator may count (attributes of the built-in ones): samples
 #: skipped, P reset or its trace clamped, EKF channel-samples gated out and failed updates.
 COUNTERS = (
@@ -163,7 +163,7 @@ class EstimatorBank:
     ) -> tuple[np.ndarray, ...]:
         """Feed a block of samples (measured ``z`` (N, n_s), applied ``u`` (N, n_u)) to each
         wheelset's estimator; the estimates after each sample, (N, 5) per wheelset as
-        :data:`ESTIMATE_FIELDS`. An estimator with ``update_many`` (ψ̇, u) takes the block in one
+        :data:`railsim.topics.ESTIMATE_FIELDS`. An estimator with ``update_many`` (ψ̇, u) takes the block in one
         call (the same numbers as sample by sample); any other takes it sample by sample."""
         out = []
         for i, (ws, o) in enumerate(zip(self.wheelsets, offsets, strict=True)):
@@ -348,10 +348,8 @@ class SelfTuningLqr(GuardedLqr):
             reason = self._events[-1].message.removeprefix("gain refused: ").split(";")[0]
             raise ValueError(f"the initial parameters {c} are refused by the guard: {reason}")
         n_u, n_s = self.guard.K.shape
-        self.channels = tuple(Channel(f"/{ws}/estimate", ESTIMATE_FIELDS) for ws in wheelsets) + (
-            Channel(
-                "/controller/gain", tuple(f"k_{r}_{c}" for r in range(n_u) for c in range(n_s))
-            ),
+        self.channels = tuple(Channel(ESTIMATE.topic(ws), ESTIMATE.fields) for ws in wheelsets) + (
+            Channel(GAIN_TOPIC, gain_fields(n_u, n_s)),
         )
         self._record: tuple[np.ndarray, ...] = ()
         self._identifiability_t: list[float] = []

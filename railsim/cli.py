@@ -249,17 +249,15 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from railsim.recording import export_table, log_info
+    from railsim.recording import OpenLog, export_table
 
     _check_writable(args.out)
     start, end = _time_range(args)
-    start_ns = end_ns = None
-    if start is not None or end is not None:
-        t0 = log_info(args.log)["start_ns"] or 0
-        start_ns = None if start is None else t0 + int(round(start * 1e9))
-        end_ns = None if end is None else t0 + int(round(end * 1e9))
-    table = export_table(args.log, topics=args.topic or None, start_ns=start_ns, end_ns=end_ns)
-    if table.height == 0 and log_info(args.log)["truncated"]:
+    with OpenLog(args.log) as log:
+        start_ns, end_ns = _absolute_range(log, start, end)
+        table = export_table(log, topics=args.topic or None, start_ns=start_ns, end_ns=end_ns)
+        truncated = log.truncated
+    if table.height == 0 and truncated:
         print(
             f"error: {args.log}: truncated before its first complete chunk: no sample to export",
             file=sys.stderr,
@@ -271,6 +269,15 @@ def cmd_export(args: argparse.Namespace) -> int:
         table.write_parquet(args.out)
     print(f"wrote {args.out}: {table.height} rows, {table.width} columns")
     return 0
+
+
+def _absolute_range(log, start: float | None, end: float | None) -> tuple[int | None, int | None]:
+    """``--start`` / ``--end`` (s from the log's first sample) as absolute ns."""
+    t0 = log.start_ns or 0
+    return (
+        None if start is None else t0 + int(round(start * 1e9)),
+        None if end is None else t0 + int(round(end * 1e9)),
+    )
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
@@ -376,18 +383,15 @@ def cmd_import_csv(args: argparse.Namespace) -> int:
 
 
 def cmd_export_foxglove(args: argparse.Namespace) -> int:
-    from railsim.recording import export_foxglove, log_info
+    from railsim.recording import OpenLog, export_foxglove
 
     _check_writable(args.out)
     start, end = _time_range(args)
-    t0 = log_info(args.log)["start_ns"] or 0
-    n = export_foxglove(
-        args.log,
-        args.out,
-        topics=args.topic or None,
-        start_ns=None if start is None else t0 + int(round(start * 1e9)),
-        end_ns=None if end is None else t0 + int(round(end * 1e9)),
-    )
+    with OpenLog(args.log) as log:
+        start_ns, end_ns = _absolute_range(log, start, end)
+        n = export_foxglove(
+            log, args.out, topics=args.topic or None, start_ns=start_ns, end_ns=end_ns
+        )
     print(f"wrote {args.out}: {n} JSON messages (one sample each)")
     return 0
 

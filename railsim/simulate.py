@@ -48,6 +48,19 @@ from railsim.models import (
     build_model,
 )
 from railsim.params import ContactParams, RunSettings
+from railsim.topics import (
+    BODY,
+    BODY_STATES,
+    BODY_TRUE_STATES,
+    CURVE,
+    STATES,
+    TORQUE,
+    TORQUE_COMMAND,
+    TRACK,
+    TRUE_STATES,
+    TRUTH,
+    YAW_RATE,
+)
 
 
 class Sink(Protocol):
@@ -58,9 +71,6 @@ class Sink(Protocol):
     def write(self, topic: str, t_ns: np.ndarray, columns: dict[str, np.ndarray]) -> None: ...
 
     def write_event(self, t_ns: int, kind: str, **fields: object) -> None: ...
-
-
-STATE_FIELDS = ("lateral_velocity_m_s", "lateral_displacement_m", "yaw_rate_rad_s", "yaw_angle_rad")
 
 
 @dataclass
@@ -631,21 +641,17 @@ class _BlockWriter:
         self.t_ns = sample_times_ns(settings)
         self.channels = controller.channels
         for ws in settings.wheelsets:
-            sink.add_topic(f"/{ws}/yaw_rate", ("yaw_rate_rad_s",))
-            sink.add_topic(
-                f"/{ws}/states", ("lateral_velocity_m_s", "lateral_displacement_m", "yaw_angle_rad")
-            )
-            sink.add_topic(f"/{ws}/torque", ("torque_N_m",))
+            topics = [YAW_RATE, STATES, TORQUE]
             if settings.faults:
-                sink.add_topic(f"/{ws}/torque_command", ("commanded_torque_N_m",))
-            sink.add_topic(f"/{ws}/track", ("track_irregularity_m", "track_velocity_m_s"))
-            sink.add_topic(f"/{ws}/truth", ("f11_N", "f22_N", "conicity"))
-            sink.add_topic(f"/{ws}/true_states", tuple(f"true_{f}" for f in STATE_FIELDS))
+                topics.append(TORQUE_COMMAND)
+            topics += [TRACK, TRUTH, TRUE_STATES]
             if settings.track == "curved":
-                sink.add_topic(f"/{ws}/curve", ("curvature_1_m", "cant_rad"))
+                topics.append(CURVE)
+            for spec in topics:
+                sink.add_topic(spec.topic(ws), spec.fields)
         if settings.model == 2:
-            sink.add_topic("/body/states", STATE_FIELDS)
-            sink.add_topic("/body/true_states", tuple(f"true_{f}" for f in STATE_FIELDS))
+            for spec in (BODY_STATES, BODY_TRUE_STATES):
+                sink.add_topic(spec.topic(BODY), spec.fields)
         for ch in controller.channels:
             sink.add_topic(ch.topic, ch.fields)
 
@@ -655,57 +661,57 @@ class _BlockWriter:
         n_ws = len(s.wheelsets)
         for i, ws in enumerate(s.wheelsets):
             o = WHEELSET_OFFSET[ws]
-            sink.write(f"/{ws}/yaw_rate", t, {"yaw_rate_rad_s": Z[a:b, o + 2]})
+            lateral_velocity, lateral_displacement, yaw_angle = STATES.fields
+            sink.write(YAW_RATE.topic(ws), t, {YAW_RATE.fields[0]: Z[a:b, o + 2]})
             sink.write(
-                f"/{ws}/states",
+                STATES.topic(ws),
                 t,
                 {
-                    "lateral_velocity_m_s": Z[a:b, o],
-                    "lateral_displacement_m": Z[a:b, o + 1],
-                    "yaw_angle_rad": Z[a:b, o + 3],
+                    lateral_velocity: Z[a:b, o],
+                    lateral_displacement: Z[a:b, o + 1],
+                    yaw_angle: Z[a:b, o + 3],
                 },
             )
-            sink.write(f"/{ws}/torque", t, {"torque_N_m": U[a:b, i]})
+            sink.write(TORQUE.topic(ws), t, {TORQUE.fields[0]: U[a:b, i]})
             if s.faults:
-                sink.write(f"/{ws}/torque_command", t, {"commanded_torque_N_m": U_cmd[a:b, i]})
+                sink.write(TORQUE_COMMAND.topic(ws), t, {TORQUE_COMMAND.fields[0]: U_cmd[a:b, i]})
             vel = irr.velocity_m_s[i, a * M : b * M].reshape(b - a, M).mean(axis=1)
             sink.write(
-                f"/{ws}/track",
+                TRACK.topic(ws),
                 t,
-                {"track_irregularity_m": X[a:b, n - n_ws + i], "track_velocity_m_s": vel},
+                dict(zip(TRACK.fields, (X[a:b, n - n_ws + i], vel), strict=True)),
             )
             sink.write(
-                f"/{ws}/truth",
+                TRUTH.topic(ws),
                 t,
-                {
-                    "f11_N": truth[a:b, i, 0],
-                    "f22_N": truth[a:b, i, 1],
-                    "conicity": truth[a:b, i, 2],
-                },
+                {name: truth[a:b, i, j] for j, name in enumerate(TRUTH.fields)},
             )
             sink.write(
-                f"/{ws}/true_states",
+                TRUE_STATES.topic(ws),
                 t,
-                {f"true_{f}": X[a:b, o + j] for j, f in enumerate(STATE_FIELDS)},
+                {name: X[a:b, o + j] for j, name in enumerate(TRUE_STATES.fields)},
             )
             if s.track == "curved":
                 kappa, cant = curve_int[i]
                 sink.write(
-                    f"/{ws}/curve",
+                    CURVE.topic(ws),
                     t,
-                    {
-                        "curvature_1_m": kappa[a * M : b * M : M],
-                        "cant_rad": cant[a * M : b * M : M],
-                    },
+                    dict(
+                        zip(
+                            CURVE.fields,
+                            (kappa[a * M : b * M : M], cant[a * M : b * M : M]),
+                            strict=True,
+                        )
+                    ),
                 )
         if s.model == 2:
             o = BODY_OFFSET
-            sink.write("/body/states", t, {f: Z[a:b, o + j] for j, f in enumerate(STATE_FIELDS)})
-            sink.write(
-                "/body/true_states",
-                t,
-                {f"true_{f}": X[a:b, o + j] for j, f in enumerate(STATE_FIELDS)},
-            )
+            for spec, values in ((BODY_STATES, Z), (BODY_TRUE_STATES, X)):
+                sink.write(
+                    spec.topic(BODY),
+                    t,
+                    {name: values[a:b, o + j] for j, name in enumerate(spec.fields)},
+                )
         for topic, arr in records.items():
             fields = next(ch.fields for ch in self.channels if ch.topic == topic)
             sink.write(topic, t, {f: arr[a:b, j] for j, f in enumerate(fields)})

@@ -9,9 +9,20 @@ import numpy as np
 import polars as pl
 
 from railsim.recording import Recorder
-from replay.reader import BODY_SIGNALS, REQUIRED, ReplayInputError, split_map_entry
-
-STATE_FIELDS = ("lateral_velocity_m_s", "lateral_displacement_m", "yaw_angle_rad")
+from railsim.topics import (
+    BODY,
+    BODY_SIGNALS,
+    BODY_STATES,
+    REQUIRED_SIGNALS,
+    STATES,
+    TORQUE,
+    TRUTH,
+    TRUTH_SIGNALS,
+    WHEELSET_SIGNALS,
+    WHEELSETS,
+    YAW_RATE,
+)
+from replay.reader import ReplayInputError, split_map_entry
 
 
 def parse_csv_map(entries: list[str]) -> dict[str, str]:
@@ -56,7 +67,7 @@ def import_csv(
                 f"--map {key}={column}: no column {column!r} in {csv} "
                 f"(columns: {', '.join(table.columns)})"
             )
-    for signal in REQUIRED:
+    for signal in REQUIRED_SIGNALS:
         if f"front.{signal}" not in mapping:
             raise ReplayInputError(f"import-csv needs --map {signal}=COLUMN (the front {signal})")
     if table.height == 0:
@@ -88,54 +99,44 @@ def import_csv(
             counts[topic] = len(t_ns)
 
         nan = np.full(len(t_ns), np.nan)
-        for ws in ("front", "rear"):
+        # the signal of each field of the states topic, in the topic's field order
+        state_signals = [
+            next(s for s, (spec, f) in WHEELSET_SIGNALS.items() if spec is STATES and f == field)
+            for field in STATES.fields
+        ]
+        for ws in WHEELSETS:
             if f"{ws}.yaw_rate" in mapping:
-                put(f"/{ws}/yaw_rate", {"yaw_rate_rad_s": col(mapping[f"{ws}.yaw_rate"])})
+                put(YAW_RATE.topic(ws), {YAW_RATE.fields[0]: col(mapping[f"{ws}.yaw_rate"])})
             if f"{ws}.torque" in mapping:
-                put(f"/{ws}/torque", {"torque_N_m": col(mapping[f"{ws}.torque"])})
-            states = {
-                f: (col(mapping[f"{ws}.{s}"]) if f"{ws}.{s}" in mapping else nan)
-                for s, f in zip(
-                    ("lateral_velocity", "lateral_displacement", "yaw_angle"),
-                    STATE_FIELDS,
-                    strict=True,
-                )
-            }
-            if any(
-                f"{ws}.{s}" in mapping
-                for s in ("lateral_velocity", "lateral_displacement", "yaw_angle")
-            ):
-                put(f"/{ws}/states", states)
-            if all(f"{ws}.{s}" in mapping for s in ("f11", "f22", "conicity")):
+                put(TORQUE.topic(ws), {TORQUE.fields[0]: col(mapping[f"{ws}.torque"])})
+            if any(f"{ws}.{s}" in mapping for s in state_signals):
                 put(
-                    f"/{ws}/truth",
+                    STATES.topic(ws),
                     {
-                        "f11_N": col(mapping[f"{ws}.f11"]),
-                        "f22_N": col(mapping[f"{ws}.f22"]),
-                        "conicity": col(mapping[f"{ws}.conicity"]),
+                        field: col(mapping[f"{ws}.{s}"]) if f"{ws}.{s}" in mapping else nan
+                        for s, field in zip(state_signals, STATES.fields, strict=True)
+                    },
+                )
+            if all(f"{ws}.{s}" in mapping for s in TRUTH_SIGNALS):
+                put(
+                    TRUTH.topic(ws),
+                    {
+                        field: col(mapping[f"{ws}.{s}"])
+                        for s, field in zip(TRUTH_SIGNALS, TRUTH.fields, strict=True)
                     },
                 )
         body = {
-            f"{s}{_unit(s)}": col(mapping[f"body.{s}"])
+            BODY_SIGNALS[s][1]: col(mapping[f"{BODY}.{s}"])
             for s in BODY_SIGNALS
-            if f"body.{s}" in mapping
+            if f"{BODY}.{s}" in mapping
         }
         if body:
-            put("/body/states", body)
+            put(BODY_STATES.topic(BODY), body)
         used = set(mapping.values()) | {time_column}
         for name in table.columns:
             if name not in used and table[name].dtype.is_numeric():
                 put(f"/field/{_topic_name(name)}", {name: col(name)})
     return counts
-
-
-def _unit(signal: str) -> str:
-    return {
-        "lateral_velocity": "_m_s",
-        "lateral_displacement": "_m",
-        "yaw_rate": "_rad_s",
-        "yaw_angle": "_rad",
-    }[signal]
 
 
 def _topic_name(column: str) -> str:

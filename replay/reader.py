@@ -38,39 +38,29 @@ and every later step is checked against its step).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from railsim.recording import (
+    LogSource,
+    OpenLog,
     TopicData,
     concatenate_batches,
     iter_batches,
-    log_topics,
     read_log,
 )
+from railsim.recording.reader import opened
+from railsim.topics import (
+    BODY,
+    BODY_SIGNALS,
+    REQUIRED_SIGNALS,
+    TRUTH_SIGNALS,
+    WHEELSET_SIGNALS,
+    WHEELSETS,
+)
 
-WHEELSET_SIGNALS = {
-    "yaw_rate": ("yaw_rate", "yaw_rate_rad_s"),
-    "torque": ("torque", "torque_N_m"),
-    "lateral_displacement": ("states", "lateral_displacement_m"),
-    "lateral_velocity": ("states", "lateral_velocity_m_s"),
-    "yaw_angle": ("states", "yaw_angle_rad"),
-    "f11": ("truth", "f11_N"),
-    "f22": ("truth", "f22_N"),
-    "conicity": ("truth", "conicity"),
-}
-BODY_SIGNALS = {
-    "lateral_velocity": ("states", "lateral_velocity_m_s"),
-    "lateral_displacement": ("states", "lateral_displacement_m"),
-    "yaw_rate": ("states", "yaw_rate_rad_s"),
-    "yaw_angle": ("states", "yaw_angle_rad"),
-}
-REQUIRED = ("yaw_rate", "torque")
-TRUTH = ("f11", "f22", "conicity")
-WHEELSETS = ("front", "rear")
 #: Largest accepted deviation of a clock step from the median step.
 STEP_TOLERANCE = 0.10
 
@@ -115,12 +105,7 @@ class Streams:
 
     @property
     def has_truth(self) -> bool:
-        return all(self.has(f"{ws}.{s}") for ws in self.wheelsets for s in TRUTH)
-
-    @property
-    def has_states(self) -> bool:
-        names = ("lateral_velocity", "lateral_displacement", "yaw_angle")
-        return all(self.has(f"{ws}.{s}") for ws in self.wheelsets for s in names)
+        return all(self.has(f"{ws}.{s}") for ws in self.wheelsets for s in TRUTH_SIGNALS)
 
     @property
     def has_body(self) -> bool:
@@ -174,12 +159,12 @@ def default_sources(topics: Sequence[str]) -> dict[str, Source]:
     """Sources of the project's own log format, for the topics the log has."""
     out: dict[str, Source] = {}
     for ws in WHEELSETS:
-        for signal, (name, field) in WHEELSET_SIGNALS.items():
-            if f"/{ws}/{name}" in topics:
-                out[f"{ws}.{signal}"] = Source(f"/{ws}/{name}", field)
-    for signal, (name, field) in BODY_SIGNALS.items():
-        if f"/body/{name}" in topics:
-            out[f"body.{signal}"] = Source(f"/body/{name}", field)
+        for signal, (spec, field) in WHEELSET_SIGNALS.items():
+            if spec.topic(ws) in topics:
+                out[f"{ws}.{signal}"] = Source(spec.topic(ws), field)
+    for signal, (spec, field) in BODY_SIGNALS.items():
+        if spec.topic(BODY) in topics:
+            out[f"{BODY}.{signal}"] = Source(spec.topic(BODY), field)
     return out
 
 
@@ -196,12 +181,12 @@ class _Plan:
 
 
 def _plan(
-    path: str | os.PathLike,
+    log: OpenLog,
     mapping: Mapping[str, Source] | None,
     start_s: float | None,
     end_s: float | None,
 ) -> _Plan:
-    topics, start = log_topics(path)
+    path, topics, start = log.path, log.topics, log.start_ns
     if not topics or start is None:
         raise ReplayInputError(f"{path}: the log holds no samples")
     t0 = int(start)
@@ -213,14 +198,17 @@ def _plan(
                 f"(topics: {', '.join(sorted(topics))})"
             )
         sources[key] = src
-    for signal in REQUIRED:
+    for signal in REQUIRED_SIGNALS:
         if f"front.{signal}" not in sources:
             raise ReplayInputError(
                 f"{path}: no channel for the front {signal.replace('_', ' ')} "
-                f"(expected /front/{WHEELSET_SIGNALS[signal][0]}, or give --map {signal}=TOPIC); "
+                f"(expected {WHEELSET_SIGNALS[signal][0].topic('front')}, "
+                f"or give --map {signal}=TOPIC); "
                 f"the log has: {', '.join(sorted(topics))}"
             )
-    wheelsets = ("front", "rear") if all(f"rear.{s}" in sources for s in REQUIRED) else ("front",)
+    wheelsets = (
+        ("front", "rear") if all(f"rear.{s}" in sources for s in REQUIRED_SIGNALS) else ("front",)
+    )
     return _Plan(
         sources=sources,
         wheelsets=wheelsets,
@@ -232,7 +220,7 @@ def _plan(
 
 
 def read_streams(
-    path: str | os.PathLike,
+    path: LogSource,
     *,
     mapping: Mapping[str, Source] | None = None,
     start_s: float | None = None,
@@ -252,8 +240,10 @@ def read_streams(
         mapped topic or field is not there, the clock is not usable, or nothing is left.
     LogError : the file is not a readable log.
     """
-    plan = _plan(path, mapping, start_s, end_s)
-    data = read_log(path, topics=plan.topics, start_ns=plan.start_ns, end_ns=plan.end_ns)
+    with opened(path) as log:
+        plan = _plan(log, mapping, start_s, end_s)
+        data = read_log(log, topics=plan.topics, start_ns=plan.start_ns, end_ns=plan.end_ns)
+        path = log.path
     clock_src = plan.sources["front.yaw_rate"]
     t_ns, _ = _column(data, clock_src, "front.yaw_rate")
     if len(t_ns) < 2:
@@ -271,7 +261,7 @@ def read_streams(
 
 
 def iter_streams(
-    path: str | os.PathLike,
+    path: LogSource,
     *,
     mapping: Mapping[str, Source] | None = None,
     start_s: float | None = None,
@@ -289,15 +279,27 @@ def iter_streams(
     """
     if not (np.isfinite(window_s) and window_s > 0):
         raise ValueError(f"window_s must be a positive number of seconds, got {window_s!r}")
-    plan = _plan(path, mapping, start_s, end_s)
+    with opened(path) as log:
+        yield from _windows(log, mapping, start_s, end_s, window_s)
+
+
+def _windows(
+    log: OpenLog,
+    mapping: Mapping[str, Source] | None,
+    start_s: float | None,
+    end_s: float | None,
+    window_s: float,
+) -> Iterator[Streams]:
+    path = log.path
+    plan = _plan(log, mapping, start_s, end_s)
     window_ns = int(round(window_s * 1e9))
     buffers: dict[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]] = {
         t: [] for t in plan.topics
     }
-    state = _WindowState(plan, os.fspath(path))
+    state = _WindowState(plan, path)
     edge = (plan.start_ns if plan.start_ns is not None else plan.t0) + window_ns
     for topic, t, columns in iter_batches(
-        path, topics=plan.topics, start_ns=plan.start_ns, end_ns=plan.end_ns
+        log, topics=plan.topics, start_ns=plan.start_ns, end_ns=plan.end_ns
     ):
         # batches come in log-time order (a batch's first sample): every sample before `edge`
         # has been seen once a batch starts at or after it

@@ -30,6 +30,8 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
+from railsim.topics import ESTIMATE_FIELDS, TRUTH_FIELDS, WHEELSETS, field_of
+
 TIMELINE = "sim_time"
 SPAWN_PORT = 9876
 SPAWN_URL = f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"
@@ -43,30 +45,21 @@ SLICE_WALL_S = 0.1
 #: scalars, takes ~17 s to a local gRPC server.)
 GRPC_FLUSH_TIMEOUT_S = 120.0
 
-ESTIMATE_COLUMNS = (
-    "t_ns",
-    "wheelset",
-    "estimator",
-    "f11_hat_N",
-    "f22_hat_N",
-    "f_wheel_hat_N",
-    "conicity_hat",
-    "gain_norm",
-)
-TRUTH_COLUMNS = ("t_ns", "wheelset", "f11_N", "f22_N", "conicity")
+ESTIMATE_COLUMNS = ("t_ns", "wheelset", "estimator", *ESTIMATE_FIELDS[:4], "gain_norm")
+TRUTH_COLUMNS = ("t_ns", "wheelset", *TRUTH_FIELDS)
 #: Sensor channel -> plot title.
 SENSOR_SIGNALS = {
-    "yaw_rate_rad_s": "yaw rate ψ̇ [rad/s]",
-    "lateral_displacement_m": "lateral displacement y [m]",
-    "lateral_velocity_m_s": "lateral velocity ẏ [m/s]",
-    "yaw_angle_rad": "yaw angle ψ [rad]",
+    field_of("yaw_rate"): "yaw rate ψ̇ [rad/s]",
+    field_of("lateral_displacement"): "lateral displacement y [m]",
+    field_of("lateral_velocity"): "lateral velocity ẏ [m/s]",
+    field_of("yaw_angle"): "yaw angle ψ [rad]",
 }
-TORQUE = "torque_N_m"
+TORQUE = field_of("torque")
 IMPLIED_TORQUE = "implied_torque_N_m"
 EVENT_KEYS = ("t_ns", "kind", "wheelset", "message")
 #: TextLog level per event kind; any other kind is INFO.
 EVENT_LEVELS = {"guard": "WARN", "warning": "WARN", "fault": "ERROR", "redesign": "INFO"}
-WHEELSET_ORDER = ("front", "rear")
+WHEELSET_ORDER = WHEELSETS
 
 TRUTH_COLOR = (230, 230, 230)
 #: Estimator colours, in order of first appearance in the estimates (tab10 without grey).

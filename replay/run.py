@@ -14,12 +14,13 @@ import polars as pl
 
 from estimators import registry
 from railsim.recording import (
+    LogSource,
     LogTruncatedWarning,
+    OpenLog,
     log_time_span,
     read_attachments,
-    read_events,
-    read_metadata,
 )
+from railsim.topics import SENSOR_SIGNALS, field_of
 from replay.engine import (
     Replayer,
     ReplayResult,
@@ -29,13 +30,8 @@ from replay.engine import (
 )
 from replay.reader import Source, Streams, iter_streams, read_streams
 
-SENSOR_COLUMNS = {
-    "yaw_rate": "yaw_rate_rad_s",
-    "lateral_displacement": "lateral_displacement_m",
-    "lateral_velocity": "lateral_velocity_m_s",
-    "yaw_angle": "yaw_angle_rad",
-    "torque": "torque_N_m",
-}
+#: Sensor signal -> its column in the tables and plots (the field it is recorded in).
+SENSOR_COLUMNS = {signal: field_of(signal) for signal in SENSOR_SIGNALS}
 
 
 @dataclass(frozen=True)
@@ -49,7 +45,7 @@ class Outputs:
     realtime: float | None = None
 
 
-def log_config(path: str | os.PathLike) -> dict | None:
+def log_config(path: LogSource) -> dict | None:
     """The run's ``config.json`` attachment, if the log has one."""
     blob = read_attachments(path).get("config.json")
     if blob is None:
@@ -92,30 +88,32 @@ def replay_log(
     for name in estimators:
         registry.resolve(name)
 
-    def settings() -> ReplaySettings:
-        # after the first read, so that damage in the samples is named by the sample reader
-        from_log = estimator_settings_from_log(log_config(path))
-        if redesign_hz is not None:
-            from_log["redesign_hz"] = redesign_hz
-        return ReplaySettings(estimators=tuple(estimators), **from_log)
+    with OpenLog(path) as log:  # opened once for everything the replay reads
 
-    if window_s is not None:
-        windows = iter_streams(
-            path, mapping=mapping, start_s=start_s, end_s=end_s, window_s=window_s
-        )
-        first = next(windows)
-        return _replay_windows(path, settings(), first, windows, end_s, outputs, progress)
-    streams = read_streams(path, mapping=mapping, start_s=start_s, end_s=end_s)
-    result = replay_streams(streams, settings(), progress=progress)
-    if outputs.table is not None:
-        result.table.write_parquet(outputs.table)
-    if outputs.rrd is not None or outputs.spawn or outputs.connect:
-        write_rerun(path, result, outputs)
-    return result
+        def settings() -> ReplaySettings:
+            # after the first read, so that damage in the samples is named by the sample reader
+            from_log = estimator_settings_from_log(log_config(log))
+            if redesign_hz is not None:
+                from_log["redesign_hz"] = redesign_hz
+            return ReplaySettings(estimators=tuple(estimators), **from_log)
+
+        if window_s is not None:
+            windows = iter_streams(
+                log, mapping=mapping, start_s=start_s, end_s=end_s, window_s=window_s
+            )
+            first = next(windows)
+            return _replay_windows(log, settings(), first, windows, end_s, outputs, progress)
+        streams = read_streams(log, mapping=mapping, start_s=start_s, end_s=end_s)
+        result = replay_streams(streams, settings(), progress=progress)
+        if outputs.table is not None:
+            result.table.write_parquet(outputs.table)
+        if outputs.rrd is not None or outputs.spawn or outputs.connect:
+            write_rerun(log, result, outputs)
+        return result
 
 
 def _replay_windows(
-    path: str | os.PathLike,
+    log: OpenLog,
     settings: ReplaySettings,
     first: Streams,
     windows: Iterator[Streams],
@@ -126,7 +124,7 @@ def _replay_windows(
     import pyarrow.parquet as pq
 
     replayer = Replayer(settings, first.wheelsets, first.sample_rate_hz)
-    total = _expected_samples(path, first, end_s) * len(settings.estimators)
+    total = _expected_samples(log, first, end_s) * len(settings.estimators)
     partial = None if outputs.table is None else f"{os.fspath(outputs.table)}.partial"
     parquet = None
     rerun = None
@@ -135,10 +133,10 @@ def _replay_windows(
     rows = 0
     try:
         if outputs.rrd is not None or outputs.spawn or outputs.connect:
-            rerun = _rerun_writer(path, first, settings.estimators, outputs)
+            rerun = _rerun_writer(log, first, settings.estimators, outputs)
             with warnings.catch_warnings():  # a truncated log: the reader has said so
                 warnings.simplefilter("ignore", LogTruncatedWarning)
-                recorded = sorted(read_events(path), key=lambda e: e["t_ns"])
+                recorded = sorted(log.events(), key=lambda e: e["t_ns"])
         for window in itertools.chain((first,), windows):
             table, new_events = replayer.feed(window)
             events += new_events
@@ -193,9 +191,9 @@ def _replay_windows(
     )
 
 
-def _expected_samples(path: str | os.PathLike, first: Streams, end_s: float | None) -> int:
+def _expected_samples(log: OpenLog, first: Streams, end_s: float | None) -> int:
     """Samples a streamed replay will see, from the log's time span (for the progress bar)."""
-    t_first, t_last = log_time_span(path)
+    t_first, t_last = log_time_span(log)
     lo = first.t_ns[0]
     hi = t_last if t_last is not None else first.t_ns[-1]
     if end_s is not None:
@@ -225,17 +223,17 @@ def _truth_frame(table: pl.DataFrame) -> pl.DataFrame | None:
     )
 
 
-def _rerun_writer(path, first: Streams, estimators: Sequence[str], outputs: Outputs):
+def _rerun_writer(log: OpenLog, first: Streams, estimators: Sequence[str], outputs: Outputs):
     from replay.rerun_sink import SENSOR_SIGNALS, RecordingWriter
 
     sensors = sensors_frame(first)
     return RecordingWriter(
-        run_name=os.path.splitext(os.path.basename(os.fspath(path)))[0],
+        run_name=os.path.splitext(os.path.basename(log.path))[0],
         t0_ns=first.t0_ns,
         wheelsets=list(first.wheelsets),
         estimators=list(estimators),
         signals=[s for s in SENSOR_SIGNALS if s in sensors.columns],
-        metadata=dict(read_metadata(path)),
+        metadata=dict(log.metadata),
         rrd=outputs.rrd,
         spawn=outputs.spawn,
         connect=outputs.connect,
@@ -258,22 +256,22 @@ def _send_window(rerun, window: Streams | None, table: pl.DataFrame | None, even
     )
 
 
-def write_rerun(path: str | os.PathLike, result: ReplayResult, outputs: Outputs) -> None:
+def write_rerun(log: OpenLog, result: ReplayResult, outputs: Outputs) -> None:
     """The replay as a Rerun recording (``replay.rerun_sink`` is the only Rerun adapter)."""
     from replay.rerun_sink import ESTIMATE_COLUMNS, RerunSources, write_recording
 
     table = result.table
     truth = _truth_frame(table)
     estimates = table.select(*ESTIMATE_COLUMNS, "implied_torque_N_m")
-    recorded = read_events(path)
+    recorded = log.events()
     sources = RerunSources(
-        run_name=os.path.splitext(os.path.basename(os.fspath(path)))[0],
+        run_name=os.path.splitext(os.path.basename(log.path))[0],
         t0_ns=result.streams.t0_ns,
         estimates=estimates,
         truth=truth,
         sensors=sensors_frame(result),
         events=recorded + result.events,
-        metadata={k: v for k, v in read_metadata(path).items()},
+        metadata=dict(log.metadata),
     )
     write_recording(
         sources,
