@@ -163,8 +163,9 @@ class EstimatorBank:
     ) -> tuple[np.ndarray, ...]:
         """Feed a block of samples (measured ``z`` (N, n_s), applied ``u`` (N, n_u)) to each
         wheelset's estimator; the estimates after each sample, (N, 5) per wheelset as
-        :data:`railsim.topics.ESTIMATE_FIELDS`. An estimator with ``update_many`` (ψ̇, u) takes the block in one
-        call (the same numbers as sample by sample); any other takes it sample by sample."""
+        :data:`railsim.topics.ESTIMATE_FIELDS`. An estimator with ``update_many`` (ψ̇, u) takes
+        the block in one call (the same numbers as sample by sample); any other takes it sample
+        by sample."""
         out = []
         for i, (ws, o) in enumerate(zip(self.wheelsets, offsets, strict=True)):
             est = self.estimators[ws]
