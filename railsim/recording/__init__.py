@@ -31,6 +31,7 @@ byte offset.
 from railsim.recording.errors import LogError, LogTimingWarning, LogTruncatedWarning
 from railsim.recording.export import export_foxglove, export_table
 from railsim.recording.format import (
+    COLUMNS_SCHEMA_ENCODING,
     COLUMNS_SCHEMA_NAME,
     DEFAULT_CHUNK_SIZE,
     EVENT_SCHEMA_NAME,
@@ -59,6 +60,7 @@ from railsim.recording.writer import Recorder
 from railsim.topics import EVENTS_TOPIC, group_of, unit_of
 
 __all__ = [
+    "COLUMNS_SCHEMA_ENCODING",
     "COLUMNS_SCHEMA_NAME",
     "DEFAULT_CHUNK_SIZE",
     "EVENTS_TOPIC",

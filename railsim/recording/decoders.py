@@ -10,7 +10,12 @@ import numpy as np
 from mcap.records import Channel, Message, Schema
 
 from railsim.recording.errors import LogError
-from railsim.recording.format import BATCH_HEADER, MESSAGE_ENCODING
+from railsim.recording.format import (
+    BATCH_HEADER,
+    COLUMNS_SCHEMA_ENCODING,
+    LEGACY_SCHEMA_ENCODINGS,
+    MESSAGE_ENCODING,
+)
 
 
 def sample_count(channel: Channel, message: Message) -> int:
@@ -27,8 +32,14 @@ class ColumnsDecoder:
         self.topic = channel.topic
         self._path = path
         where = f"{path}: channel {channel.topic}"
-        if schema is None or schema.encoding != "jsonschema":
-            raise LogError(f"{where}: encoding {MESSAGE_ENCODING} needs a jsonschema schema")
+        if schema is None or schema.encoding not in (
+            COLUMNS_SCHEMA_ENCODING,
+            *LEGACY_SCHEMA_ENCODINGS,
+        ):
+            raise LogError(
+                f"{where}: encoding {MESSAGE_ENCODING} needs a schema of encoding "
+                f"{COLUMNS_SCHEMA_ENCODING!r}"
+            )
         try:
             fields = json.loads(schema.data)["x-railsim-fields"]
         except (ValueError, KeyError, TypeError):

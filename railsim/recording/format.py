@@ -23,6 +23,14 @@ SCHEMA_VERSION = 1
 MESSAGE_ENCODING = "railsim.columns.v1"
 """MCAP message encoding of the batched sample channels (byte layout: :func:`encode_columns`)."""
 
+COLUMNS_SCHEMA_ENCODING = MESSAGE_ENCODING
+"""MCAP schema encoding of the batched sample channels: the schema data is a JSON document
+(:func:`columns_schema`) whose ``x-railsim-fields`` list names the payload's value columns.
+It is the project's own, as the payload is: a generic tool that trusts a ``jsonschema``
+schema encoding would try to read the binary payload as JSON (``railsim export-foxglove``
+writes the copy such tools read)."""
+LEGACY_SCHEMA_ENCODINGS = ("jsonschema",)
+"""Schema encodings of batched channels written by earlier versions, still read."""
 COLUMNS_SCHEMA_NAME = "railsim.Columns"
 EVENT_SCHEMA_NAME = "railsim.Event"
 PROFILE = "railsim"

@@ -13,6 +13,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from railsim.recording.format import (
+    COLUMNS_SCHEMA_ENCODING,
     COLUMNS_SCHEMA_NAME,
     DEFAULT_CHUNK_SIZE,
     EVENT_SCHEMA,
@@ -166,7 +167,7 @@ class Recorder:
                     f"unique within the group {group_of(topic)!r}"
                 )
         schema_id = self._writer.register_schema(
-            COLUMNS_SCHEMA_NAME, "jsonschema", columns_schema(topic, names)
+            COLUMNS_SCHEMA_NAME, COLUMNS_SCHEMA_ENCODING, columns_schema(topic, names)
         )
         channel_id = self._writer.register_channel(topic, MESSAGE_ENCODING, schema_id)
         group.update(dict.fromkeys(names, topic))
