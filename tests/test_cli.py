@@ -64,10 +64,10 @@ def test_export_table(short_log, tmp_path):
     out = tmp_path / "run.parquet"
     assert main(["export", str(short_log), "--out", str(out)]) == 0
     table = pl.read_parquet(out)
-    assert {"t_s", "wheelset", "yaw_rate_rad_s", "torque_N_m", "f11_N", "conicity"} <= set(
+    assert {"t_s", "group", "yaw_rate_rad_s", "torque_N_m", "f11_N", "conicity"} <= set(
         table.columns
     )
-    front = table.filter(pl.col("wheelset") == "front")
+    front = table.filter(pl.col("group") == "front")
     assert front.height == 600
     assert front["t_s"].min() == 0.0
 

@@ -257,7 +257,7 @@ def test_export_table_joins_topics_per_wheelset(tmp_path):
     assert table.columns == [
         "t_s",
         "t_ns",
-        "wheelset",
+        "group",
         "yaw_rate_rad_s",
         "lateral_velocity_m_s",
         "lateral_displacement_m",
@@ -267,18 +267,18 @@ def test_export_table_joins_topics_per_wheelset(tmp_path):
         "torque_N_m",
     ]
     assert table.height == n + 2 * n  # front: the times of t; rear: t and t shifted
-    front = table.filter(table["wheelset"] == "front")
+    front = table.filter(table["group"] == "front")
     np.testing.assert_array_equal(front["t_ns"].to_numpy(), t)
     np.testing.assert_array_equal(front["yaw_angle_rad"].to_numpy(), t * 4.0)
     assert front["curvature_1_m"].null_count() == n // 2
     assert front["torque_N_m"].null_count() == n
-    rear = table.filter(table["wheelset"] == "rear")
+    rear = table.filter(table["group"] == "rear")
     assert rear["t_ns"].is_sorted()
     assert rear["torque_N_m"].null_count() == n and rear["yaw_rate_rad_s"].null_count() == n
-    assert table["wheelset"].to_list() == ["front"] * n + ["rear"] * (2 * n)
+    assert table["group"].to_list() == ["front"] * n + ["rear"] * (2 * n)
     np.testing.assert_allclose(front["t_s"].to_numpy(), (t - t[0]) / 1e9, rtol=0, atol=1e-15)
     ranged = export_table(path, topics=["/front/yaw_rate"], start_ns=int(t[10]), end_ns=int(t[20]))
-    assert ranged.columns == ["t_s", "t_ns", "wheelset", "yaw_rate_rad_s"]
+    assert ranged.columns == ["t_s", "t_ns", "group", "yaw_rate_rad_s"]
     assert ranged.height == 10
     assert ranged["t_s"][0] == pytest.approx(10 / 200.0)  # still since the log's first sample
 
@@ -505,12 +505,12 @@ def test_one_sample_json_channel_reads_with_log_times(tmp_path):
     assert table.columns == [
         "t_s",
         "t_ns",
-        "wheelset",
+        "group",
         "speed_m_s",
         "angular_velocity.z",
         "angular_velocity.x",
     ]
-    assert table["wheelset"].unique().to_list() == ["imu"]
+    assert table["group"].unique().to_list() == ["imu"]
     assert table["t_s"][-1] == pytest.approx(49 * 0.005)
     assert log_info(path)["channels"][0]["rate_hz"] == pytest.approx(200.0)
 

@@ -19,3 +19,8 @@ class LogTimingWarning(UserWarning):
 
     The samples are returned anyway, sorted by time; the message names the topic and the time.
     """
+
+
+class LogDecodeWarning(UserWarning):
+    """A channel is decoded the slow way (the official decoder, message by message) because
+    the fast reader could not vouch for its layout; the values are the same."""

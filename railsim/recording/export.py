@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 from mcap.writer import CompressionType, Writer
 
+from railsim.recording.decoders import check_time_source
 from railsim.recording.errors import LogError
 from railsim.recording.format import (
     EVENT_SCHEMA,
@@ -35,6 +36,10 @@ from railsim.topics import EVENTS_TOPIC, group_of, unit_of
 if TYPE_CHECKING:
     import polars
 
+#: The entity column of :func:`export_table`: the topic's group (a wheelset, the body, the
+#: controller, or a field log's own first path element).
+GROUP = "group"
+
 
 def export_table(
     path: LogSource,
@@ -42,23 +47,25 @@ def export_table(
     topics: Sequence[str] | None = None,
     start_ns: int | None = None,
     end_ns: int | None = None,
+    time_source: str = "log",
 ) -> polars.DataFrame:
-    """One tidy table of the sample topics: a row per (wheelset, sample time).
+    """One tidy table of the sample topics: a row per (group, sample time).
 
     Parameters
     ----------
-    path, topics, start_ns, end_ns
+    path, topics, start_ns, end_ns, time_source
         As :func:`read_log`.
 
     Returns
     -------
     polars.DataFrame
-        Columns ``t_s`` (float64, seconds since the log's first sample, the ``start_ns`` of
-        :func:`log_info`, whatever the range asked for), ``t_ns`` (int64, absolute), ``wheelset``
-        (str: the topic's first path element, ``front``/``rear``/``body``/``controller``), then
-        one float64 column per field in topic order. The topics of a group are full-outer
-        joined on ``t_ns``: null where a topic has no sample at that time (NaN is a recorded
-        NaN). Sorted by ``wheelset``, then ``t_ns``. Events are not in the table.
+        Columns ``t_s`` (float64, seconds since the log's first log time, the ``start_ns`` of
+        :func:`log_info`, whatever the range asked for), ``t_ns`` (int64, absolute), ``group``
+        (str: the topic's first path element — a wheelset ``front``/``rear``, the ``body``,
+        the ``controller``, or a field log's own, ``imu`` for ``/imu/data``), then one float64
+        column per field in topic order. The topics of a group are full-outer joined on
+        ``t_ns``: null where a topic has no sample at that time (NaN is a recorded NaN).
+        Sorted by ``group``, then ``t_ns``. Events are not in the table.
 
     Raises
     ------
@@ -75,9 +82,10 @@ def export_table(
 
     names = topic_list(topics)
     start_ns, end_ns = check_range(start_ns, end_ns)
+    check_time_source(time_source)
     with opened(path, keep_topics(names)) as log:
         log.warn_if_truncated()
-        data = read_topics(log, names, start_ns, end_ns, gaps=True)
+        data = read_topics(log, names, start_ns, end_ns, gaps=True, time_source=time_source)
         t0 = log.start_ns or 0
         where = log.path
     groups: dict[str, list[TopicData]] = {}
@@ -90,7 +98,7 @@ def export_table(
         frame = None
         for item in items:
             for name in item.columns:
-                if name in owner or name in ("t_s", "t_ns", "wheelset"):
+                if name in owner or name in ("t_s", "t_ns", GROUP):
                     raise LogError(
                         f"{where}: field {name!r} is on both {owner.get(name, 'the table')} and "
                         f"{item.topic}; export those topics separately (topics=)"
@@ -105,13 +113,13 @@ def export_table(
                 }
             )
             frame = df if frame is None else frame.join(df, on="t_ns", how="full", coalesce=True)
-        frames.append(frame.with_columns(pl.lit(group, dtype=pl.String).alias("wheelset")))
-    schema = {"t_ns": pl.Int64, "wheelset": pl.String} | dict.fromkeys(field_order, pl.Float64)
+        frames.append(frame.with_columns(pl.lit(group, dtype=pl.String).alias(GROUP)))
+    schema = {"t_ns": pl.Int64, GROUP: pl.String} | dict.fromkeys(field_order, pl.Float64)
     table = pl.concat([pl.DataFrame(schema=schema), *frames], how="diagonal_relaxed")
     return (
         table.with_columns(((pl.col("t_ns") - t0).cast(pl.Float64) / 1e9).alias("t_s"))
-        .select("t_s", "t_ns", "wheelset", *field_order)
-        .sort("wheelset", "t_ns", maintain_order=True)
+        .select("t_s", "t_ns", GROUP, *field_order)
+        .sort(GROUP, "t_ns", maintain_order=True)
     )
 
 

@@ -5,21 +5,60 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
 from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
 
-from railsim.recording.decoders import decoder_for, json_problem, sample_times
-from railsim.recording.errors import LogError
+from railsim.recording.blocks import MessageBlock, block_of, chunk_table
+from railsim.recording.decoders import (
+    DECODED,
+    batch_times,
+    check_time_source,
+    decoder_for,
+    json_problem,
+    sample_counts,
+)
+from railsim.recording.errors import LogError, LogTimingWarning
 from railsim.recording.format import FORMAT_METADATA, MESSAGE_ENCODING
-from railsim.recording.records import LogFile, Scan
-from railsim.recording.timing import Timing
+from railsim.recording.records import Damage, LogFile, Records, damage_error
+from railsim.recording.timing import Timing, sample_rate_hz, step_deviation
 from railsim.topics import EVENTS_TOPIC
 
 
-def log_info(path: str | os.PathLike) -> dict[str, Any]:
+class _Channel:
+    """What :func:`log_info` gathers of one channel while it scans."""
+
+    def __init__(self, channel: Channel, schema: Schema | None, path: str) -> None:
+        self.channel = channel
+        self.schema = schema
+        self.messages = 0
+        self.samples = 0
+        self.first: int | None = None  # log time of the first message
+        self.last: int | None = None  # the latest sample time
+        self.times: list[np.ndarray] = []  # sample times in the chosen time source
+        self.problem: str | None = None  # why railsim does not decode it
+        self.note: str | None = None  # why its header times could not be taken
+        self.decoder: Any = None
+        self.stamped = False
+        self.where = f"{path}: channel {channel.topic}"
+        try:
+            self.decoder = decoder_for(path, channel, schema)
+        except LogError as exc:
+            self.problem = str(exc)
+
+
+def log_info(path: str | os.PathLike, *, time_source: str = "log") -> dict[str, Any]:
     """What is in a log, like ``mcap info``; JSON-serialisable.
+
+    Parameters
+    ----------
+    path : the log.
+    time_source : ``"log"``, ``"publish"`` or ``"header"``: the sample times the rates and
+        steps of the one-sample channels are computed from (as ``railsim replay
+        --time-source`` reads them; :mod:`~railsim.recording.decoders`).
 
     Returns
     -------
@@ -28,16 +67,19 @@ def log_info(path: str | os.PathLike) -> dict[str, Any]:
         the file has no ``railsim`` metadata record), ``truncated`` (no footer),
         ``complete_bytes`` (the bytes up to the last complete record), ``start_ns`` (earliest
         log time: the first sample), ``end_ns`` (latest sample time), ``duration_s``,
-        ``messages``, ``samples`` (of the sample channels, all but ``/events``), ``channels``
-        (list of ``topic, schema, schema_encoding, message_encoding, fields, messages,
-        samples, start_ns, end_ns, rate_hz, duplicated_times, decreasing_times,
-        max_step_ns``), ``metadata`` (``name -> {key: value}``), ``attachments`` (list of
-        ``name, media_type, size``), ``chunks``, ``compression``, ``compressed_bytes``,
-        ``uncompressed_bytes``, ``warnings`` (one line each: the truncation, sample times that
-        are not strictly increasing, the largest gap of a topic when it exceeds twice the
-        topic's typical step, a channel the readers cannot decode: an unknown encoding, a
-        columns schema without its field list, a JSON channel whose first message is not an
-        object).
+        ``messages``, ``samples`` (of the sample channels, all but ``/events``),
+        ``time_source``, ``channels`` (list of ``topic, schema, schema_encoding,
+        message_encoding, decoded`` (railsim decodes it), ``time_sources`` (those the channel
+        offers: ``log`` and ``publish`` for every one-sample channel, ``header`` when its
+        messages carry a stamp; ``payload`` for a batched channel), ``fields``, ``messages``,
+        ``samples``, ``start_ns, end_ns, rate_hz, step_deviation, duplicated_times,
+        decreasing_times, max_step_ns``), ``metadata`` (``name -> {key: value}``),
+        ``attachments`` (list of ``name, media_type, size``), ``chunks``, ``compression``,
+        ``compressed_bytes``, ``uncompressed_bytes``, ``warnings`` (one line each: the
+        truncation, sample times that are not strictly increasing, the largest gap of a topic
+        when it exceeds twice the topic's typical step, a channel the readers cannot decode:
+        an unknown encoding, a missing or unreadable schema, a JSON channel whose first message
+        is not an object).
 
     Raises
     ------
@@ -45,121 +87,144 @@ def log_info(path: str | os.PathLike) -> dict[str, Any]:
         File missing, empty, not MCAP or damaged (a CRC mismatch of a chunk, an attachment,
         the data section or the summary; a malformed record); a batch payload whose size
         does not match.
+    ValueError
+        An unknown ``time_source``.
 
     Notes
     -----
     The whole file is read (a truncated one up to its last complete record) and every CRC is
-    checked. ``rate_hz`` of a channel is its mean sample rate, ``(samples - 1) / (last - first
-    sample time)``: for a uniformly sampled channel, exactly its rate; None below two samples.
+    checked. ``rate_hz`` of a channel is the rate of the least-squares line through its
+    sample times against the sample index, rounded to 1 mHz
+    (:func:`~railsim.recording.timing.sample_rate_hz`): the rate ``railsim replay`` takes for
+    its clock; None below two samples. ``step_deviation`` is the largest distance of a step
+    from that line's step, as a fraction of it: 0 for an even clock, 0.2 for 300 Hz stamped
+    to whole milliseconds (replay refuses a clock beyond 0.1 unless it resamples it).
     """
     path = os.fspath(path)
+    check_time_source(time_source)
     header: Header | None = None
     schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    counts: dict[int, list[int]] = {}  # channel id -> [messages, samples, first t, last t]
+    channels: dict[int, _Channel] = {}
     timing = Timing()
     metadata: dict[str, dict[str, str]] = {}
     attachments: list[dict[str, Any]] = []
     compressions: dict[str, int] = {}
     sizes = [0, 0]
     notes: list[str] = []
+    loose: list[Message] = []
+
+    def add_channel(record: Channel) -> None:
+        if record.id not in channels:
+            channels[record.id] = _Channel(record, schemas.get(record.schema_id), path)
+
+    def add_block(block: MessageBlock) -> None:
+        entry = channels.get(block.channel_id)
+        if entry is None:
+            raise LogError(f"{path}: message on undefined channel id {block.channel_id}")
+        channel = entry.channel
+        if channel.message_encoding == MESSAGE_ENCODING:
+            t = batch_times(path, channel, block)
+        elif channel.topic == EVENTS_TOPIC:
+            t = block.log_time
+        else:
+            if channel.message_encoding == "json" and entry.messages == 0:
+                problem = json_problem(path, channel, block.payload(0), int(block.sequence[0]))
+                entry.problem = entry.problem or (problem[0] if problem else None)
+            t = _one_sample_times(entry, block, time_source)
+        if channel.topic != EVENTS_TOPIC:
+            timing.add(channel.topic, t)
+            entry.times.append(t)
+        entry.messages += len(block)
+        entry.samples += int(sample_counts(channel, block).sum())
+        first = int(block.log_time.min())
+        last = int(t.max()) if t.size else int(block.log_time.max())
+        entry.first = first if entry.first is None else min(entry.first, first)
+        entry.last = last if entry.last is None else max(entry.last, last)
+
+    def flush_loose() -> None:
+        by_channel: dict[int, list[Message]] = {}
+        for message in loose:
+            by_channel.setdefault(message.channel_id, []).append(message)
+        for cid, messages in by_channel.items():
+            add_block(block_of(cid, messages))
+        loose.clear()
+
     with LogFile(path) as log:
-        scan = Scan(log)
-        for record in scan:
-            if isinstance(record, Message):
-                channel = channels.get(record.channel_id)
-                if channel is None:
-                    raise LogError(f"{path}: message on undefined channel id {record.channel_id}")
-                t = sample_times(path, channel, record)
-                if channel.topic != EVENTS_TOPIC:
-                    timing.add(channel.topic, t)
-                if channel.message_encoding == "json" and record.channel_id not in counts:
-                    notes.extend(json_problem(path, channel, record))  # its first message
-                last = int(t[-1]) if t.size else record.log_time
-                entry = counts.setdefault(record.channel_id, [0, 0, record.log_time, last])
-                entry[0] += 1
-                entry[1] += t.size
-                entry[2] = min(entry[2], record.log_time)
-                entry[3] = max(entry[3], last)
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Chunk):
-                name = record.compression or "none"
-                compressions[name] = compressions.get(name, 0) + 1
-                sizes[0] += len(record.data)
-                sizes[1] += record.uncompressed_size
-            elif isinstance(record, Metadata):
-                metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Attachment):
-                attachments.append(
-                    {"name": record.name, "media_type": record.media_type, "size": len(record.data)}
-                )
-            elif isinstance(record, Header):
-                header = record
+        records = Records(log)
+        try:
+            for offset, record in records:
+                if isinstance(record, Message):
+                    loose.append(record)
+                    continue
+                if loose:
+                    flush_loose()
+                if isinstance(record, Channel):
+                    add_channel(record)
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Chunk):
+                    name = record.compression or "none"
+                    compressions[name] = compressions.get(name, 0) + 1
+                    sizes[0] += len(record.data)
+                    sizes[1] += record.uncompressed_size
+                    table = chunk_table(record, offset)
+                    for inner in table.others:
+                        if isinstance(inner, Schema):
+                            schemas[inner.id] = inner
+                        else:
+                            add_channel(inner)
+                    for block in table.blocks():
+                        add_block(block)
+                elif isinstance(record, Metadata):
+                    metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Attachment):
+                    attachments.append(
+                        {
+                            "name": record.name,
+                            "media_type": record.media_type,
+                            "size": len(record.data),
+                        }
+                    )
+                elif isinstance(record, Header):
+                    header = record
+        except Damage as exc:
+            raise damage_error(path, exc) from None
+        if loose:
+            flush_loose()
         size = log.size
-    channel_rows = []
-    for cid, channel in sorted(channels.items()):
-        schema = schemas.get(channel.schema_id)
-        messages, samples, first, last = counts.get(cid, [0, 0, None, None])
-        span = None if first is None else (last - first) / 1e9
-        fields: list[str] | None = None
-        if channel.message_encoding == MESSAGE_ENCODING and schema is not None:
-            with contextlib.suppress(ValueError, KeyError, TypeError):
-                fields = list(json.loads(schema.data)["x-railsim-fields"])
-        order = timing.topics.get(channel.topic)
-        channel_rows.append(
-            {
-                "topic": channel.topic,
-                "schema": "" if schema is None else schema.name,
-                "schema_encoding": "" if schema is None else schema.encoding,
-                "message_encoding": channel.message_encoding,
-                "fields": fields,
-                "messages": messages,
-                "samples": samples,
-                "start_ns": first,
-                "end_ns": last,
-                "rate_hz": (samples - 1) / span if samples >= 2 and span else None,
-                "duplicated_times": 0 if order is None else order.duplicated,
-                "decreasing_times": 0 if order is None else order.decreasing,
-                "max_step_ns": None if order is None or order.samples < 2 else order.max_step_ns,
-            }
-        )
-    starts = [c[2] for c in counts.values()]
-    ends = [c[3] for c in counts.values()]
+    channel_rows = [_row(entry, timing, time_source) for _, entry in sorted(channels.items())]
+    starts = [e.first for e in channels.values() if e.first is not None]
+    ends = [e.last for e in channels.values() if e.last is not None]
     start_ns = min(starts) if starts else None
     end_ns = max(ends) if ends else None
     version = metadata.get(FORMAT_METADATA, {}).get("schema_version")
     samples = sum(r["samples"] for r in channel_rows if r["topic"] != EVENTS_TOPIC)
-    messages = sum(c[0] for c in counts.values())
+    messages = sum(e.messages for e in channels.values())
     chunks = sum(compressions.values())
-    if scan.truncated:
+    if records.truncated:
         notes.insert(
             0,
             f"{path}: truncated (no footer): salvaged {chunks} complete chunks, {samples} "
-            f"samples in {messages} messages, from the first {scan.complete_bytes} of {size} "
+            f"samples in {messages} messages, from the first {records.end} of {size} "
             "bytes",
         )
     notes.extend(timing.problems(path, start_ns or 0, gaps=True))
-    for _, channel in sorted(channels.items()):
-        try:
-            decoder_for(path, channel, schemas.get(channel.schema_id), hint="")
-        except LogError as exc:
-            notes.append(str(exc))
+    for _, entry in sorted(channels.items()):
+        notes.extend(n for n in (entry.problem, entry.note) if n is not None)
     return {
         "path": path,
         "size_bytes": size,
         "profile": None if header is None else header.profile,
         "library": None if header is None else header.library,
         "schema_version": int(version) if version is not None and version.isdigit() else None,
-        "truncated": scan.truncated,
-        "complete_bytes": scan.complete_bytes,
+        "truncated": records.truncated,
+        "complete_bytes": records.end,
         "start_ns": start_ns,
         "end_ns": end_ns,
         "duration_s": 0.0 if start_ns is None else (end_ns - start_ns) / 1e9,
         "messages": messages,
         "samples": samples,
+        "time_source": time_source,
         "channels": channel_rows,
         "metadata": metadata,
         "attachments": attachments,
@@ -168,6 +233,66 @@ def log_info(path: str | os.PathLike) -> dict[str, Any]:
         "compressed_bytes": sizes[0],
         "uncompressed_bytes": sizes[1],
         "warnings": notes,
+    }
+
+
+def _one_sample_times(entry: _Channel, block: MessageBlock, time_source: str) -> np.ndarray:
+    """A one-sample block's times in ``time_source``; the log times where the channel has no
+    stamp (noted once) or cannot be decoded."""
+    decoder = entry.decoder
+    if decoder is not None and (time_source == "header" or entry.messages == 0):
+        probe = block if time_source == "header" else block.take(np.arange(1))
+        try:
+            with warnings.catch_warnings():  # noted below instead
+                warnings.simplefilter("ignore", LogTimingWarning)
+                t = decoder.batches(probe, "header", ())[0][1]
+        except LogError as exc:
+            entry.note = entry.note or str(exc)
+            t = None
+        entry.stamped = decoder.stamped
+        if time_source == "header":
+            if not entry.stamped and entry.note is None:
+                entry.note = (
+                    f"{entry.where}: its messages carry no time stamp; its times are its log "
+                    "times (--time-source header)"
+                )
+            if t is not None:
+                return t
+    return block.publish_time if time_source == "publish" else block.log_time
+
+
+def _row(entry: _Channel, timing: Timing, time_source: str) -> dict[str, Any]:
+    channel, schema = entry.channel, entry.schema
+    fields: list[str] | None = None
+    if channel.message_encoding == MESSAGE_ENCODING and schema is not None:
+        with contextlib.suppress(ValueError, KeyError, TypeError):
+            fields = list(json.loads(schema.data)["x-railsim-fields"])
+    elif entry.decoder is not None and entry.decoder.fields:
+        fields = list(entry.decoder.fields)
+    times = np.sort(np.concatenate(entry.times)) if entry.times else np.empty(0, np.int64)
+    order = timing.topics.get(channel.topic)
+    spread = times.size >= 2 and times[-1] > times[0]
+    if channel.message_encoding == MESSAGE_ENCODING:
+        sources = ["payload"]
+    else:
+        sources = ["log", "publish"] + (["header"] if entry.stamped else [])
+    return {
+        "topic": channel.topic,
+        "schema": "" if schema is None else schema.name,
+        "schema_encoding": "" if schema is None else schema.encoding,
+        "message_encoding": channel.message_encoding,
+        "decoded": entry.problem is None and channel.message_encoding in DECODED,
+        "time_sources": sources,
+        "fields": fields,
+        "messages": entry.messages,
+        "samples": entry.samples,
+        "start_ns": entry.first,
+        "end_ns": entry.last,
+        "rate_hz": sample_rate_hz(times) if spread else None,
+        "step_deviation": step_deviation(times) if spread else None,
+        "duplicated_times": 0 if order is None else order.duplicated,
+        "decreasing_times": 0 if order is None else order.decreasing,
+        "max_step_ns": None if order is None or order.samples < 2 else order.max_step_ns,
     }
 
 
@@ -213,18 +338,21 @@ def format_info(info: Mapping[str, Any]) -> str:
         f"chunks:      {info['chunks']} ({info['compression']}{ratio})",
     ]
     rows = info["channels"]
-    lines.append(f"channels ({len(rows)}):")
+    lines.append(f"channels ({len(rows)}), times from {info['time_source']} (one-sample channels):")
     if rows:
         width = max(len(r["topic"]) for r in rows)
         lines.append(
             f"  {'topic':<{width}}  {'messages':>9}  {'samples':>10}  {'rate_hz':>10}  "
-            "encoding / schema"
+            f"{'step dev':>8}  decoded  encoding / schema  [time sources]"
         )
         for r in rows:
             rate = "-" if r["rate_hz"] is None else f"{r['rate_hz']:.3f}"
+            spread = "-" if r["step_deviation"] is None else f"{100 * r['step_deviation']:.1f}%"
             lines.append(
                 f"  {r['topic']:<{width}}  {r['messages']:>9}  {r['samples']:>10}  {rate:>10}  "
-                f"{r['message_encoding']} / {r['schema'] or '-'}"
+                f"{spread:>8}  {'yes' if r['decoded'] else 'no':<7}  "
+                f"{r['message_encoding']} / {r['schema_encoding'] or '-'} "
+                f"{r['schema'] or '-'}  [{', '.join(r['time_sources'])}]"
             )
     lines.append(f"attachments ({len(info['attachments'])}):")
     lines.extend(

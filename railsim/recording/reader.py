@@ -16,7 +16,7 @@ import heapq
 import json
 import os
 import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,14 +25,20 @@ from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, ChunkIndex, Message, Metadata, Schema
 from mcap.summary import Summary
 
-from railsim.recording.decoders import decoder_for, sample_count
+from railsim.recording.blocks import MessageBlock, block_of, chunk_table
+from railsim.recording.decoders import (
+    Decoder,
+    check_time_source,
+    decoder_for,
+    sample_counts,
+)
 from railsim.recording.errors import LogError, LogTimingWarning, LogTruncatedWarning
 from railsim.recording.records import (
     RECORD_HEAD_SIZE,
     Damage,
     LogFile,
+    Records,
     Scan,
-    chunk_records,
     damage_error,
     decode_record,
     read_summary,
@@ -104,7 +110,7 @@ class OpenLog:
         self.channels: dict[int, tuple[Channel, Schema | None]] = {}
         self._summary: Summary | None = None
         self._index: list[ChunkIndex] | None = None
-        self._salvaged: list[tuple[Channel, Message]] = []
+        self._salvaged: list[tuple[int, list[MessageBlock]]] = []  # (first log time, blocks)
         self._scanned_metadata: dict[str, dict[str, str]] | None = None
         self._scanned_attachments: dict[str, bytes] | None = None
         self._events: list[dict[str, Any]] | None = None
@@ -141,41 +147,84 @@ class OpenLog:
         schemas: dict[int, Schema] = {}
         metadata: dict[str, dict[str, str]] = {}
         attachments: dict[str, bytes] = {}
-        scan = Scan(self._file)
-        for record in scan:
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                if record.schema_id != 0 and record.schema_id not in schemas:
-                    raise LogError(
-                        f"{self.path}: channel {record.topic} refers to schema id "
-                        f"{record.schema_id}, which is not in the file"
-                    )
-                self.channels[record.id] = (record, schemas.get(record.schema_id))
-            elif isinstance(record, Message):
-                entry = self.channels.get(record.channel_id)
+        loose: list[Message] = []  # messages outside chunks, in file order
+
+        def add_channel(record: Channel) -> None:
+            if record.schema_id != 0 and record.schema_id not in schemas:
+                raise LogError(
+                    f"{self.path}: channel {record.topic} refers to schema id "
+                    f"{record.schema_id}, which is not in the file"
+                )
+            self.channels[record.id] = (record, schemas.get(record.schema_id))
+
+        def add_blocks(blocks: list[MessageBlock]) -> None:
+            kept = []
+            for block in blocks:
+                entry = self.channels.get(block.channel_id)
                 if entry is None:
                     raise LogError(
-                        f"{self.path}: message on channel id {record.channel_id}, which is not "
+                        f"{self.path}: message on channel id {block.channel_id}, which is not "
                         "defined before it"
                     )
-                if self.start_ns is None or record.log_time < self.start_ns:
-                    self.start_ns = record.log_time
-                if self.end_ns is None or record.log_time > self.end_ns:
-                    self.end_ns = record.log_time
+                first, last = int(block.log_time.min()), int(block.log_time.max())
+                self.start_ns = first if self.start_ns is None else min(self.start_ns, first)
+                self.end_ns = last if self.end_ns is None else max(self.end_ns, last)
                 if entry[0].topic != EVENTS_TOPIC:
-                    self.samples += sample_count(entry[0], record)
+                    self.samples += int(sample_counts(entry[0], block).sum())
                 if keep(entry[0].topic):
-                    self._salvaged.append((entry[0], record))
-            elif isinstance(record, Chunk):
-                self.chunks += 1
-            elif isinstance(record, Metadata):
-                metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Attachment):
-                attachments[record.name] = bytes(record.data)
-        self.truncated = scan.truncated
-        self.complete_bytes = scan.complete_bytes
-        self._salvaged.sort(key=lambda item: item[1].log_time)
+                    kept.append(block)
+            if kept:
+                self._salvaged.append((min(int(b.log_time[0]) for b in kept), kept))
+
+        def flush_loose() -> None:
+            by_channel: dict[int, list[Message]] = {}
+            for message in loose:
+                by_channel.setdefault(message.channel_id, []).append(message)
+            add_blocks(
+                [
+                    block_of(cid, sorted(ms, key=lambda m: m.log_time))
+                    for cid, ms in by_channel.items()
+                ]
+            )
+            loose.clear()
+
+        records = Records(self._file)
+        try:
+            for offset, record in records:
+                if isinstance(record, Message):
+                    if record.channel_id not in self.channels:
+                        raise LogError(
+                            f"{self.path}: message on channel id {record.channel_id}, which is "
+                            "not defined before it"
+                        )
+                    loose.append(record)
+                    continue
+                if loose:
+                    flush_loose()
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    add_channel(record)
+                elif isinstance(record, Chunk):
+                    self.chunks += 1
+                    table = chunk_table(record, offset)
+                    for inner in table.others:
+                        if isinstance(inner, Schema):
+                            schemas[inner.id] = inner
+                        elif isinstance(inner, Channel):
+                            add_channel(inner)
+                    add_blocks(table.blocks())
+                elif isinstance(record, Metadata):
+                    metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Attachment):
+                    attachments[record.name] = bytes(record.data)
+        except Damage as exc:
+            raise damage_error(self.path, exc) from None
+        if loose:
+            flush_loose()
+        self.truncated = records.truncated
+        self.complete_bytes = records.end
+        self._salvaged.sort(key=lambda item: item[0])
         self._scanned_metadata, self._scanned_attachments = metadata, attachments
 
     @property
@@ -245,64 +294,49 @@ class OpenLog:
                     f"{channel.message_encoding!r}, expected 'json'"
                 )
         events = []
-        for _, message in self.messages([EVENTS_TOPIC], None):
-            try:
-                event = json.loads(message.data)
-            except (ValueError, RecursionError):
-                raise LogError(f"{self.path}: event {message.sequence} is not valid JSON") from None
-            if not isinstance(event, dict):
-                raise LogError(f"{self.path}: event {message.sequence} is not a JSON object")
-            events.append(event)
-        return events
+        ids = {cid for cid, (ch, _) in self.channels.items() if ch.topic == EVENTS_TOPIC}
+        for _, blocks in self.chunk_blocks(ids, None):
+            for block in blocks:
+                for k in range(len(block)):
+                    sequence = int(block.sequence[k])
+                    try:
+                        event = json.loads(block.payload(k))
+                    except (ValueError, RecursionError):
+                        raise LogError(f"{self.path}: event {sequence} is not valid JSON") from None
+                    if not isinstance(event, dict):
+                        raise LogError(f"{self.path}: event {sequence} is not a JSON object")
+                    events.append((int(block.log_time[k]), event))
+        events.sort(key=lambda item: item[0])
+        return [event for _, event in events]
 
-    def messages(
-        self, topics: Sequence[str], end_ns: int | None
-    ) -> Iterator[tuple[Channel, Message]]:
-        """Messages of ``topics`` with ``log_time < end_ns``, in log-time order."""
-        if not topics:
+    def chunk_blocks(
+        self, channel_ids: Collection[int], end_ns: int | None
+    ) -> Iterator[tuple[int, list[MessageBlock]]]:
+        """Per chunk, in order of its first log time: that time and the blocks of the
+        ``channel_ids`` channels (their messages with ``log_time < end_ns``, sorted by log
+        time). An indexed file's chunks are decompressed one by one, their pages released
+        after; a salvaged file's come from memory."""
+        wanted = set(channel_ids)
+        if not wanted:
             return
-        if self._index is not None:
-            yield from self._merge_chunks(set(topics), end_ns)
+        if self._index is None:
+            for start, blocks in self._salvaged:
+                mine = [_before(b, end_ns) for b in blocks if b.channel_id in wanted]
+                mine = [b for b in mine if len(b)]
+                if mine:
+                    yield start, mine
             return
-        wanted = set(topics)
-        for channel, message in self._salvaged:
-            if channel.topic in wanted and (end_ns is None or message.log_time < end_ns):
-                yield channel, message
+        for index in self._index:
+            if end_ns is not None and index.message_start_time >= end_ns:
+                continue
+            if index.message_index_offsets and not wanted & index.message_index_offsets.keys():
+                continue
+            blocks = [_before(b, end_ns) for b in self._read_chunk(index).blocks(wanted)]
+            blocks = [b for b in blocks if len(b)]
+            if blocks:
+                yield index.message_start_time, blocks
 
-    def _merge_chunks(
-        self, topics: set[str], end_ns: int | None
-    ) -> Iterator[tuple[Channel, Message]]:
-        """Chunks decompressed as the log time reaches their start, messages merged by time.
-
-        Memory holds only the chunks overlapping the current time. Ties keep chunk, then
-        file, order.
-        """
-        wanted = {cid for cid, (ch, _) in self.channels.items() if ch.topic in topics}
-        chunks = [
-            index
-            for index in self._index
-            if (end_ns is None or index.message_start_time < end_ns)
-            and (not index.message_index_offsets or wanted & index.message_index_offsets.keys())
-        ]
-        pending: list[tuple[int, int, int, Message]] = []  # (log_time, order, channel id, msg)
-        order = 0
-        k = 0
-        while k < len(chunks) or pending:
-            if k < len(chunks) and (not pending or chunks[k].message_start_time <= pending[0][0]):
-                for record in self._read_chunk(chunks[k]):
-                    if (
-                        isinstance(record, Message)
-                        and record.channel_id in wanted
-                        and (end_ns is None or record.log_time < end_ns)
-                    ):
-                        heapq.heappush(pending, (record.log_time, order, record.channel_id, record))
-                        order += 1
-                k += 1
-            else:
-                _, _, cid, message = heapq.heappop(pending)
-                yield self.channels[cid][0], message
-
-    def _read_chunk(self, index: ChunkIndex) -> list[Any]:
+    def _read_chunk(self, index: ChunkIndex):
         offset = index.chunk_start_offset
         try:
             head = self._file.record_at(offset)
@@ -313,9 +347,9 @@ class OpenLog:
             ):
                 raise Damage(offset, "the chunk index does not point at a chunk record")
             body = self._file.buf[offset + RECORD_HEAD_SIZE : offset + RECORD_HEAD_SIZE + head[1]]
-            records = chunk_records(decode_record(Opcode.CHUNK, body, offset), offset)
+            table = chunk_table(decode_record(Opcode.CHUNK, body, offset), offset)
             self._file.release(offset, RECORD_HEAD_SIZE + head[1])
-            return records
+            return table
         except Damage as exc:
             raise damage_error(self.path, exc) from None
 
@@ -327,6 +361,13 @@ class OpenLog:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _before(block: MessageBlock, end_ns: int | None) -> MessageBlock:
+    """The messages of ``block`` logged before ``end_ns`` (all for None)."""
+    if end_ns is None or int(block.log_time[-1]) < end_ns:
+        return block
+    return block.take(block.log_time < end_ns)
 
 
 LogSource = str | os.PathLike | OpenLog
@@ -360,7 +401,7 @@ def keep_topics(names: list[str] | None) -> Callable[[str], bool]:
     return lambda topic: topic in wanted
 
 
-def select_topics(log: OpenLog, names: list[str] | None) -> tuple[list[str], dict[int, Any]]:
+def select_topics(log: OpenLog, names: list[str] | None) -> tuple[list[str], dict[int, Decoder]]:
     """The topics to read (file order unless given) and a decoder per channel id."""
     by_topic: dict[str, list[int]] = {}
     for cid, (channel, _) in log.channels.items():
@@ -393,17 +434,35 @@ def check_range(start_ns: int | None, end_ns: int | None) -> tuple[int | None, i
     return bounds[0], bounds[1]
 
 
+#: How much later than its sample time a one-sample message may be logged (its receive
+#: latency) when a read is timed by the publish time or the message's own stamp: messages are
+#: cut by their log time, so a read to ``end_ns`` takes those logged up to this much later.
+LATENESS_NS = 1_000_000_000
+
+
 def batches(
     log: OpenLog,
-    names: list[str],
-    decoders: Mapping[int, Any],
+    decoders: Mapping[int, Decoder],
     start_ns: int | None,
     end_ns: int | None,
     timing: Timing,
-) -> Iterator[tuple[str, np.ndarray, dict[str, np.ndarray]]]:
-    """Decoded batches in log-time order, cut to the time range; their times go to ``timing``."""
-    for channel, message in log.messages(names, end_ns):
-        t, columns = decoders[channel.id](message)
+    *,
+    time_source: str = "log",
+    wanted: Mapping[str, Collection[str] | None] | None = None,
+) -> Iterator[tuple[str, int, np.ndarray, dict[str, np.ndarray]]]:
+    """Decoded batches ``(topic, key, t_ns, columns)`` in the order of their key (the log time
+    of their first message), cut to the time range; their times go to ``timing``.
+
+    Chunks are decoded as the log time reaches their start, so the batches pending at any time
+    are those of the chunks overlapping it. ``wanted`` maps a topic to the field paths to
+    decode (absent or None: all of them).
+    """
+    slack = 0 if time_source == "log" else LATENESS_NS
+    cut = None if end_ns is None else end_ns + slack
+    pending: list[tuple[int, int, str, np.ndarray, dict[str, np.ndarray]]] = []
+    order = 0
+
+    def emit(topic: str, t: np.ndarray, columns: dict[str, np.ndarray]):
         if start_ns is not None or end_ns is not None:
             keep = np.ones(t.shape, dtype=bool)
             if start_ns is not None:
@@ -414,8 +473,26 @@ def batches(
                 t = t[keep]
                 columns = {name: values[keep] for name, values in columns.items()}
         if t.size:
-            timing.add(channel.topic, t)
-            yield channel.topic, t, columns
+            timing.add(topic, t)
+        return t, columns
+
+    for start, blocks in log.chunk_blocks(decoders.keys(), cut):
+        while pending and pending[0][0] < start:
+            key, _, topic, t, columns = heapq.heappop(pending)
+            t, columns = emit(topic, t, columns)
+            if t.size:
+                yield topic, key, t, columns
+        for block in blocks:
+            decoder = decoders[block.channel_id]
+            fields = None if wanted is None else wanted.get(decoder.topic)
+            for key, t, columns in decoder.batches(block, time_source, fields):
+                heapq.heappush(pending, (key, order, decoder.topic, t, columns))
+                order += 1
+    while pending:
+        key, _, topic, t, columns = heapq.heappop(pending)
+        t, columns = emit(topic, t, columns)
+        if t.size:
+            yield topic, key, t, columns
 
 
 def warn_timing(log: OpenLog, timing: Timing, *, gaps: bool) -> None:
@@ -429,6 +506,7 @@ def iter_batches(
     topics: Sequence[str] | None = None,
     start_ns: int | None = None,
     end_ns: int | None = None,
+    time_source: str = "log",
 ) -> Iterator[tuple[str, np.ndarray, dict[str, np.ndarray]]]:
     """Stream ``(topic, t_ns, columns)`` batches in log-time order.
 
@@ -439,13 +517,17 @@ def iter_batches(
         Topics to read; default every sample topic (all but ``/events``).
     start_ns, end_ns : int, optional
         Keep samples with ``start_ns <= t_ns < end_ns`` (absolute integer nanoseconds).
+    time_source : ``"log"``, ``"publish"`` or ``"header"``
+        Where a one-sample channel's sample times come from (:mod:`~railsim.recording.
+        decoders`); the project's batched channels carry their own.
 
     Yields
     ------
     topic : str
     t_ns : ndarray, shape (n,), int64
     columns : dict of str to ndarray, each shape (n,), float64
-        May be read-only views of the message payload. A one-sample JSON message gives n = 1.
+        May be read-only views of the message payload. A batch is one message of a batched
+        channel, or the messages of a one-sample channel (JSON, ROS 2, protobuf) in one chunk.
 
     Raises
     ------
@@ -465,18 +547,26 @@ def iter_batches(
     """
     names = topic_list(topics)
     start_ns, end_ns = check_range(start_ns, end_ns)
-    return _iter_batches(path, names, start_ns, end_ns)
+    check_time_source(time_source)
+    return _iter_batches(path, names, start_ns, end_ns, time_source)
 
 
 def _iter_batches(
-    path: LogSource, names: list[str] | None, start_ns: int | None, end_ns: int | None
+    path: LogSource,
+    names: list[str] | None,
+    start_ns: int | None,
+    end_ns: int | None,
+    time_source: str,
 ) -> Iterator[tuple[str, np.ndarray, dict[str, np.ndarray]]]:
     # opened at the first next(), closed with the iterator
     with opened(path, keep_topics(names)) as log:
         log.warn_if_truncated()
-        names, decoders = select_topics(log, names)
+        _, decoders = select_topics(log, names)
         timing = Timing()
-        yield from batches(log, names, decoders, start_ns, end_ns, timing)
+        for topic, _, t, columns in batches(
+            log, decoders, start_ns, end_ns, timing, time_source=time_source
+        ):
+            yield topic, t, columns
         warn_timing(log, timing, gaps=False)
 
 
@@ -506,6 +596,7 @@ def read_topics(
     end_ns: int | None,
     *,
     gaps: bool = False,
+    time_source: str = "log",
 ) -> dict[str, TopicData]:
     """Whole topics; warns (``LogTimingWarning``) of disordered times and, with ``gaps``, gaps."""
     names, decoders = select_topics(log, names)
@@ -514,7 +605,9 @@ def read_topics(
     fields: dict[str, dict[str, None]] = {n: {} for n in names}
     for decoder in decoders.values():
         fields[decoder.topic].update(dict.fromkeys(decoder.fields))
-    for topic, t, columns in batches(log, names, decoders, start_ns, end_ns, timing):
+    for topic, _, t, columns in batches(
+        log, decoders, start_ns, end_ns, timing, time_source=time_source
+    ):
         parts[topic].append((t, columns))
         if len(columns) != len(fields[topic]) or not all(k in fields[topic] for k in columns):
             fields[topic].update(dict.fromkeys(columns))
@@ -555,6 +648,7 @@ def read_log(
     topics: Sequence[str] | None = None,
     start_ns: int | None = None,
     end_ns: int | None = None,
+    time_source: str = "log",
 ) -> dict[str, TopicData]:
     """Read whole topics: every batch concatenated.
 
@@ -565,23 +659,26 @@ def read_log(
         Topics to read (result in this order); default every sample topic, in file order.
     start_ns, end_ns : int, optional
         Keep samples with ``start_ns <= t_ns < end_ns`` (absolute integer nanoseconds).
+    time_source : ``"log"``, ``"publish"`` or ``"header"``
+        As for :func:`iter_batches`.
 
     Returns
     -------
     dict of str to TopicData
-        One entry per topic, empty arrays if no sample is in range. A one-sample JSON channel
-        has its numeric keys as columns (nested objects dotted: ``angular_velocity.z``) and its
-        messages' log times as ``t_ns``.
+        One entry per topic, empty arrays if no sample is in range. A one-sample channel (JSON,
+        ROS 2, protobuf) has its numeric fields as columns (nested ones dotted:
+        ``angular_velocity.z``) and its messages' times from ``time_source`` as ``t_ns``.
 
     Raises
     ------
     LogError
         File missing, empty, not MCAP or damaged (a CRC mismatch, a malformed record); a
-        requested topic not in the log; a channel in an encoding other than
-        :data:`MESSAGE_ENCODING` or one-sample JSON; a payload whose size does not match its
-        header.
+        requested topic not in the log; a channel in an encoding railsim does not decode
+        (:mod:`~railsim.recording.decoders`) or without the schema it needs; a payload that
+        does not decode; ``time_source="header"`` on a channel without a stamp.
     ValueError
-        Bad ``start_ns``/``end_ns``, or ``/events`` requested (use :func:`read_events`).
+        Bad ``start_ns``/``end_ns`` or ``time_source``, or ``/events`` requested (use
+        :func:`read_events`).
 
     Warns
     -----
@@ -592,9 +689,10 @@ def read_log(
     """
     names = topic_list(topics)
     start_ns, end_ns = check_range(start_ns, end_ns)
+    check_time_source(time_source)
     with opened(path, keep_topics(names)) as log:
         log.warn_if_truncated()
-        return read_topics(log, names, start_ns, end_ns)
+        return read_topics(log, names, start_ns, end_ns, time_source=time_source)
 
 
 def read_events(path: LogSource) -> list[dict[str, Any]]:

@@ -115,7 +115,7 @@ _RECORD_READERS: dict[int, Callable[[ReadDataStream], Any]] = {
     Opcode.SCHEMA: Schema.read,
     Opcode.CHANNEL: Channel.read,
     Opcode.CHUNK: Chunk.read,
-    Opcode.MESSAGE_INDEX: MessageIndex.read,
+    Opcode.MESSAGE_INDEX: MessageIndex.read,  # known; its entries are not decoded
     Opcode.CHUNK_INDEX: ChunkIndex.read,
     Opcode.ATTACHMENT: Attachment.read,
     Opcode.ATTACHMENT_INDEX: AttachmentIndex.read,
@@ -130,10 +130,17 @@ _MESSAGE_HEAD = struct.Struct("<HIQQ")
 
 
 def decode_record(opcode: int, body: bytes, offset: int) -> Any:
-    """One record from its body, or None for an opcode this reader does not know.
+    """One record from its body, or None for an opcode this reader does not know, and for a
+    message index, whose length alone is checked: no reader uses its entries (one per message,
+    ten million for an hour of a 300 Hz field log of ten topics), and the data section's CRC
+    covers its bytes.
 
     Raises ``Damage`` if the body is shorter than its fields say or a string is not UTF-8.
     """
+    if opcode == Opcode.MESSAGE_INDEX:
+        if len(body) < 6 or 6 + struct.unpack_from("<I", body, 2)[0] > len(body):
+            raise Damage(offset, f"malformed {opcode_name(opcode)} record")
+        return None
     stream = ReadDataStream(_ExactReader(body))
     try:
         if opcode == Opcode.MESSAGE:

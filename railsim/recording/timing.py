@@ -84,3 +84,32 @@ class Timing:
                         f"times the typical step of {typical / 1e6:.3f} ms)"
                     )
         return out
+
+
+def clock_step_ns(t_ns: np.ndarray) -> float:
+    """The step of a clock, ns: the slope of the least-squares line through its times against
+    the sample index, ``t_k ≈ t_0 + k·step``.
+
+    Unlike the median step, it is the mean rate over the whole record, whatever the spread
+    of the single steps (jitter, quantised stamps) — and what "n samples in this time" means.
+    For n ≥ 2 samples, with ``k̄ = (n − 1)/2``: ``step = Σ (k − k̄)(t_k − t_0) / Σ (k − k̄)²``.
+    """
+    n = t_ns.size
+    if n < 2:
+        raise ValueError(f"a clock needs at least 2 samples, got {n}")
+    k = np.arange(n, dtype=np.float64) - (n - 1) / 2.0
+    rel = (t_ns - t_ns[0]).astype(np.float64)  # exact below 2**53 ns (104 days)
+    return float(k @ rel / (k @ k))
+
+
+def sample_rate_hz(t_ns: np.ndarray) -> float:
+    """The rate of a clock (:func:`clock_step_ns`), rounded to 1 mHz: integer-nanosecond times
+    make it inexact in the last digits (a 300 Hz clock's step is 3,333,333.33 ns)."""
+    return round(1e9 / clock_step_ns(t_ns), 3)
+
+
+def step_deviation(t_ns: np.ndarray) -> float:
+    """The largest distance of a step from the clock's step (:func:`clock_step_ns`), as a
+    fraction of it (0 for an even clock; 0.2 for 300 Hz stamped to whole milliseconds)."""
+    step = clock_step_ns(t_ns)
+    return float(np.max(np.abs(np.diff(t_ns) - step)) / step) if step > 0 else float("inf")
