@@ -233,7 +233,7 @@ def _time_range(args: argparse.Namespace) -> tuple[float | None, float | None]:
 def cmd_info(args: argparse.Namespace) -> int:
     from railsim.recording import format_info, log_info
 
-    info = log_info(args.log)
+    info = log_info(args.log, time_source=args.time_source)
     if args.json:
         print(json.dumps(info, indent=2, default=str))
     else:
@@ -255,7 +255,13 @@ def cmd_export(args: argparse.Namespace) -> int:
     start, end = _time_range(args)
     with OpenLog(args.log) as log:
         start_ns, end_ns = _absolute_range(log, start, end)
-        table = export_table(log, topics=args.topic or None, start_ns=start_ns, end_ns=end_ns)
+        table = export_table(
+            log,
+            topics=args.topic or None,
+            start_ns=start_ns,
+            end_ns=end_ns,
+            time_source=args.time_source,
+        )
         truncated = log.truncated
     if table.height == 0 and truncated:
         print(
@@ -304,6 +310,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from replay.reader import ReplayInputError, parse_map
     from replay.run import Outputs, replay_log
+    from replay.vehicle import VehicleInputError, load_file, parse_params
 
     if args.out is None and args.rrd is None and not args.spawn and args.connect is None:
         raise UsageError("replay: give --out EST.parquet, --rrd OUT.rrd, --spawn or --connect URL")
@@ -311,10 +318,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if path is not None:
             _check_writable(path)
     start, end = _time_range(args)
-    estimators = args.estimator or ["lse", "lae", "lae-vff"]
     try:
         mapping = parse_map(args.map)
     except ReplayInputError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        vehicle = load_file(args.vehicle) if args.vehicle else {}
+        vehicle |= parse_params(args.param)
+    except VehicleInputError as exc:
         raise UsageError(str(exc)) from None
     realtime = None
     if args.realtime is not None:
@@ -323,11 +334,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
             raise UsageError(f"--realtime must be a positive rate, got {args.realtime}")
     if not (math.isfinite(args.window) and args.window >= 0):
         raise UsageError(f"--window must be 0 or a positive number of seconds, got {args.window}")
+    _check_rate(args.resample, "--resample")
     update, close = _progress("replay", not args.quiet)
     try:
         result = replay_log(
             args.log,
-            estimators=estimators,
+            estimators=args.estimator or None,
             mapping=mapping,
             start_s=start,
             end_s=end,
@@ -341,11 +353,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 realtime=realtime,
             ),
             progress=update,
+            time_source=args.time_source,
+            resample_hz=args.resample,
+            vehicle=vehicle,
         )
     except ReplayInputError as exc:
         close()
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except VehicleInputError as exc:
+        close()
+        raise UsageError(str(exc)) from None
     except ValueError as exc:
         close()
         if "unknown estimator" in str(exc):
@@ -355,11 +373,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     for warning in result.warnings:
         print(f"warning: {warning}", file=sys.stderr)
     if not args.quiet:
+        estimators = [e["estimator"] for e in result.events if e["kind"] == "summary"]
         print(
             f"replayed {args.log}: {result.samples} samples at {result.sample_rate_hz:g} Hz, "
             f"wheelsets {', '.join(result.wheelsets)}, estimators {', '.join(estimators)}"
             + ("" if result.has_truth else " (no truth in the log)")
         )
+        for note in (e["message"] for e in result.events if e["kind"] == "note"):
+            print(f"  {note}")
         if args.out:
             print(f"wrote {args.out}: {result.rows} rows")
         if args.rrd:
@@ -367,17 +388,37 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_rate(value: float | None, flag: str) -> None:
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise UsageError(f"{flag} must be a positive rate in Hz, got {value:g}")
+
+
 def cmd_import_csv(args: argparse.Namespace) -> int:
-    from replay.fieldlog import import_csv, parse_csv_map
+    from replay.fieldlog import import_csv, parse_csv_map, parse_scales
     from replay.reader import ReplayInputError
 
     _check_writable(args.out)
+    _check_rate(args.resample, "--resample")
+    if args.skip_rows < 0:
+        raise UsageError(f"--skip-rows must be 0 or more, got {args.skip_rows}")
     try:
-        counts = import_csv(
-            args.csv, args.out, parse_csv_map(args.map), time_column=args.time_column
-        )
+        mapping, scales = parse_csv_map(args.map), parse_scales(args.scale)
     except ReplayInputError as exc:
         raise UsageError(str(exc)) from None
+    try:
+        counts = import_csv(
+            args.csv,
+            args.out,
+            mapping,
+            time_column=args.time_column,
+            time_unit=args.time_unit,
+            skip_rows=args.skip_rows,
+            scales=scales,
+            resample_hz=args.resample,
+        )
+    except ReplayInputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     print(f"wrote {args.out}: {len(counts)} topics, {max(counts.values())} samples")
     return 0
 
@@ -461,6 +502,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args.out, quiet=args.quiet)
 
 
+def _add_time_source(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--time-source",
+        choices=("log", "publish", "header"),
+        default="log",
+        help=f"{what}: the log time (default), the publish time, or the header.stamp / "
+        "timestamp the messages carry",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="railsim", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -527,6 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="channels, counts, rates, duration and metadata of a log")
     p.add_argument("log", metavar="RUN.mcap")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    _add_time_source(p, "the times the rates and steps of one-sample channels are from")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("export", help="a log as one tidy table (parquet or csv)")
@@ -535,6 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--topic", action="append", default=[], help="only these topics (repeatable)")
     p.add_argument("--start", type=float, default=None, help="seconds from the log start")
     p.add_argument("--end", type=float, default=None, help="seconds from the log start")
+    _add_time_source(p, "sample times of one-sample channels")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser(
@@ -556,7 +609,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="NAME",
-        help="registered name or package.module:factory (repeatable; default: all three)",
+        help="registered name or package.module:factory (repeatable; default: the paper's "
+        "three, and structured-vff-fast and ekf when the log has the states they read)",
     )
     p.add_argument(
         "--map",
@@ -567,6 +621,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--start", type=float, default=None, help="seconds from the log start")
     p.add_argument("--end", type=float, default=None, help="seconds from the log start")
+    _add_time_source(p, "sample times of one-sample channels (ROS 2, protobuf, JSON)")
+    p.add_argument(
+        "--resample",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="replay on an even clock at HZ: states interpolated, torque and truth held",
+    )
+    p.add_argument(
+        "--vehicle",
+        default=None,
+        metavar="FILE.toml",
+        help="vehicle parameters ([vehicle], [vehicle.wheelset] ...: simulate --param keys)",
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a vehicle parameter, e.g. vehicle.wheelset.mass_kg=1300 (repeatable)",
+    )
     p.add_argument("--redesign-hz", type=float, default=None)
     p.add_argument(
         "--window",
@@ -605,6 +680,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("csv", metavar="FILE.csv")
     p.add_argument("--map", action="append", default=[], metavar="KEY=COLUMN", required=True)
     p.add_argument("--time-column", default="t_s")
+    p.add_argument(
+        "--time-unit",
+        choices=("s", "ms", "us", "ns"),
+        default=None,
+        help="unit of a numeric time column (default: from its name or values, with a warning)",
+    )
+    p.add_argument(
+        "--skip-rows", type=int, default=0, metavar="N", help="rows under the header to skip"
+    )
+    p.add_argument(
+        "--scale",
+        action="append",
+        default=[],
+        metavar="KEY=FACTOR",
+        help="multiply a signal's column, e.g. yaw_rate=0.0174533 for deg/s (repeatable)",
+    )
+    p.add_argument(
+        "--resample",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="write on an even clock at HZ: states interpolated, torque and truth held",
+    )
     p.add_argument("--out", required=True, metavar="RUN.mcap")
     p.set_defaults(func=cmd_import_csv)
 

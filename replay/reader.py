@@ -1,4 +1,4 @@
-"""Any log into per-wheelset sample streams: topic map, time range, one clock.
+"""Any log into per-wheelset sample streams: topic map, time range, field time, one clock.
 
 Signals
 -------
@@ -11,47 +11,76 @@ Topic map
 ---------
 By default a signal is read from the project's own topics (``docs/log-format.md``), e.g.
 ``front.yaw_rate`` from ``/front/yaw_rate`` field ``yaw_rate_rad_s``. A map entry
-``KEY=TOPIC[.FIELD.PATH]`` points a signal elsewhere, in Foxglove's message-path style:
-``yaw_rate=/imu/gyro_z`` (a topic with one numeric field) or
-``rear.torque=/actuator/rear.command.torque`` (a field path inside a structured message). A key
-without a wheelset prefix means ``front``.
+``KEY=TOPIC[.FIELD.PATH]`` points a signal elsewhere, in Foxglove's message-path style, in
+every encoding railsim decodes (the project's own, JSON, ROS 2, protobuf):
+``yaw_rate=/imu/gyro_z`` (a topic with one numeric field),
+``yaw_rate=/imu/data.angular_velocity.z`` or ``rear.torque=/wrench.wrench.torque.z`` (a field
+path inside a structured message). A key without a wheelset prefix means ``front``. A field
+path is checked against the channel's schema before anything is read.
 
-Timing rule
------------
-The yaw-rate channel of the front wheelset is the clock. Its samples must be strictly
-increasing and evenly spaced: a step more than 10 % away from the median step is refused with
-a message naming the topic and the time (a gap, a duplicate, a jump back). The sample rate is
-1 / median step, rounded to 1 mHz (integer-nanosecond stamps of 300 Hz give 300.00003 Hz).
+Field time
+----------
+``time_source`` says where a one-sample channel's sample times come from: ``log`` (when the
+logger received the message, the default), ``publish`` or ``header`` (the stamp the message
+carries, ``header.stamp`` / ``timestamp``; a channel whose type has none keeps its log time,
+with a warning). The project's batched channels carry each sample's time and ignore it. The
+time origin ``t0`` (of ``t_s`` and of the time range) is the log's first log time, or, with
+``publish`` or ``header``, the clock's first sample time in that source (a sensor's clock need
+not be the logger's).
+
+Clock
+-----
+The yaw-rate channel of the front wheelset is the clock. Its samples are read first, on their
+own: they must be strictly increasing, and the sample rate is that of the least-squares line
+through their times (:func:`railsim.recording.timing.sample_rate_hz`, the rate ``railsim info``
+shows), rounded to 1 mHz. Every step must be within 10 % of that line's step: a gap, a
+duplicate, a jittered, receive-time or millisecond-quantised stamp is refused with one line
+naming the topic, the time and the options that read it (``--time-source``, ``--resample``).
 Every other signal is taken at each clock sample as its latest value at or before that time
-(sample and hold, which is exact for the held torque); a signal that has no value yet at a
-clock sample is NaN there, and the estimators skip NaN samples.
+(sample and hold, exact for the held torque); before its first value it is NaN, and the
+estimators skip NaN samples.
+
+Resampling
+----------
+With ``resample_hz`` the clock is ``t_first + round(j · 1e9 / resample_hz)`` ns, from the first
+to the last recorded clock sample: the state signals (yaw rate, lateral displacement and
+velocity, yaw angle, the body's) are interpolated linearly between their two neighbouring
+samples (NaN before the first and after the last), the torque and the truth are held (the
+latest value at or before, as the actuator holds its torque between updates). A rate at or
+below 0, or above the recorded clock's (beyond :data:`RATE_SLACK`, for clock drift), is
+refused — resampling would invent samples — and so is a clock with a gap (a step more than
+:data:`GAP_FACTOR` times its step): resampling does not fill gaps.
 
 Windows
 -------
 :func:`iter_streams` reads the same streams as :func:`read_streams` window by window (clock
-samples in ``[w, w + window)``), in one pass over the file with the chunks decompressed as the
-time reaches them, so memory holds one window whatever the log's length. The values held
-across a window boundary and the clock steps across it are carried over: the windows put end to
-end are exactly what :func:`read_streams` returns (the sample rate is that of the first window,
-and every later step is checked against its step).
+samples in ``[w, w + window)``), in one pass over the file after the clock's, with the chunks
+decompressed as the time reaches them, so memory holds one window whatever the log's length.
+The values held across a window boundary are carried over, and a window is cut once the log
+time is :data:`WINDOW_SLACK_NS` past its end (so that the late stamps and the right-hand
+neighbours of interpolation are in): the windows put end to end are exactly what
+:func:`read_streams` returns.
 """
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from railsim.recording import (
-    LogSource,
-    OpenLog,
-    TopicData,
-    concatenate_batches,
-    iter_batches,
-    read_log,
+from railsim.recording import LogSource, OpenLog, TopicData, concatenate_batches
+from railsim.recording.decoders import check_time_source
+from railsim.recording.reader import (
+    LATENESS_NS,
+    batches,
+    opened,
+    select_topics,
+    warn_timing,
 )
-from railsim.recording.reader import opened
+from railsim.recording.timing import Timing, clock_step_ns
 from railsim.topics import (
     BODY,
     BODY_SIGNALS,
@@ -61,8 +90,18 @@ from railsim.topics import (
     WHEELSETS,
 )
 
-#: Largest accepted deviation of a clock step from the median step.
+#: Largest accepted deviation of a clock step from the clock's (least-squares) step.
 STEP_TOLERANCE = 0.10
+#: How far above the recorded clock's rate a resample rate may be (its clock may drift).
+RATE_SLACK = 1e-3
+#: A clock step longer than this many clock steps is a gap, which resampling does not fill.
+GAP_FACTOR = 2.0
+#: How far past a window's end the log time must be before the window is cut: the lateness a
+#: stamp may have behind its log time (:data:`railsim.recording.reader.LATENESS_NS`), and again
+#: as much for the next sample of a signal to interpolate towards.
+WINDOW_SLACK_NS = 2 * LATENESS_NS
+#: The signals resampling holds (zero-order hold); it interpolates the others.
+HELD_SIGNALS = ("torque", *TRUTH_SIGNALS)
 
 
 class ReplayInputError(ValueError):
@@ -79,15 +118,17 @@ class Source:
 
 @dataclass(frozen=True)
 class Streams:
-    """The signals of a log on one clock.
+    """The signals of a log (or of one window of it) on one clock.
 
     Attributes
     ----------
     t_ns : (N,) int64 clock, absolute.
-    t0_ns : the log's first timestamp (the origin of ``t_s`` and of ``--start``/``--end``).
-    sample_rate_hz : 1 / median clock step, rounded to 1 mHz.
+    t0_ns : the time origin (module notes, Field time): of ``t_s`` and of ``--start``/``--end``.
+    sample_rate_hz : the clock's rate: the recorded clock's least-squares rate rounded to
+        1 mHz, or the resample rate.
     wheelsets : wheelsets present (``("front",)`` or ``("front", "rear")``).
     signals : ``"front.yaw_rate"`` → (N,) float64, ``"body.yaw_angle"`` …
+    total_samples : clock samples of the whole read (all windows).
     """
 
     t_ns: np.ndarray
@@ -95,6 +136,7 @@ class Streams:
     sample_rate_hz: float
     wheelsets: tuple[str, ...]
     signals: dict[str, np.ndarray]
+    total_samples: int = 0
 
     @property
     def t_s(self) -> np.ndarray:
@@ -168,16 +210,33 @@ def default_sources(topics: Sequence[str]) -> dict[str, Source]:
     return out
 
 
+def check_read(
+    start_s: float | None, end_s: float | None, time_source: str, resample_hz: float | None
+) -> None:
+    """The read settings, each refused with a one-line ``ValueError`` naming it."""
+    check_time_source(time_source)
+    for name, value in (("start_s", start_s), ("end_s", end_s)):
+        if value is not None and not math.isfinite(value):
+            raise ValueError(f"{name} must be a finite number of seconds, got {value!r}")
+    if resample_hz is not None and not (math.isfinite(resample_hz) and resample_hz > 0):
+        raise ReplayInputError(f"--resample must be a positive rate in Hz, got {resample_hz!r}")
+
+
 @dataclass(frozen=True)
 class _Plan:
-    """What a read needs: the signal sources, the wheelsets, the topics and the range."""
+    """What a read needs: the sources, wheelsets, decoders and fields, the range, the clock."""
 
     sources: dict[str, Source]
     wheelsets: tuple[str, ...]
-    topics: list[str]
+    decoders: dict[int, object]
+    wanted: dict[str, set[str] | None]
     t0: int
     start_ns: int | None
     end_ns: int | None
+    clock: np.ndarray  # the clock samples of the read (recorded or resampled)
+    fs: float
+    resampled: bool
+    time_source: str
 
 
 def _plan(
@@ -185,11 +244,13 @@ def _plan(
     mapping: Mapping[str, Source] | None,
     start_s: float | None,
     end_s: float | None,
+    time_source: str,
+    resample_hz: float | None,
 ) -> _Plan:
-    path, topics, start = log.path, log.topics, log.start_ns
-    if not topics or start is None:
+    path, topics = log.path, log.topics
+    log.warn_if_truncated()
+    if not topics or log.start_ns is None:
         raise ReplayInputError(f"{path}: the log holds no samples")
-    t0 = int(start)
     sources = default_sources(topics)
     for key, src in (mapping or {}).items():
         if src.topic not in topics:
@@ -209,14 +270,170 @@ def _plan(
     wheelsets = (
         ("front", "rear") if all(f"rear.{s}" in sources for s in REQUIRED_SIGNALS) else ("front",)
     )
+    _, decoders = select_topics(log, sorted({src.topic for src in sources.values()}))
+    sources = {key: _checked_field(key, src, decoders) for key, src in sources.items()}
+    wanted: dict[str, set[str] | None] = {}
+    for src in sources.values():
+        have = wanted.setdefault(src.topic, set())
+        if have is not None:
+            wanted[src.topic] = None if src.field is None else have | {src.field}
+    clock_src = sources["front.yaw_rate"]
+    every = _clock_times(log, decoders, clock_src.topic, time_source)
+    if every.size == 0:
+        raise ReplayInputError(f"{path}: no sample of {clock_src.topic} in the log")
+    t0 = int(log.start_ns) if time_source == "log" else int(every[0])
+    start_ns = None if start_s is None else t0 + int(round(start_s * 1e9))
+    end_ns = None if end_s is None else t0 + int(round(end_s * 1e9))
+    lo = 0 if start_ns is None else int(np.searchsorted(every, start_ns, side="left"))
+    hi = every.size if end_ns is None else int(np.searchsorted(every, end_ns, side="left"))
+    clock, fs = _clock(every[lo:hi], log, clock_src.topic, t0, time_source, resample_hz, decoders)
     return _Plan(
         sources=sources,
         wheelsets=wheelsets,
-        topics=sorted({src.topic for src in sources.values()}),
+        decoders=decoders,
+        wanted=wanted,
         t0=t0,
-        start_ns=None if start_s is None else t0 + int(round(start_s * 1e9)),
-        end_ns=None if end_s is None else t0 + int(round(end_s * 1e9)),
+        start_ns=start_ns,
+        end_ns=end_ns,
+        clock=clock,
+        fs=fs,
+        resampled=resample_hz is not None,
+        time_source=time_source,
     )
+
+
+def _checked_field(key: str, src: Source, decoders: Mapping[int, object]) -> Source:
+    """``src`` with its field checked against the channel's schema (when it has one) and
+    named when the topic has exactly one numeric field."""
+    fields: dict[str, None] = {}
+    for decoder in decoders.values():
+        if decoder.topic == src.topic:
+            fields.update(dict.fromkeys(decoder.fields))
+    if not fields:  # a schema-less JSON channel: checked when read
+        return src
+    short = key.split(".", 1)[1] if key.startswith("front.") else key
+    kind = next(
+        (
+            getattr(d, "type_name", None)
+            for d in decoders.values()
+            if d.topic == src.topic and getattr(d, "type_name", None)
+        ),
+        None,
+    )
+    what = f"{src.topic} ({kind})" if kind else src.topic
+    if src.field is None:
+        if len(fields) != 1:
+            raise ReplayInputError(
+                f"{key}: topic {what} has fields {', '.join(fields)}; name one "
+                f"(--map {short}={src.topic}.FIELD)"
+            )
+        return Source(src.topic, next(iter(fields)))
+    if src.field not in fields:
+        raise ReplayInputError(
+            f"--map {short}={src.topic}.{src.field}: {what} has no numeric field "
+            f"{src.field!r} (fields: {', '.join(fields)})"
+        )
+    return src
+
+
+def _clock_times(
+    log: OpenLog, decoders: Mapping[int, object], topic: str, time_source: str
+) -> np.ndarray:
+    """Every sample time of the clock's topic, sorted (the clock's own read: no columns)."""
+    mine = {cid: d for cid, d in decoders.items() if d.topic == topic}
+    with warnings.catch_warnings():  # the main read gives the timing warnings
+        warnings.simplefilter("ignore")
+        parts = [
+            t
+            for _, _, t, _ in batches(
+                log, mine, None, None, Timing(), time_source=time_source, wanted={topic: ()}
+            )
+        ]
+    if not parts:
+        return np.empty(0, np.int64)
+    return np.sort(np.concatenate(parts).astype(np.int64), kind="stable")
+
+
+def _clock(
+    t_ns: np.ndarray,
+    log: OpenLog,
+    topic: str,
+    t0: int,
+    time_source: str,
+    resample_hz: float | None,
+    decoders: Mapping[int, object],
+) -> tuple[np.ndarray, float]:
+    """The replay's clock and rate from the recorded clock samples ``t_ns`` (sorted): refuses
+    duplicates and (unless resampling) uneven steps; builds the resampled clock."""
+    if t_ns.size < 2:
+        raise ReplayInputError(
+            f"{log.path}: fewer than 2 samples of {topic} in the selected time range"
+        )
+    dt = np.diff(t_ns)
+    same = np.flatnonzero(dt == 0)
+    if same.size:
+        raise ReplayInputError(
+            f"{topic}: duplicated timestamp at t = {(t_ns[same[0] + 1] - t0) / 1e9:.6f} s; "
+            "replay needs strictly increasing sample times"
+        )
+    if resample_hz is not None:
+        return even_clock(t_ns, resample_hz, topic, t0), float(resample_hz)
+    step = clock_step_ns(t_ns)
+    rate = round(1e9 / step, 3)
+    off = np.flatnonzero(np.abs(dt - step) > STEP_TOLERANCE * step)
+    if off.size:
+        k = off[0]
+        options = "--resample HZ interpolates it onto an even clock"
+        stamped = any(getattr(d, "stamped", False) for d in decoders.values() if d.topic == topic)
+        if time_source != "header" and stamped:
+            options = (
+                "--time-source header takes the sample times the messages carry, "
+                "--resample HZ interpolates onto an even clock"
+            )
+        raise ReplayInputError(
+            f"{topic}: uneven sampling at t = {(t_ns[k] - t0) / 1e9:.6f} s "
+            f"(step {dt[k] / 1e6:.3f} ms, the clock's {step / 1e6:.3f} ms, times from "
+            f"{time_source}); replay needs evenly spaced samples: {options}"
+        )
+    return t_ns, rate
+
+
+def even_clock(t_ns: np.ndarray, resample_hz: float, what: str, t0: int) -> np.ndarray:
+    """The even clock at ``resample_hz`` from the first to the last of the recorded clock
+    samples ``t_ns`` (sorted, strictly increasing), ``t_first + round(j · 1e9 / hz)`` ns.
+
+    Raises
+    ------
+    ReplayInputError : a rate at or below 0 or above the recorded clock's (beyond
+        :data:`RATE_SLACK`), or a gap in the recorded clock (a step over :data:`GAP_FACTOR`
+        clock steps); ``what`` names the clock, ``t0`` is the origin of the times named.
+    """
+    if not (math.isfinite(resample_hz) and resample_hz > 0):
+        raise ReplayInputError(f"--resample must be a positive rate in Hz, got {resample_hz!r}")
+    step = clock_step_ns(t_ns)
+    rate = round(1e9 / step, 3)
+    dt = np.diff(t_ns)
+    gap = np.flatnonzero(dt > GAP_FACTOR * step)
+    if gap.size:
+        k = gap[0]
+        raise ReplayInputError(
+            f"{what}: gap of {dt[k] / 1e9:.6f} s after t = {(t_ns[k] - t0) / 1e9:.6f} s "
+            f"({dt[k] / step:.1f} clock steps): --resample does not fill gaps; replay the "
+            "stretches on either side with --start/--end"
+        )
+    if resample_hz > rate * (1 + RATE_SLACK):
+        raise ReplayInputError(
+            f"--resample {resample_hz:g}: above the rate of the clock {what}, {rate:.3f} Hz; "
+            f"resampling would invent samples (give at most {rate:.3f})"
+        )
+    n = int(math.floor((t_ns[-1] - t_ns[0]) * resample_hz / 1e9 + 1e-9)) + 1
+    return t_ns[0] + np.round(np.arange(n) * (1e9 / resample_hz)).astype(np.int64)
+
+
+def resample(clock: np.ndarray, t: np.ndarray, values: np.ndarray, *, hold: bool) -> np.ndarray:
+    """``values`` sampled at ``t`` (sorted), on ``clock``: held (the latest value at or before
+    each clock time, NaN before the first) or interpolated (module notes, Resampling)."""
+    return _hold_onto(clock, t, values) if hold else _interpolate(clock, t, values)
 
 
 def read_streams(
@@ -225,6 +442,8 @@ def read_streams(
     mapping: Mapping[str, Source] | None = None,
     start_s: float | None = None,
     end_s: float | None = None,
+    time_source: str = "log",
+    resample_hz: float | None = None,
 ) -> Streams:
     """Read the signals of a log onto the front yaw-rate clock (see the module notes).
 
@@ -232,32 +451,22 @@ def read_streams(
     ----------
     path : the log.
     mapping : sources that replace the defaults (:func:`parse_map`).
-    start_s, end_s : keep samples with start ≤ t − t0 < end, seconds from the log's start.
+    start_s, end_s : keep samples with start ≤ t − t0 < end, seconds from the time origin.
+    time_source : ``"log"``, ``"publish"`` or ``"header"`` (module notes, Field time).
+    resample_hz : resample onto an even clock at this rate (module notes, Resampling).
 
     Raises
     ------
     ReplayInputError : a required channel is missing (the message lists what the log has), a
-        mapped topic or field is not there, the clock is not usable, or nothing is left.
-    LogError : the file is not a readable log.
+        mapped topic or field is not there, the clock is not usable, a resample rate is out
+        of range, or nothing is left.
+    LogError : the file is not a readable log, or a channel read is not decodable.
     """
+    check_read(start_s, end_s, time_source, resample_hz)
     with opened(path) as log:
-        plan = _plan(log, mapping, start_s, end_s)
-        data = read_log(log, topics=plan.topics, start_ns=plan.start_ns, end_ns=plan.end_ns)
-        path = log.path
-    clock_src = plan.sources["front.yaw_rate"]
-    t_ns, _ = _column(data, clock_src, "front.yaw_rate")
-    if len(t_ns) < 2:
-        raise ReplayInputError(
-            f"{path}: fewer than 2 samples of {clock_src.topic} in the selected time range"
-        )
-    fs = _check_clock(t_ns, clock_src.topic, plan.t0)
-    signals: dict[str, np.ndarray] = {}
-    for key, src in plan.sources.items():
-        ts, values = _column(data, src, key)
-        signals[key] = _hold_onto(t_ns, ts, values)
-    return Streams(
-        t_ns=t_ns, t0_ns=plan.t0, sample_rate_hz=fs, wheelsets=plan.wheelsets, signals=signals
-    )
+        plan = _plan(log, mapping, start_s, end_s, time_source, resample_hz)
+        (whole,) = _windows(log, plan, None)
+    return whole
 
 
 def iter_streams(
@@ -267,56 +476,63 @@ def iter_streams(
     start_s: float | None = None,
     end_s: float | None = None,
     window_s: float = 60.0,
+    time_source: str = "log",
+    resample_hz: float | None = None,
 ) -> Iterator[Streams]:
     """:func:`read_streams` window by window (module notes, Windows): each :class:`Streams`
-    holds the clock samples of ``window_s`` seconds of log time; empty windows are skipped.
+    holds the clock samples of ``window_s`` seconds; empty windows are skipped.
 
     Raises
     ------
-    ReplayInputError, LogError : as :func:`read_streams`, when the window that holds the
-        problem is reached (the mapping and the required channels are checked before the
-        first window).
+    ReplayInputError, LogError : as :func:`read_streams`; the mapping, the required channels
+        and the clock are checked before the first window, a channel's decoding when the
+        window that holds the problem is reached.
     """
     if not (np.isfinite(window_s) and window_s > 0):
         raise ValueError(f"window_s must be a positive number of seconds, got {window_s!r}")
+    check_read(start_s, end_s, time_source, resample_hz)
     with opened(path) as log:
-        yield from _windows(log, mapping, start_s, end_s, window_s)
+        plan = _plan(log, mapping, start_s, end_s, time_source, resample_hz)
+        yield from _windows(log, plan, int(round(window_s * 1e9)))
 
 
-def _windows(
-    log: OpenLog,
-    mapping: Mapping[str, Source] | None,
-    start_s: float | None,
-    end_s: float | None,
-    window_s: float,
-) -> Iterator[Streams]:
-    path = log.path
-    plan = _plan(log, mapping, start_s, end_s)
-    window_ns = int(round(window_s * 1e9))
-    buffers: dict[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]] = {
-        t: [] for t in plan.topics
-    }
-    state = _WindowState(plan, path)
-    edge = (plan.start_ns if plan.start_ns is not None else plan.t0) + window_ns
-    for topic, t, columns in iter_batches(
-        log, topics=plan.topics, start_ns=plan.start_ns, end_ns=plan.end_ns
+def _windows(log: OpenLog, plan: _Plan, window_ns: int | None) -> Iterator[Streams]:
+    """The windows of ``window_ns`` (None: one window, the whole read)."""
+    topics = sorted(plan.wanted)
+    buffers: dict[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]] = {t: [] for t in topics}
+    state = _WindowState(plan, log.path)
+    origin = plan.t0 if plan.start_ns is None else plan.start_ns
+    edge = None if window_ns is None else origin + window_ns
+    timing = Timing()
+    lead: int | None = None  # the most a batch's key (log time) ran ahead of its samples
+    for topic, key, t, columns in batches(
+        log,
+        plan.decoders,
+        plan.start_ns,
+        plan.end_ns,
+        timing,
+        time_source=plan.time_source,
+        wanted=plan.wanted,
     ):
-        # batches come in log-time order (a batch's first sample): every sample before `edge`
-        # has been seen once a batch starts at or after it
-        while t.size and t[0] >= edge:
+        # batches come in key order: every message logged before `key` has been seen, and
+        # with it every sample more than `lead` (plus the slack) before `key`
+        if t.size:
+            ahead = key - int(t.min())
+            lead = ahead if lead is None else max(lead, ahead)
+        while edge is not None and lead is not None and key - lead >= edge + WINDOW_SLACK_NS:
             window = state.take(buffers, edge)
             if window is not None:
                 yield window
             edge += window_ns
         buffers[topic].append((np.asarray(t), {k: np.asarray(v) for k, v in columns.items()}))
-    window = state.take(buffers, None)
-    if window is not None:
-        yield window
-    if state.clock_last is None or state.samples < 2:
-        clock = plan.sources["front.yaw_rate"].topic
-        raise ReplayInputError(
-            f"{path}: fewer than 2 samples of {clock} in the selected time range"
-        )
+    warn_timing(log, timing, gaps=False)
+    while state.left:
+        window = state.take(buffers, edge)
+        if window is not None:
+            yield window
+        if edge is None:
+            break
+        edge += window_ns
 
 
 class _WindowState:
@@ -325,71 +541,69 @@ class _WindowState:
     def __init__(self, plan: _Plan, path: str) -> None:
         self.plan = plan
         self.path = path
-        self.step: float | None = None
-        self.fs = 0.0
-        self.clock_last: int | None = None
-        self.samples = 0
+        self.done = 0  # clock samples given out
         #: per signal, the last (t_ns, value) before the current window
         self.carry: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    @property
+    def left(self) -> bool:
+        return self.done < self.plan.clock.size
 
     def take(
         self, buffers: dict[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]], edge: int | None
     ) -> Streams | None:
-        """The window of samples before ``edge`` (all that is buffered for None); what is at
-        or after ``edge`` stays in ``buffers``."""
+        """The window of clock samples before ``edge`` (all that are left for None); what is
+        at or after ``edge`` stays in ``buffers``."""
+        plan = self.plan
         data: dict[str, TopicData] = {}
+        peeks: dict[str, TopicData] = {}
         for topic, parts in buffers.items():
             if not parts:
                 continue
             whole = concatenate_batches(topic, parts)
             n = whole.t_ns.size if edge is None else int(np.searchsorted(whole.t_ns, edge))
-            head = {k: v[:n] for k, v in whole.columns.items()}
-            data[topic] = TopicData(topic, whole.t_ns[:n], head)
-            rest = whole.t_ns.size - n
+            data[topic] = TopicData(
+                topic, whole.t_ns[:n], {k: v[:n] for k, v in whole.columns.items()}
+            )
+            peeks[topic] = TopicData(
+                topic, whole.t_ns[n : n + 1], {k: v[n : n + 1] for k, v in whole.columns.items()}
+            )
             buffers[topic] = (
-                [(whole.t_ns[n:], {k: v[n:] for k, v in whole.columns.items()})] if rest else []
+                [(whole.t_ns[n:], {k: v[n:] for k, v in whole.columns.items()})]
+                if whole.t_ns.size > n
+                else []
             )
-        plan = self.plan
+        stop = plan.clock.size if edge is None else int(np.searchsorted(plan.clock, edge))
+        clock = plan.clock[self.done : stop]
         columns = {key: _column(data, src, key) for key, src in plan.sources.items()}
-        clock_src = plan.sources["front.yaw_rate"]
-        t_ns, _ = columns["front.yaw_rate"]
-        if t_ns.size == 0:
-            self._carry(columns)
-            return None
-        if self.step is None:
-            if t_ns.size < 2:
-                raise ReplayInputError(
-                    f"{self.path}: fewer than 2 samples of {clock_src.topic} in the first "
-                    "window; give a longer window"
-                )
-            self.fs = _check_clock(t_ns, clock_src.topic, plan.t0)
-            self.step = float(np.median(np.diff(t_ns)))
-        else:
-            _check_clock(
-                np.concatenate(([self.clock_last], t_ns)), clock_src.topic, plan.t0, self.step
-            )
         signals: dict[str, np.ndarray] = {}
-        for key, (ts, values) in columns.items():
-            before = self.carry.get(key)
-            if before is not None:
-                ts, values = np.concatenate((before[0], ts)), np.concatenate((before[1], values))
-            signals[key] = _hold_onto(t_ns, ts, values)
-        self._carry(columns)
-        self.clock_last = int(t_ns[-1])
-        self.samples += t_ns.size
-        return Streams(
-            t_ns=t_ns,
-            t0_ns=plan.t0,
-            sample_rate_hz=self.fs,
-            wheelsets=plan.wheelsets,
-            signals=signals,
-        )
-
-    def _carry(self, columns: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> None:
-        """Keep each signal's last (t_ns, value) of this window for the next."""
+        if clock.size:
+            for key, (ts, values) in columns.items():
+                before = self.carry.get(key)
+                if before is not None:
+                    ts, values = (
+                        np.concatenate((before[0], ts)),
+                        np.concatenate((before[1], values)),
+                    )
+                hold = not plan.resampled or key.split(".", 1)[1] in HELD_SIGNALS
+                if not hold:  # the next sample after the window, to interpolate towards
+                    after = _column(peeks, plan.sources[key], key)
+                    ts, values = np.concatenate((ts, after[0])), np.concatenate((values, after[1]))
+                signals[key] = resample(clock, ts, values, hold=hold)
         for key, (ts, values) in columns.items():
             if ts.size:
                 self.carry[key] = (ts[-1:].copy(), values[-1:].copy())
+        if not clock.size:
+            return None
+        self.done = stop
+        return Streams(
+            t_ns=clock,
+            t0_ns=plan.t0,
+            sample_rate_hz=plan.fs,
+            wheelsets=plan.wheelsets,
+            signals=signals,
+            total_samples=int(plan.clock.size),
+        )
 
 
 def _column(data, src: Source, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -413,31 +627,6 @@ def _column(data, src: Source, key: str) -> tuple[np.ndarray, np.ndarray]:
     return topic.t_ns, np.asarray(topic.columns[field], dtype=float)
 
 
-def _check_clock(t_ns: np.ndarray, topic: str, t0: int, step: float | None = None) -> float:
-    """The sample rate of the clock ``t_ns``; refuses disorder and uneven steps (against
-    ``step`` when given, else the median step)."""
-    dt = np.diff(t_ns)
-    bad = np.flatnonzero(dt <= 0)
-    if bad.size:
-        k = bad[0]
-        what = "duplicated" if dt[k] == 0 else "non-monotonic"
-        raise ReplayInputError(
-            f"{topic}: {what} timestamp at t = {(t_ns[k + 1] - t0) / 1e9:.6f} s; "
-            "replay needs strictly increasing sample times"
-        )
-    step = float(np.median(dt)) if step is None else step
-    off = np.flatnonzero(np.abs(dt - step) > STEP_TOLERANCE * step)
-    if off.size:
-        k = off[0]
-        raise ReplayInputError(
-            f"{topic}: uneven sampling at t = {(t_ns[k] - t0) / 1e9:.6f} s "
-            f"(step {dt[k] / 1e6:.3f} ms, median {step / 1e6:.3f} ms); "
-            "replay needs evenly spaced samples — resample the log first"
-        )
-    # integer-ns timestamps make 1/step inexact (300 Hz → 300.00003 Hz): round to 1 mHz
-    return round(1e9 / step, 3)
-
-
 def _hold_onto(clock: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Latest value at or before each clock time (NaN before the first)."""
     if len(t) == 0:
@@ -446,4 +635,22 @@ def _hold_onto(clock: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarr
         return values
     idx = np.searchsorted(t, clock, side="right") - 1
     out = np.where(idx >= 0, values[np.maximum(idx, 0)], np.nan)
+    return out
+
+
+def _interpolate(clock: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The straight line between the samples on either side of each clock time (the sample
+    itself where a clock time is one), NaN outside the samples' span."""
+    if len(t) == 0:
+        return np.full(len(clock), np.nan)
+    if len(t) == len(clock) and np.array_equal(t, clock):
+        return values
+    base = t[0]  # relative times are exact in float64
+    x = (clock - base).astype(np.float64)
+    xp = (t - base).astype(np.float64)
+    out = np.interp(x, xp, values, left=np.nan, right=np.nan)
+    # an exact sample time is the sample, even beside a NaN neighbour
+    at = np.searchsorted(t, clock)
+    hit = (at < t.size) & (t[np.minimum(at, t.size - 1)] == clock)
+    out[hit] = values[at[hit]]
     return out

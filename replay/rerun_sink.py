@@ -19,7 +19,7 @@ import sys
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from urllib.parse import urlsplit
@@ -55,6 +55,8 @@ SENSOR_SIGNALS = {
     field_of("yaw_angle"): "yaw angle ψ [rad]",
 }
 TORQUE = field_of("torque")
+#: The estimates' column that says whether an estimate is usable (ESTIMATE_FIELDS' last).
+VALID = ESTIMATE_FIELDS[-1]
 IMPLIED_TORQUE = "implied_torque_N_m"
 EVENT_KEYS = ("t_ns", "kind", "wheelset", "message")
 #: TextLog level per event kind; any other kind is INFO.
@@ -106,7 +108,8 @@ class RerunSources:
     t0_ns : the log's first timestamp, int ns; ``sim_time = t_ns - t0_ns``.
     estimates : tidy table, one row per (t_ns, wheelset, estimator): ``t_ns`` (int64 ns),
         ``wheelset``, ``estimator`` (str), ``f11_hat_N``, ``f22_hat_N``, ``f_wheel_hat_N`` (N),
-        ``conicity_hat`` (-), ``gain_norm`` (-); optional ``implied_torque_N_m`` (N m).
+        ``conicity_hat`` (-), ``gain_norm`` (-); optional ``implied_torque_N_m`` (N m) and
+        ``valid`` (bool: the estimator vouches for the estimate; an invalid one is not drawn).
     truth : ``t_ns``, ``wheelset``, ``f11_N``, ``f22_N``, ``conicity``, optional ``f_wheel_N``;
         ``None`` for a field log without truth.
     sensors : ``t_ns``, ``wheelset`` and any of ``yaw_rate_rad_s``, ``lateral_displacement_m``,
@@ -173,6 +176,9 @@ class Series:
     name: str
     color: tuple[int, int, int]
     width: float
+    #: times (int ns, absolute, sorted) of a ``Clear`` that breaks the line: an estimate's
+    #: first invalid sample after valid ones
+    clears: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,6 +214,8 @@ class RecordingWriter:
         window on; otherwise each window at once.
     strict : raise on any non-loggable data instead of warning (Rerun strict mode, set during
         each call).
+    valid : the estimates carry a ``valid`` column: the layout gets a row of the ``valid``
+        flags (the invalid estimates are left out of the plots whether or not).
 
     Raises
     ------
@@ -245,6 +253,7 @@ class RecordingWriter:
         application_id: str = "railsim",
         realtime: float | None = None,
         strict: bool = False,
+        valid: bool = False,
     ) -> None:
         if rrd is None and not spawn and connect is None:
             raise ValueError(
@@ -269,10 +278,12 @@ class RecordingWriter:
         self._realtime = realtime
         self._strict = strict
         self._streaming = spawn or connect is not None
-        # State: the entities whose style was sent; whether the f_wheel truth still comes from
-        # f11; the pacing anchor (a sim time in ns, and the monotonic time in s it was due at);
-        # the truth the metadata document states (None: not sent yet).
+        # State: the entities whose style was sent; per (wheelset, estimator), whether the last
+        # estimate sent was valid; whether the f_wheel truth still comes from f11; the pacing
+        # anchor (a sim time in ns, and the monotonic time in s it was due at); the truth the
+        # metadata document states (None: not sent yet).
         self._styled: set[str] = set()
+        self._last_valid: dict[tuple[str, ...], bool] = {}
         self._f_wheel_from_f11 = True
         self._anchor: tuple[int, float] | None = None
         self._truth_stated: bool | None = None
@@ -288,7 +299,9 @@ class RecordingWriter:
                     )
                 rec.set_sinks(*_sinks(rrd, spawn, connect))
                 rec.send_blueprint(
-                    _blueprint(self._wheelsets, self._signals, follow=realtime is not None)
+                    _blueprint(
+                        self._wheelsets, self._signals, follow=realtime is not None, valid=valid
+                    )
                 )
                 _send_run(rec, run_name, self._metadata)
             except BaseException:
@@ -405,7 +418,7 @@ class RecordingWriter:
         sens = _groups("sensors", sensors, wheelsets)
         tru = _groups("truth", truth, wheelsets)
         series = [
-            *_parameter_series(est, tru, self._colors),
+            *_parameter_series(est, tru, self._colors, self._last_valid),
             *_sensor_series(sens, self._wheelsets),
             *_torque_series(sens, est, self._colors),
             *_gain_series(est, self._colors),
@@ -471,6 +484,7 @@ def write_recording(
         application_id=application_id,
         realtime=realtime,
         strict=strict,
+        valid=VALID in sources.estimates.columns,
     ) as writer:
         writer.send(sources.estimates, sources.truth, sources.sensors, sources.events)
 
@@ -596,25 +610,57 @@ def _series(
     name: str,
     color: tuple[int, int, int],
     width: float,
+    valid: np.ndarray | None = None,
+    valid_before: bool = False,
 ) -> list[Series]:
-    """One column of a group, without null/NaN rows (no sample, no point); none if all are."""
+    """One column of a group, without null/NaN rows (no sample, no point) and, given
+    ``valid``, without the invalid ones, with a clear where each invalid stretch starts
+    (``valid_before``: whether the sample before the group's first was valid); none if no row
+    is left."""
     values = group.frame.get_column(column).cast(pl.Float64).to_numpy()
     t_ns = group.t_ns
-    valid = ~np.isnan(values)
-    if not valid.all():
-        t_ns, values = t_ns[valid], values[valid]
-    return [Series(path, t_ns, values, name, color, width)] if len(t_ns) else []
+    keep = ~np.isnan(values)
+    clears = np.empty(0, np.int64)
+    if valid is not None:
+        keep &= valid
+        previous = np.concatenate(([valid_before], valid[:-1]))
+        clears = t_ns[~valid & previous]
+    if not keep.all():
+        t_ns, values = t_ns[keep], values[keep]
+    return [Series(path, t_ns, values, name, color, width, clears)] if len(t_ns) else []
+
+
+def _valid(group: Group) -> np.ndarray | None:
+    """The group's ``valid`` column as booleans (a null is not valid), or None without one."""
+    if VALID not in group.frame.columns:
+        return None
+    return group.frame.get_column(VALID).cast(pl.Boolean).fill_null(False).to_numpy()
 
 
 def _parameter_series(
-    estimates: Groups, truth: Groups, colors: Mapping[str, tuple[int, int, int]]
+    estimates: Groups,
+    truth: Groups,
+    colors: Mapping[str, tuple[int, int, int]],
+    last_valid: dict[tuple[str, ...], bool],
 ) -> list[Series]:
-    """``/params/<parameter>/<wheelset>/<estimator>`` and ``…/truth``."""
+    """``/params/<parameter>/<wheelset>/<estimator>`` (the valid estimates only, when the
+    estimates say which are), ``…/truth`` and ``/params/valid/<wheelset>/<estimator>``.
+    ``last_valid`` holds, per (wheelset, estimator), whether the last estimate of the window
+    before was valid; it is updated."""
     out = []
-    for (wheelset, estimator), group in estimates.items():
+    for key, group in estimates.items():
+        wheelset, estimator = key
+        valid = _valid(group)
+        before = last_valid.get(key, False)
+        if valid is not None and valid.size:
+            last_valid[key] = bool(valid[-1])
         for p in PARAMETERS:
             path = _path("params", p.key, wheelset, estimator)
-            out += _series(path, group, p.estimate, estimator, colors[estimator], LINE_WIDTH)
+            color = colors[estimator]
+            out += _series(path, group, p.estimate, estimator, color, LINE_WIDTH, valid, before)
+        if valid is not None:
+            path = _path("params", VALID, wheelset, estimator)
+            out += _series(path, group, VALID, estimator, colors[estimator], LINE_WIDTH)
     for (wheelset,), group in truth.items():
         for p in PARAMETERS:
             if p.truth in group.frame.columns:
@@ -765,6 +811,14 @@ def _send_slice(
                 columns=[_scalars(s.values[k:m], offsets)],
                 strict=strict,
             )
+        i, j = _bounds(s.clears, lo_ns, hi_ns)
+        if i < j:
+            rec.send_columns(
+                s.path,
+                indexes=[_sim_time(s.clears[i:j], t0_ns)],
+                columns=rr.Clear.columns(is_recursive=np.zeros(j - i, dtype=bool)),
+                strict=strict,
+            )
     i, j = _bounds(events.t_ns, lo_ns, hi_ns)
     if i < j:
         rec.send_columns(
@@ -810,14 +864,17 @@ def _plot(origin: str, name: str, contents: Sequence[str] | None = None) -> rrb.
     )
 
 
-def _blueprint(wheelsets: Sequence[str], signals: Sequence[str], *, follow: bool) -> rrb.Blueprint:
+def _blueprint(
+    wheelsets: Sequence[str], signals: Sequence[str], *, follow: bool, valid: bool
+) -> rrb.Blueprint:
     """The whole layout.
 
     Left, in tabs: "Parameters" (f_wheel and conicity, one row each, one plot per wheelset with
-    truth and every estimator), "Creep f11 / f22" (the same for f11, f22), "Sensors" (one plot
-    per channel, all wheelsets), "Control" (recorded vs implied torque, then gain norm, one plot
-    per wheelset). Right: the event log above the run's metadata document. Below: the time
-    panel on ``sim_time``, following the newest data when ``follow`` (paced sending).
+    truth and every estimator, and, with ``valid``, a thin row of the estimators' ``valid``
+    flags), "Creep f11 / f22" (the same for f11, f22), "Sensors" (one plot per channel, all
+    wheelsets), "Control" (recorded vs implied torque, then gain norm, one plot per wheelset).
+    Right: the event log above the run's metadata document. Below: the time panel on
+    ``sim_time``, following the newest data when ``follow`` (paced sending).
     """
 
     def parameter_rows(*keys: str) -> list[rrb.Horizontal]:
@@ -838,8 +895,15 @@ def _blueprint(wheelsets: Sequence[str], signals: Sequence[str], *, follow: bool
         _plot("/sensors", SENSOR_SIGNALS[s], [_path("sensors", w, s) for w in wheelsets])
         for s in signals
     ]
+    rows = parameter_rows("f_wheel", "conicity")
+    if valid:
+        rows.append(
+            rrb.Horizontal(
+                *[_plot(_path("params", VALID, w), f"estimate valid (1) — {w}") for w in wheelsets]
+            )
+        )
     tabs = rrb.Tabs(
-        rrb.Vertical(*parameter_rows("f_wheel", "conicity"), name="Parameters"),
+        rrb.Vertical(*rows, name="Parameters", row_shares=[3, 3, 1][: len(rows)]),
         rrb.Vertical(*parameter_rows("f11", "f22"), name="Creep f11 / f22"),
         rrb.Grid(*sensors, name="Sensors"),
         rrb.Vertical(

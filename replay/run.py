@@ -13,11 +13,11 @@ from typing import Any
 import polars as pl
 
 from estimators import registry
+from estimators.structured import REQUIRED_BODY_SIGNALS, REQUIRED_SIGNALS
 from railsim.recording import (
     LogSource,
     LogTruncatedWarning,
     OpenLog,
-    log_time_span,
     read_attachments,
 )
 from railsim.topics import SENSOR_SIGNALS, field_of
@@ -29,9 +29,17 @@ from replay.engine import (
     replay_streams,
 )
 from replay.reader import Source, Streams, iter_streams, read_streams
+from replay.vehicle import flatten, resolve
 
 #: Sensor signal -> its column in the tables and plots (the field it is recorded in).
 SENSOR_COLUMNS = {signal: field_of(signal) for signal in SENSOR_SIGNALS}
+#: The paper's estimators: replayed by default whatever the log holds (they read ψ̇ and u).
+PAPER_ESTIMATORS = ("lse", "lae", "lae-vff")
+#: Replayed by default too when the log has every state they read: the best structured
+#: estimator (docs/structured.md) and the EKF.
+STATE_ESTIMATORS = ("structured-vff-fast", "ekf")
+#: Key of the estimates table's (parquet) metadata that holds what the replay assumed.
+TABLE_METADATA_KEY = "railsim.replay"
 
 
 @dataclass(frozen=True)
@@ -56,10 +64,30 @@ def log_config(path: LogSource) -> dict | None:
         return None
 
 
+def default_estimators(streams: Streams) -> tuple[tuple[str, ...], str]:
+    """The estimators a replay runs when none is named, and one line saying why: the paper's
+    three always, :data:`STATE_ESTIMATORS` when every wheelset (and, for Model 2, the body)
+    has the states they read."""
+    needed = [f"{ws}.{s}" for ws in streams.wheelsets for s in REQUIRED_SIGNALS]
+    if len(streams.wheelsets) > 1:
+        needed += [f"body.{s}" for s in REQUIRED_BODY_SIGNALS]
+    missing = [key for key in needed if not streams.has(key)]
+    if not missing:
+        return PAPER_ESTIMATORS + STATE_ESTIMATORS, (
+            f"estimators (default): the paper's {', '.join(PAPER_ESTIMATORS)}, and "
+            f"{', '.join(STATE_ESTIMATORS)} as the log has the states they read"
+        )
+    return PAPER_ESTIMATORS, (
+        f"estimators (default): the paper's {', '.join(PAPER_ESTIMATORS)}; "
+        f"{', '.join(STATE_ESTIMATORS)} left out: the log has no {', '.join(missing)} "
+        "(map them with --map, or name estimators with --estimator)"
+    )
+
+
 def replay_log(
     path: str | os.PathLike,
     *,
-    estimators: Sequence[str] = ("lse", "lae", "lae-vff"),
+    estimators: Sequence[str] | None = None,
     mapping: Mapping[str, Source] | None = None,
     start_s: float | None = None,
     end_s: float | None = None,
@@ -67,49 +95,96 @@ def replay_log(
     outputs: Outputs = Outputs(),
     progress: Callable[[int, int], None] | None = None,
     window_s: float | None = None,
+    time_source: str = "log",
+    resample_hz: float | None = None,
+    vehicle: Mapping[str, float] | None = None,
 ) -> ReplayResult:
     """Replay a log through the named estimators and write the outputs.
 
     The vehicle parameters and the re-design rate come from the log's configuration when it
-    has one (a simulated run), otherwise the defaults (a field log); ``redesign_hz`` overrides.
+    has one (a simulated run), otherwise the defaults (a field log, with a ``warning`` event
+    naming the defaults used); ``vehicle`` replaces keys of either
+    (:mod:`replay.vehicle`: ``{"vehicle.wheelset.mass_kg": 1300.0}``), ``redesign_hz`` the
+    re-design rate. Without ``estimators``, :func:`default_estimators` chooses, and a
+    ``note`` event says which.
 
     With ``window_s`` the log is streamed: read, replayed and written ``window_s`` seconds at
     a time (:func:`replay.reader.iter_streams`, :class:`replay.engine.Replayer`), so memory
     stays flat whatever the log's length; the result then holds no table (it is in the
     outputs), and the parquet table's rows come window by window (estimator, wheelset, time
     within each). The numbers are those of the in-memory replay. The outputs appear only once
-    complete: the table is written to a temporary file renamed at the end.
+    complete: the table is written to a temporary file renamed at the end. The table's
+    parquet metadata ``railsim.replay`` (JSON) records the vehicle, the estimators, the time
+    source and the resample rate used.
 
     Raises
     ------
     ValueError : an unknown estimator (the message lists the registered ones), a missing
-        channel or a bad topic map (see :func:`replay.reader.read_streams`).
+        channel or a bad topic map (see :func:`replay.reader.read_streams`), a bad vehicle
+        key or value (:class:`replay.vehicle.VehicleInputError`).
     """
-    for name in estimators:
+    for name in estimators or ():
         registry.resolve(name)
+    given = dict(vehicle or {})
 
     with OpenLog(path) as log:  # opened once for everything the replay reads
 
-        def settings() -> ReplaySettings:
+        def settings(first: Streams) -> tuple[ReplaySettings, list[dict[str, Any]], dict]:
             # after the first read, so that damage in the samples is named by the sample reader
             from_log = estimator_settings_from_log(log_config(log))
+            chosen, source, defaulted = resolve(from_log.pop("vehicle", None), given)
             if redesign_hz is not None:
                 from_log["redesign_hz"] = redesign_hz
-            return ReplaySettings(estimators=tuple(estimators), **from_log)
+            notes: list[dict[str, Any]] = []
+            names = tuple(estimators) if estimators else None
+            if names is None:
+                names, why = default_estimators(first)
+                notes.append(_event(first, "note", why))
+            if defaulted:
+                values = ", ".join(f"{k}={v:g}" for k, v in defaulted.items())
+                notes.append(
+                    _event(
+                        first,
+                        "warning",
+                        f"{log.path} has no vehicle description (no config.json): replaying "
+                        f"with the default {values}; give --vehicle FILE.toml or --param "
+                        "KEY=VALUE",
+                    )
+                )
+            record = {
+                "vehicle": flatten(chosen),
+                "vehicle_source": source,
+                "estimators": list(names),
+                "time_source": time_source,
+                "resample_hz": resample_hz,
+                "sample_rate_hz": first.sample_rate_hz,
+            }
+            replay = ReplaySettings(estimators=names, vehicle=chosen, **from_log)
+            return replay, notes, {TABLE_METADATA_KEY: json.dumps(record)}
 
+        read = {"mapping": mapping, "start_s": start_s, "end_s": end_s}
+        read |= {"time_source": time_source, "resample_hz": resample_hz}
         if window_s is not None:
-            windows = iter_streams(
-                log, mapping=mapping, start_s=start_s, end_s=end_s, window_s=window_s
-            )
+            windows = iter_streams(log, window_s=window_s, **read)
             first = next(windows)
-            return _replay_windows(log, settings(), first, windows, end_s, outputs, progress)
-        streams = read_streams(log, mapping=mapping, start_s=start_s, end_s=end_s)
-        result = replay_streams(streams, settings(), progress=progress)
+            replay, notes, metadata = settings(first)
+            result = _replay_windows(log, replay, first, windows, outputs, progress, metadata)
+            result.events[:0] = notes
+            return result
+        streams = read_streams(log, **read)
+        replay, notes, metadata = settings(streams)
+        result = replay_streams(streams, replay, progress=progress)
+        result.events[:0] = notes
         if outputs.table is not None:
-            result.table.write_parquet(outputs.table)
+            result.table.write_parquet(outputs.table, metadata=metadata)
         if outputs.rrd is not None or outputs.spawn or outputs.connect:
             write_rerun(log, result, outputs)
         return result
+
+
+def _event(streams: Streams, kind: str, message: str) -> dict[str, Any]:
+    """An event of the replay at its first sample (not tied to a wheelset or estimator)."""
+    return {"t_ns": int(streams.t_ns[0]), "kind": kind, "wheelset": None, "message": message}
 
 
 def _replay_windows(
@@ -117,14 +192,14 @@ def _replay_windows(
     settings: ReplaySettings,
     first: Streams,
     windows: Iterator[Streams],
-    end_s: float | None,
     outputs: Outputs,
     progress: Callable[[int, int], None] | None,
+    metadata: Mapping[str, str],
 ) -> ReplayResult:
     import pyarrow.parquet as pq
 
     replayer = Replayer(settings, first.wheelsets, first.sample_rate_hz)
-    total = _expected_samples(log, first, end_s) * len(settings.estimators)
+    total = first.total_samples * len(settings.estimators)
     partial = None if outputs.table is None else f"{os.fspath(outputs.table)}.partial"
     parquet = None
     rerun = None
@@ -148,7 +223,7 @@ def _replay_windows(
                     # write than pyarrow's default, the numbers unchanged
                     parquet = pq.ParquetWriter(
                         partial,
-                        arrow.schema,
+                        arrow.schema.with_metadata(dict(metadata)),
                         compression="zstd",
                         use_dictionary=["wheelset", "estimator"],
                     )
@@ -191,17 +266,6 @@ def _replay_windows(
     )
 
 
-def _expected_samples(log: OpenLog, first: Streams, end_s: float | None) -> int:
-    """Samples a streamed replay will see, from the log's time span (for the progress bar)."""
-    t_first, t_last = log_time_span(log)
-    lo = first.t_ns[0]
-    hi = t_last if t_last is not None else first.t_ns[-1]
-    if end_s is not None:
-        hi = min(hi, first.t0_ns + int(round(end_s * 1e9)))
-    span = max(0, hi - lo) * 1e-9
-    return max(len(first.t_ns), int(round(span * first.sample_rate_hz)) + 1)
-
-
 def sensors_frame(result: ReplayResult | Streams) -> pl.DataFrame:
     """The sensor signals of a replay (or of one window's streams), one row per (t, wheelset)."""
     s = result if isinstance(result, Streams) else result.streams
@@ -238,6 +302,7 @@ def _rerun_writer(log: OpenLog, first: Streams, estimators: Sequence[str], outpu
         spawn=outputs.spawn,
         connect=outputs.connect,
         realtime=outputs.realtime,
+        valid=True,
     )
 
 
@@ -249,7 +314,7 @@ def _send_window(rerun, window: Streams | None, table: pl.DataFrame | None, even
         rerun.send(None, None, None, events)
         return
     rerun.send(
-        table.select(*ESTIMATE_COLUMNS, "implied_torque_N_m"),
+        table.select(*ESTIMATE_COLUMNS, "implied_torque_N_m", "valid"),
         _truth_frame(table),
         sensors_frame(window),
         events,
@@ -262,7 +327,7 @@ def write_rerun(log: OpenLog, result: ReplayResult, outputs: Outputs) -> None:
 
     table = result.table
     truth = _truth_frame(table)
-    estimates = table.select(*ESTIMATE_COLUMNS, "implied_torque_N_m")
+    estimates = table.select(*ESTIMATE_COLUMNS, "implied_torque_N_m", "valid")
     recorded = log.events()
     sources = RerunSources(
         run_name=os.path.splitext(os.path.basename(log.path))[0],

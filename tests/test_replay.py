@@ -196,12 +196,14 @@ def test_rrd_written_by_replay_verifies_and_holds_the_entities(tmp_path, self_tu
 
     rows: Counter = Counter()
     for chunk in RrdReader(rrd).stream():
-        if not chunk.is_static:
+        if not chunk.is_static and "Scalars:scalars" in chunk.to_record_batch().schema.names:
             rows[chunk.entity_path] += chunk.num_rows
+    table = pl.read_parquet(tmp_path / "e.parquet")
     for ws in ("front", "rear"):
-        est_paths = [p for p in rows if ws in p and "lae-vff" in p and "f_wheel" in p]
-        assert est_paths, sorted(rows)
-        assert all(rows[p] == 1200 for p in est_paths)
+        mine = table.filter((pl.col("wheelset") == ws) & (pl.col("estimator") == "lae-vff"))
+        # every estimate has its valid flag; the estimates drawn are the valid ones
+        assert rows[f"/params/valid/{ws}/lae-vff"] == mine.height == 1200
+        assert rows[f"/params/f_wheel/{ws}/lae-vff"] == mine["valid"].sum()
 
 
 @pytest.mark.parametrize(
@@ -238,7 +240,8 @@ def test_a_structured_estimator_names_the_state_channels_a_field_log_lacks(tmp_p
     _json_log(log, truth=False)
     mapping = parse_map(["yaw_rate=/imu/data.angular_velocity.z", "torque=/actuator/front/torque"])
     out = replay_log(log, estimators=["lae-vff", "structured-vff-fast"], mapping=mapping)
-    (warning,) = out.warnings
+    vehicle, warning = out.warnings  # a field log: the default vehicle, and the channels
+    assert "no vehicle description" in vehicle
     assert "structured-vff-fast (front)" in warning and "lateral_velocity" in warning
     assert "yaw_angle" in warning and "--map" in warning
     rows = out.table.filter(pl.col("estimator") == "structured-vff-fast")
