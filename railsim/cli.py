@@ -308,9 +308,10 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from railsim.params import VehicleParams
     from replay.reader import ReplayInputError, parse_map
     from replay.run import Outputs, replay_log
-    from replay.vehicle import VehicleInputError, load_file, parse_params
+    from replay.vehicle import VehicleInputError, build, load_file, parse_params
 
     if args.out is None and args.rrd is None and not args.spawn and args.connect is None:
         raise UsageError("replay: give --out EST.parquet, --rrd OUT.rrd, --spawn or --connect URL")
@@ -325,6 +326,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     try:
         vehicle = load_file(args.vehicle) if args.vehicle else {}
         vehicle |= parse_params(args.param)
+        build(VehicleParams(), vehicle)  # each value checked before the log is read
     except VehicleInputError as exc:
         raise UsageError(str(exc)) from None
     realtime = None

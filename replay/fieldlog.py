@@ -35,6 +35,7 @@ import numpy as np
 import polars as pl
 
 from railsim.recording import Recorder
+from railsim.recording.timing import clock_step_ns
 from railsim.topics import (
     BODY,
     BODY_SIGNALS,
@@ -93,8 +94,9 @@ def _line(row: int, skip_rows: int) -> int:
     return row + 2 + skip_rows
 
 
-def read_table(csv: str | os.PathLike, skip_rows: int) -> pl.DataFrame:
-    """The CSV file as a table of strings and numbers; refuses what is not a text table."""
+def read_table(csv: str | os.PathLike, skip_rows: int, time_column: str) -> pl.DataFrame:
+    """The CSV file as a table of strings and numbers, the time column as text (to be read
+    digit by digit); refuses what is not a text table."""
     where = os.fspath(csv)
     try:
         with open(csv, "rb") as f:
@@ -112,7 +114,12 @@ def read_table(csv: str | os.PathLike, skip_rows: int) -> pl.DataFrame:
                 f"{where}: not a UTF-8 text CSV file (byte {exc.start} is 0x{head[exc.start]:02x})"
             ) from None
     try:
-        return pl.read_csv(csv, infer_schema_length=10000, skip_rows_after_header=skip_rows)
+        return pl.read_csv(
+            csv,
+            infer_schema_length=10000,
+            skip_rows_after_header=skip_rows,
+            schema_overrides={time_column: pl.String},
+        )
     except (pl.exceptions.PolarsError, OSError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ReplayInputError(f"{where}: cannot read as CSV ({first[:200]})") from None
@@ -324,7 +331,7 @@ def import_csv(
     where = os.fspath(csv)
     if isinstance(skip_rows, bool) or not isinstance(skip_rows, int) or skip_rows < 0:
         raise ReplayInputError(f"--skip-rows must be a whole number >= 0, got {skip_rows!r}")
-    table = read_table(csv, skip_rows)
+    table = read_table(csv, skip_rows, time_column)
     if time_column not in table.columns:
         raise ReplayInputError(
             f"{where}: no time column {time_column!r} (columns: {', '.join(table.columns)}); "
@@ -367,11 +374,12 @@ def import_csv(
     if resample_hz is not None:
         clock = even_clock(t_ns, resample_hz, f"{where}: {time_column}", int(t_ns[0]))
     held = {mapping[k] for k in mapping if k.split(".", 1)[1] in HELD_SIGNALS}
+    slack = int(clock_step_ns(t_ns) // 2) if t_ns.size > 1 else 0
 
     def col(name: str) -> np.ndarray:
         if resample_hz is None:
             return values[name]
-        return resample(clock, t_ns, values[name], hold=name in held)
+        return resample(clock, t_ns, values[name], hold=name in held, slack_ns=slack)
 
     counts: dict[str, int] = {}
     metadata = {

@@ -42,12 +42,16 @@ estimators skip NaN samples.
 
 Resampling
 ----------
-With ``resample_hz`` the clock is ``t_first + round(j · 1e9 / resample_hz)`` ns, from the first
-to the last recorded clock sample: the state signals (yaw rate, lateral displacement and
-velocity, yaw angle, the body's) are interpolated linearly between their two neighbouring
-samples (NaN before the first and after the last), the torque and the truth are held (the
-latest value at or before, as the actuator holds its torque between updates). A rate at or
-below 0, or above the recorded clock's (beyond :data:`RATE_SLACK`, for clock drift), is
+With ``resample_hz`` the clock is ``t_start + round(j · 1e9 / resample_hz)`` ns, from the
+first to the last recorded clock sample, ``t_start`` the least-squares line's time of the first
+sample (the first sample's own for an even clock): where only the stamps scatter about the
+sampling instants, the even clock falls on the instants, not on the first stamp's error. The
+state signals (yaw rate, lateral displacement and velocity, yaw angle, the body's) are
+interpolated linearly between their two neighbouring samples (NaN before the first and after
+the last); the torque and the truth are held, as the actuator holds its torque between
+updates: the latest sample stamped at or before the clock time plus half the recorded clock's
+step (a stamp late or early by less than that does not move a torque to another step). A rate
+at or below 0, or above the recorded clock's (beyond :data:`RATE_SLACK`, for clock drift), is
 refused — resampling would invent samples — and so is a clock with a gap (a step more than
 :data:`GAP_FACTOR` times its step): resampling does not fill gaps.
 
@@ -71,7 +75,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from railsim.recording import LogSource, OpenLog, TopicData, concatenate_batches
+from railsim.recording import LogError, LogSource, OpenLog, TopicData, concatenate_batches
 from railsim.recording.decoders import check_time_source
 from railsim.recording.reader import (
     LATENESS_NS,
@@ -237,6 +241,7 @@ class _Plan:
     fs: float
     resampled: bool
     time_source: str
+    hold_slack_ns: int  # half the recorded clock's step (resampling's hold)
 
 
 def _plan(
@@ -251,14 +256,19 @@ def _plan(
     log.warn_if_truncated()
     if not topics or log.start_ns is None:
         raise ReplayInputError(f"{path}: the log holds no samples")
-    sources = default_sources(topics)
     for key, src in (mapping or {}).items():
         if src.topic not in topics:
             raise ReplayInputError(
                 f"--map {key}={src.topic}: no topic {src.topic!r} in {path} "
                 f"(topics: {', '.join(sorted(topics))})"
             )
-        sources[key] = src
+    defaults = {k: v for k, v in default_sources(topics).items() if k not in (mapping or {})}
+    _, decoders = select_topics(
+        log, sorted({src.topic for src in (*defaults.values(), *(mapping or {}).values())})
+    )
+    # a topic of the project's name whose schema lacks the project's field is someone else's
+    sources = {k: v for k, v in defaults.items() if _has_field(v, decoders)}
+    sources |= dict(mapping or {})
     for signal in REQUIRED_SIGNALS:
         if f"front.{signal}" not in sources:
             raise ReplayInputError(
@@ -270,7 +280,8 @@ def _plan(
     wheelsets = (
         ("front", "rear") if all(f"rear.{s}" in sources for s in REQUIRED_SIGNALS) else ("front",)
     )
-    _, decoders = select_topics(log, sorted({src.topic for src in sources.values()}))
+    used = {src.topic for src in sources.values()}
+    decoders = {cid: d for cid, d in decoders.items() if d.topic in used}
     sources = {key: _checked_field(key, src, decoders) for key, src in sources.items()}
     wanted: dict[str, set[str] | None] = {}
     for src in sources.values():
@@ -286,7 +297,8 @@ def _plan(
     end_ns = None if end_s is None else t0 + int(round(end_s * 1e9))
     lo = 0 if start_ns is None else int(np.searchsorted(every, start_ns, side="left"))
     hi = every.size if end_ns is None else int(np.searchsorted(every, end_ns, side="left"))
-    clock, fs = _clock(every[lo:hi], log, clock_src.topic, t0, time_source, resample_hz, decoders)
+    recorded = every[lo:hi]
+    clock, fs = _clock(recorded, log, clock_src.topic, t0, time_source, resample_hz, decoders)
     return _Plan(
         sources=sources,
         wheelsets=wheelsets,
@@ -299,7 +311,14 @@ def _plan(
         fs=fs,
         resampled=resample_hz is not None,
         time_source=time_source,
+        hold_slack_ns=int(clock_step_ns(recorded) // 2),
     )
+
+
+def _has_field(src: Source, decoders: Mapping[int, object]) -> bool:
+    """Whether the channel of ``src`` may have its field: yes unless its schema says no."""
+    fields = {f for d in decoders.values() if d.topic == src.topic for f in d.fields}
+    return not fields or src.field in fields
 
 
 def _checked_field(key: str, src: Source, decoders: Mapping[int, object]) -> Source:
@@ -384,8 +403,7 @@ def _clock(
     if off.size:
         k = off[0]
         options = "--resample HZ interpolates it onto an even clock"
-        stamped = any(getattr(d, "stamped", False) for d in decoders.values() if d.topic == topic)
-        if time_source != "header" and stamped:
+        if time_source != "header" and _offers_stamps(log, decoders, topic):
             options = (
                 "--time-source header takes the sample times the messages carry, "
                 "--resample HZ interpolates onto an even clock"
@@ -398,6 +416,23 @@ def _clock(
     return t_ns, rate
 
 
+def _offers_stamps(log: OpenLog, decoders: Mapping[int, object], topic: str) -> bool:
+    """Whether the messages of ``topic`` carry their own time stamp (a JSON channel's first
+    chunk is read to know)."""
+    mine = {cid: d for cid, d in decoders.items() if d.topic == topic}
+    if any(d.stamped for d in mine.values()):
+        return True
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            first = batches(log, mine, None, None, Timing(), time_source="header", wanted={})
+            next(first, None)
+            first.close()
+        except LogError:
+            return False
+    return any(d.stamped for d in mine.values())
+
+
 def even_clock(t_ns: np.ndarray, resample_hz: float, what: str, t0: int) -> np.ndarray:
     """The even clock at ``resample_hz`` from the first to the last of the recorded clock
     samples ``t_ns`` (sorted, strictly increasing), ``t_first + round(j · 1e9 / hz)`` ns.
@@ -407,6 +442,12 @@ def even_clock(t_ns: np.ndarray, resample_hz: float, what: str, t0: int) -> np.n
     ReplayInputError : a rate at or below 0 or above the recorded clock's (beyond
         :data:`RATE_SLACK`), or a gap in the recorded clock (a step over :data:`GAP_FACTOR`
         clock steps); ``what`` names the clock, ``t0`` is the origin of the times named.
+
+    Notes
+    -----
+    The clock starts on the least-squares line through the recorded times at the first sample
+    (``t_first`` itself for an even clock, to the nanosecond), so that it falls on the sampling
+    instants when only the stamps scatter (jitter, receive latency).
     """
     if not (math.isfinite(resample_hz) and resample_hz > 0):
         raise ReplayInputError(f"--resample must be a positive rate in Hz, got {resample_hz!r}")
@@ -426,14 +467,25 @@ def even_clock(t_ns: np.ndarray, resample_hz: float, what: str, t0: int) -> np.n
             f"--resample {resample_hz:g}: above the rate of the clock {what}, {rate:.3f} Hz; "
             f"resampling would invent samples (give at most {rate:.3f})"
         )
-    n = int(math.floor((t_ns[-1] - t_ns[0]) * resample_hz / 1e9 + 1e-9)) + 1
-    return t_ns[0] + np.round(np.arange(n) * (1e9 / resample_hz)).astype(np.int64)
+    # the phase of the least-squares line (its value at the first sample): stamps that scatter
+    # about the true sampling instants put the clock on them, not on the first stamp's error
+    k = np.arange(t_ns.size, dtype=np.float64)
+    rel = (t_ns - t_ns[0]).astype(np.float64)
+    phase = int(round(float(np.mean(rel) - step * np.mean(k))))
+    start = int(t_ns[0]) + phase
+    n = int(math.floor((int(t_ns[-1]) - start) * resample_hz / 1e9 + 1e-9)) + 1
+    return start + np.round(np.arange(n) * (1e9 / resample_hz)).astype(np.int64)
 
 
-def resample(clock: np.ndarray, t: np.ndarray, values: np.ndarray, *, hold: bool) -> np.ndarray:
-    """``values`` sampled at ``t`` (sorted), on ``clock``: held (the latest value at or before
-    each clock time, NaN before the first) or interpolated (module notes, Resampling)."""
-    return _hold_onto(clock, t, values) if hold else _interpolate(clock, t, values)
+def resample(
+    clock: np.ndarray, t: np.ndarray, values: np.ndarray, *, hold: bool, slack_ns: int = 0
+) -> np.ndarray:
+    """``values`` sampled at ``t`` (sorted), on ``clock``: interpolated, or held (module notes,
+    Resampling): the latest value stamped at or before each clock time plus ``slack_ns``, NaN
+    before the first."""
+    if not hold:
+        return _interpolate(clock, t, values)
+    return _hold_onto(clock + slack_ns if slack_ns else clock, t, values)
 
 
 def read_streams(
@@ -565,8 +617,13 @@ class _WindowState:
             data[topic] = TopicData(
                 topic, whole.t_ns[:n], {k: v[:n] for k, v in whole.columns.items()}
             )
+            # what resampling looks at past the edge: the next sample (to interpolate
+            # towards), and those a hold's slack reaches
+            reach = n + 1
+            if edge is not None and plan.resampled:
+                reach = max(reach, int(np.searchsorted(whole.t_ns, edge + plan.hold_slack_ns)))
             peeks[topic] = TopicData(
-                topic, whole.t_ns[n : n + 1], {k: v[n : n + 1] for k, v in whole.columns.items()}
+                topic, whole.t_ns[n:reach], {k: v[n:reach] for k, v in whole.columns.items()}
             )
             buffers[topic] = (
                 [(whole.t_ns[n:], {k: v[n:] for k, v in whole.columns.items()})]
@@ -586,10 +643,11 @@ class _WindowState:
                         np.concatenate((before[1], values)),
                     )
                 hold = not plan.resampled or key.split(".", 1)[1] in HELD_SIGNALS
-                if not hold:  # the next sample after the window, to interpolate towards
+                if plan.resampled:
                     after = _column(peeks, plan.sources[key], key)
                     ts, values = np.concatenate((ts, after[0])), np.concatenate((values, after[1]))
-                signals[key] = resample(clock, ts, values, hold=hold)
+                slack = plan.hold_slack_ns if plan.resampled else 0
+                signals[key] = resample(clock, ts, values, hold=hold, slack_ns=slack)
         for key, (ts, values) in columns.items():
             if ts.size:
                 self.carry[key] = (ts[-1:].copy(), values[-1:].copy())

@@ -123,9 +123,9 @@ def mapping(run: Run) -> list[str]:
         key = "" if ws == "front" else f"{ws}."
         out += [f"{key}yaw_rate=/{ws}/imu.angular_velocity.z", f"{key}torque=/{ws}/wrench"]
         out[-1] += ".wrench.torque.z"
-        out += [f"{key}{name}=/{ws}/states.{name}" for name in WHEELSET_STATES]
+        out += [f"{key}{name}=/{ws}/lateral.{name}" for name in WHEELSET_STATES]
     if "body" in run.states:
-        out += [f"body.{name}=/body/states.{name}" for name in BODY_STATE_NAMES]
+        out += [f"body.{name}=/body/lateral.{name}" for name in BODY_STATE_NAMES]
     return out
 
 
@@ -143,17 +143,18 @@ def _messages(run: Run) -> list[tuple[str, str, int, dict]]:
         for ws in run.wheelsets:
             out.append((f"/{ws}/imu", "imu", k, {"z": run.yaw_rate[ws][k]}))
             out.append((f"/{ws}/wrench", "wrench", k, {"z": run.torque[ws][k]}))
-            out.append((f"/{ws}/states", "states", k, {n: v[k] for n, v in run.states[ws].items()}))
+            states = {n: v[k] for n, v in run.states[ws].items()}
+            out.append((f"/{ws}/lateral", "states", k, states))
         if "body" in run.states:
             body = {n: v[k] for n, v in run.states["body"].items()}
-            out.append(("/body/states", "states", k, body))
+            out.append(("/body/lateral", "states", k, body))
     return out
 
 
 def _times(run: Run, log_time: Clock, stamp: Clock) -> tuple[dict, dict]:
     """Per topic, the log times and the stamps of its messages."""
-    topics = [f"/{ws}/{kind}" for ws in run.wheelsets for kind in ("imu", "wrench", "states")]
-    topics += ["/body/states"] if "body" in run.states else []
+    topics = [f"/{ws}/{kind}" for ws in run.wheelsets for kind in ("imu", "wrench", "lateral")]
+    topics += ["/body/lateral"] if "body" in run.states else []
     logs = {topic: np.asarray(log_time(run.t_ns), dtype=np.int64) for topic in topics}
     stamps = {topic: np.asarray(stamp(run.t_ns), dtype=np.int64) for topic in topics}
     return logs, stamps

@@ -501,3 +501,50 @@ def test_the_run_document_states_the_truth_the_windows_hold(tmp_path):
     (document,) = _seen(late)[1]["/run/metadata"]["TextDocument:text"]  # what the viewer shows
     assert "truth: yes" in document
     assert len(_column(_rows(late)[1]["/run/metadata"], "TextDocument:text")) == 2
+
+
+# --- valid estimates --------------------------------------------------------------------------
+
+
+def _with_validity(sources: RerunSources) -> tuple[RerunSources, np.ndarray]:
+    """``sources`` whose estimates are invalid on samples 0–49, 120–159 and 290–299 (every
+    wheelset and estimator), and that validity per sample index."""
+    valid = np.ones(N, bool)
+    valid[:50] = valid[120:160] = valid[290:] = False
+    k = ((sources.estimates["t_ns"] - T0_NS) // DT_NS).to_numpy()
+    estimates = sources.estimates.with_columns(valid=pl.Series(valid[k]))
+    return dataclasses.replace(sources, estimates=estimates), valid
+
+
+def _clears(path: Path) -> dict[str, list[int]]:
+    """Per entity, the sim_time (ns) of every Clear logged on it."""
+    out: dict[str, list[int]] = {}
+    for chunk in RrdReader(path).stream():
+        batch = chunk.to_record_batch()
+        if chunk.is_static or not any("Clear" in n for n in batch.schema.names):
+            continue
+        times = batch.column("sim_time").cast("int64").to_pylist()
+        out.setdefault(chunk.entity_path, []).extend(times)
+    return out
+
+
+def test_invalid_estimates_are_not_drawn_and_break_the_line(tmp_path):
+    sources, valid = _with_validity(_sources())
+    path = _write(tmp_path, sources)
+    rows, _ = _rows(path)
+    starts = [DT_NS * k for k in (120, 290)]  # where a valid stretch ends (not at the start)
+    clears = _clears(path)
+    for w in WHEELSETS:
+        for e in ESTIMATORS:
+            assert rows[_ep("params", "valid", w, e)] == N
+            for p in PARAMS:
+                entity = _ep("params", p, w, e)
+                assert rows[entity] == valid.sum() + len(starts)  # points, and the clears
+                assert sorted(clears[entity]) == starts
+            # the control plots draw the gain in force whatever the estimate
+            assert rows[_ep("control", w, "gain_norm", e)] == N
+    views = _views(path)
+    assert all(views[f"estimate valid (1) — {w}"][0] == "TimeSeries" for w in WHEELSETS)
+    # a window that starts invalid after a valid one still breaks the line
+    windowed = _write_windows(tmp_path / "windows.rrd", sources, (120, 200))
+    assert _clears(windowed) == clears
