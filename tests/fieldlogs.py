@@ -1,7 +1,8 @@
 """Field logs of a simulated run, written as field systems write them, by the official writer
-libraries: ROS 2 (``mcap-ros2-support``), protobuf (``mcap-protobuf-support``) and JSON
-(``mcap``), with a clock of one's choosing (receive-time log times, jittered or quantised
-stamps). Used by ``tests/test_fieldlog.py`` and the decoding benchmark."""
+libraries: ROS 2 (``mcap-ros2-support``), protobuf (``mcap-protobuf-support``), JSON
+(``mcap``) and ROS 1 (``mcap-ros1-support``), with a clock of one's choosing (receive-time log
+times, jittered or quantised stamps). Used by ``tests/test_fieldlog.py`` and the decoding
+benchmark."""
 
 from __future__ import annotations
 
@@ -295,6 +296,82 @@ def write_json(path: Path, run: Run, *, log_time: Clock = _same, stamp: Clock = 
                 publish_time=t,
                 data=json.dumps(body).encode(),
                 sequence=s,
+            )
+            sequence[topic] = s + 1
+        writer.finish()
+
+
+ROS1_HEADER = """================================================================================
+MSG: std_msgs/Header
+uint32 seq
+time stamp
+string frame_id
+"""
+ROS1_IMU = (
+    """Header header
+geometry_msgs/Quaternion orientation
+float64[9] orientation_covariance
+geometry_msgs/Vector3 angular_velocity
+float64[9] angular_velocity_covariance
+geometry_msgs/Vector3 linear_acceleration
+float64[9] linear_acceleration_covariance
+"""
+    + ROS1_HEADER
+    + """================================================================================
+MSG: geometry_msgs/Quaternion
+float64 x
+float64 y
+float64 z
+float64 w
+"""
+    + VECTOR3
+)
+ROS1_WRENCH = (
+    "Header header\ngeometry_msgs/Wrench wrench\n"
+    + ROS1_HEADER
+    + """================================================================================
+MSG: geometry_msgs/Wrench
+geometry_msgs/Vector3 force
+geometry_msgs/Vector3 torque
+"""
+    + VECTOR3
+)
+ROS1_STATES = "Header header\n" + "".join(f"float64 {n}\n" for n in BODY_STATE_NAMES) + ROS1_HEADER
+
+
+def write_ros1(path: Path, run: Run, *, log_time: Clock = _same, stamp: Clock = _same) -> None:
+    """The same messages in ROS 1 (``sensor_msgs/Imu``, ``geometry_msgs/WrenchStamped``, a
+    states message), by mcap-ros1-support's writer."""
+    from mcap_ros1.decoder import dynamic
+    from mcap_ros1.writer import Writer
+
+    kinds = {
+        "imu": dynamic.generate_dynamic("sensor_msgs/Imu", ROS1_IMU)["sensor_msgs/Imu"],
+        "wrench": dynamic.generate_dynamic("geometry_msgs/WrenchStamped", ROS1_WRENCH)[
+            "geometry_msgs/WrenchStamped"
+        ],
+        "states": dynamic.generate_dynamic("railsim_field/States", ROS1_STATES)[
+            "railsim_field/States"
+        ],
+    }
+    logs, stamps = _times(run, log_time, stamp)
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        sequence: dict[str, int] = {}
+        for topic, kind, k, values in _in_log_order(run, logs):
+            msg = kinds[kind]()
+            t = int(stamps[topic][k])
+            msg.header.stamp.secs, msg.header.stamp.nsecs = t // 10**9, t % 10**9
+            if kind == "imu":
+                msg.angular_velocity.z = float(values["z"])
+            elif kind == "wrench":
+                msg.wrench.torque.z = float(values["z"])
+            else:
+                for name, value in values.items():
+                    setattr(msg, name, float(value))
+            s = sequence.get(topic, 0)
+            writer.write_message(
+                topic, msg, log_time=int(logs[topic][k]), publish_time=t, sequence=s
             )
             sequence[topic] = s + 1
         writer.finish()

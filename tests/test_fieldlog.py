@@ -91,6 +91,7 @@ WRITERS = {
     "ros2": (F.write_ros2, F.mapping),
     "protobuf": (F.write_protobuf, F.protobuf_mapping),
     "json": (F.write_json, F.mapping),
+    "ros1": (F.write_ros1, F.mapping),
 }
 
 

@@ -2,10 +2,11 @@
 
 A log holds, per topic, batches of samples: one MCAP message per batch, encoded as
 :data:`MESSAGE_ENCODING` (an integer-nanosecond time column and float64 value columns, see
-:func:`encode_columns`), plus a JSON channel ``/events`` with one message per event. Plain
-one-sample-per-message JSON channels written by other tools are read too. The byte layout,
-topics, units and the crash behaviour are documented in ``docs/log-format.md``; the topics and
-fields are :mod:`railsim.topics`.
+:func:`encode_columns`), plus a JSON channel ``/events`` with one message per event. Field logs
+are read too, one sample per message: ROS 2 (``cdr``), protobuf and JSON, their sample time
+from the log time, the publish time or the message's own stamp. The byte layout, topics,
+units, encodings and the crash behaviour are documented in ``docs/log-format.md``; the topics
+and fields are :mod:`railsim.topics`.
 
 One job per module:
 
@@ -13,7 +14,10 @@ One job per module:
 - :mod:`~railsim.recording.writer`: :class:`Recorder`, a run written batch by batch;
 - :mod:`~railsim.recording.records`: the checked record layer (why it parses records itself:
   its docstring), every length, offset and CRC checked, truncated files salvaged;
-- :mod:`~railsim.recording.decoders`: payloads into columns, chosen by the channel encoding;
+- :mod:`~railsim.recording.blocks`: a chunk's messages as arrays (one compiled walk);
+- :mod:`~railsim.recording.decoders`: payloads into columns, chosen by the channel encoding,
+  with :mod:`~railsim.recording.ros2` (CDR, through byte layouts checked against the official
+  decoder) and :mod:`~railsim.recording.protobuf`;
 - :mod:`~railsim.recording.reader`: :class:`OpenLog` (a log opened once for everything a
   command reads), :func:`read_log`, :func:`iter_batches`, :func:`read_events`,
   :func:`read_metadata`, :func:`read_attachments`;

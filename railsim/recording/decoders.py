@@ -10,6 +10,8 @@ message encoding       schema encoding                      decoder
                                                             Ros2Decoder` (ROS 2), one sample each
 ``protobuf``           ``protobuf``                         :class:`~railsim.recording.protobuf.
                                                             ProtobufDecoder`, one sample each
+``ros1``               ``ros1msg``                          :class:`~railsim.recording.ros1.
+                                                            Ros1Decoder` (ROS 1), one sample each
 =====================  ===================================  =====================================
 
 A decoder takes the messages of its channel a chunk at a time (a
@@ -51,6 +53,7 @@ DECODED = {
     "json": "jsonschema",
     "cdr": "ros2msg",
     "protobuf": "protobuf",
+    "ros1": "ros1msg",
 }
 
 Batch = tuple[int, np.ndarray, dict[str, np.ndarray]]
@@ -366,4 +369,8 @@ def decoder_for(path: str, channel: Channel, schema: Schema | None) -> Decoder:
         from railsim.recording.protobuf import ProtobufDecoder
 
         return OneSampleDecoder(ProtobufDecoder(where, channel, schema), where)
+    if encoding == "ros1" and schema is not None and schema.encoding == "ros1msg":
+        from railsim.recording.ros1 import Ros1Decoder
+
+        return OneSampleDecoder(Ros1Decoder(where, channel, schema), where)
     raise LogError(_refusal(path, channel, schema))
