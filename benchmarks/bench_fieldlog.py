@@ -1,17 +1,19 @@
 """Measure reading field logs: decoded samples/s per encoding, and a one-hour ROS 2 replay.
 
-Run ``.venv/bin/python -m benchmarks.bench_fieldlog [--hour] [--smoke]``; it prints markdown
-tables that go into ``docs/log-format.md``. Two measurements:
+Run ``.venv/bin/python -m benchmarks.bench_fieldlog [--hour | --resampling] [--smoke]``; it
+prints markdown tables that go into ``docs/log-format.md`` and ``docs/replay.md``. Three
+measurements, one per run:
 
 1. one channel of ``sensor_msgs/msg/Imu`` (ROS 2, CDR), the same message in protobuf, in ROS 1
    and in JSON (nested objects), and the project's batched columns (0.1 s batches):
    ``read_log`` of the channel with every numeric field, against the official decoders of the
    mcap family (the ``DecoderFactory`` of ``mcap-ros2-support``, ``mcap-protobuf-support`` and
    ``mcap-ros1-support`` with ``make_reader``, the decoded messages only, no columns built);
-2. with ``--hour``: a one-hour Model 2 run at 300 Hz as a ROS 2 field log of ten topics
+2. ``--hour``: a one-hour Model 2 run at 300 Hz as a ROS 2 field log of ten topics
    (``Imu``, ``WrenchStamped`` and a states message per wheelset, the body's states, and three
    topics the replay does not read), ``railsim info`` and ``railsim replay`` of it end to end
-   (the paper's three estimators, parquet out), beside the replay of the native log.
+   (the paper's three estimators, parquet out), beside the replay of the native log;
+3. ``--resampling``: what ``--resample`` costs on damaged field clocks (``docs/replay.md``).
 
 The CDR payloads of the big logs are written from one template message per type encoded by
 ``mcap-ros2-support`` (its encoder is ~200 µs per message in Python: an hour of ten topics
@@ -360,27 +362,27 @@ def resample_errors(tmp: Path, duration_s: float) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_fieldlog")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes")
-    parser.add_argument("--hour", action="store_true", help="also the one-hour ROS 2 replay")
+    parser.add_argument("--hour", action="store_true", help="only the one-hour ROS 2 replay")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument(
         "--resampling", action="store_true", help="only the resampling errors (no timing)"
     )
     args = parser.parse_args(argv)
     n = 3_000 if args.smoke else 300_000
-    lines = [
+    print(
         f"Machine: {common.machine()}; load average {os.getloadavg()[0]:.2f} at the start; "
-        f"{', '.join(f'{k} {v}' for k, v in common.versions().items())}.",
-        "",
-    ]
+        f"{', '.join(f'{k} {v}' for k, v in common.versions().items())}.\n",
+        flush=True,
+    )
     with tempfile.TemporaryDirectory() as tmp:
         if args.resampling:
-            print("\n".join(resample_errors(Path(tmp), 2.0 if args.smoke else 20.0)))
-            return 0
-        lines += decode_rates(n, 1 if args.smoke else args.repeat, Path(tmp))
-        if args.hour:
-            lines += ["", *one_hour(Path(tmp), 10.0 if args.smoke else 3600.0)]
-    lines.append(f"\nLoad average at the end: {os.getloadavg()[0]:.2f}.")
+            lines = resample_errors(Path(tmp), 2.0 if args.smoke else 20.0)
+        elif args.hour:
+            lines = one_hour(Path(tmp), 10.0 if args.smoke else 3600.0)
+        else:
+            lines = decode_rates(n, 1 if args.smoke else args.repeat, Path(tmp))
     print("\n".join(lines))
+    print(f"\nLoad average at the end: {os.getloadavg()[0]:.2f}.")
     return 0
 
 

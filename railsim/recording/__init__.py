@@ -32,7 +32,12 @@ CRC the file carries is checked, and damage raises a one-line :class:`LogError` 
 byte offset.
 """
 
-from railsim.recording.errors import LogError, LogTimingWarning, LogTruncatedWarning
+from railsim.recording.errors import (
+    LogDecodeWarning,
+    LogError,
+    LogTimingWarning,
+    LogTruncatedWarning,
+)
 from railsim.recording.export import export_foxglove, export_table
 from railsim.recording.format import (
     COLUMNS_SCHEMA_ENCODING,
@@ -73,6 +78,7 @@ __all__ = [
     "MESSAGE_ENCODING",
     "PROFILE",
     "SCHEMA_VERSION",
+    "LogDecodeWarning",
     "LogError",
     "LogSource",
     "LogTimingWarning",

@@ -30,6 +30,8 @@ from railsim.recording.records import (
 
 MESSAGE_HEAD_SIZE = 2 + 4 + 8 + 8
 """A message record's body before its payload: channel id, sequence, log and publish time."""
+# the opcodes the walk tells apart, as plain ints for the compiled code
+_MESSAGE, _SCHEMA, _CHANNEL = int(Opcode.MESSAGE), int(Opcode.SCHEMA), int(Opcode.CHANNEL)
 _CUT_HEAD, _RUNS_PAST, _SHORT_MESSAGE = 1, 2, 3
 
 
@@ -43,39 +45,60 @@ def _uint(data: np.ndarray, at: int, width: int) -> np.uint64:
 
 
 @numba.njit(cache=True)
-def _walk(
-    data: np.ndarray,
-    opcodes: np.ndarray,
-    starts: np.ndarray,
-    lengths: np.ndarray,
-    heads: np.ndarray,
-):
-    """Record heads of ``data`` into the arrays (each at least len(data) // 9 + 1 long; for a
-    message, ``heads`` gets its channel id, sequence, log and publish time): (records, status,
-    position), status 0 or a problem code and the offending record's position."""
+def _count(data: np.ndarray):
+    """(records, messages, others, status, position) of the records of ``data``: status 0, or
+    a problem code and the offending record's position (the counts then stop there). Others
+    are the schema and channel records."""
     size = data.size
     pos = 0
-    k = 0
+    records = 0
+    messages = 0
+    others = 0
     while pos < size:
-        if pos + 9 > size:
-            return k, _CUT_HEAD, pos
+        if pos + RECORD_HEAD_SIZE > size:
+            return records, messages, others, _CUT_HEAD, pos
         length = _uint(data, pos + 1, 8)
-        if length > np.uint64(size - pos - 9):
-            return k, _RUNS_PAST, pos
-        opcodes[k] = data[pos]
-        starts[k] = pos
-        lengths[k] = np.int64(length)
-        if data[pos] == 5:
-            if lengths[k] < 22:  # a message head is 22 bytes
-                return k, _SHORT_MESSAGE, pos
-            body = pos + 9
-            heads[k, 0] = np.int64(_uint(data, body, 2))
-            heads[k, 1] = np.int64(_uint(data, body + 2, 4))
-            heads[k, 2] = np.int64(_uint(data, body + 6, 8))
-            heads[k, 3] = np.int64(_uint(data, body + 14, 8))
-        k += 1
-        pos += 9 + np.int64(length)
-    return k, 0, pos
+        if length > np.uint64(size - pos - RECORD_HEAD_SIZE):
+            return records, messages, others, _RUNS_PAST, pos
+        opcode = data[pos]
+        if opcode == _MESSAGE:
+            if length < np.uint64(MESSAGE_HEAD_SIZE):
+                return records, messages, others, _SHORT_MESSAGE, pos
+            messages += 1
+        elif opcode == _SCHEMA or opcode == _CHANNEL:
+            others += 1
+        records += 1
+        pos += RECORD_HEAD_SIZE + np.int64(length)
+    return records, messages, others, 0, pos
+
+
+@numba.njit(cache=True)
+def _walk(data: np.ndarray, heads: np.ndarray, other: np.ndarray) -> None:
+    """The records of ``data`` (checked by :func:`_count`): per message a row of ``heads``
+    (channel id, sequence, log time, publish time, payload offset, payload length), per
+    schema or channel record a row of ``other`` (opcode, body offset, body length)."""
+    size = data.size
+    pos = 0
+    m = 0
+    o = 0
+    while pos < size:
+        length = np.int64(_uint(data, pos + 1, 8))
+        opcode = data[pos]
+        body = pos + RECORD_HEAD_SIZE
+        if opcode == _MESSAGE:
+            heads[m, 0] = np.int64(_uint(data, body, 2))
+            heads[m, 1] = np.int64(_uint(data, body + 2, 4))
+            heads[m, 2] = np.int64(_uint(data, body + 6, 8))
+            heads[m, 3] = np.int64(_uint(data, body + 14, 8))
+            heads[m, 4] = body + MESSAGE_HEAD_SIZE
+            heads[m, 5] = length - MESSAGE_HEAD_SIZE
+            m += 1
+        elif opcode == _SCHEMA or opcode == _CHANNEL:
+            other[o, 0] = opcode
+            other[o, 1] = body
+            other[o, 2] = length
+            o += 1
+        pos = body + length
 
 
 @numba.njit(cache=True)
@@ -164,7 +187,8 @@ class ChunkTable:
         first appearance, each sorted by log time (stable: ties keep file order)."""
         ids = self.channel_id
         out = []
-        for cid in dict.fromkeys(ids.tolist()):
+        present, first = np.unique(ids, return_index=True)
+        for cid in present[np.argsort(first)].tolist():
             if wanted is not None and cid not in wanted:
                 continue
             rows = np.flatnonzero(ids == cid)
@@ -194,18 +218,13 @@ def chunk_table(chunk: Chunk, offset: int) -> ChunkTable:
     """
     data = decompress(chunk, offset)
     buf = np.frombuffer(data, dtype=np.uint8)
-    room = buf.size // RECORD_HEAD_SIZE + 1
-    opcodes = np.empty(room, np.uint8)
-    starts = np.empty(room, np.int64)
-    lengths = np.empty(room, np.int64)
-    heads = np.empty((room, 4), np.int64)
-    k, status, pos = _walk(buf, opcodes, starts, lengths, heads)
+    _, count, others, status, pos = _count(buf)
     size = buf.size
     if status == _CUT_HEAD:
         raise Damage(offset, f"chunk: record header cut at byte {pos} of {size}")
     if status == _RUNS_PAST:
         opcode = int(buf[pos])
-        length = int.from_bytes(data[pos + 1 : pos + 9], "little")
+        length = int.from_bytes(data[pos + 1 : pos + RECORD_HEAD_SIZE], "little")
         raise Damage(
             offset,
             f"chunk: {opcode_name(opcode)} record of {length} bytes at byte {pos} "
@@ -213,23 +232,19 @@ def chunk_table(chunk: Chunk, offset: int) -> ChunkTable:
         )
     if status == _SHORT_MESSAGE:
         raise Damage(offset, "malformed message record")
-    opcodes, starts, lengths = opcodes[:k], starts[:k], lengths[:k]
-    inner = np.flatnonzero((opcodes == Opcode.SCHEMA) | (opcodes == Opcode.CHANNEL))
-    others = [
-        decode_record(int(opcodes[j]), data[a : a + int(lengths[j])], offset)
-        for j, a in zip(inner.tolist(), (starts[inner] + RECORD_HEAD_SIZE).tolist(), strict=True)
-    ]
-    messages = opcodes == Opcode.MESSAGE
-    heads = heads[:k][messages]
+    heads = np.empty((count, 6), np.int64)
+    other = np.empty((others, 3), np.int64)
+    _walk(buf, heads, other)
+    columns = heads.T.copy()  # one contiguous row per column
     return ChunkTable(
         buf=buf,
-        channel_id=heads[:, 0].copy(),
-        offsets=starts[messages] + RECORD_HEAD_SIZE + MESSAGE_HEAD_SIZE,
-        lengths=lengths[messages] - MESSAGE_HEAD_SIZE,
-        log_time=heads[:, 2].copy(),
-        publish_time=heads[:, 3].copy(),
-        sequence=heads[:, 1].copy(),
-        others=others,
+        channel_id=columns[0],
+        offsets=columns[4],
+        lengths=columns[5],
+        log_time=columns[2],
+        publish_time=columns[3],
+        sequence=columns[1],
+        others=[decode_record(int(op), data[a : a + n], offset) for op, a, n in other.tolist()],
     )
 
 
