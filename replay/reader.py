@@ -31,7 +31,8 @@ not be the logger's).
 Clock
 -----
 The yaw-rate channel of the front wheelset is the clock. Its samples are read first, on their
-own: they must be strictly increasing, and the sample rate is that of the least-squares line
+own (the log times of a one-sample channel from the message indexes of an indexed file, checked
+against the messages by the main read): they must be strictly increasing, and the sample rate is that of the least-squares line
 through their times (:func:`railsim.recording.timing.sample_rate_hz`, the rate ``railsim info``
 shows), rounded to 1 mHz. Every step must be within 10 % of that line's step: a gap, a
 duplicate, a jittered, receive-time or millisecond-quantised stamp is refused with one line
@@ -76,7 +77,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from railsim.recording import LogError, LogSource, OpenLog, TopicData, concatenate_batches
-from railsim.recording.decoders import check_time_source
+from railsim.recording.decoders import ColumnsDecoder, check_time_source
 from railsim.recording.reader import (
     LATENESS_NS,
     batches,
@@ -242,6 +243,7 @@ class _Plan:
     resampled: bool
     time_source: str
     hold_slack_ns: int  # half the recorded clock's step (resampling's hold)
+    indexed: np.ndarray | None  # the recorded clock in range, when read from message indexes
 
 
 def _plan(
@@ -289,7 +291,7 @@ def _plan(
         if have is not None:
             wanted[src.topic] = None if src.field is None else have | {src.field}
     clock_src = sources["front.yaw_rate"]
-    every = _clock_times(log, decoders, clock_src.topic, time_source)
+    every, indexed = _clock_times(log, decoders, clock_src.topic, time_source)
     if every.size == 0:
         raise ReplayInputError(f"{path}: no sample of {clock_src.topic} in the log")
     t0 = int(log.start_ns) if time_source == "log" else int(every[0])
@@ -298,7 +300,15 @@ def _plan(
     lo = 0 if start_ns is None else int(np.searchsorted(every, start_ns, side="left"))
     hi = every.size if end_ns is None else int(np.searchsorted(every, end_ns, side="left"))
     recorded = every[lo:hi]
-    clock, fs = _clock(recorded, log, clock_src.topic, t0, time_source, resample_hz, decoders)
+    try:
+        clock, fs = _clock(recorded, log, clock_src.topic, t0, time_source, resample_hz, decoders)
+    except ReplayInputError:
+        # a clock refused on its indexes: refused on its messages, or the indexes are damaged
+        if indexed and not np.array_equal(
+            _clock_times(log, decoders, clock_src.topic, time_source, index=False)[0], every
+        ):
+            raise _damaged_index(log.path, clock_src.topic) from None
+        raise
     return _Plan(
         sources=sources,
         wheelsets=wheelsets,
@@ -312,6 +322,7 @@ def _plan(
         resampled=resample_hz is not None,
         time_source=time_source,
         hold_slack_ns=int(clock_step_ns(recorded) // 2),
+        indexed=recorded if indexed else None,
     )
 
 
@@ -356,10 +367,23 @@ def _checked_field(key: str, src: Source, decoders: Mapping[int, object]) -> Sou
 
 
 def _clock_times(
-    log: OpenLog, decoders: Mapping[int, object], topic: str, time_source: str
-) -> np.ndarray:
-    """Every sample time of the clock's topic, sorted (the clock's own read: no columns)."""
+    log: OpenLog,
+    decoders: Mapping[int, object],
+    topic: str,
+    time_source: str,
+    index: bool = True,
+) -> tuple[np.ndarray, bool]:
+    """Every sample time of the clock's topic, sorted (the clock's own read: no columns), and
+    whether they come from the message indexes: the log times of a one-sample channel of an
+    indexed file are read there, without decompressing a chunk (the main read checks them
+    against the messages)."""
     mine = {cid: d for cid, d in decoders.items() if d.topic == topic}
+    one_sample = not any(isinstance(d, ColumnsDecoder) for d in mine.values())
+    if index and time_source == "log" and one_sample:
+        log.attachments  # noqa: B018 - one scan of the top level, its CRC over the indexes too
+        indexed = log.index_times(mine)
+        if indexed is not None:
+            return np.sort(indexed, kind="stable"), True
     with warnings.catch_warnings():  # the main read gives the timing warnings
         warnings.simplefilter("ignore")
         parts = [
@@ -369,8 +393,8 @@ def _clock_times(
             )
         ]
     if not parts:
-        return np.empty(0, np.int64)
-    return np.sort(np.concatenate(parts).astype(np.int64), kind="stable")
+        return np.empty(0, np.int64), False
+    return np.sort(np.concatenate(parts).astype(np.int64), kind="stable"), False
 
 
 def _clock(
@@ -557,6 +581,8 @@ def _windows(log: OpenLog, plan: _Plan, window_ns: int | None) -> Iterator[Strea
     edge = None if window_ns is None else origin + window_ns
     timing = Timing()
     lead: int | None = None  # the most a batch's key (log time) ran ahead of its samples
+    clock_topic = plan.sources["front.yaw_rate"].topic
+    seen = [0, 0]  # clock samples read, and their sum (mod 2**64)
     for topic, key, t, columns in batches(
         log,
         plan.decoders,
@@ -577,7 +603,14 @@ def _windows(log: OpenLog, plan: _Plan, window_ns: int | None) -> Iterator[Strea
                 yield window
             edge += window_ns
         buffers[topic].append((np.asarray(t), {k: np.asarray(v) for k, v in columns.items()}))
+        if topic == clock_topic:
+            seen[0] += t.size
+            seen[1] = (seen[1] + _checksum(t)) % 2**64
     warn_timing(log, timing, gaps=False)
+    if plan.indexed is not None and (
+        seen[0] != plan.indexed.size or seen[1] != _checksum(plan.indexed)
+    ):
+        raise _damaged_index(log.path, clock_topic)
     while state.left:
         window = state.take(buffers, edge)
         if window is not None:
@@ -585,6 +618,18 @@ def _windows(log: OpenLog, plan: _Plan, window_ns: int | None) -> Iterator[Strea
         if edge is None:
             break
         edge += window_ns
+
+
+def _damaged_index(path: str, topic: str) -> LogError:
+    return LogError(
+        f"{path}: the message indexes of {topic} disagree with its messages: the file is "
+        "damaged; `railsim recover` writes it with new indexes"
+    )
+
+
+def _checksum(t_ns: np.ndarray) -> int:
+    """The sum of times modulo 2**64 (array sums wrap without a warning)."""
+    return int(np.sum(np.ascontiguousarray(t_ns).view(np.uint64), dtype=np.uint64))
 
 
 class _WindowState:

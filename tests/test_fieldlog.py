@@ -576,3 +576,27 @@ def test_no_numpy_warning_escapes_a_field_replay(ros2_log):
         warnings.simplefilter("error", RuntimeWarning)
         warnings.simplefilter("ignore", UserWarning)
         replay_log(path, estimators=["lse"], mapping=parse_map(entries))
+
+
+@pytest.mark.parametrize(
+    "byte,bit", [(3, 0x10), (0, 0x01)], ids=["clock refused", "clock passes, sum differs"]
+)
+def test_a_damaged_message_index_of_a_field_log_is_found(model2, tmp_path, byte, bit):
+    """The clock of a one-sample channel is read from the message indexes: a flipped bit there
+    is named, not replayed (mcap's writers leave the data section's CRC out by default)."""
+    from mcap.reader import make_reader
+
+    _, run, _ = model2
+    path = tmp_path / "ros2.mcap"
+    F.write_ros2(path, run)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    imu = next(c.id for c in summary.channels.values() if c.topic == "/front/imu")
+    offset = summary.chunk_indexes[0].message_index_offsets[imu]
+    blob = bytearray(path.read_bytes())
+    blob[offset + 9 + 6 + 16 + byte] ^= bit  # the second entry's log time
+    path.write_bytes(bytes(blob))
+    proc = run_cli("replay", str(path), *[a for e in F.mapping(run) for a in ("--map", e)],
+                   "--estimator", "lse", "--out", str(tmp_path / "e.parquet"))  # fmt: skip
+    _one_line_error(proc, 1, r"the message indexes of /front/imu disagree with its messages")
+    assert not (tmp_path / "e.parquet").exists()

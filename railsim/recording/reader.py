@@ -15,6 +15,7 @@ import functools
 import heapq
 import json
 import os
+import struct
 import warnings
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -335,6 +336,40 @@ class OpenLog:
             blocks = [b for b in blocks if len(b)]
             if blocks:
                 yield index.message_start_time, blocks
+
+    def index_times(self, channel_ids: Collection[int]) -> np.ndarray | None:
+        """The log times of the messages of ``channel_ids``, from the message indexes of an
+        indexed file (no chunk is decompressed), in chunk order; None when the file has no
+        such index (it is truncated, unindexed, or its writer left message indexes out).
+
+        An index is trusted only as far as its record's head and its channel id: a reader that
+        goes on to read the messages should check them against these times.
+
+        Raises
+        ------
+        LogError : an index record that is not where the chunk index says, or malformed.
+        """
+        if self._index is None:
+            return None
+        wanted = set(channel_ids)
+        parts = []
+        for index in self._index:
+            if not index.message_index_offsets:
+                return None
+            for cid in wanted & index.message_index_offsets.keys():
+                offset = index.message_index_offsets[cid]
+                head = self._file.record_at(offset)
+                body = offset + RECORD_HEAD_SIZE
+                if head is None or head[0] != Opcode.MESSAGE_INDEX or head[1] < 6:
+                    raise damage_error(
+                        self.path, Damage(offset, "a chunk index points at no message index")
+                    )
+                channel, length = struct.unpack_from("<HI", self._file.buf, body)
+                if channel != cid or 6 + length > head[1] or length % 16:
+                    raise damage_error(self.path, Damage(offset, "malformed message index record"))
+                entries = np.frombuffer(self._file.buf, "<u8", count=length // 8, offset=body + 6)
+                parts.append(entries[0::2].astype(np.int64))
+        return np.concatenate(parts) if parts else np.empty(0, np.int64)
 
     def _read_chunk(self, index: ChunkIndex):
         offset = index.chunk_start_offset
