@@ -32,9 +32,10 @@ Clock
 -----
 The yaw-rate channel of the front wheelset is the clock. Its samples are read first, on their
 own (the log times of a one-sample channel from the message indexes of an indexed file, checked
-against the messages by the main read): they must be strictly increasing, and the sample rate is that of the least-squares line
-through their times (:func:`railsim.recording.timing.sample_rate_hz`, the rate ``railsim info``
-shows), rounded to 1 mHz. Every step must be within 10 % of that line's step: a gap, a
+against the messages by the main read): they must be strictly increasing, and the sample rate
+is that of the least-squares line through their times
+(:func:`railsim.recording.timing.sample_rate_hz`, the rate ``railsim info`` shows), rounded to
+1 mHz. Every step must be within 10 % of that line's step: a gap, a
 duplicate, a jittered, receive-time or millisecond-quantised stamp is refused with one line
 naming the topic, the time and the options that read it (``--time-source``, ``--resample``).
 Every other signal is taken at each clock sample as its latest value at or before that time
@@ -77,7 +78,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from railsim.recording import LogError, LogSource, OpenLog, TopicData, concatenate_batches
-from railsim.recording.decoders import ColumnsDecoder, check_time_source
+from railsim.recording.decoders import ColumnsDecoder, Decoder, check_time_source
 from railsim.recording.reader import (
     LATENESS_NS,
     batches,
@@ -233,7 +234,7 @@ class _Plan:
 
     sources: dict[str, Source]
     wheelsets: tuple[str, ...]
-    decoders: dict[int, object]
+    decoders: dict[int, Decoder]
     wanted: dict[str, set[str] | None]
     t0: int
     start_ns: int | None
@@ -326,13 +327,13 @@ def _plan(
     )
 
 
-def _has_field(src: Source, decoders: Mapping[int, object]) -> bool:
+def _has_field(src: Source, decoders: Mapping[int, Decoder]) -> bool:
     """Whether the channel of ``src`` may have its field: yes unless its schema says no."""
     fields = {f for d in decoders.values() if d.topic == src.topic for f in d.fields}
     return not fields or src.field in fields
 
 
-def _checked_field(key: str, src: Source, decoders: Mapping[int, object]) -> Source:
+def _checked_field(key: str, src: Source, decoders: Mapping[int, Decoder]) -> Source:
     """``src`` with its field checked against the channel's schema (when it has one) and
     named when the topic has exactly one numeric field."""
     fields: dict[str, None] = {}
@@ -368,7 +369,7 @@ def _checked_field(key: str, src: Source, decoders: Mapping[int, object]) -> Sou
 
 def _clock_times(
     log: OpenLog,
-    decoders: Mapping[int, object],
+    decoders: Mapping[int, Decoder],
     topic: str,
     time_source: str,
     index: bool = True,
@@ -404,7 +405,7 @@ def _clock(
     t0: int,
     time_source: str,
     resample_hz: float | None,
-    decoders: Mapping[int, object],
+    decoders: Mapping[int, Decoder],
 ) -> tuple[np.ndarray, float]:
     """The replay's clock and rate from the recorded clock samples ``t_ns`` (sorted): refuses
     duplicates and (unless resampling) uneven steps; builds the resampled clock."""
@@ -440,7 +441,7 @@ def _clock(
     return t_ns, rate
 
 
-def _offers_stamps(log: OpenLog, decoders: Mapping[int, object], topic: str) -> bool:
+def _offers_stamps(log: OpenLog, decoders: Mapping[int, Decoder], topic: str) -> bool:
     """Whether the messages of ``topic`` carry their own time stamp (a JSON channel's first
     chunk is read to know)."""
     mine = {cid: d for cid, d in decoders.items() if d.topic == topic}
