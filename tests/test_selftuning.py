@@ -138,17 +138,30 @@ def test_stuck_channels_are_found_the_same_in_blocks_as_sample_by_sample():
 
 
 def test_a_stuck_sensor_is_kept_from_the_estimators():
-    """ψ̇ stuck for 5 s (Model 1, seed 0): without the detector the structured estimator is
-    misled and the loop is lost; with it the estimator skips those readings and the plant is
-    bounded."""
+    """ψ̇ stuck for 5 s (Model 1, seed 0): with the detector the structured estimator skips those
+    readings, its f_wheel estimate at the end of the fault is still within 1.5 % of the truth and
+    the plant stays bounded; without it the estimator takes the frozen readings and f_wheel is
+    off by more than 10 % (whether the loop is then lost depends on the machine's arithmetic,
+    so that is not asserted)."""
     from railsim import faults as F
 
-    s = RunSettings(duration_s=60.0, seed=0, faults=(F.Stuck("front.yaw_rate", 20.0, 25.0),))
+    fault = (F.Stuck("front.yaw_rate", 20.0, 25.0),)
+    s = RunSettings(duration_s=60.0, seed=0, faults=fault)
     kept = make_controller("self-tuning", estimator="structured-vff-fast")
     r = simulate(s, kept)
     assert kept.stuck.masked == round(5.0 * 300) - 4
     assert kept.bank.estimators["front"].skipped > 5.0 * 300
     assert np.abs(r.state("front")[:, 1]).max() < 0.01
-    fooled = make_controller("self-tuning", estimator="structured-vff-fast", stuck_after=None)
-    r = simulate(s, fooled)
-    assert not np.abs(r.state("front")[:, 1]).max() < 0.01
+
+    short = RunSettings(duration_s=25.0, seed=0, faults=fault)
+    errors = {}
+    for name, after in (("kept", 5), ("fooled", None)):
+        c = make_controller("self-tuning", estimator="structured-vff-fast", stuck_after=after)
+        r = simulate(short, c)
+        f_true = r.truth[-1, 0, :2].mean()
+        est = c.bank.estimators["front"]
+        errors[name] = abs(est.estimate.f_wheel_hat_N / f_true - 1.0)
+        if after is None:
+            assert est.skipped == 0
+    assert errors["kept"] < 0.015
+    assert errors["fooled"] > 0.10
