@@ -70,6 +70,8 @@ FORGETTING_PER = ("second", "sample")
 
 #: Kernel codes of the three algorithms.
 _LSE, _LAE, _LAE_VFF = 0, 1, 2
+#: Entries of the kernels' ``counters`` array (the integer fields of :class:`AlgorithmState`).
+COUNT_SAMPLES, COUNT_UPDATES, COUNT_SKIPPED, COUNT_HELD, COUNT_RESETS, COUNT_CLAMPS = range(6)
 
 
 class Event(IntEnum):
@@ -369,13 +371,13 @@ def _step_work(
     """:func:`_step` with its work arrays given (``g``, ``new_theta`` (n,), ``new_P``, ``L``
     (n, n)): the compiled estimator loop allocates nothing per sample."""
     n = theta.size
-    counters[0] += 1
+    counters[COUNT_SAMPLES] += 1
     # skip non-finite samples: they never reach θ or P
     finite = np.isfinite(y)
     for i in range(n):
         finite = finite and np.isfinite(phi[i])
     if not finite:
-        counters[2] += 1
+        counters[COUNT_SKIPPED] += 1
         return np.nan, np.nan, 1
     # Table 1: a-priori prediction error ε_k = y_k − φ_kᵀ θ_(k−1)
     eps = y
@@ -383,7 +385,7 @@ def _step_work(
         eps -= phi[i] * theta[i]
     # Table 1, LAE+VFF: decide μ (μ1 if |ε_k| > κ else μ2), γ_k = μ^T
     mu = mu_slow
-    if kind == 2 and abs(eps) > kappa:
+    if kind == _LAE_VFF and abs(eps) > kappa:
         mu = mu_fast
     gamma = mu**exponent
     # g = P_(k−1) φ_k and s = φ_kᵀ P_(k−1) φ_k
@@ -395,7 +397,7 @@ def _step_work(
     s = 0.0
     for i in range(n):
         s += phi[i] * g[i]
-    if kind == 0:
+    if kind == _LSE:
         # Table 1, LSE: denominator γ + φᵀ P φ
         den = gamma + s
     else:
@@ -410,7 +412,7 @@ def _step_work(
         if not np.isfinite(eps_post):
             den = np.nan
         elif abs(eps_post) < eps_min or (s == 0.0 and eps_post == 0.0):
-            counters[3] += 1
+            counters[COUNT_HELD] += 1
             return eps, gamma, 2
         else:
             # |ε̃| (γ + φᵀ P ξ) = γ |ε̃| + φᵀ P φ
@@ -419,7 +421,7 @@ def _step_work(
         for i in range(n):
             for j in range(n):
                 P[i, j] = p_reset if i == j else 0.0
-        counters[4] += 1
+        counters[COUNT_RESETS] += 1
         return eps, gamma, 3
     # Table 1: generate the estimate θ_k = θ_(k−1) + P ξ ε / (γ + φᵀ P ξ)
     ratio = eps / den
@@ -436,11 +438,11 @@ def _step_work(
         for i in range(n):
             for j in range(n):
                 P[i, j] = p_reset if i == j else 0.0
-        counters[4] += 1
+        counters[COUNT_RESETS] += 1
         return eps, gamma, 3
     theta[:] = new_theta
     P[:, :] = new_P
-    counters[1] += 1
+    counters[COUNT_UPDATES] += 1
     # guard: bound trace(P)
     trace = 0.0
     for i in range(n):
@@ -450,7 +452,7 @@ def _step_work(
         for i in range(n):
             for j in range(n):
                 P[i, j] *= scale
-        counters[5] += 1
+        counters[COUNT_CLAMPS] += 1
         return eps, gamma, 4
     return eps, gamma, 0
 

@@ -3,12 +3,21 @@
 A sample goes in (:class:`WheelsetSample`), an estimate comes out (:class:`ContactEstimate`),
 and the estimator satisfies :class:`Estimator`: settings given at construction and never
 changed, learned state kept apart (``get_state``/``set_state`` for checkpoints), no history.
+
+Optional capabilities are declared protocols, checked with ``isinstance`` (never by looking
+a name up): :class:`BlockEstimator` (a block of samples in one call, :class:`WheelsetBlock`
+in, :class:`BlockOutput` out), :class:`DiagnosableEstimator` (identifiability),
+:class:`CovarianceEstimator` (identifiability from one covariance, decomposed in batches) and
+:class:`ChannelCheckedEstimator` (names the channels it needs and lacks). A variant with only
+:class:`Estimator` runs everywhere, sample by sample.
 """
 
 from __future__ import annotations
 
 import math
 from typing import Any, NamedTuple, Protocol, runtime_checkable
+
+import numpy as np
 
 
 class WheelsetSample(NamedTuple):
@@ -87,3 +96,151 @@ class Estimator(Protocol):
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore a state returned by :meth:`get_state` (of an estimator with equal settings)."""
         ...
+
+
+class ContactEstimates(NamedTuple):
+    """Estimates for a block of samples (:meth:`BlockEstimator.update_block`), arrays of (N,)
+    named as the fields of :class:`ContactEstimate`."""
+
+    f11_hat_N: np.ndarray
+    f22_hat_N: np.ndarray
+    f_wheel_hat_N: np.ndarray
+    conicity_hat: np.ndarray
+    valid: np.ndarray
+
+
+class WheelsetBlock(NamedTuple):
+    """A block of evenly spaced samples of one wheelset: the fields of :class:`WheelsetSample`
+    as (N,) arrays (None: not measured, read as NaN), the axle position as one number.
+
+    Build it with :meth:`of`, which checks the lengths and fills the missing columns.
+    """
+
+    t_s: np.ndarray
+    yaw_rate_rad_s: np.ndarray
+    torque_N_m: np.ndarray
+    lateral_displacement_m: np.ndarray | None = None
+    lateral_velocity_m_s: np.ndarray | None = None
+    yaw_angle_rad: np.ndarray | None = None
+    body_lateral_velocity_m_s: np.ndarray | None = None
+    body_lateral_displacement_m: np.ndarray | None = None
+    body_yaw_rate_rad_s: np.ndarray | None = None
+    body_yaw_angle_rad: np.ndarray | None = None
+    axle_position_m: float = math.nan
+
+    @classmethod
+    def of(cls, **columns: Any) -> WheelsetBlock:
+        """A block from (N,) columns named as the fields (``t_s`` optional: 0, 1, … samples);
+        every column a float64 array of the length of ``yaw_rate_rad_s``.
+
+        Raises
+        ------
+        ValueError : an unknown field name or a column of another length.
+        """
+        unknown = set(columns) - set(cls._fields)
+        if unknown:
+            raise ValueError(f"WheelsetBlock has no field(s) {sorted(unknown)}")
+        n = np.asarray(columns["yaw_rate_rad_s"]).reshape(-1).size
+        values: dict[str, Any] = {}
+        for name in cls._fields[:-1]:
+            value = columns.get(name)
+            if value is None:
+                value = np.arange(n, dtype=float) if name == "t_s" else np.full(n, np.nan)
+            value = np.ascontiguousarray(value, dtype=float).reshape(-1)
+            if value.size != n:
+                raise ValueError(f"WheelsetBlock.{name} has {value.size} samples, not {n}")
+            values[name] = value
+        return cls(**values, axle_position_m=float(columns.get("axle_position_m", math.nan)))
+
+    @property
+    def size(self) -> int:
+        """Samples in the block, N."""
+        return int(np.asarray(self.yaw_rate_rad_s).size)
+
+    def column(self, name: str) -> np.ndarray:
+        """The (N,) column ``name`` (NaN when not measured)."""
+        value = getattr(self, name)
+        if value is None:
+            return np.full(self.size, np.nan)
+        return np.asarray(value, dtype=float)
+
+    def sample(self, k: int) -> WheelsetSample:
+        """The :class:`WheelsetSample` at index ``k``."""
+        return WheelsetSample(
+            *(float(self.column(name)[k]) for name in WheelsetSample._fields[:-1]),
+            axle_position_m=float(self.axle_position_m),
+        )
+
+
+class BlockOutput(NamedTuple):
+    """What :meth:`BlockEstimator.update_block` returns.
+
+    Attributes
+    ----------
+    estimates : the estimate after each sample.
+    identifiability : (M, 2) ``(condition_number, min_information)`` of the estimator (as
+        :meth:`DiagnosableEstimator.diagnostics`) after every sample whose 1-based index,
+        counted from the first sample since :meth:`Estimator.reset`, is a multiple of
+        ``snapshot_every``; M = 0 when ``snapshot_every`` is 0. NaN for an estimator without
+        diagnostics.
+    """
+
+    estimates: ContactEstimates
+    identifiability: np.ndarray
+
+
+@runtime_checkable
+class BlockEstimator(Estimator, Protocol):
+    """An estimator that also takes a whole block of samples in one call (a compiled loop).
+
+    The numbers are those of :meth:`Estimator.update` sample by sample; a block may be cut
+    anywhere (the state carries over).
+    """
+
+    def update_block(self, block: WheelsetBlock, snapshot_every: int = 0) -> BlockOutput:
+        """Take ``block``; return the estimate after each sample, and the identifiability
+        after every ``snapshot_every``-th sample (what a re-design every that many samples
+        needs, without a call per re-design)."""
+        ...
+
+
+@runtime_checkable
+class DiagnosableEstimator(Estimator, Protocol):
+    """An estimator that reports how well its data identify the contact."""
+
+    def diagnostics(self) -> dict[str, float]:
+        """At least ``condition_number`` and ``min_information`` of the information matrix
+        of its parameters now (``estimators.lif_estimator.information_diagnostics``)."""
+        ...
+
+
+@runtime_checkable
+class CovarianceEstimator(DiagnosableEstimator, Protocol):
+    """A diagnosable estimator whose diagnostics come from one covariance matrix, which a
+    caller may copy now and decompose later, many at once."""
+
+    def information_covariance(self) -> np.ndarray:
+        """A copy of the P whose ``information_diagnostics`` is :meth:`diagnostics`."""
+        ...
+
+
+@runtime_checkable
+class ChannelCheckedEstimator(Estimator, Protocol):
+    """An estimator that names the input channels it needs and has not been given."""
+
+    def missing_channels(self) -> tuple[str, ...]:
+        """Needed channels non-finite for long enough that no estimate can come from them
+        (replay names, ``yaw_angle``, ``body.lateral_velocity``, …)."""
+        ...
+
+
+def identifiability_of(estimator: Estimator) -> tuple[float, float]:
+    """``(condition_number, min_information)`` of a :class:`DiagnosableEstimator`, NaN for
+    any other."""
+    if not isinstance(estimator, DiagnosableEstimator):
+        return math.nan, math.nan
+    d = estimator.diagnostics()
+    return (
+        float(d.get("condition_number", math.nan)),
+        float(d.get("min_information", math.nan)),
+    )

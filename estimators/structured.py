@@ -75,17 +75,27 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from estimators import structured_kernel as K
 from estimators.algorithms import (
     AlgorithmState,
     LaeSettings,
     LaeVffSettings,
     LseSettings,
+    _args,
+    _pack,
+    _unpack,
     initial_state,
     update_scaled,
 )
-from estimators.base import ContactEstimate, WheelsetSample
+from estimators.base import (
+    BlockOutput,
+    ContactEstimate,
+    ContactEstimates,
+    WheelsetBlock,
+    WheelsetSample,
+)
 from estimators.lif import LifBank, lif_taps, lif_taps_zoh
-from estimators.wheelset import information_diagnostics
+from estimators.wheelset import information_diagnostics, information_diagnostics_many
 from railsim.params import NOMINAL_CONTACT, ContactParams, VehicleParams
 
 AlgorithmSettings = LseSettings | LaeSettings | LaeVffSettings
@@ -734,6 +744,176 @@ def needed_channels(settings: StructuredRegressionSettings, body: bool) -> tuple
     return tuple(needed)
 
 
+def kernel_constants(settings: StructuredEstimatorSettings) -> K.Constants:
+    """The :class:`~estimators.structured_kernel.Constants` of ``settings`` (cached)."""
+    return _kernel_constants(settings)
+
+
+@functools.lru_cache(maxsize=32)
+def _kernel_constants(settings: StructuredEstimatorSettings) -> K.Constants:
+    reg = settings.regression
+    ops = operators(reg)
+    veh = reg.vehicle
+    ws, v = veh.wheelset, veh.speed_m_s
+    l, r0 = ws.half_gauge_m, ws.rolling_radius_m
+    length = max(b.length for b in ops.banks)
+    taps, row_line, offsets = [], [], []
+    for i, bank in enumerate(ops.banks):
+        offsets.append(len(taps))
+        for row in bank.taps:
+            taps.append(np.concatenate((row, np.zeros(length - row.size))))
+            row_line.append(i)
+
+    def row(line: str, name: str) -> int:
+        i = LINES.index(line)
+        names = ops.rows[i]
+        return offsets[i] + names.index(name) if name in names else 0
+
+    term = np.zeros(K.N_TERMS, dtype=np.int64)
+    term[K.TERM_INERTIA] = row("yaw_rate", "J1y") if reg.yaw_order == 1 else row("yaw_angle", "J2y")
+    term[K.TERM_TORQUE] = row("torque", "J0y")
+    term[K.TERM_YAW_ANGLE_Y] = row("yaw_angle", "J1y")
+    term[K.TERM_DISPLACEMENT] = row("lateral_displacement", "J0y")
+    term[K.TERM_YAW_ANGLE_L] = row("yaw_angle", "J1l")
+    term[K.TERM_VELOCITY_2] = row("lateral_velocity", "J2l")
+    term[K.TERM_VELOCITY_1] = row("lateral_velocity", "J1l")
+    term[K.TERM_VELOCITY_0] = row("lateral_velocity", "J0l")
+    term[K.TERM_BODY_1] = row("body", "J1l")
+    term[K.TERM_BODY_0] = row("body", "J0l")
+    coef = np.zeros(K.N_COEF)
+    coef[K.COEF_INERTIA] = ws.yaw_inertia_kg_m2
+    coef[K.COEF_YAW_SCALE] = ops.yaw_scale
+    coef[K.COEF_YAW_RATE_TERM] = -(2.0 * l**2 / v)
+    coef[K.COEF_DISPLACEMENT_TERM] = -(2.0 * l / r0)
+    coef[K.COEF_ONE_YAW] = ops.one_yaw
+    coef[K.COEF_MASS] = ws.mass_kg
+    coef[K.COEF_DAMPING] = veh.suspension.lateral_damping_N_s_m
+    coef[K.COEF_STIFFNESS] = veh.suspension.lateral_stiffness_N_m
+    coef[K.COEF_LATERAL_SCALE] = ops.lateral_scale
+    coef[K.COEF_VELOCITY_TERM] = 2.0 / v
+    coef[K.COEF_ONE_LATERAL] = ops.one_lateral
+    n_yaw, n_lat = reg.n_yaw, reg.n_lateral
+    coef[K.COEF_YAW_WEIGHT : K.COEF_YAW_WEIGHT + n_yaw] = ops.yaw_columns / ops.yaw_scale
+    coef[K.COEF_LATERAL_WEIGHT : K.COEF_LATERAL_WEIGHT + n_lat] = (
+        ops.lateral_columns / ops.lateral_scale
+    )
+    coef[K.COEF_YAW_COLUMN : K.COEF_YAW_COLUMN + n_yaw] = ops.yaw_columns
+    coef[K.COEF_LATERAL_COLUMN : K.COEF_LATERAL_COLUMN + n_lat] = ops.lateral_columns
+    coef[K.COEF_P0] = settings.initial_covariance
+    coef[K.COEF_RESET_FACTOR] = settings.change_reset_factor
+    if settings.noise_floor_time_s > 0:
+        coef[K.COEF_FLOOR_ALPHA] = reg.sample_period_s / settings.noise_floor_time_s
+    coef[K.COEF_CALIBRATED_YAW] = DEFAULT_EPS_MIN_YAW
+    coef[K.COEF_CALIBRATED_LATERAL] = DEFAULT_EPS_MIN_LATERAL
+    (coef[K.COEF_F_LOW], coef[K.COEF_F_HIGH]) = settings.plausible_f_N
+    (coef[K.COEF_CONICITY_LOW], coef[K.COEF_CONICITY_HIGH]) = settings.plausible_conicity
+    flags = np.zeros(K.N_FLAGS, dtype=np.int64)
+    flags[K.FLAG_WARMUP] = ops.warmup
+    flags[K.FLAG_MIN_UPDATES] = settings.min_updates
+    flags[K.FLAG_USES_LATERAL] = int(reg.uses_lateral)
+    flags[K.FLAG_N_YAW] = n_yaw
+    flags[K.FLAG_N_LATERAL] = n_lat
+    flags[K.FLAG_CHANGE_RESET_SAMPLES] = settings.change_reset_samples
+    flags[K.FLAG_HOLD_IMPLAUSIBLE] = int(settings.hold_implausible)
+    constants = K.Constants(
+        taps=np.array(taps),
+        row_line=np.array(row_line, dtype=np.int64),
+        line_length=np.array([b.length for b in ops.banks], dtype=np.int64),
+        term=term,
+        coef=coef,
+        yaw_algorithm=np.array(_args(settings.yaw_algorithm), dtype=float),
+        lateral_algorithm=np.array(_args(settings.lateral_algorithm), dtype=float),
+        flags=flags,
+    )
+    for array in constants:
+        array.setflags(write=False)
+    return constants
+
+
+def kernel_state_of(state: StructuredState) -> K.KernelState:
+    """The arrays the kernel updates in place, from a :class:`StructuredState` (copies)."""
+    length = max(line.size for line in state.lines) + 1
+    lines = np.zeros((len(LINES), length - 1))
+    for i, line in enumerate(state.lines):
+        lines[i, : line.size] = line
+    yaw, lateral = _unpack(state.yaw), _unpack(state.lateral)
+    return K.KernelState(
+        lines, *yaw, *lateral,
+        np.array([state.samples, state.body], dtype=np.int64),
+        np.array(state.nan_runs, dtype=np.int64),
+        np.array(state.last_valid, dtype=float),
+        np.array(state.change_runs, dtype=np.int64),
+        np.array(state.noise_floor, dtype=float),
+    )  # fmt: skip
+
+
+def structured_state_of(k: K.KernelState, settings: StructuredEstimatorSettings) -> StructuredState:
+    """The :class:`StructuredState` of kernel arrays (copies)."""
+    ops = operators(settings.regression)
+    return StructuredState(
+        lines=tuple(k.lines[i, : b.length - 1].copy() for i, b in enumerate(ops.banks)),
+        yaw=_pack(k.theta_yaw.copy(), k.P_yaw.copy(), k.counters_yaw),
+        lateral=_pack(k.theta_lateral.copy(), k.P_lateral.copy(), k.counters_lateral),
+        samples=int(k.counts[K.COUNT_SAMPLES_TAKEN]),
+        nan_runs=k.nan_runs.copy(),
+        body=int(k.counts[K.COUNT_BODY]),
+        last_valid=k.last_valid.copy(),
+        change_runs=k.change_runs.copy(),
+        noise_floor=k.noise_floor.copy(),
+    )
+
+
+def block_inputs(block: WheelsetBlock) -> np.ndarray:
+    """The (N, N_INPUTS) kernel input of a block (:mod:`estimators.structured_kernel` ``IN_*``)."""
+    out = np.empty((block.size, K.N_INPUTS))
+    for c, name in enumerate(_INPUT_FIELDS):
+        out[:, c] = block.column(name)
+    out[:, K.IN_AXLE] = block.axle_position_m
+    return out
+
+
+#: the WheelsetSample fields of the kernel inputs, in ``IN_*`` order (the axle comes last)
+_INPUT_FIELDS = (
+    "yaw_rate_rad_s",
+    "yaw_angle_rad",
+    "lateral_displacement_m",
+    "torque_N_m",
+    "lateral_velocity_m_s",
+    "body_lateral_velocity_m_s",
+    "body_yaw_rate_rad_s",
+)
+
+
+def _sample_inputs(sample: WheelsetSample) -> np.ndarray:
+    return np.array(
+        [
+            sample.yaw_rate_rad_s,
+            sample.yaw_angle_rad,
+            sample.lateral_displacement_m,
+            sample.torque_N_m,
+            sample.lateral_velocity_m_s,
+            sample.body_lateral_velocity_m_s,
+            sample.body_yaw_rate_rad_s,
+            sample.axle_position_m,
+        ],
+        dtype=float,
+    )
+
+
+def identifiability_pair(
+    P_yaw: np.ndarray, P_lateral: np.ndarray, uses_lateral: bool
+) -> np.ndarray:
+    """(M, 2) ``(condition_number, min_information)`` of stacks of both P, (M, n, n): the worst
+    of the regressions in use (:meth:`StructuredEstimator.diagnostics`)."""
+    yaw_cond, yaw_min = information_diagnostics_many(P_yaw)
+    if not uses_lateral:
+        return np.column_stack((yaw_cond, yaw_min))
+    lat_cond, lat_min = information_diagnostics_many(P_lateral)
+    return np.column_stack(
+        (np.nanmax([yaw_cond, lat_cond], axis=0), np.nanmin([yaw_min, lat_min], axis=0))
+    )
+
+
 class StructuredEstimator:
     """Yaw and lateral equations of one wheelset (module notes) on Table 1 algorithms.
 
@@ -743,11 +923,16 @@ class StructuredEstimator:
 
     Notes
     -----
-    Same protocol as :class:`~estimators.wheelset.LifEstimator`: samples evenly spaced at fs
-    (``t_s`` is not used), no history, ``get_state``/``set_state`` for checkpoints. It needs the
-    signals of :attr:`required_signals` (and, on a Model 2 wheelset, the body's
-    :attr:`required_body_signals`); a channel that stays non-finite for a whole LIF window is
-    reported by :meth:`missing_channels` while the estimate stays ``valid=False``.
+    Same protocol as :class:`~estimators.wheelset.LifEstimator` (a
+    :class:`~estimators.base.BlockEstimator` and :class:`~estimators.base.DiagnosableEstimator`):
+    samples evenly spaced at fs (``t_s`` is not used), no history, ``get_state``/``set_state``
+    for checkpoints. It needs the signals of :attr:`required_signals` (and, on a Model 2
+    wheelset, the body's :attr:`required_body_signals`); a channel that stays non-finite for a
+    whole LIF window is reported by :meth:`missing_channels` while the estimate stays
+    ``valid=False``. :meth:`update` and :meth:`update_block` run the compiled
+    :func:`~estimators.structured_kernel.structured_run`;
+    :class:`ReferenceStructuredEstimator` is the same estimator through the readable
+    :func:`structured_step`, its test oracle.
     """
 
     required_signals = REQUIRED_SIGNALS
@@ -760,7 +945,50 @@ class StructuredEstimator:
                 f"{type(settings).__name__}"
             )
         self._settings = settings
+        self._constants = kernel_constants(settings)
+        self._work = K.work(self._constants.taps.shape[0])
         self.reset()
+
+    @property
+    def _state(self) -> StructuredState:
+        return structured_state_of(self._kernel, self._settings)
+
+    @_state.setter
+    def _state(self, state: StructuredState) -> None:
+        self._kernel = kernel_state_of(state)
+
+    def update(self, sample: WheelsetSample) -> ContactEstimate:
+        """Take one sample; return the current estimate."""
+        out = np.empty(5)
+        K.structured_sample(self._constants, self._kernel, self._work, _sample_inputs(sample), out)
+        self._estimate = ContactEstimate(
+            float(out[0]), float(out[1]), float(out[2]), float(out[3]), bool(out[4])
+        )
+        return self._estimate
+
+    def update_block(self, block: WheelsetBlock, snapshot_every: int = 0) -> BlockOutput:
+        """A block of samples in one compiled call; the numbers of :meth:`update`
+        (:class:`~estimators.base.BlockEstimator`)."""
+        x = block_inputs(block)
+        n = x.shape[0]
+        done = int(self._kernel.counts[K.COUNT_SAMPLES_TAKEN])
+        snapshot_every = int(snapshot_every)
+        m = (done + n) // snapshot_every - done // snapshot_every if snapshot_every > 0 else 0
+        snaps_yaw = np.empty((m, *self._kernel.P_yaw.shape))
+        snaps_lat = np.empty((m, *self._kernel.P_lateral.shape))
+        out = np.empty((n, 5))
+        K.structured_run(
+            self._constants, self._kernel, self._work, x, out, snapshot_every, snaps_yaw,
+            snaps_lat,
+        )  # fmt: skip
+        if n:
+            last = out[-1]
+            self._estimate = ContactEstimate(
+                float(last[0]), float(last[1]), float(last[2]), float(last[3]), bool(last[4])
+            )
+        estimates = ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] > 0.5)
+        uses_lateral = self._settings.regression.uses_lateral
+        return BlockOutput(estimates, identifiability_pair(snaps_yaw, snaps_lat, uses_lateral))
 
     @property
     def settings(self) -> StructuredEstimatorSettings:
@@ -768,13 +996,9 @@ class StructuredEstimator:
 
     def reset(self) -> None:
         """Back to the initial guess, empty delay lines and zero counters."""
-        self._state = initial_structured_state(self._settings)
-        self._estimate = estimate_of(self._state, self._settings)
-
-    def update(self, sample: WheelsetSample) -> ContactEstimate:
-        """Take one sample; return the current estimate."""
-        self._state, self._estimate = structured_step(self._state, sample, self._settings)
-        return self._estimate
+        state = initial_structured_state(self._settings)
+        self._state = state
+        self._estimate = estimate_of(state, self._settings)
 
     @property
     def estimate(self) -> ContactEstimate:
@@ -906,6 +1130,34 @@ class StructuredEstimator:
             noise_floor=arrays["noise_floor"],
         )
         self._estimate = estimate_of(self._state, self._settings)
+
+
+class ReferenceStructuredEstimator(StructuredEstimator):
+    """:class:`StructuredEstimator` through the readable :func:`structured_step` (LIF banks,
+    :func:`regressions_from_lif`, :func:`~estimators.algorithms.update_scaled`,
+    :func:`estimate_of`): the oracle of the compiled path, tens of µs a sample."""
+
+    def update(self, sample: WheelsetSample) -> ContactEstimate:
+        """Take one sample; return the current estimate."""
+        self._state, self._estimate = structured_step(self._state, sample, self._settings)
+        return self._estimate
+
+    def update_block(self, block: WheelsetBlock, snapshot_every: int = 0) -> BlockOutput:
+        """:meth:`update` sample by sample."""
+        rows, snaps = [], []
+        for k in range(block.size):
+            rows.append(self.update(block.sample(k)))
+            if snapshot_every > 0 and self._state.samples % snapshot_every == 0:
+                snaps.append((self._state.yaw.P, self._state.lateral.P))
+        cols = np.array([r[:4] for r in rows], dtype=float).reshape(-1, 4)
+        valid = np.array([r.valid for r in rows], dtype=bool)
+        n_yaw, n_lat = self._settings.regression.n_yaw, self._settings.regression.n_lateral
+        yaw = np.array([p for p, _ in snaps]).reshape(-1, n_yaw, n_yaw)
+        lat = np.array([p for _, p in snaps]).reshape(-1, n_lat, n_lat)
+        info = identifiability_pair(yaw, lat, self._settings.regression.uses_lateral)
+        return BlockOutput(
+            ContactEstimates(cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3], valid), info
+        )
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,375 @@
+"""The compiled path of the structured estimator: LIF lines, both regressions, Table 1 updates,
+covariance resetting, noise floors and the mapping in one allocation-free loop.
+
+:func:`structured_run` does, per sample, what :func:`estimators.structured.structured_step`
+spells out with :class:`~estimators.lif.LifBank`, :func:`~estimators.structured.
+regressions_from_lif`, :func:`~estimators.algorithms.update_scaled` and
+:func:`~estimators.structured.estimate_of`; ``tests/test_structured_kernel.py`` checks that
+both give the same estimates to 1e−12 relative (the FIR sums are taken in index order here,
+by BLAS in the reference). Compiled with numba *without* ``fastmath``.
+
+The arguments are grouped: :class:`Constants` (what the settings imply, built once by
+:func:`constants`), :class:`KernelState` (the learned state, updated in place),
+:class:`Work` (scratch arrays) and the block of :data:`CHANNELS` columns. Named indices
+(``TERM_*``, ``COEF_*``, ``ALG_*``, ``FLAG_*``, ``COUNT_*``) replace positional codes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+from estimators.algorithms import COUNT_RESETS, COUNT_UPDATES, _step_work
+
+# --- input columns of a block (the raw channels, then the axle position)
+IN_YAW_RATE, IN_YAW_ANGLE, IN_DISPLACEMENT, IN_TORQUE, IN_LATERAL_VELOCITY = 0, 1, 2, 3, 4
+IN_BODY_VELOCITY, IN_BODY_YAW_RATE, IN_AXLE = 5, 6, 7
+N_INPUTS = 8
+#: raw channels whose non-finite runs are counted (the first seven inputs)
+N_CHANNELS = 7
+
+# --- LIF lines (estimators.structured.LINES order)
+LINE_YAW_RATE, LINE_YAW_ANGLE, LINE_DISPLACEMENT, LINE_TORQUE, LINE_LATERAL_VELOCITY = 0, 1, 2, 3, 4
+LINE_BODY = 5
+N_LINES = 6
+
+# --- rows of the LIF outputs each term reads (Constants.term)
+TERM_INERTIA = 0  # J_1[ψ̇] (n_y = 1) or J_2[ψ] (n_y ≥ 2)
+TERM_TORQUE = 1  # J_0^zoh[u]
+TERM_YAW_ANGLE_Y = 2  # J_1[ψ], yaw order
+TERM_DISPLACEMENT = 3  # J_0[y − y_t], yaw order
+TERM_YAW_ANGLE_L = 4  # J_1[ψ], lateral order
+TERM_VELOCITY_2 = 5  # J_2[ẏ]
+TERM_VELOCITY_1 = 6  # J_1[ẏ]
+TERM_VELOCITY_0 = 7  # J_0[ẏ]
+TERM_BODY_1 = 8  # J_1[w_B]
+TERM_BODY_0 = 9  # J_0[w_B]
+N_TERMS = 10
+
+# --- coefficients (Constants.coef)
+COEF_INERTIA = 0  # I
+COEF_YAW_SCALE = 1  # s_yaw
+COEF_YAW_RATE_TERM = 2  # −2 l²/v
+COEF_DISPLACEMENT_TERM = 3  # −2 l/r0
+COEF_ONE_YAW = 4  # ΣJ_0[1], yaw order
+COEF_MASS = 5  # m
+COEF_DAMPING = 6  # C_l
+COEF_STIFFNESS = 7  # K_l
+COEF_LATERAL_SCALE = 8  # s_lat
+COEF_VELOCITY_TERM = 9  # 2/v
+COEF_ONE_LATERAL = 10  # ΣJ_0[1], lateral order
+COEF_YAW_WEIGHT = 11  # 3 entries: yaw_columns / s_yaw
+COEF_LATERAL_WEIGHT = 14  # 2 entries: lateral_columns / s_lat
+COEF_YAW_COLUMN = 16  # 3 entries: θ scales of the yaw regression
+COEF_LATERAL_COLUMN = 19  # 2 entries: θ scales of the lateral regression
+COEF_P0 = 21  # p0
+COEF_RESET_FACTOR = 22  # change_reset_factor
+COEF_FLOOR_ALPHA = 23  # T / noise_floor_time_s (0: fixed thresholds)
+COEF_CALIBRATED_YAW = 24  # calibrated mean |ε| of the yaw regression
+COEF_CALIBRATED_LATERAL = 25
+COEF_F_LOW, COEF_F_HIGH, COEF_CONICITY_LOW, COEF_CONICITY_HIGH = 26, 27, 28, 29
+N_COEF = 30
+
+# --- Table 1 settings of one regression (Constants.yaw_algorithm / lateral_algorithm)
+ALG_KIND, ALG_MU_SLOW, ALG_MU_FAST, ALG_KAPPA, ALG_EPS_MIN = 0, 1, 2, 3, 4
+ALG_EXPONENT, ALG_TRACE_MAX, ALG_P_RESET = 5, 6, 7
+N_ALG = 8
+
+# --- integer settings (Constants.flags)
+FLAG_WARMUP = 0  # samples before every delay line holds only measured data
+FLAG_MIN_UPDATES = 1
+FLAG_USES_LATERAL = 2
+FLAG_N_YAW = 3
+FLAG_N_LATERAL = 4
+FLAG_CHANGE_RESET_SAMPLES = 5
+FLAG_HOLD_IMPLAUSIBLE = 6
+N_FLAGS = 7
+
+# --- KernelState.counts
+COUNT_SAMPLES_TAKEN = 0  # samples through the delay lines
+COUNT_BODY = 1  # 1 when the last sample had an axle position
+N_COUNTS = 2
+
+#: columns of the ``out`` array of :func:`structured_run`
+OUT_COLUMNS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
+
+
+class Constants(NamedTuple):
+    """What the settings imply, as arrays the kernel reads.
+
+    Attributes
+    ----------
+    taps : (R, L_max) FIR taps of every row of every line's bank (zero beyond its bank).
+    row_line : (R,) the line of each row.
+    line_length : (N_LINES,) taps L of each line's bank (its delay line holds L − 1).
+    term : (N_TERMS,) the row each ``TERM_*`` reads.
+    coef : (N_COEF,) the ``COEF_*`` numbers.
+    yaw_algorithm, lateral_algorithm : (N_ALG,) the ``ALG_*`` numbers of each regression.
+    flags : (N_FLAGS,) the ``FLAG_*`` integers.
+    """
+
+    taps: np.ndarray
+    row_line: np.ndarray
+    line_length: np.ndarray
+    term: np.ndarray
+    coef: np.ndarray
+    yaw_algorithm: np.ndarray
+    lateral_algorithm: np.ndarray
+    flags: np.ndarray
+
+
+class KernelState(NamedTuple):
+    """The learned state, updated in place (the fields of
+    :class:`~estimators.structured.StructuredState` as arrays).
+
+    Attributes
+    ----------
+    lines : (N_LINES, L_max − 1) delay lines, most recent first.
+    theta_yaw, P_yaw, counters_yaw : the yaw regression (``_unpack`` of an AlgorithmState).
+    theta_lateral, P_lateral, counters_lateral : the lateral regression.
+    counts : (N_COUNTS,) ``COUNT_*``.
+    nan_runs : (N_CHANNELS,) consecutive non-finite samples of each raw channel.
+    last_valid : (4,) the last valid (f11, f22, f_wheel, λ).
+    change_runs : (2,) consecutive large a-priori errors of each regression.
+    noise_floor : (2,) ε̂ of each regression.
+    """
+
+    lines: np.ndarray
+    theta_yaw: np.ndarray
+    P_yaw: np.ndarray
+    counters_yaw: np.ndarray
+    theta_lateral: np.ndarray
+    P_lateral: np.ndarray
+    counters_lateral: np.ndarray
+    counts: np.ndarray
+    nan_runs: np.ndarray
+    last_valid: np.ndarray
+    change_runs: np.ndarray
+    noise_floor: np.ndarray
+
+
+class Work(NamedTuple):
+    """Scratch arrays (allocated once per estimator)."""
+
+    lif: np.ndarray  # (R,) LIF outputs of one sample
+    line_in: np.ndarray  # (N_LINES,) the value each line takes
+    phi: np.ndarray  # (3,) regressor
+    g: np.ndarray  # (3,)
+    new_theta: np.ndarray  # (3,)
+    new_P: np.ndarray  # (3, 3)
+    chol: np.ndarray  # (3, 3)
+
+
+def work(n_rows: int) -> Work:
+    """Scratch arrays for ``n_rows`` LIF rows."""
+    return Work(
+        np.empty(n_rows), np.empty(N_LINES), np.empty(3), np.empty(3), np.empty(3),
+        np.empty((3, 3)), np.empty((3, 3)),
+    )  # fmt: skip
+
+
+@numba.njit(cache=True, inline="always")
+def _push_lines(c: Constants, s: KernelState, w: Work) -> None:
+    """One sample (``w.line_in``) through every line's bank into ``w.lif``, then shift."""
+    for r in range(c.taps.shape[0]):
+        i = c.row_line[r]
+        acc = c.taps[r, 0] * w.line_in[i]
+        for j in range(1, c.line_length[i]):
+            acc += c.taps[r, j] * s.lines[i, j - 1]
+        w.lif[r] = acc
+    for i in range(N_LINES):
+        for j in range(c.line_length[i] - 2, 0, -1):
+            s.lines[i, j] = s.lines[i, j - 1]
+        if c.line_length[i] > 1:
+            s.lines[i, 0] = w.line_in[i]
+
+
+@numba.njit(cache=True, inline="always")
+def _update(
+    alg: np.ndarray,
+    theta: np.ndarray,
+    P: np.ndarray,
+    counters: np.ndarray,
+    y: float,
+    threshold_scale: float,
+    w: Work,
+    n: int,
+) -> float:
+    """Table 1 update of one regression (``update_scaled``); returns the a-priori error."""
+    eps, _, _ = _step_work(
+        theta,
+        P,
+        counters,
+        w.phi[:n],
+        y,
+        int(alg[ALG_KIND]),
+        alg[ALG_MU_SLOW],
+        alg[ALG_MU_FAST],
+        alg[ALG_KAPPA] * threshold_scale,
+        alg[ALG_EPS_MIN] * threshold_scale,
+        alg[ALG_EXPONENT],
+        alg[ALG_TRACE_MAX],
+        alg[ALG_P_RESET],
+        w.g[:n],
+        w.new_theta[:n],
+        w.new_P[:n, :n],
+        w.chol[:n, :n],
+    )
+    return eps
+
+
+@numba.njit(cache=True, inline="always")
+def _reset_on_change(
+    c: Constants, P: np.ndarray, counters: np.ndarray, error: float, run: int, threshold: float
+) -> int:
+    """Count a large a-priori error; after ``change_reset_samples`` in a row, reset P."""
+    if c.flags[FLAG_CHANGE_RESET_SAMPLES] == 0:
+        return 0
+    run = run + 1 if abs(error) > threshold else 0
+    if run >= c.flags[FLAG_CHANGE_RESET_SAMPLES]:
+        n = P.shape[0]
+        for i in range(n):
+            for j in range(n):
+                P[i, j] = c.coef[COEF_P0] if i == j else 0.0
+        counters[COUNT_RESETS] += 1
+        run = 0
+    return run
+
+
+@numba.njit(cache=True, inline="always")
+def _regressions(c: Constants, s: KernelState, w: Work) -> None:
+    """Both scaled regressions from the LIF outputs and the Table 1 updates (structured_step)."""
+    lif, t, k = w.lif, c.term, c.coef
+    n_yaw, n_lat = c.flags[FLAG_N_YAW], c.flags[FLAG_N_LATERAL]
+    # yaw: (I J[ψ̇ or ψ] − J_0^zoh[u]) / s_yaw
+    y_yaw = (k[COEF_INERTIA] * lif[t[TERM_INERTIA]] - lif[t[TERM_TORQUE]]) / k[COEF_YAW_SCALE]
+    cols = (
+        k[COEF_YAW_RATE_TERM] * lif[t[TERM_YAW_ANGLE_Y]],  # × f11
+        k[COEF_DISPLACEMENT_TERM] * lif[t[TERM_DISPLACEMENT]],  # × f11 λ
+        k[COEF_ONE_YAW],  # × c0
+    )
+    for i in range(n_yaw):
+        w.phi[i] = cols[i] * k[COEF_YAW_WEIGHT + i]
+    floor0, floor1 = s.noise_floor[0], s.noise_floor[1]
+    factor = k[COEF_RESET_FACTOR]
+    alpha = k[COEF_FLOOR_ALPHA]
+    adaptive = alpha > 0.0
+    cal_yaw, cal_lat = k[COEF_CALIBRATED_YAW], k[COEF_CALIBRATED_LATERAL]
+    scale0 = floor0 / cal_yaw if adaptive else 1.0
+    scale1 = floor1 / cal_lat if adaptive else 1.0
+    err = _update(c.yaw_algorithm, s.theta_yaw, s.P_yaw, s.counters_yaw, y_yaw, scale0, w, n_yaw)
+    s.change_runs[0] = _reset_on_change(
+        c, s.P_yaw, s.counters_yaw, err, s.change_runs[0], factor * cal_yaw * scale0
+    )
+    if adaptive and math.isfinite(err):
+        s.noise_floor[0] += alpha * (min(abs(err), factor * floor0) - floor0)
+    if c.flags[FLAG_USES_LATERAL] == 0:
+        return
+    # lateral, differentiated: m J_2[ẏ] + C_l J_1[ẏ − w_B] + K_l J_0[ẏ − w_B], / s_lat
+    y_lat = (
+        k[COEF_MASS] * lif[t[TERM_VELOCITY_2]]
+        + k[COEF_DAMPING] * (lif[t[TERM_VELOCITY_1]] - lif[t[TERM_BODY_1]])
+        + k[COEF_STIFFNESS] * (lif[t[TERM_VELOCITY_0]] - lif[t[TERM_BODY_0]])
+    ) / k[COEF_LATERAL_SCALE]
+    cols_lat = (
+        2.0 * lif[t[TERM_YAW_ANGLE_L]] - k[COEF_VELOCITY_TERM] * lif[t[TERM_VELOCITY_1]],  # × f22
+        k[COEF_ONE_LATERAL],  # × c1
+    )
+    for i in range(n_lat):
+        w.phi[i] = cols_lat[i] * k[COEF_LATERAL_WEIGHT + i]
+    err = _update(
+        c.lateral_algorithm, s.theta_lateral, s.P_lateral, s.counters_lateral, y_lat, scale1, w,
+        n_lat,
+    )  # fmt: skip
+    s.change_runs[1] = _reset_on_change(
+        c, s.P_lateral, s.counters_lateral, err, s.change_runs[1], factor * cal_lat * scale1
+    )
+    if adaptive and math.isfinite(err):
+        s.noise_floor[1] += alpha * (min(abs(err), factor * floor1) - floor1)
+
+
+@numba.njit(cache=True, inline="always")
+def _estimate(c: Constants, s: KernelState, out: np.ndarray) -> None:
+    """The mapping θ̃ → (f11, f22, f_wheel, λ) and ``valid`` into ``out`` (:func:`estimate_of`);
+    a valid estimate becomes ``last_valid``."""
+    k = c.coef
+    f11 = s.theta_yaw[0] * k[COEF_YAW_COLUMN]
+    conicity = s.theta_yaw[1] * k[COEF_YAW_COLUMN + 1] / f11 if f11 != 0 else math.nan
+    uses_lateral = c.flags[FLAG_USES_LATERAL] != 0
+    f22 = s.theta_lateral[0] * k[COEF_LATERAL_COLUMN] if uses_lateral else f11
+    f_wheel = 0.5 * (f11 + f22)
+    physical = True
+    for x in (f11, f22, f_wheel, conicity):
+        physical = physical and math.isfinite(x) and x > 0
+    ready = (
+        s.counts[COUNT_SAMPLES_TAKEN] > c.flags[FLAG_WARMUP]
+        and s.counters_yaw[COUNT_UPDATES] >= c.flags[FLAG_MIN_UPDATES]
+    )
+    if uses_lateral:
+        ready = ready and s.counters_lateral[COUNT_UPDATES] >= c.flags[FLAG_MIN_UPDATES]
+    f_lo, f_hi = k[COEF_F_LOW], k[COEF_F_HIGH]
+    plausible = (
+        f_lo <= f11 <= f_hi
+        and f_lo <= f22 <= f_hi
+        and k[COEF_CONICITY_LOW] <= conicity <= k[COEF_CONICITY_HIGH]
+    )
+    valid = physical and ready and plausible
+    if (
+        not valid
+        and ready
+        and c.flags[FLAG_HOLD_IMPLAUSIBLE] != 0
+        and math.isfinite(s.last_valid[0])
+    ):
+        for i in range(4):
+            out[i] = s.last_valid[i]
+        out[4] = 0.0
+        return
+    out[0], out[1], out[2], out[3] = f11, f22, f_wheel, conicity
+    out[4] = 1.0 if valid else 0.0
+    if valid:
+        for i in range(4):
+            s.last_valid[i] = out[i]
+
+
+@numba.njit(cache=True)
+def structured_sample(c: Constants, s: KernelState, w: Work, x: np.ndarray, out: np.ndarray):
+    """One sample ``x`` (N_INPUTS,) in place of ``structured_step``; estimate into ``out`` (5,)."""
+    axle = x[IN_AXLE]
+    body = math.isnan(axle)
+    for i in range(N_LINES - 1):
+        w.line_in[i] = x[i]
+    w.line_in[LINE_BODY] = 0.0 if body else x[IN_BODY_VELOCITY] + axle * x[IN_BODY_YAW_RATE]
+    _push_lines(c, s, w)
+    for i in range(N_CHANNELS):
+        s.nan_runs[i] = 0 if math.isfinite(x[i]) else s.nan_runs[i] + 1
+    s.counts[COUNT_SAMPLES_TAKEN] += 1
+    if s.counts[COUNT_SAMPLES_TAKEN] > c.flags[FLAG_WARMUP]:
+        _regressions(c, s, w)
+    s.counts[COUNT_BODY] = 0 if body else 1
+    _estimate(c, s, out)
+
+
+@numba.njit(cache=True)
+def structured_run(
+    c: Constants,
+    s: KernelState,
+    w: Work,
+    block: np.ndarray,
+    out: np.ndarray,
+    snapshot_every: int,
+    snapshots_yaw: np.ndarray,
+    snapshots_lateral: np.ndarray,
+) -> None:
+    """A block (N, N_INPUTS) of samples; estimates into ``out`` (N, 5). When
+    ``snapshot_every`` > 0, both P after every sample whose 1-based index (counted from the
+    first sample ever) is a multiple of it go to ``snapshots_*[j]``, j = 0, 1, … in order."""
+    j_snap = 0
+    for k in range(block.shape[0]):
+        structured_sample(c, s, w, block[k], out[k])
+        if snapshot_every > 0 and s.counts[COUNT_SAMPLES_TAKEN] % snapshot_every == 0:
+            snapshots_yaw[j_snap] = s.P_yaw
+            snapshots_lateral[j_snap] = s.P_lateral
+            j_snap += 1
