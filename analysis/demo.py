@@ -14,7 +14,26 @@ DEMO_ESTIMATORS = ("lse", "lae", "lae-vff", "structured-vff-fast")
 def run_demo(out_dir: str | Path = "out", quiet: bool = False, duration_s: float = 60.0) -> int:
     """One Model 2 run with the self-tuning LQR (LAE+VFF) on Variation A, recorded, replayed
     through the three paper estimators and ``structured-vff-fast``, with a Rerun recording,
-    the estimates table, a one-run report and a figure in ``out_dir``."""
+    the estimates table, a one-run report and a figure in ``out_dir``.
+
+    The folder is written as ``out_dir + ".partial"`` and renamed when complete (an existing
+    ``out_dir`` is replaced then): a failure or an interrupt leaves what was there as it was."""
+    from railsim.outputs import AtomicOutput
+
+    with AtomicOutput(out_dir, directory=True) as folder:
+        written, elapsed_s = _demo(Path(folder.partial), quiet, duration_s)
+    if not quiet:
+        for name, what in written:
+            path = Path(out_dir) / name
+            print(f"wrote {path}: {what.format(path=path)}")
+        rrd = Path(out_dir) / "demo.rrd"
+        print(f"\nopen it: rerun {rrd}        total {elapsed_s:.1f} s")
+        print("the paper's tables: railsim report paper --out report")
+    return 0
+
+
+def _demo(out: Path, quiet: bool, duration_s: float) -> tuple[list[tuple[str, str]], float]:
+    """The demo's files written into ``out``: (name, what it is) of each, and the time taken."""
     from analysis.figures import plot_traces
     from analysis.metrics import run_metrics
     from railsim.controllers import make_controller
@@ -26,8 +45,6 @@ def run_demo(out_dir: str | Path = "out", quiet: bool = False, duration_s: float
         if not quiet:
             print(text, flush=True)
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     log, table, rrd = out / "demo.mcap", out / "demo_estimates.parquet", out / "demo.rrd"
     settings = RunSettings(model=2, variation="A", track="straight", duration_s=duration_s, seed=1)
     t0 = time.perf_counter()
@@ -88,14 +105,11 @@ def run_demo(out_dir: str | Path = "out", quiet: bool = False, duration_s: float
     )
     t3 = time.perf_counter()
     say(f"    {t3 - t2:.1f} s\n")
-    for path, what in (
-        (log, "the recorded run (railsim info " + str(log) + ")"),
-        (table, "the estimates table"),
-        (rrd, "the Rerun recording"),
-        (report, "the one-run report"),
-        (figure, "estimates against truth"),
-    ):
-        say(f"wrote {path}: {what}")
-    say(f"\nopen it: rerun {rrd}        total {t3 - t0:.1f} s")
-    say("the paper's tables: railsim report paper --out report")
-    return 0
+    written = [
+        (log.name, "the recorded run (railsim info {path})"),
+        (table.name, "the estimates table"),
+        (rrd.name, "the Rerun recording"),
+        (report.name, "the one-run report"),
+        (Path(figure).name, "estimates against truth"),
+    ]
+    return written, t3 - t0

@@ -45,13 +45,20 @@ def write_report(
     progress: Callable[[int, int], None] | None = None,
     compare_paper: bool = True,
 ) -> dict[str, object]:
-    """Run the sweep and write ``tables.md``, ``summary.csv``, per-run metrics and figures."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    """Run the sweep and write ``tables.md``, ``summary.csv``, per-run metrics and figures.
+
+    The report is written into ``out_dir + ".partial"`` and renamed to ``out_dir`` when
+    complete (an existing ``out_dir`` is replaced then): a report folder is complete or absent,
+    and a failure or an interrupt leaves what was at ``out_dir`` as it was."""
+    from railsim.outputs import AtomicOutput
+
     start = time.perf_counter()
-    sweep = run_sweep(experiment, workers=workers, scheduler=scheduler, progress=progress)
-    elapsed = time.perf_counter() - start
-    written = write_outputs(sweep, out, compare_paper=compare_paper, elapsed_s=elapsed)
+    with AtomicOutput(out_dir, directory=True) as folder:
+        sweep = run_sweep(experiment, workers=workers, scheduler=scheduler, progress=progress)
+        elapsed = time.perf_counter() - start
+        partial = Path(folder.partial)
+        written = write_outputs(sweep, partial, compare_paper=compare_paper, elapsed_s=elapsed)
+    written = [Path(out_dir) / p.relative_to(partial) for p in written]
     return {"elapsed_s": elapsed, "failures": sweep.failures, "written": written, "sweep": sweep}
 
 

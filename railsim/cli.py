@@ -172,7 +172,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         controller = make_controller(args.controller, **options)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    _check_writable(args.out)
+    _check_outputs({"--out": args.out}, force=args.force)
     update, close = _progress("simulate", not args.quiet)
     try:
         result = record_run(
@@ -212,16 +212,28 @@ def _dc_replace(obj, **changes):
     return dataclasses.replace(obj, **changes)
 
 
-def _check_writable(path: str) -> None:
-    import os
+def _check_outputs(
+    outputs: dict[str, str | None],
+    inputs: Sequence[str | None] = (),
+    *,
+    force: bool,
+    folder: bool = False,
+) -> None:
+    """The output policy (:mod:`railsim.outputs`), before any work: a refusal is a usage error."""
+    from railsim.outputs import OutputError, check_outputs
 
-    directory = os.path.dirname(os.path.abspath(path)) or "."
-    if not os.path.isdir(directory):
-        raise UsageError(f"cannot write {path}: directory {directory} does not exist")
-    if not os.access(directory, os.W_OK):
-        raise UsageError(f"cannot write {path}: directory {directory} is not writable")
-    if os.path.isdir(path):
-        raise UsageError(f"cannot write {path}: it is a directory")
+    try:
+        check_outputs(outputs, [p for p in inputs if p], force=force, folder=folder)
+    except OutputError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _add_force(p: argparse.ArgumentParser, what: str = "the output") -> None:
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help=f"replace {what} if it exists (it is replaced only once the new one is complete)",
+    )
 
 
 def _time_range(args: argparse.Namespace) -> tuple[float | None, float | None]:
@@ -249,9 +261,11 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
+    from railsim.outputs import AtomicOutput
     from railsim.recording import OpenLog, export_table
 
-    _check_writable(args.out)
+    _check_outputs({"--out": args.out}, [args.log], force=args.force)
+    fmt = _export_format(args.out, args.format)
     start, end = _time_range(args)
     with OpenLog(args.log) as log:
         start_ns, end_ns = _absolute_range(log, start, end)
@@ -269,12 +283,39 @@ def cmd_export(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    if args.out.endswith(".csv"):
-        table.write_csv(args.out)
-    else:
-        table.write_parquet(args.out)
-    print(f"wrote {args.out}: {table.height} rows, {table.width} columns")
+    if table.height == 0:
+        print(
+            f"error: {args.log}: no sample to export"
+            + (" in the range given" if start is not None or end is not None else "")
+            + (f" on {', '.join(args.topic)}" if args.topic else ""),
+            file=sys.stderr,
+        )
+        return 1
+    with AtomicOutput(args.out) as output:
+        if fmt == "csv":
+            table.write_csv(output.partial)
+        else:
+            table.write_parquet(output.partial)
+    print(f"wrote {args.out}: {table.height} rows, {table.width} columns ({fmt})")
     return 0
+
+
+#: Suffixes ``export`` takes its format from (any case).
+EXPORT_SUFFIXES = {".parquet": "parquet", ".pq": "parquet", ".csv": "csv"}
+
+
+def _export_format(out: str, given: str | None) -> str:
+    import os
+
+    suffix = os.path.splitext(out)[1].lower()
+    if given is not None:
+        return given
+    if suffix not in EXPORT_SUFFIXES:
+        raise UsageError(
+            f"--out {out}: the format is taken from the suffix ({', '.join(EXPORT_SUFFIXES)}); "
+            "give one of them or --format parquet|csv"
+        )
+    return EXPORT_SUFFIXES[suffix]
 
 
 def _absolute_range(log, start: float | None, end: float | None) -> tuple[int | None, int | None]:
@@ -289,7 +330,7 @@ def _absolute_range(log, start: float | None, end: float | None) -> tuple[int | 
 def cmd_recover(args: argparse.Namespace) -> int:
     from railsim.recording import recover_log
 
-    _check_writable(args.out)
+    _check_outputs({"--out": args.out}, [args.log], force=args.force)
     try:
         result = recover_log(args.log, args.out, overwrite=args.force)
     except FileExistsError:
@@ -315,9 +356,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if args.out is None and args.rrd is None and not args.spawn and args.connect is None:
         raise UsageError("replay: give --out EST.parquet, --rrd OUT.rrd, --spawn or --connect URL")
-    for path in (args.out, args.rrd):
-        if path is not None:
-            _check_writable(path)
+    _check_outputs(
+        {"--out": args.out, "--rrd": args.rrd}, [args.log, args.vehicle], force=args.force
+    )
     start, end = _time_range(args)
     try:
         mapping = parse_map(args.map)
@@ -399,7 +440,7 @@ def cmd_import_csv(args: argparse.Namespace) -> int:
     from replay.fieldlog import import_csv, parse_csv_map, parse_scales
     from replay.reader import ReplayInputError
 
-    _check_writable(args.out)
+    _check_outputs({"--out": args.out}, [args.csv], force=args.force)
     _check_rate(args.resample, "--resample")
     if args.skip_rows < 0:
         raise UsageError(f"--skip-rows must be 0 or more, got {args.skip_rows}")
@@ -428,7 +469,7 @@ def cmd_import_csv(args: argparse.Namespace) -> int:
 def cmd_export_foxglove(args: argparse.Namespace) -> int:
     from railsim.recording import OpenLog, export_foxglove
 
-    _check_writable(args.out)
+    _check_outputs({"--out": args.out}, [args.log], force=args.force)
     start, end = _time_range(args)
     with OpenLog(args.log) as log:
         start_ns, end_ns = _absolute_range(log, start, end)
@@ -442,6 +483,9 @@ def cmd_export_foxglove(args: argparse.Namespace) -> int:
 def _run_report(experiment, args, compare_paper: bool) -> int:
     from analysis.report import with_runs, write_report
 
+    _check_outputs(
+        {"--out": args.out}, [getattr(args, "experiment", None)], force=args.force, folder=True
+    )
     experiment = with_runs(experiment, args.runs, args.duration)
     update, close = _progress("runs", not args.quiet, unit="run")
     try:
@@ -487,6 +531,7 @@ def _add_sweep_options(p: argparse.ArgumentParser) -> None:
         "--duration", type=float, default=None, help="run length, s (default: as defined)"
     )
     p.add_argument("--out", default="report", metavar="DIR")
+    _add_force(p, "the folder DIR (with everything in it)")
     p.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     p.add_argument(
         "--scheduler",
@@ -501,6 +546,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """The README's main job."""
     from analysis.demo import run_demo
 
+    _check_outputs({"--out": args.out}, force=args.force, folder=True)
     return run_demo(args.out, quiet=args.quiet)
 
 
@@ -574,6 +620,7 @@ def build_parser() -> argparse.ArgumentParser:
         "saturation; e.g. dropout:front.yaw_rate:start=10,end=12",
     )
     p.add_argument("--out", required=True, metavar="RUN.mcap")
+    _add_force(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_simulate)
 
@@ -586,6 +633,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="a log as one tidy table (parquet or csv)")
     p.add_argument("log", metavar="RUN.mcap")
     p.add_argument("--out", required=True, metavar="RUN.parquet")
+    p.add_argument(
+        "--format",
+        choices=("parquet", "csv"),
+        default=None,
+        help="the table's format (default: from the suffix, .parquet, .pq or .csv)",
+    )
+    _add_force(p)
     p.add_argument("--topic", action="append", default=[], help="only these topics (repeatable)")
     p.add_argument("--start", type=float, default=None, help="seconds from the log start")
     p.add_argument("--end", type=float, default=None, help="seconds from the log start")
@@ -601,7 +655,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("log", metavar="RUN.mcap")
     p.add_argument("-o", "--out", required=True, metavar="FIXED.mcap")
-    p.add_argument("--force", action="store_true", help="overwrite FIXED.mcap if it exists")
+    _add_force(p)
     p.set_defaults(func=cmd_recover)
 
     p = sub.add_parser("replay", help="a log through front and rear estimators and the LQR")
@@ -655,6 +709,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default=None, metavar="EST.parquet")
     p.add_argument("--rrd", default=None, metavar="OUT.rrd")
+    _add_force(p, "the outputs")
     p.add_argument("--spawn", action="store_true", help="open a live Rerun viewer")
     p.add_argument("--connect", default=None, metavar="URL", help="send to a running viewer")
     p.add_argument(
@@ -706,11 +761,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="write on an even clock at HZ: states interpolated, torque and truth held",
     )
     p.add_argument("--out", required=True, metavar="RUN.mcap")
+    _add_force(p)
     p.set_defaults(func=cmd_import_csv)
 
     p = sub.add_parser("export-foxglove", help="one-sample-per-message JSON copy for Foxglove")
     p.add_argument("log", metavar="RUN.mcap")
     p.add_argument("--out", required=True, metavar="PLOT.mcap")
+    _add_force(p)
     p.add_argument("--topic", action="append", default=[])
     p.add_argument("--start", type=float, default=None)
     p.add_argument("--end", type=float, default=None)
@@ -720,6 +777,7 @@ def build_parser() -> argparse.ArgumentParser:
         "demo", help="the main job: a recorded self-tuning run, replayed and reported"
     )
     p.add_argument("--out", default="out", metavar="DIR")
+    _add_force(p, "the folder DIR (with everything in it)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
     return parser
@@ -743,21 +801,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     # the matrices here are small: a multi-threaded BLAS only adds contention on few cores
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    from railsim.outputs import OutputError, exit_status, signals_as_interrupts
+
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), signals_as_interrupts():
             warnings.showwarning = _show_warning
             args = build_parser().parse_args(argv)
             return args.func(args)
-    except UsageError as exc:
+    except (UsageError, OutputError) as exc:
         if debug:
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        status = exit_status(exc)
+        notes = "; ".join(getattr(exc, "__notes__", ()))
+        name = "SIGTERM" if status == 143 else "SIGINT"
+        print(f"error: interrupted ({name})" + (f"; {notes}" if notes else ""), file=sys.stderr)
+        return status
     except Exception as exc:  # noqa: BLE001 - the CLI's one-line contract
         if debug:
             raise

@@ -85,7 +85,9 @@ def record_run(
     controller_options: dict[str, str] | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> RunResult:
-    """Simulate and record to ``out``; a failed run leaves no file behind.
+    """Simulate and record to ``out``; a failed run leaves no file behind, an interrupted one
+    (KeyboardInterrupt) its partial log ``out + ".partial"``, and either leaves what was at
+    ``out`` as it was.
 
     The log carries the metadata records ``run`` (every setting, flattened), ``controller``
     and ``versions``, and the attachment ``config.json`` (the full configuration, which
@@ -105,7 +107,7 @@ def record_run(
         "versions": config["versions"],
     }
     attachments = {"config.json": json.dumps(config, indent=2, sort_keys=True).encode()}
-    with Recorder(out, metadata=metadata, attachments=attachments) as rec:
+    with Recorder(out, metadata=metadata, attachments=attachments, keep_interrupted=True) as rec:
         return simulate(settings, controller, sink=rec, progress=progress)
 
 

@@ -14,6 +14,7 @@ built in one place, :func:`_blueprint`. Entity paths and the layout are document
 
 from __future__ import annotations
 
+import os
 import socket
 import sys
 import time
@@ -27,10 +28,15 @@ from urllib.parse import urlsplit
 import numpy as np
 import polars as pl
 import pyarrow as pa
-import rerun as rr
-import rerun.blueprint as rrb
 
-from railsim.topics import ESTIMATE_FIELDS, TRUTH_FIELDS, WHEELSETS, field_of
+# Rerun's own log lines (coloured, on stderr) are not ours to show: its failures reach us as
+# exceptions, which the commands report in one line naming the file.
+os.environ.setdefault("RUST_LOG", "off")
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
+
+from railsim.outputs import AtomicOutput  # noqa: E402
+from railsim.topics import ESTIMATE_FIELDS, TRUTH_FIELDS, WHEELSETS, field_of  # noqa: E402
 
 TIMELINE = "sim_time"
 SPAWN_PORT = 9876
@@ -203,8 +209,9 @@ class RecordingWriter:
     signals : the sensor channels (keys of ``SENSOR_SIGNALS``) the windows hold; one plot each
         in the "Sensors" tab.
     metadata : MCAP metadata records, ``name -> {key: value}``.
-    rrd : write the recording to this ``.rrd`` file (overwritten); the file is complete, footer
-        included, once :meth:`close` returns.
+    rrd : write the recording to this ``.rrd`` file: to ``rrd + ".partial"``, renamed to
+        ``rrd`` once complete, footer included, by :meth:`close`; :meth:`abort` (or leaving the
+        block with an exception) removes it and leaves what was at ``rrd`` as it was.
     spawn : spawn a viewer on port 9876 (or reuse the one there) and stream to it.
     connect : stream to a running viewer or server at this gRPC URL,
         e.g. ``"rerun+http://127.0.0.1:9876/proxy"``.
@@ -287,6 +294,7 @@ class RecordingWriter:
         self._f_wheel_from_f11 = True
         self._anchor: tuple[int, float] | None = None
         self._truth_stated: bool | None = None
+        self._output = None if rrd is None else AtomicOutput(rrd)
         with _strict_mode(strict):
             rec = rr.RecordingStream(application_id)
             try:
@@ -297,7 +305,8 @@ class RecordingWriter:
                     _check_listening(
                         SPAWN_URL, "the spawned Rerun viewer is not listening (no display?)"
                     )
-                rec.set_sinks(*_sinks(rrd, spawn, connect))
+                partial = None if self._output is None else self._output.partial
+                rec.set_sinks(*_sinks(partial, spawn, connect))
                 rec.send_blueprint(
                     _blueprint(
                         self._wheelsets, self._signals, follow=realtime is not None, valid=valid
@@ -306,6 +315,8 @@ class RecordingWriter:
                 _send_run(rec, run_name, self._metadata)
             except BaseException:
                 rec.disconnect()
+                if self._output is not None:
+                    self._output.discard()
                 raise
         self._rec: rr.RecordingStream | None = rec
 
@@ -371,9 +382,21 @@ class RecordingWriter:
                 with _strict_mode(self._strict):
                     self._send_document(has_truth=False)
             _flush(self._rec, streaming=self._streaming)
-        finally:
-            rec, self._rec = self._rec, None
+        except BaseException:
+            self.abort()
+            raise
+        rec, self._rec = self._rec, None
+        rec.disconnect()
+        if self._output is not None:
+            self._output.commit()
+
+    def abort(self) -> None:
+        """Disconnect without finishing: the partial ``.rrd`` is removed (idempotent)."""
+        rec, self._rec = self._rec, None
+        if rec is not None:
             rec.disconnect()
+        if self._output is not None:
+            self._output.discard()
 
     def __enter__(self) -> RecordingWriter:
         return self
@@ -384,7 +407,10 @@ class RecordingWriter:
         exc: BaseException | None,
         traceback: TracebackType | None,
     ) -> None:
-        self.close()
+        if exc is None:
+            self.close()
+        else:
+            self.abort()
 
     def _send_document(self, *, has_truth: bool) -> None:
         """``/run/metadata``, static: the run, stating ``has_truth``."""

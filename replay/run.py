@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
@@ -14,6 +15,7 @@ import polars as pl
 
 from estimators import registry
 from estimators.structured import REQUIRED_BODY_SIGNALS, REQUIRED_SIGNALS
+from railsim.outputs import AtomicOutput
 from railsim.recording import (
     LogSource,
     LogTruncatedWarning,
@@ -113,7 +115,9 @@ def replay_log(
     stays flat whatever the log's length; the result then holds no table (it is in the
     outputs), and the parquet table's rows come window by window (estimator, wheelset, time
     within each). The numbers are those of the in-memory replay. The outputs appear only once
-    complete: the table is written to a temporary file renamed at the end. The table's
+    complete: the table and the ``.rrd`` are written to ``NAME.partial`` and renamed at the
+    end (:class:`railsim.outputs.AtomicOutput`); a failure or an interrupt removes them and
+    leaves what was at their paths as it was. The table's
     parquet metadata ``railsim.replay`` (JSON) records the vehicle, the estimators, the time
     source and the resample rate used.
 
@@ -175,10 +179,12 @@ def replay_log(
         replay, notes, metadata = settings(streams)
         result = replay_streams(streams, replay, progress=progress)
         result.events[:0] = notes
-        if outputs.table is not None:
-            result.table.write_parquet(outputs.table, metadata=metadata)
-        if outputs.rrd is not None or outputs.spawn or outputs.connect:
-            write_rerun(log, result, outputs)
+        with contextlib.ExitStack() as stack:
+            if outputs.table is not None:
+                table = stack.enter_context(AtomicOutput(outputs.table))
+                result.table.write_parquet(table.partial, metadata=metadata)
+            if outputs.rrd is not None or outputs.spawn or outputs.connect:
+                write_rerun(log, result, outputs)
         return result
 
 
@@ -200,7 +206,8 @@ def _replay_windows(
 
     replayer = Replayer(settings, first.wheelsets, first.sample_rate_hz)
     total = first.total_samples * len(settings.estimators)
-    partial = None if outputs.table is None else f"{os.fspath(outputs.table)}.partial"
+    table_output = None if outputs.table is None else AtomicOutput(outputs.table)
+    partial = None if table_output is None else table_output.partial
     parquet = None
     rerun = None
     recorded: list[dict[str, Any]] = []
@@ -244,14 +251,16 @@ def _replay_windows(
         if parquet is not None:
             parquet.close()
             parquet = None
-            os.replace(partial, outputs.table)
-    finally:
+        if table_output is not None:
+            table_output.commit()
+    except BaseException as exc:
         if parquet is not None:
             parquet.close()
-        if partial is not None and os.path.exists(partial):
-            os.remove(partial)
+        if table_output is not None:
+            table_output.__exit__(type(exc), exc, None)
         if rerun is not None:
-            rerun.close()
+            rerun.abort()
+        raise
     if progress is not None:
         progress(total, total)
     return ReplayResult(

@@ -368,14 +368,15 @@ def test_abort_and_exception_leave_no_file(tmp_path):
     rec = Recorder(path)
     rec.add_topic("/front/torque", ["torque_N_m"])
     rec.write("/front/torque", np.array([0, 1]), {"torque_N_m": np.array([1.0, 2.0])})
-    assert path.exists()
+    partial = tmp_path / "failed.mcap.tmp"
+    assert partial.exists() and not path.exists()  # renamed into place by close() only
     rec.abort()
-    assert not path.exists()
+    assert not path.exists() and not partial.exists()
     with pytest.raises(RuntimeError, match="diverged"):
         with Recorder(path) as rec:
             rec.add_topic("/front/torque", ["torque_N_m"])
             raise RuntimeError("diverged")
-    assert not path.exists()
+    assert not path.exists() and not partial.exists()
 
 
 def test_unwritable_path_raises_naming_it(tmp_path):

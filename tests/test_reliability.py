@@ -115,8 +115,11 @@ def killed(tmp_path_factory) -> Iterator[dict]:
     reference = subprocess.Popen(simulate_command(full), stderr=subprocess.PIPE)
     runs = {}
     for size in KILL_AFTER_BYTES:
-        out = root / f"killed_{size}.mcap"
-        runs[size] = (out, subprocess.Popen(simulate_command(out), stderr=subprocess.PIPE))
+        out = root / f"killed_{size}.mcap"  # the recording is written (and left) as .partial
+        runs[size] = (
+            root / f"killed_{size}.mcap.partial",
+            subprocess.Popen(simulate_command(out), stderr=subprocess.PIPE),
+        )
     pending = dict(runs)
     deadline = time.monotonic() + 120
     while pending and time.monotonic() < deadline:
@@ -132,7 +135,7 @@ def killed(tmp_path_factory) -> Iterator[dict]:
     for _, proc in runs.values():
         assert proc.returncode == -signal.SIGKILL, "the run ended before it was killed"
     yield {"full": full, "runs": {size: out for size, (out, _) in runs.items()}}
-    for path in root.glob("*.mcap"):  # 120 MB in all
+    for path in [*root.glob("*.mcap"), *root.glob("*.partial")]:  # 120 MB in all
         path.unlink()
 
 
@@ -248,7 +251,7 @@ import numpy as np
 from railsim.recording import Recorder
 from tests.test_reliability import BATCH, MODEL_1_TOPICS, batch_values
 path, batches = sys.argv[1], int(sys.argv[2])
-with Recorder(path) as rec:
+with Recorder(path, keep_interrupted=True) as rec:
     for topic, fields in MODEL_1_TOPICS.items():
         rec.add_topic(topic, fields)
     for b in range(batches):
@@ -271,9 +274,9 @@ def batch_values(b: int) -> tuple[np.ndarray, dict]:
 
 @pytest.mark.parametrize("batches", [7, 20, 33])
 def test_a_writer_killed_after_known_writes_loses_at_most_the_chunk_in_progress(batches, tmp_path):
-    path, fixed = tmp_path / "killed.mcap", tmp_path / "fixed.mcap"
+    path, fixed = tmp_path / "killed.mcap.partial", tmp_path / "fixed.mcap"
     proc = subprocess.run(
-        [sys.executable, "-c", SELF_KILL, str(path), str(batches)],
+        [sys.executable, "-c", SELF_KILL, str(tmp_path / "killed.mcap"), str(batches)],
         capture_output=True,
         text=True,
         timeout=60,

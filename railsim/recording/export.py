@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 from collections.abc import Sequence
@@ -10,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 from mcap.writer import CompressionType, Writer
 
+from railsim.outputs import AtomicOutput
 from railsim.recording.decoders import check_time_source
 from railsim.recording.errors import LogError
 from railsim.recording.format import (
@@ -30,7 +30,6 @@ from railsim.recording.reader import (
     read_topics,
     topic_list,
 )
-from railsim.recording.writer import open_for_writing
 from railsim.topics import EVENTS_TOPIC, group_of, unit_of
 
 if TYPE_CHECKING:
@@ -153,15 +152,20 @@ def export_foxglove(
     Returns
     -------
     The number of messages written.
+
+    Notes
+    -----
+    The copy is written to ``out + ".partial"`` and renamed when complete
+    (:class:`railsim.outputs.AtomicOutput`): a failure or an interrupt leaves what was at
+    ``out`` as it was.
     """
     with opened(path) as log:
         data = read_log(log, topics=topics, start_ns=start_ns, end_ns=end_ns)
         metadata = {k: v for k, v in log.metadata.items() if k != FORMAT_METADATA}
         attachments = dict(log.attachments)
         events = log.events()
-    file = open_for_writing(os.fspath(out))
     count = 0
-    try:
+    with AtomicOutput(out) as output, os.fdopen(output.fd, "wb", closefd=False) as file:
         writer = Writer(file, compression=CompressionType.ZSTD, enable_data_crcs=True)
         writer.start(profile="", library=f"railsim {SCHEMA_VERSION}")
         for name, record in metadata.items():
@@ -209,10 +213,4 @@ def export_foxglove(
                 )
                 count += 1
         writer.finish()
-        file.close()
-    except BaseException:
-        file.close()
-        with contextlib.suppress(OSError):
-            os.remove(os.fspath(out))
-        raise
     return count

@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
-import tempfile
 from dataclasses import dataclass
 from typing import IO, Any
 
@@ -14,6 +13,7 @@ from mcap.records import Attachment, Channel, Chunk, DataEnd, Header, Message, M
 from mcap.summary import Summary
 from mcap.writer import CompressionType, Writer
 
+from railsim.outputs import AtomicOutput
 from railsim.recording.decoders import sample_times
 from railsim.recording.errors import LogError
 from railsim.recording.format import DEFAULT_CHUNK_SIZE, SCHEMA_VERSION
@@ -184,8 +184,9 @@ def recover_log(
     path : str or os.PathLike
         The log to recover (e.g. the file of a killed run).
     out : str or os.PathLike
-        The file to write. It is written under a temporary name and renamed when complete, so
-        a failed recovery leaves nothing.
+        The file to write. It is written to ``out + ".partial"`` and renamed when complete
+        (:class:`railsim.outputs.AtomicOutput`), so a failed or interrupted recovery leaves
+        nothing and what was at ``out`` as it was.
     overwrite : bool
         Replace ``out`` if it exists.
     chunk_size : int
@@ -231,20 +232,8 @@ def recover_log(
         if log.has_footer:
             with contextlib.suppress(Damage):
                 fallback = read_summary(log)
-        directory = os.path.dirname(os.path.abspath(out))
-        fd, tmp = tempfile.mkstemp(
-            dir=directory, prefix=f".{os.path.basename(out)}.", suffix=".tmp"
-        )
-        try:
-            with os.fdopen(fd, "wb") as file:
-                result = _copy(log, file, path, out, chunk_size, fallback)
-                file.flush()
-                os.fsync(file.fileno())
-            os.replace(tmp, out)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
+        with AtomicOutput(out) as output, os.fdopen(output.fd, "wb", closefd=False) as file:
+            result = _copy(log, file, path, out, chunk_size, fallback)
     return result
 
 

@@ -7,11 +7,12 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from railsim.outputs import AtomicOutput
 from railsim.recording.format import (
     COLUMNS_SCHEMA_ENCODING,
     COLUMNS_SCHEMA_NAME,
@@ -48,7 +49,9 @@ class Recorder:
     Parameters
     ----------
     path : str or os.PathLike
-        The log to create (overwritten if it exists). Opened immediately.
+        The log to create. It is written to ``path + ".partial"`` (created exclusively and
+        locked: a second recorder to the same path is refused) and renamed to ``path`` by
+        :meth:`close`, so a file already at ``path`` stays as it was until the log is complete.
     metadata : mapping of str to mapping of str to str, optional
         Metadata records, ``name -> {key: value}`` (the simulator writes ``run``, with every
         parameter, and ``versions``). The name ``railsim`` is reserved.
@@ -60,11 +63,18 @@ class Recorder:
     chunk_size : int
         Uncompressed bytes per chunk. A chunk is written (zstd-compressed) when it is full, so
         a killed process loses at most the chunk in progress.
+    keep_interrupted : bool
+        Leaving the block with KeyboardInterrupt (Ctrl-C, or SIGTERM through
+        :func:`railsim.outputs.signals_as_interrupts`) keeps the ``.partial`` log, which
+        ``railsim recover`` completes, with a note on the exception saying so; otherwise it is
+        removed as on any failure. A killed process always leaves it.
 
     Raises
     ------
     OSError
         The path cannot be opened for writing (the message names it).
+    railsim.outputs.OutputBusyError
+        ``path + ".partial"`` exists: another process is writing it, or one was killed.
     ValueError
         A bad metadata value, attachment, profile or chunk size.
 
@@ -74,7 +84,8 @@ class Recorder:
     sample, so they survive a crash. Every batch is a message with ``log_time = publish_time =``
     its first sample's time and a per-channel ``sequence`` counting from 0; nothing depends on
     the wall clock, so the same calls give the same bytes. Use as a context manager: leaving
-    the block normally calls :meth:`close`, leaving it with an exception calls :meth:`abort`.
+    the block normally calls :meth:`close`, leaving it with an exception calls :meth:`abort`
+    (or keeps the partial log, see ``keep_interrupted``).
     """
 
     def __init__(
@@ -85,6 +96,7 @@ class Recorder:
         attachments: Mapping[str, bytes] | None = None,
         profile: str = PROFILE,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
+        keep_interrupted: bool = False,
     ) -> None:
         records = _checked_metadata(metadata or {})
         blobs = _checked_attachments(attachments or {})
@@ -93,7 +105,8 @@ class Recorder:
         if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size <= 0:
             raise ValueError(f"chunk_size must be a positive int (bytes), got {chunk_size!r}")
         self.path = os.fspath(path)
-        self._file = open_for_writing(self.path)
+        self._output = AtomicOutput(self.path, keep_interrupted=keep_interrupted)
+        self._file = os.fdopen(self._output.fd, "wb", closefd=False)
         self._state = "open"
         self._topics: dict[str, _TopicState] = {}
         self._group_fields: dict[str, dict[str, str]] = {}
@@ -309,11 +322,14 @@ class Recorder:
         self._state = "closed"
         try:
             self._writer.finish()
+            self._file.close()
+            self._output.commit()
         finally:
             self._file.close()
+            self._output.discard()
 
     def abort(self) -> None:
-        """Close the handle without a footer and delete the file.
+        """Close the handle without a footer and delete the partial log.
 
         Idempotent; after :meth:`close` it deletes the finished file too.
         """
@@ -322,9 +338,11 @@ class Recorder:
         if self._state == "open":
             with contextlib.suppress(OSError):
                 self._file.close()
+            self._output.discard()
+        elif self._state == "closed":
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.path)
         self._state = "aborted"
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.path)
 
     def __enter__(self) -> Recorder:
         return self
@@ -332,21 +350,17 @@ class Recorder:
     def __exit__(self, exc_type: type[BaseException] | None, exc: object, tb: object) -> None:
         if exc_type is None:
             self.close()
+        elif isinstance(exc, KeyboardInterrupt) and self._state == "open":
+            self._state = "interrupted"
+            with contextlib.suppress(OSError):
+                self._file.close()
+            self._output.__exit__(exc_type, exc, tb)
         else:
             self.abort()
 
     def _check_open(self) -> None:
         if self._state != "open":
             raise ValueError(f"recorder for {self.path} is {self._state}")
-
-
-def open_for_writing(path: str) -> IO[bytes]:
-    try:
-        return open(path, "wb")
-    except OSError as exc:
-        raise type(exc)(exc.errno, f"cannot open log for writing: {exc.strerror}", path) from None
-    except ValueError as exc:
-        raise ValueError(f"cannot open log for writing: {path!r}: {exc}") from None
 
 
 def _checked_metadata(metadata: Mapping[str, Mapping[str, str]]) -> dict[str, dict[str, str]]:
