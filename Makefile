@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/railsim demo
+	$(BIN)/railsim demo --force
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

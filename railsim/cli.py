@@ -795,13 +795,24 @@ def _show_warning(
     print(f"warning: {message}", file=sys.stderr)
 
 
+def _interrupted(exc: KeyboardInterrupt, outer: BaseException | None = None) -> int:
+    """One line for SIGINT / SIGTERM, with what the writers kept (their notes); 130 / 143."""
+    from railsim.outputs import exit_status
+
+    status = exit_status(exc)
+    notes = [*getattr(exc, "__notes__", ()), *getattr(outer, "__notes__", ())]
+    name = "SIGTERM" if status == 143 else "SIGINT"
+    print(f"error: interrupted ({name})" + "".join(f"; {n}" for n in notes), file=sys.stderr)
+    return status
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     import os
 
     # the matrices here are small: a multi-threaded BLAS only adds contention on few cores
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    from railsim.outputs import OutputError, exit_status, signals_as_interrupts
+    from railsim.outputs import OutputError, interruption, signals_as_interrupts
 
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
@@ -816,12 +827,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
-        status = exit_status(exc)
-        notes = "; ".join(getattr(exc, "__notes__", ()))
-        name = "SIGTERM" if status == 143 else "SIGINT"
-        print(f"error: interrupted ({name})" + (f"; {notes}" if notes else ""), file=sys.stderr)
-        return status
+        return _interrupted(exc)
     except Exception as exc:  # noqa: BLE001 - the CLI's one-line contract
+        if interruption(exc) is not None:
+            return _interrupted(interruption(exc), exc)
         if debug:
             raise
         from railsim.errors import describe

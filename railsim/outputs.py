@@ -62,6 +62,22 @@ class Interrupted(KeyboardInterrupt):
         return 128 + self.signum
 
 
+def interruption(exc: BaseException | None) -> KeyboardInterrupt | None:
+    """The interrupt ``exc`` is or comes from, if any.
+
+    A signal that arrives while compiled code runs raises in the handler as that code returns,
+    and Python reports it as a SystemError ("returned a result with an exception set") caused
+    by the interrupt: it is the interrupt all the same.
+    """
+    seen = 0
+    while exc is not None and seen < 16:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return None
+
+
 def exit_status(exc: KeyboardInterrupt) -> int:
     """130 for Ctrl-C (a plain KeyboardInterrupt too), 143 for SIGTERM."""
     return 128 + getattr(exc, "signum", signal.SIGINT)
@@ -284,6 +300,9 @@ class AtomicOutput:
                 raise OutputError(
                     f"cannot write {self.given}: it is {_kind(st.st_mode)}, not a regular file"
                 )
+        # a new name is committed without replacing: a file another process created there
+        # meanwhile is not overwritten (the new output is then kept as the temporary)
+        self._new = st is None
         self._fd: int | None = _claim(self.partial, self.shown, self.given, directory=directory)
         if st is not None and not directory:
             with contextlib.suppress(OSError):
@@ -305,9 +324,28 @@ class AtomicOutput:
                 self._commit_folder()
             else:
                 os.fsync(self._fd)
-                os.replace(self.partial, self.path)
+                self._commit_file()
         finally:
             self._release()
+
+    def _commit_file(self) -> None:
+        if not self._new:
+            os.replace(self.partial, self.path)
+            return
+        try:
+            os.link(self.partial, self.path)  # fails if the name has been taken meanwhile
+        except FileExistsError:
+            self._fd, fd = None, self._fd  # keep the temporary: it is the only copy
+            if fd is not None:
+                os.close(fd)
+            raise OutputBusyError(
+                f"{self.given} was created by another process while this one wrote it; "
+                f"the new output is kept as {self.shown}"
+            ) from None
+        except OSError:  # a file system without hard links
+            os.replace(self.partial, self.path)
+            return
+        os.unlink(self.partial)
 
     def _commit_folder(self) -> None:
         if not os.path.lexists(self.path):
@@ -357,7 +395,7 @@ class AtomicOutput:
         if exc is None:
             self.commit()
             return
-        interrupted = isinstance(exc, KeyboardInterrupt)
+        interrupted = interruption(exc) is not None
         if interrupted and self._keep:
             self.keep()
             size = _stat(self.partial)
@@ -369,4 +407,7 @@ class AtomicOutput:
             return
         self.discard()
         if interrupted:
-            exc.add_note(f"{self.given} not written")
+            exc.add_note(f"{self.given} not written" if self._new else f"{self.given} as it was")
+        elif isinstance(exc, OSError) and not exc.filename:
+            # a library's write error (disk full, file too large) names no file: name ours
+            raise type(exc)(exc.errno, f"cannot write: {exc.strerror}", self.given) from exc

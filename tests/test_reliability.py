@@ -215,7 +215,7 @@ def test_recover_refuses_an_existing_output_unless_forced(killed, tmp_path, caps
     assert main(["recover", str(path), "--out", str(fixed), "--force"]) == 0
     assert log_info(fixed)["truncated"] is False
     assert main(["recover", str(path), "-o", str(path), "--force"]) == 2
-    assert "onto itself" in capsys.readouterr().err
+    assert "is the input" in capsys.readouterr().err
 
 
 def test_replay_reads_a_killed_run_directly(killed, tmp_path, capsys):

@@ -403,12 +403,19 @@ class _Interrupted(Exception):
     pass
 
 
-def test_error_inside_the_with_block_leaves_a_complete_rrd(tmp_path):
+def test_error_inside_the_with_block_leaves_the_previous_rrd_as_it_was(tmp_path):
+    """A recording of part of a run is not a result: an interrupted or failing writer removes
+    its temporary, and a file that was at the path stays byte-identical."""
     sources = _sources()
     path = tmp_path / "interrupted.rrd"
-    with pytest.raises(_Interrupted), _writer(path, sources) as writer:
+    with _writer(path, sources) as writer:
         writer.send(*_window(sources, 0, 150))
+    before = path.read_bytes()
+    with pytest.raises(_Interrupted), _writer(path, sources) as writer:
+        writer.send(*_window(sources, 0, 300))
         raise _Interrupted
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["interrupted.rrd"]
     result = subprocess.run([str(RERUN_CLI), "rrd", "verify", str(path)], capture_output=True)
     assert result.returncode == 0, result.stderr.decode()  # verify also wants the footer
     rows, static = _rows(path)

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from railsim.outputs import AtomicOutput
+from railsim.outputs import AtomicOutput, interruption
 from railsim.recording.format import (
     COLUMNS_SCHEMA_ENCODING,
     COLUMNS_SCHEMA_NAME,
@@ -350,7 +350,7 @@ class Recorder:
     def __exit__(self, exc_type: type[BaseException] | None, exc: object, tb: object) -> None:
         if exc_type is None:
             self.close()
-        elif isinstance(exc, KeyboardInterrupt) and self._state == "open":
+        elif interruption(exc) is not None and self._state == "open":
             self._state = "interrupted"
             with contextlib.suppress(OSError):
                 self._file.close()
