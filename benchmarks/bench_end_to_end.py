@@ -34,11 +34,13 @@ def main(smoke: bool = False, skip_report: bool = False) -> tuple[str, dict[str,
             )
             est = [a for e in ESTIMATORS for a in ("--estimator", e)]
             out = os.path.join(tmp, "est.parquet")
-            wall, rss = common.run_measured(["replay", log, *est, "--out", out, "--quiet"])
+            wall, rss = common.run_measured(
+                ["replay", log, *est, "--out", out, "--force", "--quiet"]
+            )
             rows.append((f"replay {duration:g} s, parquet", wall, rss, f"{samples / wall:,.0f}"))
             rrd = os.path.join(tmp, "est.rrd")
             wall_rrd, rss_rrd = common.run_measured(
-                ["replay", log, *est, "--out", out, "--rrd", rrd, "--quiet"]
+                ["replay", log, *est, "--out", out, "--rrd", rrd, "--force", "--quiet"]
             )
             rows.append(
                 (f"replay {duration:g} s, parquet + rrd", wall_rrd, rss_rrd,
@@ -55,10 +57,14 @@ def main(smoke: bool = False, skip_report: bool = False) -> tuple[str, dict[str,
                         '[defaults]\nduration_s = 2\nruns = 2\n[[cell]]\ntable = "Table 4"\n'
                         'estimator = "lae-vff"\nvariation = "A"\n'
                     )
-                wall, rss = common.run_measured(["sweep", exp, "--out", out_dir, "--quiet"])
+                wall, rss = common.run_measured(
+                    ["sweep", exp, "--out", out_dir, "--force", "--quiet"]
+                )
                 rows.append(("sweep of 2 runs of 2 s", wall, rss, "—"))
             else:
-                wall, rss = common.run_measured(["report", "paper", "--out", out_dir, "--quiet"])
+                wall, rss = common.run_measured(
+                    ["report", "paper", "--out", out_dir, "--force", "--quiet"]
+                )
                 rows.append(("report paper, 10 seeds per cell", wall, rss, "—"))
                 headline["report_paper_s"] = wall
     lines = [

@@ -271,8 +271,10 @@ def one_hour(tmp: Path, duration_s: float) -> list[str]:
 
     info_s = timed(["info", str(field)])
     out = str(tmp / "est.parquet")
-    replay_s = timed(["replay", str(field), *mapping, *estimators, "--out", out, "--quiet"])
-    native_s = timed(["replay", str(native), *estimators, "--out", out, "--quiet"])
+    replay_s = timed(
+        ["replay", str(field), *mapping, *estimators, "--out", out, "--force", "--quiet"]
+    )
+    native_s = timed(["replay", str(native), *estimators, "--out", out, "--force", "--quiet"])
     size = os.path.getsize(field) / 2**20
     return [
         f"A {duration_s:g} s Model 2 run (simulated in {simulate_s:.1f} s) as a ROS 2 log of "

@@ -21,6 +21,9 @@ record.
 ``python -m benchmarks.reliability_runs long``: a one-hour self-tuning run with the resident
 memory (``VmRSS`` of ``/proc/self/status``) read every simulated minute.
 
+``python -m benchmarks.reliability_runs user-data``: every slip of the hand, interrupt and bad
+input of :mod:`benchmarks.user_data`, run as a fresh ``railsim`` process, and what each left.
+
 Each prints a markdown table. Not part of ``make bench``.
 """
 
@@ -525,6 +528,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--estimator", default="lae-vff")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--every", type=float, default=300.0, help="RSS every this many simulated s")
+    p = sub.add_parser("user-data")
+    p.add_argument("--only", default=None, help="only the cases whose text holds this")
     args = parser.parse_args(argv)
     if args.what == "survival":
         print(survival(args.duration, args.seed, args.model))
@@ -534,6 +539,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(margins())
     elif args.what == "commanded-torque":
         print(commanded_torque(args.seed))
+    elif args.what == "user-data":
+        from benchmarks.user_data import user_data
+
+        print(user_data(only=args.only))
     elif args.what == "thresholds":
         print(thresholds(args.duration, args.seed, args.model))
     else:

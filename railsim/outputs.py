@@ -26,6 +26,7 @@ import os
 import shutil
 import signal
 import stat
+import sys
 import threading
 from collections.abc import Iterator, Mapping, Sequence
 from types import TracebackType
@@ -78,9 +79,14 @@ def interruption(exc: BaseException | None) -> KeyboardInterrupt | None:
     return None
 
 
+#: The signals received inside :func:`signals_as_interrupts`, in order.
+_received: list[int] = []
+
+
 def exit_status(exc: KeyboardInterrupt) -> int:
-    """130 for Ctrl-C (a plain KeyboardInterrupt too), 143 for SIGTERM."""
-    return 128 + getattr(exc, "signum", signal.SIGINT)
+    """130 for Ctrl-C, 143 for SIGTERM: the signal ``exc`` carries, else the first received
+    (a library that catches the signal raises its own KeyboardInterrupt), else SIGINT."""
+    return 128 + getattr(exc, "signum", _received[0] if _received else signal.SIGINT)
 
 
 @contextlib.contextmanager
@@ -92,14 +98,35 @@ def signals_as_interrupts() -> Iterator[None]:
         return
 
     def handler(signum: int, frame: object) -> None:
-        raise Interrupted(signum)
+        # the first signal unwinds the command; one that comes while it unwinds (a second
+        # Ctrl-C, or a library that passes the signal on) must not cut the clean-up short
+        # (polars, for one, turns SIGINT into its own KeyboardInterrupt and passes the signal
+        # on: it reaches this handler while that interrupt unwinds)
+        _received.append(signum)
+        if len(_received) == 1 and interruption(sys.exception()) is None:
+            raise Interrupted(signum)
 
+    _received.clear()
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM held back (blocked) inside the block, delivered when it ends."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def _kind(mode: int) -> str:
@@ -303,10 +330,18 @@ class AtomicOutput:
         # a new name is committed without replacing: a file another process created there
         # meanwhile is not overwritten (the new output is then kept as the temporary)
         self._new = st is None
-        self._fd: int | None = _claim(self.partial, self.shown, self.given, directory=directory)
-        if st is not None and not directory:
-            with contextlib.suppress(OSError):
-                os.fchmod(self._fd, stat.S_IMODE(st.st_mode))
+        self._fd: int | None = None
+        try:
+            with _signals_held():  # no interrupt between creating the temporary and owning it
+                self._fd = _claim(self.partial, self.shown, self.given, directory=directory)
+                if st is not None and not directory:
+                    with contextlib.suppress(OSError):
+                        os.fchmod(self._fd, stat.S_IMODE(st.st_mode))
+        except BaseException:
+            # an interrupt held back above lands here, before the caller's ``with``
+            if self._fd is not None:
+                self.discard()
+            raise
 
     @property
     def fd(self) -> int:
@@ -410,4 +445,5 @@ class AtomicOutput:
             exc.add_note(f"{self.given} not written" if self._new else f"{self.given} as it was")
         elif isinstance(exc, OSError) and not exc.filename:
             # a library's write error (disk full, file too large) names no file: name ours
-            raise type(exc)(exc.errno, f"cannot write: {exc.strerror}", self.given) from exc
+            reason = exc.strerror or str(exc) or type(exc).__name__
+            raise OSError(exc.errno, f"cannot write: {reason}", self.given) from exc

@@ -295,29 +295,35 @@ class RecordingWriter:
         self._anchor: tuple[int, float] | None = None
         self._truth_stated: bool | None = None
         self._output = None if rrd is None else AtomicOutput(rrd)
-        with _strict_mode(strict):
-            rec = rr.RecordingStream(application_id)
-            try:
-                if spawn:
-                    rr.spawn(
-                        port=SPAWN_PORT, connect=False, executable_path=_rerun_cli(), recording=rec
+        try:
+            with _strict_mode(strict):
+                rec = rr.RecordingStream(application_id)
+                try:
+                    if spawn:
+                        rr.spawn(
+                            port=SPAWN_PORT,
+                            connect=False,
+                            executable_path=_rerun_cli(),
+                            recording=rec,
+                        )
+                        _check_listening(
+                            SPAWN_URL, "the spawned Rerun viewer is not listening (no display?)"
+                        )
+                    partial = None if self._output is None else self._output.partial
+                    rec.set_sinks(*_sinks(partial, spawn, connect))
+                    rec.send_blueprint(
+                        _blueprint(
+                            self._wheelsets, self._signals, follow=realtime is not None, valid=valid
+                        )
                     )
-                    _check_listening(
-                        SPAWN_URL, "the spawned Rerun viewer is not listening (no display?)"
-                    )
-                partial = None if self._output is None else self._output.partial
-                rec.set_sinks(*_sinks(partial, spawn, connect))
-                rec.send_blueprint(
-                    _blueprint(
-                        self._wheelsets, self._signals, follow=realtime is not None, valid=valid
-                    )
-                )
-                _send_run(rec, run_name, self._metadata)
-            except BaseException:
-                rec.disconnect()
-                if self._output is not None:
-                    self._output.discard()
-                raise
+                    _send_run(rec, run_name, self._metadata)
+                except BaseException:
+                    rec.disconnect()
+                    raise
+        except BaseException as exc:
+            if self._output is not None:
+                self._output.__exit__(type(exc), exc, exc.__traceback__)
+            raise
         self._rec: rr.RecordingStream | None = rec
 
     def send(
@@ -382,21 +388,25 @@ class RecordingWriter:
                 with _strict_mode(self._strict):
                     self._send_document(has_truth=False)
             _flush(self._rec, streaming=self._streaming)
-        except BaseException:
-            self.abort()
+        except BaseException as exc:
+            self.abort(exc)
             raise
         rec, self._rec = self._rec, None
         rec.disconnect()
         if self._output is not None:
             self._output.commit()
 
-    def abort(self) -> None:
-        """Disconnect without finishing: the partial ``.rrd`` is removed (idempotent)."""
+    def abort(self, exc: BaseException | None = None) -> None:
+        """Disconnect without finishing: the partial ``.rrd`` is removed (idempotent); ``exc``,
+        the reason, gets a note saying what was kept."""
         rec, self._rec = self._rec, None
         if rec is not None:
             rec.disconnect()
         if self._output is not None:
-            self._output.discard()
+            if exc is None:
+                self._output.discard()
+            else:
+                self._output.__exit__(type(exc), exc, exc.__traceback__)
 
     def __enter__(self) -> RecordingWriter:
         return self
@@ -410,7 +420,7 @@ class RecordingWriter:
         if exc is None:
             self.close()
         else:
-            self.abort()
+            self.abort(exc)
 
     def _send_document(self, *, has_truth: bool) -> None:
         """``/run/metadata``, static: the run, stating ``has_truth``."""

@@ -206,14 +206,15 @@ def _replay_windows(
 
     replayer = Replayer(settings, first.wheelsets, first.sample_rate_hz)
     total = first.total_samples * len(settings.estimators)
-    table_output = None if outputs.table is None else AtomicOutput(outputs.table)
-    partial = None if table_output is None else table_output.partial
+    table_output = None
     parquet = None
     rerun = None
     recorded: list[dict[str, Any]] = []
     events: list[dict[str, Any]] = []
     rows = 0
     try:
+        table_output = None if outputs.table is None else AtomicOutput(outputs.table)
+        partial = None if table_output is None else table_output.partial
         if outputs.rrd is not None or outputs.spawn or outputs.connect:
             rerun = _rerun_writer(log, first, settings.estimators, outputs)
             with warnings.catch_warnings():  # a truncated log: the reader has said so
@@ -259,7 +260,7 @@ def _replay_windows(
         if table_output is not None:
             table_output.__exit__(type(exc), exc, None)
         if rerun is not None:
-            rerun.abort()
+            rerun.abort(exc)
         raise
     if progress is not None:
         progress(total, total)

@@ -79,9 +79,7 @@ COMMANDS = ["replay --out", "replay --rrd", "export", "export-foxglove", "import
 
 @pytest.mark.parametrize("command", COMMANDS)
 @pytest.mark.parametrize("how", ["same path", "hard link", "symbolic link"])
-def test_an_output_over_the_input_is_refused_and_the_input_kept(
-    command, how, log, csv, tmp_path
-):
+def test_an_output_over_the_input_is_refused_and_the_input_kept(command, how, log, csv, tmp_path):
     source, argv = writing_commands(log, csv)[command]
     before = digest(source)
     out = {
@@ -109,9 +107,7 @@ def test_two_outputs_of_one_command_must_differ(log, tmp_path):
 
 
 @pytest.mark.parametrize("command", COMMANDS)
-def test_an_existing_output_is_kept_without_force_and_replaced_with_it(
-    command, log, csv, tmp_path
-):
+def test_an_existing_output_is_kept_without_force_and_replaced_with_it(command, log, csv, tmp_path):
     _, argv = writing_commands(log, csv)[command]
     suffix = {"replay --out": ".parquet", "replay --rrd": ".rrd", "export": ".csv"}
     out = tmp_path / f"existing{suffix.get(command, '.mcap')}"
@@ -349,3 +345,35 @@ def test_signals_reach_the_main_thread_as_interrupts():
         threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGTERM)).start()
         time.sleep(5)
     assert info.value.exit_status == 143
+
+
+@pytest.fixture(scope="module")
+def big_log(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("outputs-big") / "big.mcap"
+    argv = ["simulate", "--model", "2", "--duration", "600", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    return out
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_an_interrupted_export_leaves_the_previous_table_and_no_temporary(
+    signum, suffix, big_log, tmp_path
+):
+    """The signal lands while the table is written (polars catches SIGINT itself)."""
+    out = tmp_path / f"old{suffix}"
+    out.write_bytes(b"the user's table")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "railsim.cli", "export", str(big_log), "--out", str(out), "--force"],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    wait_for(tmp_path / f"old{suffix}.tmp", 0, proc)
+    proc.send_signal(signal.SIGSTOP)
+    proc.send_signal(signum)
+    proc.send_signal(signal.SIGCONT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signum, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and f"{out} as it was" in lines[0], err
+    assert out.read_bytes() == b"the user's table" and leftovers(tmp_path) == []

@@ -106,12 +106,12 @@ class Recorder:
             raise ValueError(f"chunk_size must be a positive int (bytes), got {chunk_size!r}")
         self.path = os.fspath(path)
         self._output = AtomicOutput(self.path, keep_interrupted=keep_interrupted)
-        self._file = os.fdopen(self._output.fd, "wb", closefd=False)
         self._state = "open"
         self._topics: dict[str, _TopicState] = {}
         self._group_fields: dict[str, dict[str, str]] = {}
         self._event_sequence = 0
         try:
+            self._file = os.fdopen(self._output.fd, "wb", closefd=False)
             self._writer = Writer(
                 self._file,
                 chunk_size=chunk_size,
@@ -336,7 +336,7 @@ class Recorder:
         if self._state == "aborted":
             return
         if self._state == "open":
-            with contextlib.suppress(OSError):
+            with contextlib.suppress(OSError, AttributeError):
                 self._file.close()
             self._output.discard()
         elif self._state == "closed":
