@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -12,7 +13,7 @@ import polars as pl
 from analysis.experiments import Experiment
 from analysis.metrics import cell_metrics
 from analysis.paper import paper_values
-from analysis.sweep import SweepResult, run_sweep
+from analysis.sweep import SweepResult, run_sweep, unique_tasks
 from analysis.tables import (
     identifiability_markdown,
     side_by_side,
@@ -44,22 +45,55 @@ def write_report(
     scheduler: str | None = None,
     progress: Callable[[int, int], None] | None = None,
     compare_paper: bool = True,
+    wait: Callable[[str], None] | None = None,
 ) -> dict[str, object]:
     """Run the sweep and write ``tables.md``, ``summary.csv``, per-run metrics and figures.
 
-    The report is written into ``out_dir + ".partial"`` and renamed to ``out_dir`` when
-    complete (an existing ``out_dir`` is replaced then): a report folder is complete or absent,
-    and a failure or an interrupt leaves what was at ``out_dir`` as it was."""
+    The report is written into ``out_dir + ".tmp"`` and renamed to ``out_dir`` when complete
+    (an existing ``out_dir`` is replaced then): a report folder is complete or absent, and a
+    failure or an interrupt leaves what was at ``out_dir`` as it was. An interrupt
+    (``KeyboardInterrupt``) goes on with notes saying how many runs were done and what was
+    kept (``"3 of 40 runs done"``, ``"nothing written, report as it was"``). ``wait`` is
+    :func:`analysis.sweep.run_sweep`'s."""
     from railsim.outputs import AtomicOutput
 
+    existed = os.path.isdir(out_dir)
+    swept = False
     start = time.perf_counter()
-    with AtomicOutput(out_dir, directory=True) as folder:
-        sweep = run_sweep(experiment, workers=workers, scheduler=scheduler, progress=progress)
-        elapsed = time.perf_counter() - start
-        partial = Path(folder.partial)
-        written = write_outputs(sweep, partial, compare_paper=compare_paper, elapsed_s=elapsed)
+    try:
+        with AtomicOutput(out_dir, directory=True) as folder:
+            sweep = run_sweep(
+                experiment, workers=workers, scheduler=scheduler, progress=progress, wait=wait
+            )
+            swept = True
+            elapsed = time.perf_counter() - start
+            partial = Path(folder.partial)
+            written = write_outputs(sweep, partial, compare_paper=compare_paper, elapsed_s=elapsed)
+    except KeyboardInterrupt as exc:
+        runs = len(unique_tasks(experiment)) if swept else None
+        _note_what_was_kept(exc, out_dir, existed=existed, runs=runs)
+        raise
     written = [Path(out_dir) / p.relative_to(partial) for p in written]
     return {"elapsed_s": elapsed, "failures": sweep.failures, "written": written, "sweep": sweep}
+
+
+def _note_what_was_kept(
+    exc: KeyboardInterrupt, out_dir: str | Path, *, existed: bool, runs: int | None
+) -> None:
+    """The notes of an interrupted report: the runs done (all ``runs`` when it was writing),
+    and the folder left as it was rather than just "not written" when there was one."""
+    notes = getattr(exc, "__notes__", None)
+    if notes is None:
+        exc.__notes__ = notes = []
+    if runs is not None:
+        notes.insert(0, f"{runs} of {runs} runs done")
+    if existed:
+        kept = f"nothing written, {os.fspath(out_dir)} as it was"
+        plain = f"{os.fspath(out_dir)} not written"  # AtomicOutput's note
+        if plain in notes:
+            notes[notes.index(plain)] = kept
+        else:
+            notes.append(kept)
 
 
 def write_outputs(

@@ -6,14 +6,21 @@ its metrics (and, for the cell's first seed, a thinned trace for the figures). R
 independent and deterministic in (cell, seed), so the results are the same whatever the
 executor and the number of workers: a local process pool (default, every core) or a Dask
 distributed cluster (``scheduler="tcp://HOST:PORT"``, the ``railsim[cluster]`` extra).
+
+An interrupt (Ctrl-C, SIGTERM: a ``KeyboardInterrupt`` in the main thread) stops a sweep
+within a couple of seconds: the queued runs are cancelled, the pool's worker processes are
+terminated and joined (the workers ignore SIGINT, so only the parent decides), and the
+interrupt goes on with a note of how many runs were done.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
+import signal
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 
@@ -29,6 +36,17 @@ from analysis.metrics import RUN_DIAGNOSTIC_COLUMNS, run_metrics, settling_times
 PAPER_CALIBRATED_EPS_MIN = 0.08
 #: Every how many samples the figure traces keep one.
 TRACE_EVERY = 10
+#: How long a sweep sent to a Dask scheduler waits for a first worker before it fails, s
+#: (unless told to wait).
+NO_WORKERS_TIMEOUT_S = 60.0
+#: How long an interrupted sweep waits for a terminated worker process before killing it, s.
+WORKER_STOP_TIMEOUT_S = 1.0
+#: The signals that stop a sweep (the command line raises them as interrupts).
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class NoWorkersError(RuntimeError):
+    """The Dask scheduler has no worker connected, so the sweep would never run."""
 
 
 @dataclass(frozen=True)
@@ -192,15 +210,54 @@ def run_sweep(
     workers: int | None = None,
     scheduler: str | None = None,
     progress: Callable[[int, int], None] | None = None,
+    wait: Callable[[str], None] | None = None,
 ) -> SweepResult:
-    """Run every task of ``experiment`` and collect the metrics per cell."""
+    """Run every task of ``experiment`` and collect the metrics per cell.
+
+    Parameters
+    ----------
+    experiment : Experiment
+        The cells and their seeds.
+    workers : int, optional
+        Local processes (default: every core); 1 runs in this process.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a Dask scheduler to run on instead.
+    progress : callable, optional
+        Called with ``(runs done, runs)`` as runs complete.
+    wait : callable, optional
+        With a scheduler that has no worker: called once with a one-line message and the
+        sweep waits for one. Without it the sweep fails after :data:`NO_WORKERS_TIMEOUT_S`.
+
+    Raises
+    ------
+    ValueError
+        ``workers`` is less than 1, or a scheduler is given without ``distributed``.
+    NoWorkersError
+        No worker connected to the scheduler in time (and no ``wait``).
+    KeyboardInterrupt
+        Interrupted: the queued runs are cancelled and the workers stopped; the note
+        ``"N of M runs done"`` says how far the sweep got.
+    """
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be 1 or more, got {workers}")
     tasks = unique_tasks(experiment)
     first_seed = {c.run_key: c.seeds[0] for c in experiment.cells}
     traced = [t.seed == first_seed[t.cell.run_key] for t in tasks]
-    if scheduler is not None:
-        outputs = _run_dask(tasks, traced, scheduler, progress)
-    else:
-        outputs = _run_local(tasks, traced, workers or os.cpu_count() or 1, progress)
+    done = [0]
+
+    def counted(n: int, total: int) -> None:
+        done[0] = n
+        if progress:
+            progress(n, total)
+
+    try:
+        if scheduler is not None:
+            outputs = _run_dask(tasks, traced, scheduler, counted, wait)
+        else:
+            outputs = _run_local(tasks, traced, workers or os.cpu_count() or 1, counted)
+    except KeyboardInterrupt as exc:
+        exc.add_note(f"{done[0]} of {len(tasks)} runs done")
+        raise
     by_key: dict[str, list[RunOutput]] = {}
     failures = []
     for out in outputs:
@@ -255,12 +312,74 @@ def _run_local(
         return outputs
     # spawn, not fork: polars' and OpenBLAS's thread pools do not survive a fork
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        futures = [
-            pool.submit(_run_traced if tr else run_task, task)
-            for task, tr in zip(tasks, traced, strict=True)
-        ]
-        return _collect(futures, tasks, as_completed, progress)
+    pool = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=context,
+        initializer=_worker_ignores_interrupts,
+    )
+    try:
+        # the workers are started with SIGINT and SIGTERM blocked (a child inherits the
+        # mask), so a Ctrl-C sent to the whole process group while one is still starting
+        # waits until it ignores SIGINT; a signal to this process is delivered after the block
+        with _signals_blocked():
+            futures = [
+                pool.submit(_run_traced if tr else run_task, task)
+                for task, tr in zip(tasks, traced, strict=True)
+            ]
+        outputs = _collect(futures, tasks, as_completed, progress)
+    except BaseException:
+        with _signals_ignored():
+            _stop_pool(pool)
+        raise
+    pool.shutdown(wait=True)
+    return outputs
+
+
+def _worker_ignores_interrupts() -> None:
+    """Pool initializer: a worker ignores SIGINT (the parent decides) and dies on SIGTERM."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel the queued runs and terminate the worker processes (kill them if they linger)."""
+    processes = list((pool._processes or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        with contextlib.suppress(OSError, ValueError):
+            p.terminate()
+    for p in processes:
+        with contextlib.suppress(OSError, ValueError, AssertionError):
+            p.join(WORKER_STOP_TIMEOUT_S)
+            if p.exitcode is None:
+                p.kill()
+                p.join(WORKER_STOP_TIMEOUT_S)
+
+
+@contextlib.contextmanager
+def _signals_blocked() -> Iterator[None]:
+    """SIGINT and SIGTERM held pending in this thread (and in what it starts) inside the block."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+@contextlib.contextmanager
+def _signals_ignored() -> Iterator[None]:
+    """SIGINT and SIGTERM ignored inside the block (the main thread only), so a second Ctrl-C
+    does not cut the stopping of the workers short."""
+    try:
+        previous = {s: signal.signal(s, signal.SIG_IGN) for s in _STOP_SIGNALS}
+    except ValueError:  # not the main thread: handlers cannot be set
+        previous = {}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def _collect(futures, tasks, completed, progress) -> list[RunOutput]:
@@ -282,7 +401,7 @@ def _collect(futures, tasks, completed, progress) -> list[RunOutput]:
     return outputs
 
 
-def _run_dask(tasks, traced, scheduler: str, progress) -> list[RunOutput]:
+def _run_dask(tasks, traced, scheduler: str, progress, wait) -> list[RunOutput]:
     try:
         from distributed import Client
         from distributed import as_completed as dask_completed
@@ -291,11 +410,34 @@ def _run_dask(tasks, traced, scheduler: str, progress) -> list[RunOutput]:
             "--scheduler needs the cluster extra: pip install 'railsim[cluster]'"
         ) from None
     with Client(scheduler) as client:
+        _wait_for_a_worker(client, scheduler, wait)
         futures = [
             client.submit(_run_traced if tr else run_task, task, pure=False)
             for task, tr in zip(tasks, traced, strict=True)
         ]
-        return _collect(futures, tasks, dask_completed, progress)
+        try:
+            return _collect(futures, tasks, dask_completed, progress)
+        except BaseException:
+            with _signals_ignored(), contextlib.suppress(Exception):
+                client.cancel(futures)
+            raise
+
+
+def _wait_for_a_worker(client, scheduler: str, wait) -> None:
+    """Return once a worker is connected; without ``wait``, fail after the timeout."""
+    if client.scheduler_info().get("workers"):
+        return
+    if wait is not None:
+        wait(f"waiting for a worker to connect to scheduler {scheduler} (--wait)")
+        client.wait_for_workers(1)
+        return
+    try:
+        client.wait_for_workers(1, timeout=NO_WORKERS_TIMEOUT_S)
+    except TimeoutError:
+        raise NoWorkersError(
+            f"scheduler {scheduler}: no workers connected after {NO_WORKERS_TIMEOUT_S:g} s; "
+            "start workers or pass --wait"
+        ) from None
 
 
 def trace_arrays(trace: pl.DataFrame, wheelset: str, column: str) -> tuple[np.ndarray, np.ndarray]:
