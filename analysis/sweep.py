@@ -19,6 +19,7 @@ import contextlib
 import multiprocessing
 import os
 import signal
+import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -318,10 +319,9 @@ def _run_local(
         initializer=_worker_ignores_interrupts,
     )
     try:
-        # the workers are started with SIGINT and SIGTERM blocked (a child inherits the
-        # mask), so a Ctrl-C sent to the whole process group while one is still starting
-        # waits until it ignores SIGINT; a signal to this process is delivered after the block
-        with _signals_blocked():
+        # no interrupt while the pool starts a worker: one started but not yet known to the
+        # pool could not be stopped
+        with _interrupts_deferred():
             futures = [
                 pool.submit(_run_traced if tr else run_task, task)
                 for task, tr in zip(tasks, traced, strict=True)
@@ -339,7 +339,7 @@ def _worker_ignores_interrupts() -> None:
     """Pool initializer: a worker ignores SIGINT (the parent decides) and dies on SIGTERM."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
@@ -349,22 +349,43 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
     for p in processes:
         with contextlib.suppress(OSError, ValueError):
             p.terminate()
+    deadline = time.monotonic() + WORKER_STOP_TIMEOUT_S
     for p in processes:
         with contextlib.suppress(OSError, ValueError, AssertionError):
-            p.join(WORKER_STOP_TIMEOUT_S)
+            p.join(max(deadline - time.monotonic(), 0.0))
+    for p in processes:
+        with contextlib.suppress(OSError, ValueError, AssertionError):
             if p.exitcode is None:
                 p.kill()
                 p.join(WORKER_STOP_TIMEOUT_S)
 
 
 @contextlib.contextmanager
-def _signals_blocked() -> Iterator[None]:
-    """SIGINT and SIGTERM held pending in this thread (and in what it starts) inside the block."""
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+def _interrupts_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM received inside the block act when it ends (the main thread only).
+
+    SIGINT is also blocked in this thread, so a worker started inside inherits it blocked
+    (the mask is inherited, a handler is not): a Ctrl-C sent to the whole process group while
+    the worker starts stays pending until :func:`_worker_ignores_interrupts` discards it.
+    """
+    received: list[int] = []
+
+    def record(signum: int, frame: object) -> None:
+        received.append(signum)
+
+    try:
+        previous = {s: signal.signal(s, record) for s in _STOP_SIGNALS}
+    except ValueError:  # not the main thread: handlers cannot be set
+        previous = {}
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a pending SIGINT is recorded now
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if received:
+            signal.raise_signal(received[0])
 
 
 @contextlib.contextmanager

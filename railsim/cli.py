@@ -483,6 +483,8 @@ def cmd_export_foxglove(args: argparse.Namespace) -> int:
 def _run_report(experiment, args, compare_paper: bool) -> int:
     from analysis.report import with_runs, write_report
 
+    if args.workers is not None and args.workers < 1:
+        raise UsageError("--workers must be 1 or more (default: all cores)")
     _check_outputs(
         {"--out": args.out}, [getattr(args, "experiment", None)], force=args.force, folder=True
     )
@@ -496,6 +498,7 @@ def _run_report(experiment, args, compare_paper: bool) -> int:
             scheduler=args.scheduler,
             progress=update,
             compare_paper=compare_paper,
+            wait=(lambda line: print(line, file=sys.stderr)) if args.wait else None,
         )
     finally:
         close()
@@ -538,6 +541,11 @@ def _add_sweep_options(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="tcp://HOST:PORT",
         help="run on a Dask distributed cluster (railsim[cluster])",
+    )
+    p.add_argument(
+        "--wait",
+        action="store_true",
+        help="with --scheduler: wait for workers to connect (default: fail after 60 s)",
     )
     p.add_argument("--quiet", action="store_true")
 
