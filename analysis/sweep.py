@@ -345,6 +345,7 @@ def _worker_ignores_interrupts() -> None:
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
     """Cancel the queued runs and terminate the worker processes (kill them if they linger)."""
     processes = list((pool._processes or {}).values())
+    manager = pool._executor_manager_thread
     pool.shutdown(wait=False, cancel_futures=True)
     for p in processes:
         with contextlib.suppress(OSError, ValueError):
@@ -358,6 +359,9 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
             if p.exitcode is None:
                 p.kill()
                 p.join(WORKER_STOP_TIMEOUT_S)
+    # the pool's own thread reaps the workers too: once it is done, every one is known dead
+    if manager is not None:
+        manager.join(WORKER_STOP_TIMEOUT_S)
 
 
 @contextlib.contextmanager
