@@ -19,7 +19,8 @@ from analysis.experiments import loads_experiment
 from railsim.cli import main
 from railsim.outputs import Interrupted
 
-#: Runs long enough that a sweep is surely mid-way when the signal comes (40 runs of 30 s).
+#: Runs long enough that a sweep is surely mid-way when the signal comes (40 runs of 30 s,
+#: about 3 s of CPU each).
 LONG = """
 [experiment]
 name = "long"
@@ -32,7 +33,7 @@ duration_s = 30
 runs = 40
 [[cell]]
 table = "Table 4"
-estimator = "lse"
+estimator = "structured-vff-fast"
 variation = "A"
 """
 
@@ -42,6 +43,8 @@ SHORT = LONG.replace("duration_s = 30", "duration_s = 2").replace("runs = 40", "
 #: How long the tests wait for the workers to start, and for the command to stop, s.
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 10.0
+#: CPU time the two workers have used together when the signal is sent, s.
+WORKER_CPU_S = 5.0
 
 
 def _descendants(pid: int) -> list[int]:
@@ -78,6 +81,15 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
+def _cpu_s(pid: int) -> float:
+    """The CPU time ``pid`` has used, s (0 once it has gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _alive(pid: int) -> bool:
     """Running (a zombie, dead but not yet reaped by its new parent, is not)."""
     try:
@@ -104,14 +116,18 @@ def _leftovers(out: Path) -> list[str]:
     return sorted(p.name for p in out.parent.iterdir() if p.name.startswith(out.name + "."))
 
 
-def _interrupt(args: list[str], signum: int) -> tuple[subprocess.CompletedProcess, float, list]:
-    """Start ``railsim ARGS``, wait for its two workers, send ``signum``: the finished process,
-    the time from the signal to its end, s, and the processes it had started."""
+def _interrupt(
+    args: list[str], signum: int, *, group: bool = False
+) -> tuple[subprocess.CompletedProcess, float, list]:
+    """Start ``railsim ARGS``, wait for its two workers, send ``signum`` (to its whole process
+    group, as a Ctrl-C at a terminal, if ``group``): the finished process, the time from the
+    signal to its end, s, and the processes it had started."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "railsim.cli", *args],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        start_new_session=group,
     )
     try:
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -121,10 +137,16 @@ def _interrupt(args: list[str], signum: int) -> tuple[subprocess.CompletedProces
                 break
             time.sleep(0.1)
         assert len(workers) >= 2, f"no workers started: {proc.poll()=}"
-        time.sleep(1.0)  # the workers are into their first runs
+        # the workers are into their runs: past their imports (about 1.5 s of CPU each)
+        while sum(map(_cpu_s, workers)) < WORKER_CPU_S and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert proc.poll() is None, proc.communicate()[1]
         started = _descendants(proc.pid)
         sent = time.monotonic()
-        proc.send_signal(signum)
+        if group:
+            os.killpg(proc.pid, signum)
+        else:
+            proc.send_signal(signum)
         _, err = proc.communicate(timeout=STOP_TIMEOUT_S)
         stopped = time.monotonic() - sent
     finally:
@@ -185,7 +207,7 @@ def test_sigterm_stops_a_sweep_and_leaves_the_old_report_as_it_was(tmp_path, lon
     assert _snapshot(out) == before
     assert _leftovers(out) == []
     with capsys.disabled():
-        print(f"\nsweep: SIGTERM to exit {stopped:.2f} s")
+        print(f"\nsweep: SIGTERM to exit {stopped:.2f} s: {result.stderr.strip()}")
 
 
 def test_sigint_stops_the_paper_report_and_leaves_the_old_one(tmp_path, capsys):
@@ -193,15 +215,44 @@ def test_sigint_stops_the_paper_report_and_leaves_the_old_one(tmp_path, capsys):
     out.mkdir()
     (out / "tables.md").write_text("an earlier report\n")
     before = _snapshot(out)
-    args = ["report", "paper", "--runs", "1", "--duration", "30", "--workers", "2"]
+    args = ["report", "paper", "--runs", "2", "--duration", "30", "--workers", "2"]
     args += ["--out", str(out), "--force", "--quiet"]
     result, stopped, started = _interrupt(args, signal.SIGINT)
     _check_stopped(result, started, signal.SIGINT)
-    assert " of 40 runs done; nothing written" in result.stderr
+    assert " of 80 runs done; nothing written" in result.stderr
     assert _snapshot(out) == before
     assert _leftovers(out) == []
     with capsys.disabled():
-        print(f"\nreport: SIGINT to exit {stopped:.2f} s")
+        print(f"\nreport: SIGINT to exit {stopped:.2f} s: {result.stderr.strip()}")
+
+
+def test_ctrl_c_to_the_process_group_is_decided_by_the_parent(tmp_path, long_toml, capsys):
+    out = tmp_path / "report"
+    args = ["sweep", str(long_toml), "--workers", "2", "--out", str(out), "--quiet"]
+    result, stopped, started = _interrupt(args, signal.SIGINT, group=True)
+    _check_stopped(result, started, signal.SIGINT)  # no KeyboardInterrupt from a worker
+    assert not out.exists() and _leftovers(out) == []
+    with capsys.disabled():
+        print(f"\nsweep: SIGINT to the group to exit {stopped:.2f} s")
+
+
+def test_an_interrupt_while_the_report_is_written_keeps_the_old_one(tmp_path, monkeypatch):
+    import analysis.report
+    from analysis.report import write_report
+
+    def interrupted(sweep, out, **kwargs):
+        (out / "tables.md").write_text("half a report")
+        raise Interrupted(signal.SIGTERM)
+
+    monkeypatch.setattr(analysis.report, "write_outputs", interrupted)
+    out = tmp_path / "report"
+    out.mkdir()
+    (out / "tables.md").write_text("an earlier report\n")
+    with pytest.raises(Interrupted) as caught:
+        write_report(loads_experiment(SHORT), out, workers=1)
+    assert caught.value.__notes__ == ["1 of 1 runs done", f"nothing written, {out} as it was"]
+    assert _snapshot(out) == {"tables.md": b"an earlier report\n"}
+    assert _leftovers(out) == []
 
 
 def test_an_interrupted_pool_notes_the_runs_done_and_leaves_no_worker():
