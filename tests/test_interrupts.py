@@ -5,10 +5,13 @@ signal goes to that process only, as ``kill`` sends it (a Ctrl-C at a terminal g
 whole process group: the workers ignore SIGINT, so the parent still decides).
 """
 
+import contextlib
+import dataclasses
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -116,59 +119,76 @@ def _leftovers(out: Path) -> list[str]:
     return sorted(p.name for p in out.parent.iterdir() if p.name.startswith(out.name + "."))
 
 
-def _interrupt(
-    args: list[str], signum: int, *, group: bool = False
-) -> tuple[subprocess.CompletedProcess, float, list]:
-    """Start ``railsim ARGS``, wait for its two workers, send ``signum`` (to its whole process
-    group, as a Ctrl-C at a terminal, if ``group``): the finished process, the time from the
-    signal to its end, s, and the processes it had started."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "railsim.cli", *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=group,
-    )
-    try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            workers = [p for p in _descendants(proc.pid) if "spawn_main" in _cmdline(p)]
-            if len(workers) >= 2 or proc.poll() is not None or time.monotonic() > deadline:
-                break
-            time.sleep(0.1)
-        assert len(workers) >= 2, f"no workers started: {proc.poll()=}"
-        # the workers are into their runs: past their imports (about 1.5 s of CPU each)
-        while sum(map(_cpu_s, workers)) < WORKER_CPU_S and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert proc.poll() is None, proc.communicate()[1]
-        started = _descendants(proc.pid)
-        sent = time.monotonic()
-        if group:
-            os.killpg(proc.pid, signum)
-        else:
-            proc.send_signal(signum)
-        _, err = proc.communicate(timeout=STOP_TIMEOUT_S)
-        stopped = time.monotonic() - sent
-    finally:
-        if proc.poll() is None:
+@dataclasses.dataclass
+class Stopped:
+    """What became of an interrupted command."""
+
+    returncode: int | None  # None: still running STOP_TIMEOUT_S after the signal (then killed)
+    stderr: str
+    seconds: float  # from the signal to the end of the command
+    started: list[int]  # the processes below it when the signal was sent
+    alive: list[int]  # those still running a while after it ended (then killed)
+
+
+def _interrupt(args: list[str], signum: int, *, group: bool = False) -> Stopped:
+    """Start ``railsim ARGS``, wait until its two workers are into their runs, and send
+    ``signum`` to it (to its whole process group, as a Ctrl-C at a terminal, if ``group``).
+    Whatever is left running afterwards is killed, so a failing test leaves no process."""
+    with tempfile.TemporaryFile("w+") as err:  # not a pipe: an orphan could hold it open
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "railsim.cli", *args],
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            text=True,
+            start_new_session=group,
+        )
+        started: list[int] = []
+        try:
+            deadline = time.monotonic() + START_TIMEOUT_S
+            workers: list[int] = []
+            while len(workers) < 2 and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.1)
+                workers = [p for p in _descendants(proc.pid) if "spawn_main" in _cmdline(p)]
+            assert len(workers) >= 2, f"no workers started: {proc.poll()=}"
+            # the workers are into their runs: past their imports (about 1.5 s of CPU each)
+            while sum(map(_cpu_s, workers)) < WORKER_CPU_S and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert proc.poll() is None, "the command ended before the signal"
+            started = _descendants(proc.pid)
+            sent = time.monotonic()
+            if group:
+                os.killpg(proc.pid, signum)
+            else:
+                proc.send_signal(signum)
+            try:
+                proc.wait(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                pass
+            seconds = time.monotonic() - sent
+            returncode = proc.poll()
+            # the resource tracker leaves once the parent has gone: give it a moment
+            grace = time.monotonic() + 5.0
+            while any(_alive(p) for p in started) and time.monotonic() < grace:
+                time.sleep(0.1)
+            alive = [p for p in started if _alive(p)]
+        finally:
             proc.kill()
-            proc.communicate()
-    return subprocess.CompletedProcess(proc.args, proc.returncode, "", err), stopped, started
+            for pid in filter(_alive, started):
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGKILL)
+            proc.wait()
+        err.seek(0)
+        return Stopped(returncode, err.read(), seconds, started, alive)
 
 
-def _check_stopped(result, started: list[int], signum: int) -> None:
+def _check_stopped(result: Stopped, signum: int) -> None:
     name = signal.Signals(signum).name
     assert result.returncode == 128 + signum, result.stderr
     lines = result.stderr.splitlines()
     assert len(lines) == 1, result.stderr
     assert lines[0].startswith(f"error: interrupted ({name}); "), lines[0]
     assert "Traceback" not in result.stderr and "resource_tracker" not in result.stderr
-    assert started
-    # the resource tracker leaves once the parent has gone: give it a moment
-    deadline = time.monotonic() + 5.0
-    while any(_alive(p) for p in started) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert [p for p in started if _alive(p)] == []
+    assert result.started and result.alive == []
 
 
 @pytest.fixture
@@ -181,8 +201,8 @@ def long_toml(tmp_path: Path) -> Path:
 def test_sigint_stops_a_sweep_its_workers_and_writes_nothing(tmp_path, long_toml, capsys):
     out = tmp_path / "report"
     args = ["sweep", str(long_toml), "--workers", "2", "--out", str(out), "--quiet"]
-    result, stopped, started = _interrupt(args, signal.SIGINT)
-    _check_stopped(result, started, signal.SIGINT)
+    result = _interrupt(args, signal.SIGINT)
+    _check_stopped(result, signal.SIGINT)
     line = result.stderr.strip()
     assert " of 40 runs done" in line and line.endswith(f"{out} not written")
     done = int(line.split(" of 40 runs done")[0].rsplit(" ", 1)[1])
@@ -190,7 +210,7 @@ def test_sigint_stops_a_sweep_its_workers_and_writes_nothing(tmp_path, long_toml
     assert not out.exists()
     assert _leftovers(out) == []
     with capsys.disabled():
-        print(f"\nsweep: SIGINT to exit {stopped:.2f} s, {done} of 40 runs done")
+        print(f"\nsweep: SIGINT to exit {result.seconds:.2f} s, {done} of 40 runs done")
 
 
 def test_sigterm_stops_a_sweep_and_leaves_the_old_report_as_it_was(tmp_path, long_toml, capsys):
@@ -201,13 +221,13 @@ def test_sigterm_stops_a_sweep_and_leaves_the_old_report_as_it_was(tmp_path, lon
     (out / "figures" / "figure.png").write_bytes(bytes(range(256)))
     before = _snapshot(out)
     args = ["sweep", str(long_toml), "--workers", "2", "--out", str(out), "--force", "--quiet"]
-    result, stopped, started = _interrupt(args, signal.SIGTERM)
-    _check_stopped(result, started, signal.SIGTERM)
+    result = _interrupt(args, signal.SIGTERM)
+    _check_stopped(result, signal.SIGTERM)
     assert result.stderr.strip().endswith(f"nothing written, {out} as it was")
     assert _snapshot(out) == before
     assert _leftovers(out) == []
     with capsys.disabled():
-        print(f"\nsweep: SIGTERM to exit {stopped:.2f} s: {result.stderr.strip()}")
+        print(f"\nsweep: SIGTERM to exit {result.seconds:.2f} s: {result.stderr.strip()}")
 
 
 def test_sigint_stops_the_paper_report_and_leaves_the_old_one(tmp_path, capsys):
@@ -217,23 +237,23 @@ def test_sigint_stops_the_paper_report_and_leaves_the_old_one(tmp_path, capsys):
     before = _snapshot(out)
     args = ["report", "paper", "--runs", "2", "--duration", "30", "--workers", "2"]
     args += ["--out", str(out), "--force", "--quiet"]
-    result, stopped, started = _interrupt(args, signal.SIGINT)
-    _check_stopped(result, started, signal.SIGINT)
+    result = _interrupt(args, signal.SIGINT)
+    _check_stopped(result, signal.SIGINT)
     assert " of 80 runs done; nothing written" in result.stderr
     assert _snapshot(out) == before
     assert _leftovers(out) == []
     with capsys.disabled():
-        print(f"\nreport: SIGINT to exit {stopped:.2f} s: {result.stderr.strip()}")
+        print(f"\nreport: SIGINT to exit {result.seconds:.2f} s: {result.stderr.strip()}")
 
 
 def test_ctrl_c_to_the_process_group_is_decided_by_the_parent(tmp_path, long_toml, capsys):
     out = tmp_path / "report"
     args = ["sweep", str(long_toml), "--workers", "2", "--out", str(out), "--quiet"]
-    result, stopped, started = _interrupt(args, signal.SIGINT, group=True)
-    _check_stopped(result, started, signal.SIGINT)  # no KeyboardInterrupt from a worker
+    result = _interrupt(args, signal.SIGINT, group=True)
+    _check_stopped(result, signal.SIGINT)  # no KeyboardInterrupt from a worker
     assert not out.exists() and _leftovers(out) == []
     with capsys.disabled():
-        print(f"\nsweep: SIGINT to the group to exit {stopped:.2f} s")
+        print(f"\nsweep: SIGINT to the group to exit {result.seconds:.2f} s")
 
 
 def test_an_interrupt_while_the_report_is_written_keeps_the_old_one(tmp_path, monkeypatch):
