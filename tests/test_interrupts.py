@@ -349,7 +349,13 @@ def test_a_scheduler_without_workers_fails_in_one_line(
     address = scheduler_without_workers.scheduler_address
     out = tmp_path / "r"
     args = ["sweep", str(toml), "--scheduler", address, "--out", str(out), "--quiet"]
-    status, err = _run(args, capsys)
+    # in a thread, so that a sweep waiting forever fails the test instead of hanging it
+    ended: list[int] = []
+    sweep = threading.Thread(target=lambda: ended.append(main(args)), daemon=True)
+    sweep.start()
+    sweep.join(timeout=60.0)
+    assert ended, "the sweep still waits for a worker"
+    status, err = ended[0], capsys.readouterr().err
     assert status == 1
     assert err == (
         f"error: scheduler {address}: no workers connected after 0.5 s; "
