@@ -1,8 +1,8 @@
 """``sweep`` and ``report`` stop on SIGINT and SIGTERM: workers gone, the output as it was.
 
 The command runs as a child process (``python -m railsim.cli``) with two local workers; the
-signal goes to that process only, as ``kill`` sends it (a Ctrl-C at a terminal goes to the
-whole process group: the workers ignore SIGINT, so the parent still decides).
+signal goes to that process only, as ``kill`` sends it, or to its whole process group, as a
+Ctrl-C at a terminal does (the workers ignore SIGINT, so the parent still decides).
 """
 
 import contextlib
@@ -327,6 +327,17 @@ def test_an_existing_report_is_replaced_only_with_force_and_only_complete(tmp_pa
     assert "figure_of_an_earlier_report.png" not in names
     assert {"tables.md", "summary.csv", "run_metrics.parquet"} <= names
     assert _leftovers(out) == []
+
+
+def test_the_paper_report_into_a_non_empty_folder_is_refused_without_force(tmp_path, capsys):
+    out = tmp_path / "paper"
+    out.mkdir()
+    (out / "tables.md").write_text("an earlier report\n")
+    status, err = _run(["report", "paper", "--workers", "2", "--out", str(out)], capsys)
+    assert status == 2
+    refused = f"--out {out} exists and is not empty; pass --force to replace the folder"
+    assert err == f"error: {refused}\n"
+    assert _snapshot(out) == {"tables.md": b"an earlier report\n"}
 
 
 @pytest.fixture
