@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -57,7 +56,6 @@ def write_report(
     :func:`analysis.sweep.run_sweep`'s."""
     from railsim.outputs import AtomicOutput
 
-    existed = os.path.isdir(out_dir)
     swept = False
     start = time.perf_counter()
     try:
@@ -71,29 +69,20 @@ def write_report(
             written = write_outputs(sweep, partial, compare_paper=compare_paper, elapsed_s=elapsed)
     except KeyboardInterrupt as exc:
         runs = len(unique_tasks(experiment)) if swept else None
-        _note_what_was_kept(exc, out_dir, existed=existed, runs=runs)
+        _note_what_was_kept(exc, runs=runs)
         raise
     written = [Path(out_dir) / p.relative_to(partial) for p in written]
     return {"elapsed_s": elapsed, "failures": sweep.failures, "written": written, "sweep": sweep}
 
 
-def _note_what_was_kept(
-    exc: KeyboardInterrupt, out_dir: str | Path, *, existed: bool, runs: int | None
-) -> None:
-    """The notes of an interrupted report: the runs done (all ``runs`` when it was writing),
-    and the folder left as it was rather than just "not written" when there was one."""
+def _note_what_was_kept(exc: KeyboardInterrupt, runs: int | None) -> None:
+    """The runs done (all ``runs`` when it was writing), first among the interrupt's notes
+    (:class:`~railsim.outputs.AtomicOutput` notes what was kept)."""
     notes = getattr(exc, "__notes__", None)
     if notes is None:
         exc.__notes__ = notes = []
     if runs is not None:
         notes.insert(0, f"{runs} of {runs} runs done")
-    if existed:
-        kept = f"nothing written, {os.fspath(out_dir)} as it was"
-        plain = f"{os.fspath(out_dir)} not written"  # AtomicOutput's note
-        if plain in notes:
-            notes[notes.index(plain)] = kept
-        else:
-            notes.append(kept)
 
 
 def write_outputs(

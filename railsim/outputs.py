@@ -442,7 +442,11 @@ class AtomicOutput:
             return
         self.discard()
         if interrupted:
-            exc.add_note(f"{self.given} not written" if self._new else f"{self.given} as it was")
+            exc.add_note(
+                f"{self.given} not written"
+                if self._new
+                else f"nothing written, {self.given} as it was"
+            )
         elif isinstance(exc, OSError) and not exc.filename:
             # a library's write error (disk full, file too large) names no file: name ours
             reason = exc.strerror or str(exc) or type(exc).__name__
