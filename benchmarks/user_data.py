@@ -217,6 +217,226 @@ CASES: tuple[Case, ...] = (
 )
 
 
+def _write(name: str, text: str | bytes) -> Callable[[Path], None]:
+    def make(root: Path) -> None:
+        data = text.encode() if isinstance(text, str) else text
+        (root / name).write_bytes(data)
+
+    return make
+
+
+def _nan_log(root: Path) -> None:
+    import numpy as np
+
+    from railsim.recording import Recorder
+
+    t_ns = np.arange(600, dtype=np.int64) * 3_333_333
+    nan = np.full(600, np.nan)
+    with Recorder(root / "nan.mcap") as rec:
+        rec.add_topic("/front/yaw_rate", ["yaw_rate_rad_s"])
+        rec.add_topic("/front/torque", ["torque_N_m"])
+        rec.write("/front/yaw_rate", t_ns, {"yaw_rate_rad_s": nan})
+        rec.write("/front/torque", t_ns, {"torque_N_m": nan})
+
+
+EXPERIMENT = """[experiment]
+name = "big"
+[defaults]
+model = 1
+duration_s = {duration}
+runs = {runs}
+[[cell]]
+name = "lse"
+estimator = "lse"
+"""
+REAR_ONLY_MAP = ("--map", "yaw_rate=/front/yaw_rate.yaw_rate_rad_s",
+                 "--map", "torque=/front/torque.torque_N_m",
+                 "--map", "rear.yaw_rate=/rear/yaw_rate.yaw_rate_rad_s")  # fmt: skip
+NAN_CSV = "time,gyro,tq\n0,0.1,1\nnan,0.2,2\n0.0067,0.3,3\n"
+
+BAD_INPUT: tuple[Case, ...] = (
+    Case(
+        "bad input",
+        "an unknown fault list as a parameter",
+        ("simulate", "--param", "faults=garbage", "--out", "x.mcap"),
+    ),
+    Case(
+        "bad input",
+        "a structure set as a whole",
+        ("simulate", "--param", "vehicle=3", "--out", "x.mcap"),
+    ),
+    Case(
+        "bad input",
+        "a dropout without times",
+        ("simulate", "--fault", "dropout:front.yaw_rate", "--out", "x.mcap"),
+    ),
+    Case(
+        "bad input",
+        "a run too long for memory",
+        ("simulate", "--duration", "1e12", "--out", "x.mcap"),
+    ),
+    Case("bad input", "a rate too high for memory", ("simulate", "--fs", "1e9", "--out", "x.mcap")),
+    Case("bad input", "a rate too low", ("simulate", "--fs", "1", "--out", "x.mcap")),
+    Case(
+        "bad input",
+        "a re-design rate of 0",
+        ("simulate", "--controller", "self-tuning", "--redesign-hz", "0", "--out", "x.mcap"),
+    ),
+    Case(
+        "bad input",
+        "an import path that is not an estimator factory",
+        ("replay", LOG, "--estimator", "os:system", "--out", "e.parquet"),
+    ),
+    Case(
+        "bad input",
+        "an estimator plugin calling sys.exit(0)",
+        (
+            "replay",
+            LOG,
+            "--estimator",
+            "benchmarks.user_data:exiting_estimator",
+            "--out",
+            "e.parquet",
+        ),
+    ),
+    Case(
+        "bad input",
+        "an estimator plugin returning junk",
+        ("replay", LOG, "--estimator", "benchmarks.user_data:junk_estimator", "--out", "e.parquet"),
+    ),
+    Case(
+        "bad input",
+        "the same estimator twice",
+        ("replay", LOG, "--estimator", "lse", "--estimator", "lse", "--out", "e.parquet"),
+    ),
+    Case(
+        "bad input",
+        "a key mapped twice",
+        (
+            "replay",
+            LOG,
+            "--map",
+            "yaw_rate=/front/yaw_rate.yaw_rate_rad_s",
+            "--map",
+            "yaw_rate=/rear/yaw_rate.yaw_rate_rad_s",
+            "--out",
+            "e.parquet",
+        ),
+    ),
+    Case(
+        "bad input",
+        "a rear yaw rate without a rear torque",
+        ("replay", LOG, *REAR_ONLY_MAP, "--out", "e.parquet"),
+    ),
+    Case(
+        "bad input",
+        "a mapped topic the log does not have",
+        (
+            "replay",
+            LOG,
+            "--map",
+            "yaw_rate=/nope.z",
+            "--map",
+            "torque=/front/torque.torque_N_m",
+            "--out",
+            "e.parquet",
+        ),
+    ),
+    Case(
+        "bad input",
+        "a log whose yaw rate and torque are all NaN",
+        ("replay", "nan.mcap", "--estimator", "lse", "--out", "e.parquet"),
+        setup=_nan_log,
+    ),
+    Case("bad input", "--start nan", ("replay", LOG, "--start", "nan", "--out", "e.parquet")),
+    Case("bad input", "--end inf", ("replay", LOG, "--end", "inf", "--out", "e.parquet")),
+    Case("bad input", "--window 1e300", ("replay", LOG, "--window", "1e300", "--out", "e.parquet")),
+    Case("bad input", "--realtime abc", ("replay", LOG, "--realtime", "abc", "--rrd", "e.rrd")),
+    Case("bad input", "--realtime nan", ("replay", LOG, "--realtime", "nan", "--rrd", "e.rrd")),
+    Case("bad input", "export with an upper-case suffix", ("export", LOG, "--out", "x.CSV")),
+    Case("bad input", "export with an unknown suffix", ("export", LOG, "--out", "x.txt")),
+    Case("bad input", "an export of no row", ("export", LOG, "--start", "100", "--out", "x.csv")),
+    Case(
+        "bad input",
+        "a CSV with a NaN time",
+        ("import-csv", "nan.csv", *CSV_MAP, "--out", "x.mcap"),
+        setup=_write("nan.csv", NAN_CSV),
+    ),
+    Case(
+        "bad input",
+        "a binary file as CSV",
+        ("import-csv", "bin.csv", *CSV_MAP, "--out", "x.mcap"),
+        setup=_write("bin.csv", bytes(range(256)) * 64),
+    ),
+    Case(
+        "bad input",
+        "a binary file as an experiment",
+        ("sweep", "bin.toml", "--out", "s"),
+        setup=_write("bin.toml", bytes(range(256)) * 4),
+    ),
+    Case(
+        "bad input",
+        "an experiment of 100000 runs",
+        ("sweep", "big.toml", "--out", "s"),
+        setup=_write("big.toml", EXPERIMENT.format(duration=60, runs=100000)),
+    ),
+    Case(
+        "bad input",
+        "an experiment with duration_s = 1e12",
+        ("sweep", "long.toml", "--out", "s"),
+        setup=_write("long.toml", EXPERIMENT.format(duration="1e12", runs=1)),
+    ),
+    Case(
+        "bad input",
+        "a sweep with --duration -5",
+        ("sweep", "one.toml", "--duration", "-5", "--out", "s"),
+        setup=_write("one.toml", EXPERIMENT.format(duration=10, runs=1)),
+    ),
+    Case(
+        "bad input",
+        "a sweep with --workers 0",
+        ("sweep", "one.toml", "--workers", "0", "--out", "s"),
+        setup=_write("one.toml", EXPERIMENT.format(duration=10, runs=1)),
+    ),
+    Case(
+        "bad input",
+        "a sweep into a folder that does not exist",
+        ("sweep", "one.toml", "--out", "missing/s"),
+        setup=_write("one.toml", EXPERIMENT.format(duration=10, runs=1)),
+    ),
+    Case("bad input", "report paper --runs 0", ("report", "paper", "--runs", "0", "--out", "r")),
+)
+
+
+def exiting_estimator(**options):
+    """An estimator plugin that ends the process as it is built (a case above)."""
+    raise SystemExit(0)
+
+
+def junk_estimator(**options):
+    """An estimator whose update returns no estimate (a case above)."""
+    from estimators.registry import resolve
+
+    inner = resolve("lse")(**options)
+
+    class Junk:
+        estimate = inner.estimate
+
+        def update(self, sample):
+            return "junk"
+
+        def reset(self):
+            inner.reset()
+
+        def get_state(self):
+            return inner.get_state()
+
+        def set_state(self, state):
+            inner.set_state(state)
+
+    return Junk()
+
+
 def failing_estimator(**options):
     """An estimator factory whose estimator raises at its first sample (a case above)."""
     from estimators.registry import resolve
@@ -365,8 +585,9 @@ def _inputs(root: Path) -> None:
     (root / TOML).write_text('[experiment]\nname = "x"\n')
 
 
-def user_data(cases: Sequence[Case] = CASES, only: str | None = None) -> str:
+def user_data(cases: Sequence[Case] | None = None, only: str | None = None) -> str:
     """The table of ``docs/reliability.md`` "The user's data": every case, run now."""
+    cases = (*CASES, *BAD_INPUT) if cases is None else cases
     rows: dict[str, list[str]] = {}
     with tempfile.TemporaryDirectory(prefix="railsim-cases-") as scratch:
         pristine = Path(scratch) / "inputs"
