@@ -547,7 +547,7 @@ def run_case(case: Case, root: Path) -> Outcome:
         while proc.poll() is None:
             if target.exists() and (target.is_dir() or target.stat().st_size >= size):
                 if case.children:
-                    time.sleep(1.0)  # the workers have started
+                    time.sleep(4.0)  # the workers have started and run for a while
                     seen_children.update(_children(proc.pid))
                 proc.send_signal(signal.SIGSTOP)
                 proc.send_signal(signum)

@@ -35,7 +35,7 @@ os.environ.setdefault("RUST_LOG", "off")
 import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
-from railsim.outputs import AtomicOutput  # noqa: E402
+from railsim.outputs import AtomicOutput, interruption  # noqa: E402
 from railsim.topics import ESTIMATE_FIELDS, TRUTH_FIELDS, WHEELSETS, field_of  # noqa: E402
 
 TIMELINE = "sim_time"
@@ -387,12 +387,25 @@ class RecordingWriter:
             if self._truth_stated is None:
                 with _strict_mode(self._strict):
                     self._send_document(has_truth=False)
-            _flush(self._rec, streaming=self._streaming)
+            try:
+                _flush(self._rec, streaming=self._streaming)
+            except ConnectionError:
+                self._finish()  # a viewer fell behind: the file is complete all the same
+                raise
+            self._finish()
         except BaseException as exc:
             self.abort(exc)
-            raise
+            if self._output is None or isinstance(exc, (OSError, ConnectionError)):
+                raise
+            if interruption(exc) is not None:
+                raise
+            # the file sink's own failures (a full disk) name no file
+            raise RuntimeError(f"cannot write {self._output.given}: {exc}") from exc
+
+    def _finish(self) -> None:
         rec, self._rec = self._rec, None
-        rec.disconnect()
+        if rec is not None:
+            rec.disconnect()
         if self._output is not None:
             self._output.commit()
 

@@ -241,26 +241,38 @@ def test_two_simulates_to_one_path_one_refused_the_other_complete(tmp_path):
     assert leftovers(tmp_path) == []
 
 
-def test_a_file_too_large_fails_naming_the_file_and_keeps_the_old_one(log, tmp_path):
-    """RLIMIT_FSIZE stands in for a full disk: the write fails with EFBIG part way."""
-    out = tmp_path / "table.csv"
-    out.write_bytes(b"the user's table")
+FULL_DISK_CASES = {
+    "export": ["export", "BIG", "--out", "OUT.csv"],
+    "replay --out": ["replay", "BIG", "--estimator", "lse", "--out", "OUT.parquet", "--quiet"],
+    "replay --rrd": ["replay", "BIG", "--estimator", "lse", "--rrd", "OUT.rrd", "--quiet"],
+    "simulate": ["simulate", "--model", "2", "--duration", "300", "--out", "OUT.mcap", "--quiet"],
+    "recover": ["recover", "BIG", "-o", "OUT.mcap"],
+}
+
+
+@pytest.mark.parametrize("command", FULL_DISK_CASES)
+def test_a_full_disk_fails_naming_the_file_and_keeps_the_old_one(command, big_log, tmp_path):
+    """RLIMIT_FSIZE stands in for a full disk: the write fails (EFBIG) part way."""
+    argv = [a.replace("BIG", str(big_log)) for a in FULL_DISK_CASES[command]]
+    argv = [a.replace("OUT", str(tmp_path / "old")) for a in argv]
+    out = Path(next(a for a in argv if a.startswith(str(tmp_path))))
+    out.write_bytes(b"the user's file")
     limit = (
         "import resource, signal, sys;"
         "signal.signal(signal.SIGXFSZ, signal.SIG_IGN);"
-        "resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000));"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (2_000_000, 2_000_000));"
         "from railsim.cli import main; sys.exit(main(sys.argv[1:]))"
     )
     proc = subprocess.run(
-        [sys.executable, "-c", limit, "export", str(log), "--out", str(out), "--force"],
+        [sys.executable, "-c", limit, *argv, "--force"],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=300,
     )
     assert proc.returncode == 1, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and str(out) in lines[0], proc.stderr
-    assert out.read_bytes() == b"the user's table"
+    assert out.read_bytes() == b"the user's file"
     assert leftovers(tmp_path) == []
 
 

@@ -357,6 +357,10 @@ class Recorder:
             self._output.__exit__(exc_type, exc, tb)
         else:
             self.abort()
+            if isinstance(exc, OSError) and not exc.filename:
+                # the write that failed (a full disk) names no file: name the log
+                reason = exc.strerror or str(exc) or type(exc).__name__
+                raise OSError(exc.errno, f"cannot write: {reason}", self.path) from exc
 
     def _check_open(self) -> None:
         if self._state != "open":
