@@ -246,12 +246,17 @@ model = 1
 duration_s = {duration}
 runs = {runs}
 [[cell]]
+table = "t"
 name = "lse"
 estimator = "lse"
 """
-REAR_ONLY_MAP = ("--map", "yaw_rate=/front/yaw_rate.yaw_rate_rad_s",
-                 "--map", "torque=/front/torque.torque_N_m",
-                 "--map", "rear.yaw_rate=/rear/yaw_rate.yaw_rate_rad_s")  # fmt: skip
+REAR_ONLY_MAP = ("--map", "rear.yaw_rate=/front/yaw_rate.yaw_rate_rad_s")
+
+
+def _model_1_log(root: Path) -> None:
+    _run(root, ["simulate", "--model", "1", "--duration", "2", "--out", "m1.mcap"])
+
+
 NAN_CSV = "time,gyro,tq\n0,0.1,1\nnan,0.2,2\n0.0067,0.3,3\n"
 
 BAD_INPUT: tuple[Case, ...] = (
@@ -325,8 +330,9 @@ BAD_INPUT: tuple[Case, ...] = (
     ),
     Case(
         "bad input",
-        "a rear yaw rate without a rear torque",
-        ("replay", LOG, *REAR_ONLY_MAP, "--out", "e.parquet"),
+        "a rear yaw rate without a rear torque (a Model 1 log)",
+        ("replay", "m1.mcap", *REAR_ONLY_MAP, "--out", "e.parquet"),
+        setup=_model_1_log,
     ),
     Case(
         "bad input",
