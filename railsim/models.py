@@ -21,11 +21,14 @@ inputs ``d = [1/R_F, 1/R_R, θ_cF, θ_cR]`` (1/m, rad) at each wheelset.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from railsim.params import ContactParams, VehicleParams
+
+if TYPE_CHECKING:
+    import control
 
 #: Indices of the stabilisable states (everything but the track integrators).
 MODEL1_STABILISABLE = (0, 1, 2, 3)
@@ -74,6 +77,8 @@ class LinearModel:
 
     def statespace(self) -> control.StateSpace:
         """A python-control system with inputs ``[u, w, d]`` and every state as an output."""
+        import control  # imports matplotlib and scipy.signal: ~1 s, only when asked for
+
         n = self.n_states
         n_u, n_w, n_d = self.B_u.shape[1], self.B_w.shape[1], self.B_d.shape[1]
         inputs = [f"u{i}" for i in range(n_u)] + [f"w{i}" for i in range(n_w)]

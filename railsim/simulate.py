@@ -31,16 +31,16 @@ including the controllers' prediction of a missing reading (:mod:`railsim.contro
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numba
 import numpy as np
 import scipy.linalg
 
 from railsim import faults, scenarios, track
-from railsim.controllers import Controller, Event, control_law, fill_missing
+from railsim.controllers import Channel, Controller, Event, control_law, fill_missing
 from railsim.models import (
     BODY_OFFSET,
     WHEELSET_OFFSET,
@@ -61,6 +61,9 @@ from railsim.topics import (
     TRUTH,
     YAW_RATE,
 )
+
+if TYPE_CHECKING:
+    import polars
 
 
 class Sink(Protocol):
@@ -94,6 +97,7 @@ class RunResult:
     fault_samples : (n_faults,) samples each fault of ``settings.faults`` changed: dropped,
         spiked, held or biased readings, clipped torques.
     held_commands : (n_u,) samples at which a non-finite command was not applied.
+    channels : the controller's channels (the topics and fields of ``records``).
     """
 
     settings: RunSettings
@@ -110,6 +114,7 @@ class RunResult:
     events: list[Event] = field(default_factory=list)
     fault_samples: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     held_commands: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    channels: tuple[Channel, ...] = ()
 
     def wheelset_index(self, wheelset: str) -> int:
         return self.settings.wheelsets.index(wheelset)
@@ -127,6 +132,93 @@ class RunResult:
     def track_displacement(self, wheelset: str) -> np.ndarray:
         n = self.x.shape[1]
         return self.x[:, n - len(self.settings.wheelsets) + self.wheelset_index(wheelset)]
+
+    def to_polars(self) -> polars.DataFrame:
+        """The run as the table ``railsim export`` makes of its recording.
+
+        Returns
+        -------
+        polars.DataFrame
+            What :func:`railsim.recording.export_table` returns for the log of this run
+            (:func:`railsim.run.record_run` with the same settings and controller): columns
+            ``t_s``, ``t_ns``, ``group``, then one float64 column per field of
+            ``docs/log-format.md``, a row per (group, sample), sorted by group then time. The
+            same columns and the same numbers, built by the same code
+            (:func:`topic_columns`, :func:`railsim.recording.export.tidy_table`), without a
+            file. Events are not in the table (:attr:`events`).
+        """
+        from railsim.recording.export import tidy_table
+        from railsim.recording.reader import TopicData
+
+        data = [
+            TopicData(topic, self.t_ns, columns)
+            for topic, columns in topic_columns(self, 0, len(self.t_ns))
+        ]
+        return tidy_table(data, start_ns=int(self.t_ns[0]) if len(self.t_ns) else 0)
+
+
+def sample_topics(
+    settings: RunSettings, channels: tuple[Channel, ...] = ()
+) -> list[tuple[str, tuple[str, ...]]]:
+    """Every sample topic of a run and its fields, in the order the recorder declares them.
+
+    Per wheelset: yaw rate, states, torque, the commanded torque (runs with faults), track,
+    truth, true states, the curve (curved track); then the body's (Model 2); then the
+    controller's ``channels``. ``docs/log-format.md`` lists them.
+    """
+    out = []
+    for ws in settings.wheelsets:
+        specs = [YAW_RATE, STATES, TORQUE]
+        if settings.faults:
+            specs.append(TORQUE_COMMAND)
+        specs += [TRACK, TRUTH, TRUE_STATES]
+        if settings.track == "curved":
+            specs.append(CURVE)
+        out += [(spec.topic(ws), spec.fields) for spec in specs]
+    if settings.model == 2:
+        out += [(spec.topic(BODY), spec.fields) for spec in (BODY_STATES, BODY_TRUE_STATES)]
+    out += [(ch.topic, tuple(ch.fields)) for ch in channels]
+    return out
+
+
+def topic_columns(result: RunResult, a: int, b: int) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
+    """The samples ``a <= k < b`` of every topic of :func:`sample_topics`, field by field:
+    what the recorder writes of them and what :meth:`RunResult.to_polars` tabulates."""
+    for topic, fields in sample_topics(result.settings, result.channels):
+        if topic in result.records:
+            values = list(result.records[topic][a:b].T)
+        else:
+            values = _plant_columns(result, topic, a, b)
+        yield topic, dict(zip(fields, values, strict=True))
+
+
+def _plant_columns(result: RunResult, topic: str, a: int, b: int) -> list[np.ndarray]:
+    """The plant's values of a wheelset or body topic, in the order of its fields."""
+    _, group, name = topic.split("/")
+    X, Z = result.x[a:b], result.z[a:b]
+    if group == BODY:
+        values = Z if name == BODY_STATES.name else X
+        return [values[:, BODY_OFFSET + j] for j in range(len(BODY_STATES.fields))]
+    i, o = result.wheelset_index(group), WHEELSET_OFFSET[group]
+    match name:
+        case YAW_RATE.name:
+            return [Z[:, o + 2]]
+        case STATES.name:
+            return [Z[:, o], Z[:, o + 1], Z[:, o + 3]]
+        case TORQUE.name:
+            return [result.u[a:b, i]]
+        case TORQUE_COMMAND.name:
+            return [result.u_command[a:b, i]]
+        case TRACK.name:
+            n, n_ws = X.shape[1], len(result.settings.wheelsets)
+            return [X[:, n - n_ws + i], result.track_velocity[a:b, i]]
+        case TRUTH.name:
+            return list(result.truth[a:b, i].T)
+        case TRUE_STATES.name:
+            return [X[:, o + j] for j in range(len(TRUE_STATES.fields))]
+        case CURVE.name:
+            return list(result.curve[a:b, i].T)
+    raise ValueError(f"{topic} is not a topic of the simulator")
 
 
 def contact_schedule(settings: RunSettings) -> tuple[np.ndarray, np.ndarray]:
@@ -305,7 +397,23 @@ def simulate(
     controller.start(settings)
     records = {ch.topic: np.empty((N, len(ch.fields))) for ch in controller.channels}
     events: list[Event] = []
-    writer = _BlockWriter(settings, controller, sink) if sink is not None else None
+    # the arrays the loop fills, and the exogenous inputs per sample, as the result holds them
+    result = RunResult(
+        settings=settings,
+        t_s=np.arange(N) * T,
+        t_ns=sample_times_ns(settings),
+        x=X,
+        z=Z,
+        u=U,
+        truth=truth,
+        track_velocity=irr.velocity_m_s[:, : N * M].reshape(n_ws, N, M).mean(axis=2).T,
+        curve=np.stack([np.column_stack([c[0][::M], c[1][::M]]) for c in curve_int], axis=1)[:N],
+        u_command=U_cmd,
+        records=records,
+        events=events,
+        channels=tuple(controller.channels),
+    )
+    writer = _BlockWriter(result, sink) if sink is not None else None
     notes = _FaultEvents(settings, plan, n_u)
     u = np.zeros(n_u)
     z_last = np.zeros(len(stab))  # the reading of the previous sample (a stuck channel's)
@@ -397,34 +505,18 @@ def simulate(
                 new_events.sort(key=lambda ev: ev.t_s)
                 events.extend(new_events)
                 if writer is not None:
-                    writer.flush(a, k, X, Z, U, U_cmd, truth, irr, curve_int, records, new_events)
+                    writer.flush(a, k, new_events)
                 if progress is not None:
                     progress(k, N)
                 next_flush += block
 
     if n_predicted[0] and hasattr(controller, "predicted"):
         controller.predicted += int(n_predicted[0])
-    t_s = np.arange(N) * T
-    track_velocity = irr.velocity_m_s[:, : N * M].reshape(n_ws, N, M).mean(axis=2).T
-    curve = np.stack([np.column_stack([c[0][::M], c[1][::M]]) for c in curve_int], axis=1)[:N]
     fault_samples = plan.changed.copy()
     np.add.at(fault_samples, plan.saturation_fault, clipped)
-    return RunResult(
-        settings=settings,
-        t_s=t_s,
-        t_ns=sample_times_ns(settings),
-        x=X,
-        z=Z,
-        u=U,
-        truth=truth,
-        track_velocity=track_velocity,
-        curve=curve,
-        u_command=U_cmd,
-        records=records,
-        events=events,
-        fault_samples=fault_samples,
-        held_commands=held,
-    )
+    result.fault_samples = fault_samples
+    result.held_commands = held
+    return result
 
 
 def fixed_gain(controller: Controller) -> np.ndarray | None:
@@ -634,89 +726,19 @@ class _FaultEvents:
 
 
 class _BlockWriter:
-    """Hands each block of samples to the sink, topic by topic."""
+    """Hands each block of samples to the sink, topic by topic (:func:`topic_columns`)."""
 
-    def __init__(self, settings: RunSettings, controller: Controller, sink: Sink) -> None:
-        self.settings, self.sink = settings, sink
-        self.t_ns = sample_times_ns(settings)
-        self.channels = controller.channels
-        for ws in settings.wheelsets:
-            topics = [YAW_RATE, STATES, TORQUE]
-            if settings.faults:
-                topics.append(TORQUE_COMMAND)
-            topics += [TRACK, TRUTH, TRUE_STATES]
-            if settings.track == "curved":
-                topics.append(CURVE)
-            for spec in topics:
-                sink.add_topic(spec.topic(ws), spec.fields)
-        if settings.model == 2:
-            for spec in (BODY_STATES, BODY_TRUE_STATES):
-                sink.add_topic(spec.topic(BODY), spec.fields)
-        for ch in controller.channels:
-            sink.add_topic(ch.topic, ch.fields)
+    def __init__(self, result: RunResult, sink: Sink) -> None:
+        self.result, self.sink = result, sink
+        for topic, fields in sample_topics(result.settings, result.channels):
+            sink.add_topic(topic, fields)
 
-    def flush(self, a, b, X, Z, U, U_cmd, truth, irr, curve_int, records, events) -> None:
-        s, sink, t = self.settings, self.sink, self.t_ns[a:b]
-        M, n = s.oversample, X.shape[1]
-        n_ws = len(s.wheelsets)
-        for i, ws in enumerate(s.wheelsets):
-            o = WHEELSET_OFFSET[ws]
-            lateral_velocity, lateral_displacement, yaw_angle = STATES.fields
-            sink.write(YAW_RATE.topic(ws), t, {YAW_RATE.fields[0]: Z[a:b, o + 2]})
-            sink.write(
-                STATES.topic(ws),
-                t,
-                {
-                    lateral_velocity: Z[a:b, o],
-                    lateral_displacement: Z[a:b, o + 1],
-                    yaw_angle: Z[a:b, o + 3],
-                },
-            )
-            sink.write(TORQUE.topic(ws), t, {TORQUE.fields[0]: U[a:b, i]})
-            if s.faults:
-                sink.write(TORQUE_COMMAND.topic(ws), t, {TORQUE_COMMAND.fields[0]: U_cmd[a:b, i]})
-            vel = irr.velocity_m_s[i, a * M : b * M].reshape(b - a, M).mean(axis=1)
-            sink.write(
-                TRACK.topic(ws),
-                t,
-                dict(zip(TRACK.fields, (X[a:b, n - n_ws + i], vel), strict=True)),
-            )
-            sink.write(
-                TRUTH.topic(ws),
-                t,
-                {name: truth[a:b, i, j] for j, name in enumerate(TRUTH.fields)},
-            )
-            sink.write(
-                TRUE_STATES.topic(ws),
-                t,
-                {name: X[a:b, o + j] for j, name in enumerate(TRUE_STATES.fields)},
-            )
-            if s.track == "curved":
-                kappa, cant = curve_int[i]
-                sink.write(
-                    CURVE.topic(ws),
-                    t,
-                    dict(
-                        zip(
-                            CURVE.fields,
-                            (kappa[a * M : b * M : M], cant[a * M : b * M : M]),
-                            strict=True,
-                        )
-                    ),
-                )
-        if s.model == 2:
-            o = BODY_OFFSET
-            for spec, values in ((BODY_STATES, Z), (BODY_TRUE_STATES, X)):
-                sink.write(
-                    spec.topic(BODY),
-                    t,
-                    {name: values[a:b, o + j] for j, name in enumerate(spec.fields)},
-                )
-        for topic, arr in records.items():
-            fields = next(ch.fields for ch in self.channels if ch.topic == topic)
-            sink.write(topic, t, {f: arr[a:b, j] for j, f in enumerate(fields)})
+    def flush(self, a: int, b: int, events: list[Event]) -> None:
+        t = self.result.t_ns[a:b]
+        for topic, columns in topic_columns(self.result, a, b):
+            self.sink.write(topic, t, columns)
         for ev in events:
-            sink.write_event(
+            self.sink.write_event(
                 int(round(ev.t_s * 1e9)),
                 ev.kind,
                 message=ev.message,

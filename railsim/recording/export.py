@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING, Any
 
 from mcap.writer import CompressionType, Writer
@@ -77,8 +77,6 @@ def export_table(
         As :func:`read_log`; the timing warning also names a topic's largest gap when it is
         more than twice the topic's typical step (rows are missing there).
     """
-    import polars as pl
-
     names = topic_list(topics)
     start_ns, end_ns = check_range(start_ns, end_ns)
     check_time_source(time_source)
@@ -87,8 +85,30 @@ def export_table(
         data = read_topics(log, names, start_ns, end_ns, gaps=True, time_source=time_source)
         t0 = log.start_ns or 0
         where = log.path
+    return tidy_table(data.values(), start_ns=t0, where=str(where))
+
+
+def tidy_table(
+    data: Iterable[TopicData], *, start_ns: int, where: str = "the table"
+) -> polars.DataFrame:
+    """The table of :func:`export_table` from topics already read (or never written to a
+    file: :meth:`railsim.simulate.RunResult.to_polars`).
+
+    Parameters
+    ----------
+    data : the topics, in the order their fields become columns.
+    start_ns : the time ``t_s`` counts from (a log's first log time).
+    where : what the error message names (the log's path).
+
+    Raises
+    ------
+    LogError
+        Two topics of one group share a field name.
+    """
+    import polars as pl
+
     groups: dict[str, list[TopicData]] = {}
-    for item in data.values():
+    for item in data:
         groups.setdefault(group_of(item.topic), []).append(item)
     frames = []
     field_order: dict[str, None] = {}
@@ -116,7 +136,7 @@ def export_table(
     schema = {"t_ns": pl.Int64, GROUP: pl.String} | dict.fromkeys(field_order, pl.Float64)
     table = pl.concat([pl.DataFrame(schema=schema), *frames], how="diagonal_relaxed")
     return (
-        table.with_columns(((pl.col("t_ns") - t0).cast(pl.Float64) / 1e9).alias("t_s"))
+        table.with_columns(((pl.col("t_ns") - start_ns).cast(pl.Float64) / 1e9).alias("t_s"))
         .select("t_s", "t_ns", GROUP, *field_order)
         .sort(GROUP, "t_ns", maintain_order=True)
     )
