@@ -4,8 +4,8 @@
 * :mod:`estimators.wheelset` — the regression of one wheelset (Eq. 9, 10), its scaling, the
   mapping θ → (f11, f22, λ) and :class:`LifEstimator`.
 * :mod:`estimators.algorithms` — LSE, LAE and LAE+VFF (Table 1) as pure update functions.
-* :mod:`estimators.base` — the :class:`Estimator` protocol, :class:`WheelsetSample`,
-  :class:`ContactEstimate`.
+* :mod:`estimators.base` — the :class:`Estimator` and :class:`BlockEstimator` protocols,
+  :class:`WheelsetSample`, :class:`ContactEstimate`, :class:`ContactEstimates`.
 * :mod:`estimators.structured` — the equations of motion of the wheelset with its measured
   states, LIF-filtered, linear in f11, f11·λ, f22 (``structured-*``; ``docs/structured.md``).
 * :mod:`estimators.ekf` — a joint state–parameter extended Kalman filter (``ekf``).
@@ -17,12 +17,20 @@
 See ``docs/estimators.md``.
 """
 
-from estimators.base import ContactEstimate, Estimator, WheelsetSample
+from estimators.base import (
+    BlockEstimator,
+    ContactEstimate,
+    ContactEstimates,
+    Estimator,
+    WheelsetSample,
+)
 from estimators.registry import available, create, register
 from estimators.wheelset import LifEstimator, LifEstimatorSettings, RegressionSettings
 
 __all__ = [
+    "BlockEstimator",
     "ContactEstimate",
+    "ContactEstimates",
     "Estimator",
     "LifEstimator",
     "LifEstimatorSettings",

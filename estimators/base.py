@@ -3,12 +3,16 @@
 A sample goes in (:class:`WheelsetSample`), an estimate comes out (:class:`ContactEstimate`),
 and the estimator satisfies :class:`Estimator`: settings given at construction and never
 changed, learned state kept apart (``get_state``/``set_state`` for checkpoints), no history.
+An estimator that reads only (ψ̇, u) may also take a block of samples in one call
+(:class:`BlockEstimator`).
 """
 
 from __future__ import annotations
 
 import math
 from typing import Any, NamedTuple, Protocol, runtime_checkable
+
+import numpy as np
 
 
 class WheelsetSample(NamedTuple):
@@ -63,6 +67,17 @@ class ContactEstimate(NamedTuple):
     valid: bool
 
 
+class ContactEstimates(NamedTuple):
+    """Estimates for a block of samples (:meth:`BlockEstimator.update_many`), arrays of (N,):
+    the fields of :class:`ContactEstimate` after each sample."""
+
+    f11_hat_N: np.ndarray
+    f22_hat_N: np.ndarray
+    f_wheel_hat_N: np.ndarray
+    conicity_hat: np.ndarray
+    valid: np.ndarray
+
+
 @runtime_checkable
 class Estimator(Protocol):
     """The protocol every wheelset estimator (built-in or user variant) satisfies."""
@@ -86,4 +101,18 @@ class Estimator(Protocol):
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore a state returned by :meth:`get_state` (of an estimator with equal settings)."""
+        ...
+
+
+@runtime_checkable
+class BlockEstimator(Estimator, Protocol):
+    """An :class:`Estimator` that reads only (ψ̇, u) and also takes a block of them at once.
+
+    ``update_many(ψ̇, u)`` gives the estimate after each sample: the same numbers as
+    :meth:`~Estimator.update` called sample by sample, and the estimator's state afterwards is
+    the same too, so blocks can follow one another and single samples.
+    """
+
+    def update_many(self, yaw_rate_rad_s: np.ndarray, torque_N_m: np.ndarray) -> ContactEstimates:
+        """Take (N,) evenly spaced samples of ψ̇ (rad/s) and u (N m); the estimate after each."""
         ...

@@ -59,7 +59,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
@@ -74,7 +74,7 @@ from estimators.algorithms import (
     _unpack,
     initial_state,
 )
-from estimators.base import ContactEstimate, WheelsetSample
+from estimators.base import ContactEstimate, ContactEstimates, WheelsetSample
 from estimators.fast import lif_estimator_run
 from estimators.lif import LifBank
 from railsim.models import yaw_rate_transfer_coefficients
@@ -428,16 +428,6 @@ def information_diagnostics_many(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]
         cond = np.where(good, eig[:, -1] / eig[:, 0], np.inf)
         info = np.where(good, 1.0 / eig[:, -1], 0.0)
     return cond, info
-
-
-class ContactEstimates(NamedTuple):
-    """Estimates for a block of samples (:meth:`LifEstimator.update_many`), arrays of (N,)."""
-
-    f11_hat_N: np.ndarray
-    f22_hat_N: np.ndarray
-    f_wheel_hat_N: np.ndarray
-    conicity_hat: np.ndarray
-    valid: np.ndarray
 
 
 class LifEstimator:

@@ -16,6 +16,13 @@ Inputs
 ``u``: yaw torque on each wheelset (N m). ``w``: lateral track *velocity* ẏ_t at each wheelset
 (m/s); the track displacement y_t is a state, the integral of w. Model 2 also has the curve
 inputs ``d = [1/R_F, 1/R_R, θ_cF, θ_cR]`` (1/m, rad) at each wheelset.
+
+Names
+-----
+:data:`MODEL1_STATES`, :data:`MODEL2_STATES` name the states in the order above
+(``yaw_rate`` is ψ̇, ``track`` is y_t; Model 2 prefixes ``front_``, ``rear_``, ``body_``), and
+:data:`MODEL1_INPUTS`, :data:`MODEL2_INPUTS` the inputs ``[u, w, d]``. The python-control
+system of :meth:`LinearModel.statespace` carries them as its state, output and input names.
 """
 
 from __future__ import annotations
@@ -43,6 +50,17 @@ MODEL2_STATES = tuple(
     for ws in ("front", "rear", "body")
     for name in ("lateral_velocity", "lateral_displacement", "yaw_rate", "yaw_angle")
 ) + ("front_track", "rear_track")
+MODEL1_INPUTS = ("torque", "track_velocity")
+MODEL2_INPUTS = (
+    "front_torque",
+    "rear_torque",
+    "front_track_velocity",
+    "rear_track_velocity",
+    "front_curvature",
+    "rear_curvature",
+    "front_cant",
+    "rear_cant",
+)
 
 
 @dataclass(frozen=True)
@@ -57,6 +75,7 @@ class LinearModel:
     B_d : (n, n_d), curve inputs (curvature 1/m and cant rad per wheelset); n_d = 0 for Model 1.
     stabilisable : indices of the states the LQR designs on.
     state_names : one name per state.
+    input_names : one name per input of ``[u, w, d]`` (the columns of :attr:`B`).
     """
 
     A: np.ndarray
@@ -65,6 +84,7 @@ class LinearModel:
     B_d: np.ndarray
     stabilisable: tuple[int, ...]
     state_names: tuple[str, ...]
+    input_names: tuple[str, ...]
 
     @property
     def n_states(self) -> int:
@@ -76,20 +96,22 @@ class LinearModel:
         return np.hstack([self.B_u, self.B_w, self.B_d])
 
     def statespace(self) -> control.StateSpace:
-        """A python-control system with inputs ``[u, w, d]`` and every state as an output."""
+        """A python-control system ``ẋ = A x + B [u, w, d]``, ``y = x``.
+
+        Its inputs are named :attr:`input_names`, its states and outputs (every state)
+        :attr:`state_names`, so ``sys["yaw_rate", "torque"]`` is ψ̇/u of Model 1.
+        """
         import control  # imports matplotlib and scipy.signal: ~1 s, only when asked for
 
         n = self.n_states
-        n_u, n_w, n_d = self.B_u.shape[1], self.B_w.shape[1], self.B_d.shape[1]
-        inputs = [f"u{i}" for i in range(n_u)] + [f"w{i}" for i in range(n_w)]
-        inputs += [f"d{i}" for i in range(n_d)]
         return control.ss(
             self.A,
             self.B,
             np.eye(n),
-            np.zeros((n, n_u + n_w + n_d)),
-            inputs=inputs,
+            np.zeros((n, len(self.input_names))),
+            inputs=list(self.input_names),
             outputs=list(self.state_names),
+            states=list(self.state_names),
         )
 
     def reduced(self) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +161,9 @@ def model1(vehicle: VehicleParams, contact: ContactParams) -> LinearModel:
     B_w = np.zeros((5, 1))
     B_w[1, 0] = -1.0
     B_w[4, 0] = 1.0
-    return LinearModel(A, B_u, B_w, np.zeros((5, 0)), MODEL1_STABILISABLE, MODEL1_STATES)
+    return LinearModel(
+        A, B_u, B_w, np.zeros((5, 0)), MODEL1_STABILISABLE, MODEL1_STATES, MODEL1_INPUTS
+    )
 
 
 def model2(vehicle: VehicleParams, front: ContactParams, rear: ContactParams) -> LinearModel:
@@ -223,7 +247,7 @@ def model2(vehicle: VehicleParams, front: ContactParams, rear: ContactParams) ->
     A[BODY_OFFSET + 2, BODY_OFFSET + 2] = -2.0 * l_b**2 * c_l / body.yaw_inertia_kg_m2
     A[BODY_OFFSET + 2, BODY_OFFSET + 3] = -2.0 * l_b**2 * k_l / body.yaw_inertia_kg_m2
     A[BODY_OFFSET + 3, BODY_OFFSET + 2] = 1.0
-    return LinearModel(A, B_u, B_w, B_d, MODEL2_STABILISABLE, MODEL2_STATES)
+    return LinearModel(A, B_u, B_w, B_d, MODEL2_STABILISABLE, MODEL2_STATES, MODEL2_INPUTS)
 
 
 def build_model(
