@@ -75,12 +75,20 @@ def test_python_api_page_runs(tmp_path, monkeypatch, capsys):
     ids=["model1-self-tuning", "model2-curved-faults"],
 )
 def test_to_polars_is_the_export_table_of_the_recording(tmp_path, settings, controller):
-    in_memory = simulate(settings, controller()).to_polars()
+    result = simulate(settings, controller())
+    in_memory = result.to_polars()
     path = tmp_path / "run.mcap"
     record_run(settings, controller(), path, controller_name="test")
     exported = export_table(path)
     assert in_memory.columns == exported.columns
     assert_frame_equal(in_memory, exported, check_exact=False, rel_tol=0, abs_tol=1e-12)
+    # the columns hold what the result's arrays say (docs/log-format.md)
+    rear = in_memory.filter(group=result.settings.wheelsets[-1])
+    i = len(result.settings.wheelsets) - 1
+    np.testing.assert_array_equal(rear["t_ns"], result.t_ns)
+    np.testing.assert_array_equal(rear["yaw_rate_rad_s"], result.measured(rear["group"][0])[:, 2])
+    np.testing.assert_array_equal(rear["torque_N_m"], result.u[:, i])
+    np.testing.assert_array_equal(rear["conicity"], result.truth[:, i, 2])
     groups = set(in_memory["group"])
     assert groups == ({"front", "controller"} if settings.model == 1 else {"front", "rear", "body"})
 
