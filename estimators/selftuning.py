@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from estimators import registry
-from estimators.base import ContactEstimate, Estimator, WheelsetSample
+from estimators.base import BlockEstimator, ContactEstimate, Estimator, WheelsetSample
 from estimators.wheelset import information_diagnostics_many
 from railsim.control import GainGuard, GuardSettings, LqrWeights
 from railsim.controllers import Channel, Event, GuardedLqr, control_law
@@ -163,15 +163,14 @@ class EstimatorBank:
     ) -> tuple[np.ndarray, ...]:
         """Feed a block of samples (measured ``z`` (N, n_s), applied ``u`` (N, n_u)) to each
         wheelset's estimator; the estimates after each sample, (N, 5) per wheelset as
-        :data:`railsim.topics.ESTIMATE_FIELDS`. An estimator with ``update_many`` (ψ̇, u) takes
+        :data:`railsim.topics.ESTIMATE_FIELDS`. A :class:`~estimators.base.BlockEstimator` takes
         the block in one call (the same numbers as sample by sample); any other takes it sample
         by sample."""
         out = []
         for i, (ws, o) in enumerate(zip(self.wheelsets, offsets, strict=True)):
             est = self.estimators[ws]
-            many = getattr(est, "update_many", None)
-            if callable(many):
-                e = many(z[:, o + 2], u[:, i])
+            if isinstance(est, BlockEstimator):
+                e = est.update_many(z[:, o + 2], u[:, i])
                 rows = np.column_stack(
                     (e.f11_hat_N, e.f22_hat_N, e.f_wheel_hat_N, e.conicity_hat, e.valid)
                 ).astype(float)
