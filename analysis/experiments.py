@@ -56,6 +56,8 @@ from typing import Any
 
 import polars as pl
 
+from railsim.params import TrackSettings, VehicleParams, band_top_hz, memory_problem
+
 #: the paper's estimators (Table 1), in the paper's order.
 PAPER_ESTIMATORS: tuple[str, ...] = ("lse", "lae", "lae-vff")
 #: this project's estimators beyond the paper (``docs/structured.md``).
@@ -150,6 +152,27 @@ DESCRIPTOR_SCHEMA: dict[str, pl.DataType] = {
     "duration_s": pl.Float64(),
     "noise_scale": pl.Float64(),
 }
+
+
+#: The plant rate of a sweep's runs, as a multiple of fs (:func:`analysis.sweep.run_task`).
+INTERNAL_RATE_FACTOR = 10
+#: CPU seconds per simulated sample of one sweep run, by model and estimator family: measured
+#: with :func:`analysis.sweep.run_task` on 120 s runs of the paper's cells at 300 Hz, one core
+#: of the development machine (µs per sample: Model 1 LSE 7, LAE 7, LAE+VFF 11, structured
+#: 250–310, EKF 420; Model 2 LAE+VFF 30, structured 410–470, EKF 750), rounded up. An estimator
+#: not listed counts as the EKF, the slowest.
+CPU_S_PER_SAMPLE: dict[tuple[int, str], float] = {
+    (1, "paper"): 1.2e-5,
+    (2, "paper"): 3.0e-5,
+    (1, "structured"): 3.2e-4,
+    (2, "structured"): 4.8e-4,
+    (1, "ekf"): 4.3e-4,
+    (2, "ekf"): 7.5e-4,
+}
+#: Above this many runs, or this much estimated CPU time (s), a sweep starts only when asked
+#: (``railsim sweep --yes``); the paper's report (Tables 2–5, about an hour) starts unasked.
+MAX_RUNS_UNASKED = 1000
+MAX_CPU_S_UNASKED = 2 * 3600.0
 
 
 class ExperimentError(ValueError):
@@ -389,6 +412,9 @@ def _build_cell(where: _Where, spec: Mapping[str, Any], estimators: Sequence[str
         raise where.error("track", "'curved' needs model = 2 (Model 1 is tied to ground)")
     fs_hz = _number(where, "fs_hz", spec["fs_hz"], low=0.0, low_open=True)
     duration_s = _number(where, "duration_s", spec["duration_s"], low=0.0, low_open=True)
+    problem = run_problem(model, duration_s, fs_hz)
+    if problem:
+        raise where.error(*problem)
     noise_scale = _number(where, "noise_scale", spec["noise_scale"], low=0.0, low_open=False)
 
     overrides = dict(spec["overrides"])
@@ -466,6 +492,41 @@ def _build_cell(where: _Where, spec: Mapping[str, Any], estimators: Sequence[str
         noise_scale=noise_scale,
         source=where.source,
     )
+
+
+def run_problem(model: int, duration_s: float, fs_hz: float) -> tuple[str, str] | None:
+    """``(key, problem)`` when a sweep run of this length and rate cannot run, else None: the
+    plant rate (``10 fs``) must resolve the track band, and the run must fit in memory."""
+    top = band_top_hz(VehicleParams(), TrackSettings())
+    if INTERNAL_RATE_FACTOR * fs_hz <= 2.0 * top:
+        return (
+            "fs_hz",
+            f"{fs_hz:g} Hz is too low: the plant runs at {INTERNAL_RATE_FACTOR} fs, which must "
+            f"exceed twice the top of the track band ({top:.4g} Hz)",
+        )
+    too_big = memory_problem(model, duration_s, fs_hz, INTERNAL_RATE_FACTOR * fs_hz)
+    if too_big:
+        return "duration_s", f"{duration_s:g} s at fs_hz = {fs_hz:g} Hz {too_big}"
+    return None
+
+
+def _family(estimator: str) -> str:
+    if estimator in PAPER_ESTIMATORS:
+        return "paper"
+    if estimator in STRUCTURED_ESTIMATORS:
+        return "structured"
+    return "ekf"
+
+
+def sweep_size(experiment: Experiment) -> tuple[int, float]:
+    """``(runs, cpu_s)``: the distinct runs of a sweep (cells may share runs) and their
+    estimated CPU time in s (:data:`CPU_S_PER_SAMPLE`)."""
+    runs: dict[tuple[str, int], float] = {}
+    for c in experiment.cells:
+        cost = CPU_S_PER_SAMPLE[(c.model, _family(c.estimator))] * c.duration_s * c.fs_hz
+        for seed in c.seeds:
+            runs.setdefault((c.run_key, seed), cost)
+    return len(runs), float(sum(runs.values()))
 
 
 def _check_keys(where: _Where, table: Mapping[str, Any], allowed: Iterable[str]) -> None:
@@ -612,6 +673,10 @@ def load_experiment(
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ExperimentError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ExperimentError(
+            f"{path}: not a text TOML file (not UTF-8 at byte {exc.start})"
+        ) from None
     return loads_experiment(text, str(path), estimators=estimators)
 
 

@@ -59,6 +59,67 @@ def _progress(
     return update, close
 
 
+#: The longest time an option takes, s: ten times this in ns still fits in an int64.
+MAX_SECONDS = 9.0e8
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+
+
+def _positive(text: str) -> float:
+    """``type=`` of an option that takes a positive finite number."""
+    value = _number(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    """``type=`` of a time from the log start: finite, 0 or more, at most :data:`MAX_SECONDS`."""
+    value = _number(text)
+    if not (math.isfinite(value) and 0 <= value <= MAX_SECONDS):
+        raise argparse.ArgumentTypeError(
+            f"must be a number of seconds from 0 to {MAX_SECONDS:g}, got {text!r}"
+        )
+    return value
+
+
+def _duration(text: str) -> float:
+    """``type=`` of a run length, s: positive, finite (whether it fits in memory is checked
+    with the rest of the run's settings)."""
+    return _positive(text)
+
+
+def _window(text: str) -> float:
+    """``type=`` of ``--window``: 0 (the whole log) or a positive time up to MAX_SECONDS."""
+    value = _number(text)
+    if not (math.isfinite(value) and 0 <= value <= MAX_SECONDS):
+        raise argparse.ArgumentTypeError(
+            f"must be 0 (read the log whole) or a number of seconds up to {MAX_SECONDS:g}, "
+            f"got {text!r}"
+        )
+    return value
+
+
+def _count(low: int) -> Callable[[str], int]:
+    """``type=`` of an integer option of at least ``low``."""
+
+    def count(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be {low} or more, got {value}")
+        return value
+
+    return count
+
+
 def _parse_param(text: str) -> tuple[str, str]:
     if "=" not in text:
         raise UsageError(f"--param expects KEY=VALUE, got {text!r}")
@@ -70,9 +131,14 @@ def _apply_params(settings, overrides: Sequence[str]):
     """``--param vehicle.wheelset.mass_kg=1300``: replace one dotted field of RunSettings."""
     import dataclasses
 
+    seen: set[str] = set()
     for text in overrides:
         key, raw = _parse_param(text)
         path = key.split(".")
+
+        if key in seen:
+            raise UsageError(f"--param {key}: given twice")
+        seen.add(key)
 
         def replace(obj, path, raw=raw, key=key):
             names = {f.name: f for f in dataclasses.fields(obj)}
@@ -86,16 +152,34 @@ def _apply_params(settings, overrides: Sequence[str]):
                 if not dataclasses.is_dataclass(current):
                     raise UsageError(f"--param {key}: {path[0]!r} has no sub-fields")
                 return dataclasses.replace(obj, **{path[0]: replace(current, path[1:])})
-            try:
-                value = type(current)(raw) if not isinstance(current, tuple) else current
-            except ValueError:
+            if dataclasses.is_dataclass(current):
+                fields = ", ".join(f"{key}.{f.name}" for f in dataclasses.fields(current))
                 raise UsageError(
-                    f"--param {key}: {raw!r} is not a {type(current).__name__}"
-                ) from None
-            return dataclasses.replace(obj, **{path[0]: value})
+                    f"--param {key}: a structure ({type(current).__name__}) is not set whole; "
+                    f"set its fields: {fields}"
+                )
+            if path[0] == "faults":
+                raise UsageError(f"--param {key}: faults are given with --fault SPEC")
+            return dataclasses.replace(obj, **{path[0]: _param_value(key, raw, current)})
 
         settings = replace(settings, path)
     return settings
+
+
+def _param_value(key: str, raw: str, current: object) -> object:
+    """``raw`` as the type of the field's current value: int, finite float or str."""
+    if isinstance(current, bool) or not isinstance(current, int | float | str):
+        raise UsageError(f"--param {key}: cannot be set with --param")
+    if isinstance(current, str):
+        return raw
+    try:
+        value = type(current)(raw)
+    except ValueError:
+        what = "an integer" if isinstance(current, int) else "a number"
+        raise UsageError(f"--param {key}: {raw!r} is not {what}") from None
+    if isinstance(value, float) and not math.isfinite(value):
+        raise UsageError(f"--param {key}: {raw!r} is not a finite number")
+    return value
 
 
 def _parse_faults(specs: Sequence[str]) -> tuple:
@@ -130,12 +214,53 @@ def _guard_settings(args: argparse.Namespace):
     return GuardSettings(**changes) if changes else None
 
 
+def _check_run_options(args: argparse.Namespace) -> None:
+    """``--duration``, ``--fs`` and ``--internal-rate`` of simulate, before any work: the plant
+    rate must resolve the track band and the run must fit in memory (:mod:`railsim.params`)."""
+    from railsim.params import TrackSettings, VehicleParams, band_top_hz, memory_problem
+
+    internal = args.internal_rate if args.internal_rate is not None else 10.0 * args.fs
+    top = band_top_hz(VehicleParams(), TrackSettings())
+    if internal <= 2.0 * top:
+        if args.internal_rate is not None:
+            raise UsageError(
+                f"--internal-rate {internal:g}: must exceed twice the top of the track band "
+                f"({top:.4g} Hz = v / min_wavelength_m)"
+            )
+        raise UsageError(
+            f"--fs {args.fs:g}: the plant runs at 10 fs = {internal:g} Hz, which must exceed "
+            f"twice the top of the track band ({top:.4g} Hz); give --fs above {top / 5:.3g} "
+            "or --internal-rate"
+        )
+    too_big = memory_problem(args.model, args.duration, args.fs, internal)
+    if too_big:
+        raise UsageError(f"--duration {args.duration:g} s at {args.fs:g} Hz {too_big}")
+
+
+#: RunSettings fields and the simulate options that set them, to name them in its errors.
+_RUN_OPTIONS = {
+    "duration_s": "--duration",
+    "sample_rate_hz": "--fs",
+    "internal_rate_hz": "--internal-rate",
+    "seed": "--seed",
+}
+
+
+def _named(message: str) -> str:
+    """A RunSettings error with the option that sets the field in front of it."""
+    for name, flag in _RUN_OPTIONS.items():
+        if message.startswith(f"RunSettings.{name} "):
+            return f"{flag}: {message}"
+    return message
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from railsim.controllers import make_controller
     from railsim.params import ContactParams, RunSettings, SensorNoise
     from railsim.run import record_run, summary
 
     fault_list = _parse_faults(args.fault)
+    _check_run_options(args)
     try:
         settings = RunSettings(
             model=args.model,
@@ -165,13 +290,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             options["predict_missing"] = False
         if args.controller == "self-tuning":
             options["estimator"] = args.estimator
-            if args.redesign_hz:
+            if args.redesign_hz is not None:
                 options["redesign_hz"] = args.redesign_hz
         elif args.estimator is not None:
             raise UsageError("--estimator needs --controller self-tuning")
+        elif args.redesign_hz is not None:
+            raise UsageError("--redesign-hz needs --controller self-tuning")
         controller = make_controller(args.controller, **options)
     except ValueError as exc:
-        raise UsageError(str(exc)) from None
+        raise UsageError(_named(str(exc))) from None
     _check_outputs({"--out": args.out}, force=args.force)
     update, close = _progress("simulate", not args.quiet)
     try:
@@ -370,13 +497,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         build(VehicleParams(), vehicle)  # each value checked before the log is read
     except VehicleInputError as exc:
         raise UsageError(str(exc)) from None
-    realtime = None
-    if args.realtime is not None:
-        realtime = float(args.realtime)
-        if realtime <= 0:
-            raise UsageError(f"--realtime must be a positive rate, got {args.realtime}")
-    if not (math.isfinite(args.window) and args.window >= 0):
-        raise UsageError(f"--window must be 0 or a positive number of seconds, got {args.window}")
+    realtime = args.realtime
     _check_rate(args.resample, "--resample")
     update, close = _progress("replay", not args.quiet)
     try:
@@ -487,6 +608,7 @@ def _run_report(experiment, args, compare_paper: bool) -> int:
         {"--out": args.out}, [getattr(args, "experiment", None)], force=args.force, folder=True
     )
     experiment = with_runs(experiment, args.runs, args.duration)
+    _check_sweep_size(experiment, args)
     update, close = _progress("runs", not args.quiet, unit="run")
     try:
         outcome = write_report(
@@ -508,6 +630,33 @@ def _run_report(experiment, args, compare_paper: bool) -> int:
     return 1 if outcome["failures"] else 0
 
 
+def _check_sweep_size(experiment, args: argparse.Namespace) -> None:
+    """Every run of the sweep fits (``--duration``), and a large one starts only with --yes."""
+    import os
+
+    from analysis.experiments import (
+        MAX_CPU_S_UNASKED,
+        MAX_RUNS_UNASKED,
+        run_problem,
+        sweep_size,
+    )
+
+    if args.duration is not None:
+        for cell in experiment.cells:
+            problem = run_problem(cell.model, cell.duration_s, cell.fs_hz)
+            if problem:
+                raise UsageError(f"--duration {args.duration:g}: cell {cell.key}: {problem[1]}")
+    runs, cpu_s = sweep_size(experiment)
+    if args.yes or (runs <= MAX_RUNS_UNASKED and cpu_s <= MAX_CPU_S_UNASKED):
+        return
+    workers = args.workers or os.cpu_count() or 1
+    raise UsageError(
+        f"{len(experiment.cells)} cells, {runs} runs, about {cpu_s / 3600:.1f} h of CPU "
+        f"(about {cpu_s / 3600 / workers:.1f} h on {workers} workers, from the measured cost "
+        "per sample of each estimator); pass --yes to start it"
+    )
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from analysis.experiments import paper_experiment
 
@@ -526,9 +675,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _add_sweep_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--runs", type=int, default=None, help="seeds per cell (default: as defined)")
     p.add_argument(
-        "--duration", type=float, default=None, help="run length, s (default: as defined)"
+        "--runs", type=_count(1), default=None, help="seeds per cell (default: as defined)"
+    )
+    p.add_argument(
+        "--duration", type=_duration, default=None, help="run length, s (default: as defined)"
+    )
+    p.add_argument(
+        "--yes",
+        action="store_true",
+        help="start a large sweep (without it, a sweep of many runs or hours of CPU is "
+        "refused with its size and time estimate)",
     )
     p.add_argument("--out", default="report", metavar="DIR")
     _add_force(p, "the folder DIR (with everything in it)")
@@ -569,11 +726,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", type=int, choices=(1, 2), default=1)
     p.add_argument("--variation", choices=("A", "B"), default="A")
     p.add_argument("--track", choices=("straight", "curved"), default="straight")
-    p.add_argument("--duration", type=float, default=120.0, metavar="SECONDS")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=_duration, default=120.0, metavar="SECONDS")
+    p.add_argument("--seed", type=_count(0), default=0)
     p.add_argument("--controller", default="oracle", help="oracle, nominal, self-tuning, ...")
-    p.add_argument("--estimator", default=None, help="estimator of the self-tuning controller")
-    p.add_argument("--redesign-hz", type=float, default=None, help="self-tuning re-design rate")
+    p.add_argument(
+        "--estimator",
+        default=None,
+        help="estimator of the self-tuning controller: a registered name or "
+        "package.module:factory, which imports that module and runs its code",
+    )
+    p.add_argument(
+        "--redesign-hz", type=_positive, default=None, help="self-tuning re-design rate"
+    )
     p.add_argument(
         "--plausible-f",
         metavar="MIN,MAX",
@@ -584,7 +748,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-radius",
-        type=float,
+        type=_positive,
         default=None,
         metavar="R",
         help="guard: largest sampled closed-loop pole radius a gain may have (default 0.999)",
@@ -594,13 +758,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="pass a missing reading to the control law instead of predicting it",
     )
-    p.add_argument("--fs", type=float, default=300.0, help="sensor and controller rate, Hz")
+    p.add_argument("--fs", type=_positive, default=300.0, help="sensor and controller rate, Hz")
     p.add_argument(
-        "--internal-rate", type=float, default=None, help="plant update rate, Hz (default 10 fs)"
+        "--internal-rate", type=_positive, default=None, help="plant update rate, Hz (default 10 fs)"
     )
     p.add_argument("--noise-free", action="store_true", help="no sensor noise")
-    p.add_argument("--nominal-f-wheel", type=float, default=None, metavar="N")
-    p.add_argument("--nominal-conicity", type=float, default=None)
+    p.add_argument("--nominal-f-wheel", type=_positive, default=None, metavar="N")
+    p.add_argument("--nominal-conicity", type=_positive, default=None)
     p.add_argument(
         "--param",
         action="append",
@@ -617,7 +781,8 @@ def build_parser() -> argparse.ArgumentParser:
         "(start, end), spike (rate, size, start, end), stuck (start, end), bias (value, start, "
         "end) or saturation (limit, start, end); CHANNEL front|rear|body.lateral_velocity|"
         "lateral_displacement|yaw_rate|yaw_angle, or torque|front.torque|rear.torque for "
-        "saturation; e.g. dropout:front.yaw_rate:start=10,end=12",
+        "saturation; e.g. dropout:front.yaw_rate:start=10,end=12. A dropout or stuck fault "
+        "needs start and end; the others default to the whole run",
     )
     p.add_argument("--out", required=True, metavar="RUN.mcap")
     _add_force(p)
@@ -641,8 +806,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_force(p)
     p.add_argument("--topic", action="append", default=[], help="only these topics (repeatable)")
-    p.add_argument("--start", type=float, default=None, help="seconds from the log start")
-    p.add_argument("--end", type=float, default=None, help="seconds from the log start")
+    p.add_argument("--start", type=_seconds, default=None, help="seconds from the log start")
+    p.add_argument("--end", type=_seconds, default=None, help="seconds from the log start")
     _add_time_source(p, "sample times of one-sample channels")
     p.set_defaults(func=cmd_export)
 
@@ -666,7 +831,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME",
         help="registered name or package.module:factory (repeatable; default: the paper's "
-        "three, and structured-vff-fast and ekf when the log has the states they read)",
+        "three, and structured-vff-fast and ekf when the log has the states they read); an "
+        "import path imports that module and runs its code, as any Python import does",
     )
     p.add_argument(
         "--map",
@@ -675,12 +841,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=TOPIC[.FIELD]",
         help="read a signal from another topic, e.g. yaw_rate=/imu/data.angular_velocity.z",
     )
-    p.add_argument("--start", type=float, default=None, help="seconds from the log start")
-    p.add_argument("--end", type=float, default=None, help="seconds from the log start")
+    p.add_argument("--start", type=_seconds, default=None, help="seconds from the log start")
+    p.add_argument("--end", type=_seconds, default=None, help="seconds from the log start")
     _add_time_source(p, "sample times of one-sample channels (ROS 2, protobuf, JSON)")
     p.add_argument(
         "--resample",
-        type=float,
+        type=_positive,
         default=None,
         metavar="HZ",
         help="replay on an even clock at HZ: states interpolated, torque and truth held",
@@ -698,10 +864,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="a vehicle parameter, e.g. vehicle.wheelset.mass_kg=1300 (repeatable)",
     )
-    p.add_argument("--redesign-hz", type=float, default=None)
+    p.add_argument("--redesign-hz", type=_positive, default=None, help="LQR re-design rate, Hz")
     p.add_argument(
         "--window",
-        type=float,
+        type=_window,
         default=60.0,
         metavar="SECONDS",
         help="stream the log this many seconds at a time, memory flat in its length "
@@ -715,6 +881,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--realtime",
         nargs="?",
+        type=_positive,
         const=1.0,
         default=None,
         metavar="RATE",
@@ -744,7 +911,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="unit of a numeric time column (default: from its name or values, with a warning)",
     )
     p.add_argument(
-        "--skip-rows", type=int, default=0, metavar="N", help="rows under the header to skip"
+        "--skip-rows", type=_count(0), default=0, metavar="N", help="rows under the header to skip"
     )
     p.add_argument(
         "--scale",
@@ -755,7 +922,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--resample",
-        type=float,
+        type=_positive,
         default=None,
         metavar="HZ",
         help="write on an even clock at HZ: states interpolated, torque and truth held",
@@ -769,8 +936,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="PLOT.mcap")
     _add_force(p)
     p.add_argument("--topic", action="append", default=[])
-    p.add_argument("--start", type=float, default=None)
-    p.add_argument("--end", type=float, default=None)
+    p.add_argument("--start", type=_seconds, default=None, help="seconds from the log start")
+    p.add_argument("--end", type=_seconds, default=None, help="seconds from the log start")
     p.set_defaults(func=cmd_export_foxglove)
 
     p = sub.add_parser(

@@ -8,6 +8,7 @@ marked so in its docstring and listed in ``docs/assumptions.md``. Change any of 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field, fields
 
 from railsim.faults import Fault, check_faults
@@ -253,6 +254,64 @@ class CurveSettings:
         return cls(radius_m=1500.0, cant_rad=math.radians(7.0))
 
 
+#: Bytes a run holds per plant step (internal rate) and per controller sample, by model: the
+#: peak traced by :mod:`tracemalloc` over :func:`railsim.simulate.simulate` (oracle controller,
+#: 60 s at 300 Hz, plant at 3, 6 and 12 kHz): Model 1 40 B per step + 212 B per sample, Model 2
+#: 152 B + 503 B; kept here with a quarter more, for the curved track and the records of the
+#: self-tuning controller.
+RUN_BYTES_PER_STEP = {1: 50, 2: 190}
+RUN_BYTES_PER_SAMPLE = {1: 270, 2: 630}
+
+
+def run_memory_bytes(
+    model: int, duration_s: float, sample_rate_hz: float, internal_rate_hz: float
+) -> float:
+    """Estimated peak memory of one simulated run, bytes (:data:`RUN_BYTES_PER_STEP`).
+
+    ``N (M b_step + b_sample)`` with N = duration · fs samples and M = internal rate / fs plant
+    steps per sample; a float, so that an absurd duration gives a number, not an overflow.
+    """
+    samples = duration_s * sample_rate_hz
+    steps = internal_rate_hz / sample_rate_hz
+    return samples * (steps * RUN_BYTES_PER_STEP[model] + RUN_BYTES_PER_SAMPLE[model])
+
+
+def memory_limit_bytes() -> float:
+    """The most one run may need: half of this machine's physical memory (inf if unknown)."""
+    try:
+        return 0.5 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return math.inf
+
+
+def format_bytes(n: float) -> str:
+    """``2.4e15`` → ``"2.4 PB"`` (decimal prefixes)."""
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB", "EB"):
+        if n < 999.5 or unit == "EB":
+            return f"{n:.3g} {unit}"
+        n /= 1000.0
+    raise AssertionError("unreachable")
+
+
+def memory_problem(
+    model: int, duration_s: float, sample_rate_hz: float, internal_rate_hz: float
+) -> str | None:
+    """``"needs 2.4 PB of memory (limit: ...)"`` when a run does not fit in memory, else None."""
+    need = run_memory_bytes(model, duration_s, sample_rate_hz, internal_rate_hz)
+    limit = memory_limit_bytes()
+    if need <= limit:
+        return None
+    return (
+        f"needs {format_bytes(need)} of memory (limit: half of this machine's RAM, "
+        f"{format_bytes(limit)})"
+    )
+
+
+def band_top_hz(vehicle: VehicleParams, track_settings: TrackSettings) -> float:
+    """The highest frequency of the track irregularity at the vehicle's speed, v / λ_min, Hz."""
+    return vehicle.speed_m_s / track_settings.min_wavelength_m
+
+
 MODELS = (1, 2)
 VARIATIONS = ("A", "B")
 TRACKS = ("straight", "curved")
@@ -326,6 +385,20 @@ class RunSettings:
         if self.n_samples < 2:
             raise ValueError(
                 f"RunSettings.duration_s ({self.duration_s}) gives fewer than 2 samples"
+            )
+        top = band_top_hz(self.vehicle, self.track_settings)
+        if self.internal_rate_hz <= 2.0 * top:
+            raise ValueError(
+                f"RunSettings.internal_rate_hz ({self.internal_rate_hz:g}) must exceed twice the "
+                f"top of the track band ({top:.4g} Hz = v / min_wavelength_m)"
+            )
+        too_big = memory_problem(
+            self.model, self.duration_s, self.sample_rate_hz, self.internal_rate_hz
+        )
+        if too_big:
+            raise ValueError(
+                f"RunSettings.duration_s ({self.duration_s:g} s) at sample_rate_hz "
+                f"({self.sample_rate_hz:g} Hz) {too_big}"
             )
         check_faults(self.faults, self.model, self.duration_s)
 

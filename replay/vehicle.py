@@ -80,6 +80,8 @@ def parse_params(entries: Sequence[str]) -> dict[str, float]:
         if "=" not in entry:
             raise VehicleInputError(f"--param expects KEY=VALUE, got {entry!r}")
         key, raw = (s.strip() for s in entry.split("=", 1))
+        if key in out:
+            raise VehicleInputError(f"--param {key}: given twice")
         out[_known(key, "--param ")] = _value(key, raw, "--param ")
     return out
 
@@ -92,7 +94,11 @@ def load_file(path: str | os.PathLike) -> dict[str, float]:
             doc = tomllib.load(f)
     except OSError as exc:
         raise VehicleInputError(f"{where}cannot read: {exc.strerror}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
+        raise VehicleInputError(
+            f"{where}not a text TOML file (not UTF-8 at byte {exc.start})"
+        ) from None
+    except tomllib.TOMLDecodeError as exc:
         raise VehicleInputError(f"{where}not TOML: {str(exc).splitlines()[0]}") from None
     out: dict[str, float] = {}
 

@@ -375,7 +375,7 @@ def test_cli_simulate_takes_repeatable_faults(tmp_path, capsys):
         ("dropout:front.yaw_rate:start=1,end=x", "end='x' is not a number"),
         ("spike:front.yaw_rate:rate=5", "spike needs size="),
         ("bias:rear.yaw_angle:value=1e-3", "Model 1 has no rear"),
-        ("stuck:front.yaw_rate:start=9", "starts at 9 s, after the run ends"),
+        ("stuck:front.yaw_rate:start=9,end=10", "starts at 9 s, after the run ends"),
     ],
 )
 def test_cli_refuses_a_bad_fault_in_one_line(tmp_path, capsys, spec, message):
