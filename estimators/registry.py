@@ -11,6 +11,23 @@ A factory is any callable ``factory(*, vehicle, sample_rate_hz, **overrides) -> 
 (:class:`estimators.base.Estimator`). :func:`register` also takes an import path string, loaded
 on first use.
 
+User estimators
+---------------
+An entry point or an import path is user code: resolving the name imports its module (running
+whatever the module runs at import, as any Python import does), and the estimator's methods
+run inside the replay or the simulation. So that a broken plugin is one line naming it:
+
+* :func:`resolve` refuses a name that does not import (:class:`EstimatorNameError`) and a
+  callable whose signature cannot take ``vehicle=`` and ``sample_rate_hz=`` as keywords,
+  before it is ever called;
+* :func:`create` refuses a returned object that does not implement the protocol, and hands a
+  user estimator out wrapped (:class:`GuardedEstimator`): whatever the factory, the import or
+  a method raises — ``SystemExit`` and other ``BaseException`` included, ``KeyboardInterrupt``
+  excepted — comes out as :class:`EstimatorError` ``estimator 'NAME': message``, and so does an
+  ``update`` that returns something other than a 5-field estimate.
+
+The built-ins (the names registered by this module) are neither wrapped nor checked.
+
 Defaults of the built-ins (the paper's, with NOTES.md corrections 8 and 9)
 --------------------------------------------------------------------------
 fs = 300 Hz and l_f = 3 are the paper's; n = 5 is fixed by the model. Forgetting ``γ = μ^T``.
@@ -35,13 +52,16 @@ and 8.9; it grows with f λ), rounded to 4.4. The paper pairs κ with ε_min (bo
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import importlib.metadata
+import inspect
+import numbers
 from collections.abc import Callable
 from typing import Any
 
 from estimators.algorithms import LaeSettings, LaeVffSettings, LseSettings
-from estimators.base import Estimator
+from estimators.base import ContactEstimate, Estimator, WheelsetSample
 from estimators.wheelset import (
     THETA_NAMES,
     LifEstimator,
@@ -64,6 +84,21 @@ DEFAULT_KAPPA = DEFAULT_EPS_MIN
 TRACE_BOUND_FACTOR = 10.0
 
 _registry: dict[str, Factory | str] = {}
+
+
+class EstimatorNameError(ValueError):
+    """An estimator name that names no usable factory (a usage error): unknown, not
+    importable, not callable, or a callable that is not a factory."""
+
+
+class EstimatorError(RuntimeError):
+    """A user estimator failed: its import, its factory or one of its methods raised, or it
+    returned something that is not an estimator or an estimate. The message starts with
+    ``estimator 'NAME':``."""
+
+
+class NotAnEstimatorError(EstimatorError, TypeError):
+    """A factory returned an object that does not implement the Estimator protocol."""
 
 
 def _field_names(cls: type) -> set[str]:
@@ -187,18 +222,61 @@ def _split_import_path(path: str) -> tuple[str, str]:
 
 
 def _load(path: str) -> Factory:
-    module_name, attribute = _split_import_path(path)
+    try:
+        module_name, attribute = _split_import_path(path)
+    except ValueError as exc:
+        raise EstimatorNameError(str(exc)) from None
     try:
         obj: Any = importlib.import_module(module_name)
     except ImportError as exc:
-        raise ValueError(f"cannot import {module_name!r} for estimator {path!r}: {exc}") from exc
+        raise EstimatorNameError(
+            f"cannot import {module_name!r} for estimator {path!r}: {exc}"
+        ) from exc
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - the plugin's failure, as one line naming it
+        raise _failure(path, exc, f"importing {module_name}") from exc
     for part in attribute.split("."):
         if not hasattr(obj, part):
-            raise ValueError(f"{module_name!r} has no attribute {attribute!r} (from {path!r})")
+            raise EstimatorNameError(
+                f"{module_name!r} has no attribute {attribute!r} (from {path!r})"
+            )
         obj = getattr(obj, part)
     if not callable(obj):
-        raise ValueError(f"{path!r} is not callable")
+        raise EstimatorNameError(f"{path!r} is not callable")
     return obj
+
+
+def _failure(name: str, exc: BaseException, during: str) -> EstimatorError:
+    """``estimator 'NAME': message`` for what a user estimator raised."""
+    text = str(exc).strip().splitlines()
+    message = text[0] if text else ""
+    kind = type(exc).__name__
+    if isinstance(exc, SystemExit) or not message:
+        message = f"{kind}({exc.args[0] if exc.args else ''}) raised {during}"
+    else:
+        message = f"{message} ({kind}, {during})"
+    return EstimatorError(f"estimator {name!r}: {message}")
+
+
+def _check_factory(name: str, factory: Factory) -> None:
+    """Refuse a callable that cannot be called as ``factory(*, vehicle, sample_rate_hz)``.
+
+    A callable whose signature cannot be read is let through: what it returns is checked.
+    """
+    try:
+        signature = inspect.signature(factory)
+    except (TypeError, ValueError):
+        return
+    try:
+        signature.bind(vehicle=None, sample_rate_hz=None)
+    except TypeError:
+        label = name.replace(":", ".") if ":" in name else name
+        raise EstimatorNameError(
+            f"estimator {name!r}: {label} is not an estimator factory: a factory is called "
+            f"as factory(*, vehicle, sample_rate_hz, **settings) and returns an estimator; "
+            f"its signature is {label.rsplit('.', 1)[-1]}{signature}"
+        ) from None
 
 
 def _entry_points() -> dict[str, importlib.metadata.EntryPoint]:
@@ -210,16 +288,34 @@ def available() -> tuple[str, ...]:
     return tuple(sorted(set(_registry) | set(_entry_points())))
 
 
+def is_builtin(name: str) -> bool:
+    """Whether ``name`` is one of this module's own estimators (not user code)."""
+    return name in _BUILTIN and _registry.get(name) is _BUILTIN[name]
+
+
 def _resolve(name: str) -> Factory:
     if name in _registry:
         factory = _registry[name]
-        return _load(factory) if isinstance(factory, str) else factory
+        if is_builtin(name):
+            return _load(factory) if isinstance(factory, str) else factory
+        factory = _load(factory) if isinstance(factory, str) else factory
+        _check_factory(name, factory)
+        return factory
     entry_points = _entry_points()
     if name in entry_points:
-        return entry_points[name].load()
+        try:
+            factory = entry_points[name].load()
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # noqa: BLE001 - the plugin's failure, named
+            raise _failure(name, exc, "loading its entry point") from exc
+        _check_factory(name, factory)
+        return factory
     if ":" in name:
-        return _load(name)
-    raise ValueError(
+        factory = _load(name)
+        _check_factory(name, factory)
+        return factory
+    raise EstimatorNameError(
         f"unknown estimator {name!r}; available: {', '.join(available())} "
         "(or an import path 'package.module:factory')"
     )
@@ -240,17 +336,101 @@ def create(
 
     Raises
     ------
-    ValueError : unknown name (the message lists the available ones) or a bad setting.
-    TypeError : the factory did not return an :class:`~estimators.base.Estimator`.
+    EstimatorNameError : unknown name (the message lists the available ones), a module that
+        does not import, or a callable that is not a factory.
+    ValueError : a bad setting of a built-in estimator.
+    EstimatorError : a user factory raised (anything but ``KeyboardInterrupt``).
+    NotAnEstimatorError : the factory did not return an :class:`~estimators.base.Estimator`
+        (also a ``TypeError``).
     """
-    factory = _resolve(_check_name(name))
-    estimator = factory(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **overrides)
+    name = _check_name(name)
+    factory = _resolve(name)
+    if is_builtin(name):
+        estimator = factory(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **overrides)
+    else:
+        try:
+            estimator = factory(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **overrides)
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # noqa: BLE001 - the plugin's failure, named
+            raise _failure(name, exc, "in its factory") from exc
     if not isinstance(estimator, Estimator):
-        raise TypeError(
-            f"factory of {name!r} returned {type(estimator).__name__}, which does not implement "
-            "the Estimator protocol (update, estimate, reset, get_state, set_state)"
+        raise NotAnEstimatorError(
+            f"estimator {name!r}: the factory returned {type(estimator).__name__}, which does "
+            "not implement the Estimator protocol (update, estimate, reset, get_state, "
+            "set_state)"
         )
-    return estimator
+    return estimator if is_builtin(name) else GuardedEstimator(name, estimator)
+
+
+def _is_estimate(value: object) -> bool:
+    """A 5-field estimate: four real numbers and a truth value."""
+    if not isinstance(value, tuple) or len(value) != len(ContactEstimate._fields):
+        return False
+    *numbers_, valid = value
+    real = all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in numbers_)
+    return real and isinstance(valid, bool | numbers.Integral)
+
+
+class GuardedEstimator:
+    """A user estimator whose every call is checked (module notes, User estimators).
+
+    It satisfies the protocol by delegation: the methods and attributes of the wrapped
+    estimator, its optional ones too, are reached through it unchanged; what they raise and an
+    ``update`` or ``estimate`` that is not an estimate become :class:`EstimatorError`.
+    """
+
+    def __init__(self, name: str, estimator: Estimator) -> None:
+        self._name = name
+        self._inner = estimator
+
+    def _call(self, what: str, method: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(*args, **kwargs)
+        except (KeyboardInterrupt, EstimatorError):
+            raise
+        except BaseException as exc:  # noqa: BLE001 - the plugin's failure, named
+            raise _failure(self._name, exc, f"in {what}") from exc
+
+    def _estimate(self, value: Any, what: str) -> ContactEstimate:
+        if not _is_estimate(value):
+            raise EstimatorError(
+                f"estimator {self._name!r} (--estimator): {what} returned {repr(value)[:60]}, "
+                "not an estimate (f11_hat_N, f22_hat_N, f_wheel_hat_N, conicity_hat, valid)"
+            )
+        return value
+
+    def update(self, sample: WheelsetSample) -> ContactEstimate:
+        return self._estimate(self._call("update", self._inner.update, sample), "update")
+
+    @property
+    def estimate(self) -> ContactEstimate:
+        value = self._call("estimate", getattr, self._inner, "estimate")
+        return self._estimate(value, "estimate")
+
+    def reset(self) -> None:
+        self._call("reset", self._inner.reset)
+
+    def get_state(self) -> dict[str, Any]:
+        return self._call("get_state", self._inner.get_state)
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self._call("set_state", self._inner.set_state, state)
+
+    def __getattr__(self, attribute: str) -> Any:
+        if attribute.startswith("__") or attribute in ("_name", "_inner"):
+            raise AttributeError(attribute)
+        try:
+            value = getattr(self._inner, attribute)
+        except AttributeError:
+            raise
+        except BaseException as exc:  # noqa: BLE001 - the plugin's failure, named
+            if isinstance(exc, KeyboardInterrupt):
+                raise
+            raise _failure(self._name, exc, f"in {attribute}") from exc
+        if callable(value) and not isinstance(value, type):
+            return functools.wraps(value)(functools.partial(self._call, attribute, value))
+        return value
 
 
 register("lse", _lse)
@@ -263,6 +443,8 @@ register("structured-vff", "estimators.structured:structured_vff")
 register("structured-vff-fast", "estimators.structured:structured_vff_fast")
 register("structured-vff-adaptive", "estimators.structured:structured_vff_adaptive")
 register("ekf", "estimators.ekf:ekf")
+#: The estimators of this module, trusted (neither wrapped nor checked).
+_BUILTIN: dict[str, Factory | str] = dict(_registry)
 
 
 def resolve(name: str) -> Factory:

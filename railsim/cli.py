@@ -475,9 +475,23 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_estimators(names: Sequence[str]) -> None:
+    """Each ``--estimator`` once, and each a factory (a user module is imported here)."""
+    from estimators.registry import EstimatorNameError, resolve
+
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            raise UsageError(f"--estimator {name}: given twice")
+        try:
+            resolve(name)
+        except EstimatorNameError as exc:
+            raise UsageError(f"--estimator: {exc}") from None
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
+    from estimators.registry import EstimatorNameError
     from railsim.params import VehicleParams
-    from replay.reader import ReplayInputError, parse_map
+    from replay.reader import MapError, ReplayInputError, parse_map
     from replay.run import Outputs, replay_log
     from replay.vehicle import VehicleInputError, build, load_file, parse_params
 
@@ -491,6 +505,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         mapping = parse_map(args.map)
     except ReplayInputError as exc:
         raise UsageError(str(exc)) from None
+    _check_estimators(args.estimator)
     try:
         vehicle = load_file(args.vehicle) if args.vehicle else {}
         vehicle |= parse_params(args.param)
@@ -521,18 +536,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
             resample_hz=args.resample,
             vehicle=vehicle,
         )
+    except (MapError, EstimatorNameError, VehicleInputError) as exc:
+        close()
+        raise UsageError(str(exc)) from None
     except ReplayInputError as exc:
         close()
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    except VehicleInputError as exc:
-        close()
-        raise UsageError(str(exc)) from None
-    except ValueError as exc:
-        close()
-        if "unknown estimator" in str(exc):
-            raise UsageError(str(exc)) from None
-        raise
     close()
     for warning in result.warnings:
         print(f"warning: {warning}", file=sys.stderr)
@@ -735,9 +745,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="estimator of the self-tuning controller: a registered name or "
         "package.module:factory, which imports that module and runs its code",
     )
-    p.add_argument(
-        "--redesign-hz", type=_positive, default=None, help="self-tuning re-design rate"
-    )
+    p.add_argument("--redesign-hz", type=_positive, default=None, help="self-tuning re-design rate")
     p.add_argument(
         "--plausible-f",
         metavar="MIN,MAX",
@@ -760,7 +768,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--fs", type=_positive, default=300.0, help="sensor and controller rate, Hz")
     p.add_argument(
-        "--internal-rate", type=_positive, default=None, help="plant update rate, Hz (default 10 fs)"
+        "--internal-rate",
+        type=_positive,
+        default=None,
+        help="plant update rate, Hz (default 10 fs)",
     )
     p.add_argument("--noise-free", action="store_true", help="no sensor noise")
     p.add_argument("--nominal-f-wheel", type=_positive, default=None, metavar="N")

@@ -16,7 +16,12 @@ every encoding railsim decodes (the project's own, JSON, ROS 2, protobuf):
 ``yaw_rate=/imu/gyro_z`` (a topic with one numeric field),
 ``yaw_rate=/imu/data.angular_velocity.z`` or ``rear.torque=/wrench.wrench.torque.z`` (a field
 path inside a structured message). A key without a wheelset prefix means ``front``. A field
-path is checked against the channel's schema before anything is read.
+path is checked against the channel's schema before anything is read. A key given twice, a
+mapped topic or field the log does not have, and a rear signal mapped while the rear lacks
+one of its required signals are refused with :class:`MapError` (a usage error).
+
+A wheelset whose yaw rate and torque are never both finite at a clock sample has nothing to
+estimate from: the read is refused once the last sample is read.
 
 Field time
 ----------
@@ -114,6 +119,10 @@ class ReplayInputError(ValueError):
     """The log cannot be replayed as asked: the message names the channel and what is wrong."""
 
 
+class MapError(ReplayInputError):
+    """A ``--map`` entry that cannot be used on this log (a usage error): names the entry."""
+
+
 @dataclass(frozen=True)
 class Source:
     """Where one signal comes from: a topic and a field (dotted path) in it."""
@@ -190,6 +199,8 @@ def parse_map(entries: Sequence[str]) -> dict[str, Source]:
         key, target = split_map_entry(entry, "TOPIC[.FIELD]")
         if not target.startswith("/"):
             raise ReplayInputError(f"--map {entry!r}: the topic must start with '/'")
+        if key in out:
+            raise ReplayInputError(f"--map {entry!r}: {key} is mapped twice")
         out[key] = _split_target(target)
     return out
 
@@ -261,7 +272,7 @@ def _plan(
         raise ReplayInputError(f"{path}: the log holds no samples")
     for key, src in (mapping or {}).items():
         if src.topic not in topics:
-            raise ReplayInputError(
+            raise MapError(
                 f"--map {key}={src.topic}: no topic {src.topic!r} in {path} "
                 f"(topics: {', '.join(sorted(topics))})"
             )
@@ -283,9 +294,23 @@ def _plan(
     wheelsets = (
         ("front", "rear") if all(f"rear.{s}" in sources for s in REQUIRED_SIGNALS) else ("front",)
     )
+    rear_mapped = sorted(k for k in (mapping or {}) if k.startswith("rear."))
+    if rear_mapped and "rear" not in wheelsets:
+        missing = [s for s in REQUIRED_SIGNALS if f"rear.{s}" not in sources]
+        raise MapError(
+            f"--map {rear_mapped[0]}: the rear wheelset also needs "
+            + " and ".join(
+                f"a {s.replace('_', ' ')} ({WHEELSET_SIGNALS[s][0].topic('rear')} is not in "
+                f"{path}; give --map rear.{s}=TOPIC)"
+                for s in missing
+            )
+        )
     used = {src.topic for src in sources.values()}
     decoders = {cid: d for cid, d in decoders.items() if d.topic in used}
-    sources = {key: _checked_field(key, src, decoders) for key, src in sources.items()}
+    sources = {
+        key: _checked_field(key, src, decoders, mapped=key in (mapping or {}))
+        for key, src in sources.items()
+    }
     wanted: dict[str, set[str] | None] = {}
     for src in sources.values():
         have = wanted.setdefault(src.topic, set())
@@ -333,9 +358,13 @@ def _has_field(src: Source, decoders: Mapping[int, Decoder]) -> bool:
     return not fields or src.field in fields
 
 
-def _checked_field(key: str, src: Source, decoders: Mapping[int, Decoder]) -> Source:
+def _checked_field(
+    key: str, src: Source, decoders: Mapping[int, Decoder], *, mapped: bool = False
+) -> Source:
     """``src`` with its field checked against the channel's schema (when it has one) and
-    named when the topic has exactly one numeric field."""
+    named when the topic has exactly one numeric field; a ``mapped`` source that does not
+    fit is a :class:`MapError`."""
+    error = MapError if mapped else ReplayInputError
     fields: dict[str, None] = {}
     for decoder in decoders.values():
         if decoder.topic == src.topic:
@@ -354,13 +383,13 @@ def _checked_field(key: str, src: Source, decoders: Mapping[int, Decoder]) -> So
     what = f"{src.topic} ({kind})" if kind else src.topic
     if src.field is None:
         if len(fields) != 1:
-            raise ReplayInputError(
+            raise error(
                 f"{key}: topic {what} has fields {', '.join(fields)}; name one "
                 f"(--map {short}={src.topic}.FIELD)"
             )
         return Source(src.topic, next(iter(fields)))
     if src.field not in fields:
-        raise ReplayInputError(
+        raise error(
             f"--map {short}={src.topic}.{src.field}: {what} has no numeric field "
             f"{src.field!r} (fields: {', '.join(fields)})"
         )
@@ -619,6 +648,7 @@ def _windows(log: OpenLog, plan: _Plan, window_ns: int | None) -> Iterator[Strea
         if edge is None:
             break
         edge += window_ns
+    state.check_finite()
 
 
 def _damaged_index(path: str, topic: str) -> LogError:
@@ -642,6 +672,25 @@ class _WindowState:
         self.done = 0  # clock samples given out
         #: per signal, the last (t_ns, value) before the current window
         self.carry: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        #: the wheelsets that had a clock sample with a finite yaw rate and torque
+        self.finite: set[str] = set()
+
+    def check_finite(self) -> None:
+        """Refuse a read in which a wheelset never had a finite yaw rate and torque at once."""
+        for ws in self.plan.wheelsets:
+            if ws not in self.finite:
+                topics = " and ".join(
+                    dict.fromkeys(self.plan.sources[f"{ws}.{s}"].topic for s in REQUIRED_SIGNALS)
+                )
+                raise ReplayInputError(
+                    f"{self.path}: no finite yaw-rate/torque sample on {topics}"
+                    + (
+                        " in the selected time range"
+                        if self.plan.start_ns or self.plan.end_ns
+                        else ""
+                    )
+                    + ": nothing to estimate from"
+                )
 
     @property
     def left(self) -> bool:
@@ -699,6 +748,10 @@ class _WindowState:
                 self.carry[key] = (ts[-1:].copy(), values[-1:].copy())
         if not clock.size:
             return None
+        for ws in set(plan.wheelsets) - self.finite:
+            yaw, torque = signals[f"{ws}.yaw_rate"], signals[f"{ws}.torque"]
+            if np.any(np.isfinite(yaw) & np.isfinite(torque)):
+                self.finite.add(ws)
         self.done = stop
         return Streams(
             t_ns=clock,
