@@ -524,8 +524,9 @@ def sweep_size(experiment: Experiment) -> tuple[int, float]:
     runs: dict[tuple[str, int], float] = {}
     for c in experiment.cells:
         cost = CPU_S_PER_SAMPLE[(c.model, _family(c.estimator))] * c.duration_s * c.fs_hz
+        key = c.run_key
         for seed in c.seeds:
-            runs.setdefault((c.run_key, seed), cost)
+            runs.setdefault((key, seed), cost)
     return len(runs), float(sum(runs.values()))
 
 

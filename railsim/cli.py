@@ -234,7 +234,7 @@ def _check_run_options(args: argparse.Namespace) -> None:
         )
     too_big = memory_problem(args.model, args.duration, args.fs, internal)
     if too_big:
-        raise UsageError(f"--duration {args.duration:g} s at {args.fs:g} Hz {too_big}")
+        raise UsageError(f"--duration {args.duration:g} s at --fs {args.fs:g} Hz {too_big}")
 
 
 #: RunSettings fields and the simulate options that set them, to name them in its errors.
@@ -661,7 +661,8 @@ def _check_sweep_size(experiment, args: argparse.Namespace) -> None:
         return
     workers = args.workers or os.cpu_count() or 1
     raise UsageError(
-        f"{len(experiment.cells)} cells, {runs} runs, about {cpu_s / 3600:.1f} h of CPU "
+        f"{len(experiment.cells)} cell{'s' if len(experiment.cells) != 1 else ''}, "
+        f"{runs} runs, about {cpu_s / 3600:.1f} h of CPU "
         f"(about {cpu_s / 3600 / workers:.1f} h on {workers} workers, from the measured cost "
         "per sample of each estimator); pass --yes to start it"
     )

@@ -322,7 +322,7 @@ def parse_spec(text: str) -> Fault:
     if missing:
         raise ValueError(
             f"fault spec {text!r}: a {kind} needs {' and '.join(k + '=' for k in missing)} "
-            f"(seconds): without them {channel} would be lost for the whole run"
+            f"(seconds): an unbounded {kind} would take {channel} away for the rest of the run"
         )
     return fault
 
