@@ -20,11 +20,12 @@ run inside the replay or the simulation. So that a broken plugin is one line nam
 * :func:`resolve` refuses a name that does not import (:class:`EstimatorNameError`) and a
   callable whose signature cannot take ``vehicle=`` and ``sample_rate_hz=`` as keywords,
   before it is ever called;
-* :func:`create` refuses a returned object that does not implement the protocol, and hands a
-  user estimator out wrapped (:class:`GuardedEstimator`): whatever the factory, the import or
-  a method raises — ``SystemExit`` and other ``BaseException`` included, ``KeyboardInterrupt``
-  excepted — comes out as :class:`EstimatorError` ``estimator 'NAME': message``, and so does an
-  ``update`` that returns something other than a 5-field estimate.
+* :func:`create` refuses a returned object that does not implement the protocol, and
+  :func:`guarded` wraps a user estimator (:class:`GuardedEstimator`) for the replay and the
+  simulation: whatever the import, the factory or a method raises — ``SystemExit`` and other
+  ``BaseException`` included, ``KeyboardInterrupt`` excepted — comes out as
+  :class:`EstimatorError` ``estimator 'NAME': message``, and so does an ``update`` that
+  returns something other than a 5-field estimate.
 
 The built-ins (the names registered by this module) are neither wrapped nor checked.
 
@@ -360,6 +361,12 @@ def create(
             "not implement the Estimator protocol (update, estimate, reset, get_state, "
             "set_state)"
         )
+    return estimator
+
+
+def guarded(name: str, estimator: Estimator) -> Estimator:
+    """``estimator`` (made by :func:`create` under ``name``) as the replay and the simulation
+    run it: a user estimator wrapped in :class:`GuardedEstimator`, a built-in as it is."""
     return estimator if is_builtin(name) else GuardedEstimator(name, estimator)
 
 

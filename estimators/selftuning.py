@@ -137,8 +137,11 @@ class EstimatorBank:
         self.name = name
         self.wheelsets = tuple(wheelsets)
         self.estimators: dict[str, Estimator] = {
-            ws: registry.create(
-                name, vehicle=vehicle, sample_rate_hz=sample_rate_hz, **dict(options or {})
+            ws: registry.guarded(
+                name,
+                registry.create(
+                    name, vehicle=vehicle, sample_rate_hz=sample_rate_hz, **dict(options or {})
+                ),
             )
             for ws in self.wheelsets
         }

@@ -793,8 +793,8 @@ def build_parser() -> argparse.ArgumentParser:
         "(start, end), spike (rate, size, start, end), stuck (start, end), bias (value, start, "
         "end) or saturation (limit, start, end); CHANNEL front|rear|body.lateral_velocity|"
         "lateral_displacement|yaw_rate|yaw_angle, or torque|front.torque|rear.torque for "
-        "saturation; e.g. dropout:front.yaw_rate:start=10,end=12. A dropout or stuck fault "
-        "needs start and end; the others default to the whole run",
+        "saturation; e.g. dropout:front.yaw_rate:start=10,end=12. start defaults to 0; a "
+        "dropout or stuck fault needs end, the others default to the end of the run",
     )
     p.add_argument("--out", required=True, metavar="RUN.mcap")
     _add_force(p)

@@ -26,10 +26,10 @@ track nor the sensor noise of a run.
 
 A spec string (``railsim simulate --fault SPEC``) is ``KIND:CHANNEL:KEY=VALUE,...`` with the
 keys of :data:`SPEC_KEYS`, e.g. ``dropout:front.yaw_rate:start=10,end=12``,
-``spike:front.yaw_rate:rate=5,size=0.5``, ``saturation:torque:limit=3000``. A spike, a bias
-or a saturation without ``start``/``end`` acts from 0 s to the end of the run; a ``dropout``
-or a ``stuck`` spec must give both (:data:`BOUNDED_KINDS`): without them the channel would be
-lost for the whole run.
+``spike:front.yaw_rate:rate=5,size=0.5``, ``saturation:torque:limit=3000``. ``start``
+defaults to 0 s; a spike, a bias or a saturation without ``end`` acts to the end of the run,
+but a ``dropout`` or a ``stuck`` spec must give ``end`` (:data:`BOUNDED_KINDS`): unbounded,
+it would take the channel away for the rest of the run.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ SPEC_KEYS: dict[str, dict[str, str]] = {
     "bias": {"value": "value", "start": "start_s", "end": "end_s"},
     "saturation": {"limit": "limit_N_m", "start": "start_s", "end": "end_s"},
 }
-#: Kinds whose spec must give ``start`` and ``end``: unbounded, they take the channel away.
+#: Kinds whose spec must give ``end``: unbounded, they take the channel away.
 BOUNDED_KINDS = ("dropout", "stuck")
 #: The stream of :class:`numpy.random.SeedSequence` the faults draw from (the run's own
 #: generator is the root sequence of the seed).
@@ -318,11 +318,10 @@ def parse_spec(text: str) -> Fault:
         fault = KINDS[kind](channel=channel, **values)
     except ValueError as exc:
         raise ValueError(f"fault spec {text!r}: {exc}") from None
-    missing = [k for k in ("start", "end") if kind in BOUNDED_KINDS and keys[k] not in values]
-    if missing:
+    if kind in BOUNDED_KINDS and "end_s" not in values:
         raise ValueError(
-            f"fault spec {text!r}: a {kind} needs {' and '.join(k + '=' for k in missing)} "
-            f"(seconds): an unbounded {kind} would take {channel} away for the rest of the run"
+            f"fault spec {text!r}: a {kind} needs end= (seconds; start= defaults to 0): an "
+            f"unbounded {kind} would take {channel} away for the rest of the run"
         )
     return fault
 

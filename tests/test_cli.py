@@ -83,7 +83,7 @@ def test_same_seed_same_bytes(tmp_path):
     "args,needle",
     [
         (["simulate", "--bogus"], "--bogus"),
-        (["simulate", "--duration", "0"], "duration_s"),
+        (["simulate", "--duration", "0"], "--duration"),
         (["simulate", "--param", "vehicle.wheelset.mass_kg=-3"], "mass_kg"),
         (["simulate", "--param", "vehicle.wheelset.nope=1"], "nope"),
         (["simulate", "--internal-rate", "1000"], "internal_rate_hz"),

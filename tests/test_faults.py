@@ -41,7 +41,7 @@ def test_the_documented_specs_parse_to_the_faults():
 @pytest.mark.parametrize(
     "fault",
     [
-        F.Dropout("body.yaw_angle", 1.5),
+        F.Dropout("body.yaw_angle", 1.5, 4.0),
         F.Spikes("rear.lateral_velocity", 2.5, 1e-3, start_s=0.25, end_s=7.0),
         F.Stuck("front.yaw_rate", 0.0, 3.0),
         F.Bias("front.lateral_displacement", -2e-3, 4.0, 9.0),
