@@ -254,13 +254,15 @@ class CurveSettings:
         return cls(radius_m=1500.0, cant_rad=math.radians(7.0))
 
 
-#: Bytes a run holds per plant step (internal rate) and per controller sample, by model: the
-#: peak traced by :mod:`tracemalloc` over :func:`railsim.simulate.simulate` (oracle controller,
-#: 60 s at 300 Hz, plant at 3, 6 and 12 kHz): Model 1 40 B per step + 212 B per sample, Model 2
-#: 152 B + 503 B; kept here with a quarter more, for the curved track and the records of the
-#: self-tuning controller.
-RUN_BYTES_PER_STEP = {1: 50, 2: 190}
-RUN_BYTES_PER_SAMPLE = {1: 270, 2: 630}
+#: Bytes a run holds per plant step (internal rate) and per controller sample, by model, and
+#: a fixed part: the peak traced by :mod:`tracemalloc` over :func:`railsim.simulate.simulate`.
+#: Oracle controller, 60 s at 300 Hz, plant at 3, 6 and 12 kHz: Model 1 40 B per step + 212 B
+#: per sample, Model 2 152 B + 503 B. The self-tuning controller (LAE+VFF or EKF, 15 s and
+#: 30 s) adds its records: 676 B per sample in all at 3 kHz for Model 1 on straight track,
+#: 2271 B for Model 2 on curved track, plus about 0.6 MB. Kept here with a quarter more.
+RUN_BYTES_PER_STEP = {1: 55, 2: 210}
+RUN_BYTES_PER_SAMPLE = {1: 300, 2: 800}
+RUN_BYTES_FIXED = 16e6
 
 
 def run_memory_bytes(
@@ -268,12 +270,14 @@ def run_memory_bytes(
 ) -> float:
     """Estimated peak memory of one simulated run, bytes (:data:`RUN_BYTES_PER_STEP`).
 
-    ``N (M b_step + b_sample)`` with N = duration · fs samples and M = internal rate / fs plant
-    steps per sample; a float, so that an absurd duration gives a number, not an overflow.
+    ``N (M b_step + b_sample) + b_fixed`` with N = duration · fs samples and M = internal
+    rate / fs plant steps per sample; a float, so that an absurd duration gives a number, not
+    an overflow.
     """
     samples = duration_s * sample_rate_hz
     steps = internal_rate_hz / sample_rate_hz
-    return samples * (steps * RUN_BYTES_PER_STEP[model] + RUN_BYTES_PER_SAMPLE[model])
+    per_sample = steps * RUN_BYTES_PER_STEP[model] + RUN_BYTES_PER_SAMPLE[model]
+    return samples * per_sample + RUN_BYTES_FIXED
 
 
 def memory_limit_bytes() -> float:

@@ -241,14 +241,19 @@ def test_memory_estimate_bounds_the_arrays_and_the_measured_peak():
 
     # lower bound: the held track velocity alone, one float64 per plant step and wheelset
     assert run_memory_bytes(2, 100.0, 300.0, 3000.0) >= 100 * 3000 * 2 * 8
-    # the heaviest run (Model 2, curved track, self-tuning) stays under its estimate
-    settings = RunSettings(model=2, track="curved", duration_s=4.0)
-    controller = make_controller("self-tuning", estimator="lae-vff")
-    tracemalloc.start()
-    simulate(settings, controller)
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
-    assert peak <= run_memory_bytes(2, 4.0, 300.0, 3000.0)
+    # the heaviest run (Model 2, curved track, self-tuning) stays under its estimate, and so
+    # does what ten more seconds add (the fixed parts cancel)
+    peaks = {}
+    for duration in (10.0, 20.0):
+        settings = RunSettings(model=2, track="curved", duration_s=duration)
+        controller = make_controller("self-tuning", estimator="lae-vff")
+        tracemalloc.start()
+        simulate(settings, controller)
+        peaks[duration] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert peaks[duration] <= run_memory_bytes(2, duration, 300.0, 3000.0)
+    added = run_memory_bytes(2, 20.0, 300.0, 3000.0) - run_memory_bytes(2, 10.0, 300.0, 3000.0)
+    assert peaks[20.0] - peaks[10.0] <= added
 
 
 # --- case 4: --map ---------------------------------------------------------------------------
