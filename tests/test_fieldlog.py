@@ -270,12 +270,12 @@ def _with_foreign_channel(path: Path, encoding: str, schema: bool) -> None:
 @pytest.mark.parametrize(
     "change,code,needle",
     [
-        (["--map", "yaw_rate=/front/imu.angular_velocity.q"], 1,
+        (["--map", "yaw_rate=/front/imu.angular_velocity.q"], 2,
          r"--map yaw_rate=/front/imu\.angular_velocity\.q: /front/imu \(sensor_msgs/msg/Imu\) "
          r"has no numeric field 'angular_velocity\.q'"),
-        (["--map", "torque=/front/wrench"], 1, r"topic /front/wrench .* has fields .*name one"),
-        (["--resample", "0"], 2, r"--resample must be a positive rate in Hz, got 0"),
-        (["--resample", "-5"], 2, r"--resample must be a positive rate"),
+        (["--map", "torque=/front/wrench"], 2, r"topic /front/wrench .* has fields .*name one"),
+        (["--resample", "0"], 2, r"--resample: must be a positive finite number, got '0'"),
+        (["--resample", "-5"], 2, r"--resample: must be a positive finite number, got '-5'"),
         (["--resample", "301"], 1, r"--resample 301: above the rate of the clock /front/imu, "
          r"300\.000 Hz"),
         (["--time-source", "gps"], 2, r"--time-source: invalid choice: 'gps'"),
