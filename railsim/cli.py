@@ -215,26 +215,36 @@ def _guard_settings(args: argparse.Namespace):
 
 
 def _check_run_options(args: argparse.Namespace) -> None:
-    """``--duration``, ``--fs`` and ``--internal-rate`` of simulate, before any work: the plant
-    rate must resolve the track band and the run must fit in memory (:mod:`railsim.params`)."""
-    from railsim.params import TrackSettings, VehicleParams, band_top_hz, memory_problem
+    """``--duration``, ``--fs`` and ``--internal-rate`` of simulate, before any work: the run
+    must fit in memory (:mod:`railsim.params`); a ``--param`` that changes the size leaves the
+    check to RunSettings."""
+    from railsim.params import memory_problem
 
+    given = {text.split("=", 1)[0].strip() for text in args.param}
     internal = args.internal_rate if args.internal_rate is not None else 10.0 * args.fs
-    top = band_top_hz(VehicleParams(), TrackSettings())
-    if internal <= 2.0 * top:
-        if args.internal_rate is not None:
-            raise UsageError(
-                f"--internal-rate {internal:g}: must exceed twice the top of the track band "
-                f"({top:.4g} Hz = v / min_wavelength_m)"
-            )
-        raise UsageError(
-            f"--fs {args.fs:g}: the plant runs at 10 fs = {internal:g} Hz, which must exceed "
-            f"twice the top of the track band ({top:.4g} Hz); give --fs above {top / 5:.3g} "
-            "or --internal-rate"
-        )
+    size_params = {"duration_s", "sample_rate_hz", "internal_rate_hz", "model"}
     too_big = memory_problem(args.model, args.duration, args.fs, internal)
-    if too_big:
+    if too_big and not given & size_params:
         raise UsageError(f"--duration {args.duration:g} s at --fs {args.fs:g} Hz {too_big}")
+
+
+def _check_band(settings, args: argparse.Namespace) -> None:
+    """The plant rate must resolve the track band (``railsim.track.irregularity``)."""
+    from railsim.params import band_top_hz
+
+    top = band_top_hz(settings.vehicle, settings.track_settings)
+    if settings.internal_rate_hz > 2.0 * top:
+        return
+    if args.internal_rate is not None:
+        raise UsageError(
+            f"--internal-rate {settings.internal_rate_hz:g}: must exceed twice the top of the "
+            f"track band ({top:.4g} Hz = v / min_wavelength_m)"
+        )
+    raise UsageError(
+        f"--fs {settings.sample_rate_hz:g}: the plant runs at 10 fs = "
+        f"{settings.internal_rate_hz:g} Hz, which must exceed twice the top of the track band "
+        f"({top:.4g} Hz = v / min_wavelength_m); give --fs above {top / 5:.3g} or --internal-rate"
+    )
 
 
 #: RunSettings fields and the simulate options that set them, to name them in its errors.
@@ -275,6 +285,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if args.noise_free:
             settings = _dc_replace(settings, noise=SensorNoise.none())
         settings = _apply_params(settings, args.param)
+        _check_band(settings, args)
         options: dict[str, object] = {}
         if args.controller == "nominal" and (args.nominal_f_wheel or args.nominal_conicity):
             from railsim.params import NOMINAL_CONTACT

@@ -390,12 +390,6 @@ class RunSettings:
             raise ValueError(
                 f"RunSettings.duration_s ({self.duration_s}) gives fewer than 2 samples"
             )
-        top = band_top_hz(self.vehicle, self.track_settings)
-        if self.internal_rate_hz <= 2.0 * top:
-            raise ValueError(
-                f"RunSettings.internal_rate_hz ({self.internal_rate_hz:g}) must exceed twice the "
-                f"top of the track band ({top:.4g} Hz = v / min_wavelength_m)"
-            )
         too_big = memory_problem(
             self.model, self.duration_s, self.sample_rate_hz, self.internal_rate_hz
         )

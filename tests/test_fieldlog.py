@@ -291,7 +291,10 @@ def test_bad_field_replay_input_is_one_line_and_writes_nothing(
 ):
     path, entries = ros2_log
     out = tmp_path / "e.parquet"
-    args = [a for e in entries for a in ("--map", e)] + change
+    # a key is mapped once: the change replaces the entry of its key
+    changed = {c.split("=", 1)[0] for c in change[1::2]} if change[0] == "--map" else set()
+    kept = [e for e in entries if e.split("=", 1)[0] not in changed]
+    args = [a for e in kept for a in ("--map", e)] + change
     proc = run_cli("replay", str(path), *args, "--estimator", "lse", "--out", str(out))
     _one_line_error(proc, code, needle)
     assert not out.exists() and list(tmp_path.iterdir()) == []

@@ -210,7 +210,7 @@ def test_rrd_written_by_replay_verifies_and_holds_the_entities(tmp_path, self_tu
     "args,code,needle",
     [
         (["--estimator", "nope", "--out", "x.parquet"], 2, "available: "),
-        (["--map", "yaw_rate=/nope", "--out", "x.parquet"], 1, "no topic '/nope'"),
+        (["--map", "yaw_rate=/nope", "--out", "x.parquet"], 2, "no topic '/nope'"),
         (["--map", "bogus=/front/yaw_rate", "--out", "x.parquet"], 2, "unknown key"),
         ([], 2, "give --out"),
     ],
