@@ -157,7 +157,7 @@ def test_bounded_dropout_and_unbounded_bias_run(tmp_path):
         (["--duration", "-5"], ["--duration", "'-5'"]),
         (["--fs", "1"], ["--fs 1", "track band"]),
         (["--fs", "nan"], ["--fs", "'nan'"]),
-        (["--internal-rate", "50"], ["--internal-rate 50", "track band"]),
+        (["--fs", "50", "--internal-rate", "50"], ["--internal-rate 50", "track band"]),
         (["--controller", "self-tuning", "--redesign-hz", "0"], ["--redesign-hz", "'0'"]),
         (["--redesign-hz", "10"], ["--redesign-hz", "self-tuning"]),
         (["--max-radius", "nan"], ["--max-radius"]),
