@@ -243,6 +243,8 @@ EXPERIMENT = """[experiment]
 name = "big"
 [defaults]
 model = 1
+variation = "A"
+track = "straight"
 duration_s = {duration}
 runs = {runs}
 [[cell]]

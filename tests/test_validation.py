@@ -403,3 +403,16 @@ def test_sweep_size_counts_each_shared_run_once():
     runs, cpu_s = sweep_size(experiment)
     assert runs == len(unique_tasks(experiment)) < sum(c.runs for c in experiment.cells)
     assert cpu_s > 0
+
+
+def test_the_readme_states_the_sweep_size_limits_and_exit_statuses_of_the_code():
+    import signal as sig
+    from pathlib import Path
+
+    from analysis.experiments import MAX_CPU_S_UNASKED, MAX_RUNS_UNASKED
+    from railsim.outputs import Interrupted
+
+    readme = Path(__file__).resolve().parents[1].joinpath("README.md").read_text()
+    assert f"more than {MAX_RUNS_UNASKED} runs or about {MAX_CPU_S_UNASKED / 3600:g} h" in readme
+    for signum in (sig.SIGINT, sig.SIGTERM):
+        assert f"| {Interrupted(signum).exit_status} | interrupted by {signum.name}" in readme
