@@ -27,10 +27,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
-import numba
 import numpy as np
 
 from railsim.control import GainGuard, GuardSettings, LqrWeights
+from railsim.jit import kernel
 from railsim.params import NOMINAL_CONTACT, ContactParams, RunSettings
 
 
@@ -76,7 +76,7 @@ class Controller(Protocol):
         """Events since the last call."""
 
 
-@numba.njit(cache=True)
+@kernel
 def fill_missing(z, z_prev, Phi, Gamma, u_prev):  # pragma: no cover
     """Replace each non-finite ``z[i]`` by ``(Φ z_prev + Γ u_prev)[i]``, in place; returns
     the number replaced. An empty Φ replaces nothing."""
@@ -95,7 +95,7 @@ def fill_missing(z, z_prev, Phi, Gamma, u_prev):  # pragma: no cover
     return n
 
 
-@numba.njit(cache=True)
+@kernel
 def control_law(K, z, out):  # pragma: no cover
     """Eq. 13, ``out = −K z``, summed in index order: the compiled loop and the Python loop
     form the torque with this one function, so they give the same bits."""

@@ -35,12 +35,12 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
-import numba
 import numpy as np
 import scipy.linalg
 
 from railsim import faults, scenarios, track
 from railsim.controllers import Channel, Controller, Event, control_law, fill_missing
+from railsim.jit import as_python, kernel
 from railsim.models import (
     BODY_OFFSET,
     WHEELSET_OFFSET,
@@ -64,6 +64,11 @@ from railsim.topics import (
 
 if TYPE_CHECKING:
     import polars
+
+
+PYTHON_LOOP_MAX_SAMPLES = 3000
+"""The longest run (in samples) whose fixed-gain loop :func:`simulate` runs as Python when
+the compiled loop is not loaded yet: as Python it costs about as much as numba's start-up."""
 
 
 class Sink(Protocol):
@@ -338,7 +343,26 @@ def simulate(
         of its re-designs, after which it takes the block's readings and applied torques.
         ``False`` keeps the plain Python loop, the reference the compiled one is tested
         against.
+
+    Notes
+    -----
+    A run of at most :data:`PYTHON_LOOP_MAX_SAMPLES` samples, in a process that has not
+    loaded the compiled loop yet, runs the loop's kernels as plain Python
+    (:func:`railsim.jit.as_python`): same bits, and no numba start-up, which costs more than
+    such a run.
     """
+    python = fast and settings.n_samples <= PYTHON_LOOP_MAX_SAMPLES and not _fixed_gain_loop.loaded
+    with as_python(python):
+        return _simulate(settings, controller, sink, progress, fast)
+
+
+def _simulate(
+    settings: RunSettings,
+    controller: Controller,
+    sink: Sink | None,
+    progress: Callable[[int, int], None] | None,
+    fast: bool,
+) -> RunResult:
     rng = np.random.default_rng(settings.seed)
     vehicle, model = settings.vehicle, settings.model
     n_ws = len(settings.wheelsets)
@@ -539,7 +563,7 @@ def predictor(controller: Controller) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(Phi, dtype=float), np.ascontiguousarray(Gamma, dtype=float)
 
 
-@numba.njit(cache=True)
+@kernel
 def _hold(z, z_last, holds, k):  # pragma: no cover
     """A stuck channel repeats its previous reading: ``z[i] = z_last[i]`` on ``a <= k < b``."""
     for h in range(holds.shape[0]):
@@ -547,7 +571,7 @@ def _hold(z, z_last, holds, k):  # pragma: no cover
             z[holds[h, 0]] = z_last[holds[h, 0]]
 
 
-@numba.njit(cache=True)
+@kernel
 def _actuate(command, u_prev, saturation, limits, clipped, held, k):  # pragma: no cover
     """The applied torque: a non-finite command holds the previous torque, then the clip."""
     u = command.copy()
@@ -563,7 +587,7 @@ def _actuate(command, u_prev, saturation, limits, clipped, held, k):  # pragma: 
     return u
 
 
-@numba.njit(cache=True)
+@kernel
 def _fixed_gain_loop(
     x,
     u,
@@ -615,7 +639,7 @@ def _fixed_gain_loop(
     return x, u
 
 
-@numba.njit(cache=True)
+@kernel
 def plant_step(Phi, Gamma_u, x, u, exo):  # pragma: no cover
     """The exact ZOH update over one sample, ``Φ x + Γ_u u + exo``, summed in index order
     (both loops use it, so they give the same bits)."""

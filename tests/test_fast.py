@@ -94,6 +94,7 @@ CLOSED_LOOP_FAULTS = (
 )
 
 
+@pytest.mark.usefixtures("compiled_loop")
 @pytest.mark.parametrize("model", [1, 2])
 @pytest.mark.parametrize(
     "estimator",

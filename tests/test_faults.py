@@ -114,6 +114,7 @@ MIXED = (
 )
 
 
+@pytest.mark.usefixtures("compiled_loop")
 @pytest.mark.parametrize("predict", [True, False], ids=["predicted", "held"])
 @pytest.mark.parametrize("model", [1, 2])
 def test_compiled_loop_equals_python_loop_with_faults(model, predict):

@@ -90,6 +90,7 @@ def test_same_seed_same_run_and_different_seed_different_run():
     assert not np.array_equal(a.x, c.x)
 
 
+@pytest.mark.usefixtures("compiled_loop")
 @pytest.mark.parametrize("model,variation", [(1, "A"), (1, "B"), (2, "A"), (2, "B")])
 def test_compiled_loop_equals_python_loop(model, variation):
     s = short(model=model, variation=variation, duration_s=8.0)
@@ -97,6 +98,34 @@ def test_compiled_loop_equals_python_loop(model, variation):
     ref = simulate(s, make_controller("oracle"), fast=False)
     np.testing.assert_allclose(fast.x, ref.x, rtol=1e-12, atol=1e-12 * np.abs(ref.x).max())
     np.testing.assert_allclose(fast.u, ref.u, rtol=1e-12, atol=1e-12 * np.abs(ref.u).max())
+
+
+@pytest.mark.usefixtures("compiled_loop")
+@pytest.mark.parametrize("model", [1, 2])
+def test_kernels_as_python_give_the_compiled_bits(model):
+    """The fixed-gain loop run as plain Python (what a short run does before numba is loaded,
+    ``railsim.jit``) against the compiled loop: the same bits, faults included."""
+    from railsim import faults as F
+    from railsim.jit import as_python
+
+    s = RunSettings(
+        model=model,
+        variation="A",
+        duration_s=3.0,
+        seed=5,
+        faults=(
+            F.Dropout("front.yaw_rate", 1.0, 1.1),
+            F.Spikes("front.lateral_displacement", 20.0, 1e-3),
+            F.Stuck("front.yaw_angle", 2.0, 2.5),
+            F.TorqueSaturation("torque", 1.8e4, 0.5, 2.5),
+        ),
+    )
+    compiled = simulate(s, make_controller("oracle"))
+    with as_python():
+        python = simulate(s, make_controller("oracle"))
+    for name in ("x", "z", "u", "u_command", "fault_samples", "held_commands"):
+        np.testing.assert_array_equal(getattr(python, name), getattr(compiled, name))
+    assert [e.message for e in python.events] == [e.message for e in compiled.events]
 
 
 def test_no_noise_no_track_stays_at_rest():

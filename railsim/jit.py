@@ -1,0 +1,114 @@
+"""Kernels compiled with numba on first use, and run as plain Python when that is cheaper.
+
+Importing numba and loading a kernel from its on-disk cache costs about half a second, and
+compiling a kernel the first time several seconds; a short run spends less than that in
+its loops. So a kernel here is a plain Python function until it is called: :func:`kernel`
+marks it without importing numba, and the first call outside :func:`as_python` imports
+numba, wraps the function in ``numba.njit(cache=True)`` and compiles it, or loads it from
+numba's cache (``__pycache__`` next to the source file; numba falls back to a user cache
+directory when that is not writable, and ``NUMBA_CACHE_DIR`` moves it). Inside
+``with as_python():`` every kernel runs its Python function instead.
+
+Both give the same bits: the kernels are compiled without ``fastmath``, so each ``+`` and
+``*`` is one IEEE-754 double operation in the order the source writes it, as in Python.
+
+Notes
+-----
+A kernel that calls other kernels sees them, once compiled, as numba dispatchers: its
+function is rebuilt with the module's globals in which each :class:`Kernel` is replaced
+by its dispatcher. :func:`compile_notice` lets the command line say once that the cache
+is cold before the first compilation, since that pause is otherwise silent.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import threading
+import types
+from collections.abc import Callable, Iterator
+from typing import Any
+
+_local = threading.local()  # as_python() depth, per thread
+_notice: list[Callable[[], None]] = []  # the callback of the enclosing compile_notice()
+
+
+class Kernel:
+    """A function compiled by numba at its first call from Python (see the module notes).
+
+    Attributes
+    ----------
+    py_func : the plain Python function.
+    """
+
+    def __init__(self, py_func: Callable[..., Any]) -> None:
+        self.py_func = py_func
+        self._dispatcher: Any = None
+        functools.update_wrapper(self, py_func)
+
+    def __call__(self, *args: Any) -> Any:
+        if getattr(_local, "python", 0):
+            return self.py_func(*args)
+        dispatcher = self.dispatcher()
+        if not dispatcher.overloads and _notice and not self.cached():
+            _notice.pop()()
+        return dispatcher(*args)
+
+    def dispatcher(self) -> Any:
+        """The numba dispatcher (imports numba; compiles nothing until it is called)."""
+        if self._dispatcher is None:
+            import numba
+
+            f = self.py_func
+            scope = dict(f.__globals__)
+            for name in f.__code__.co_names:
+                if isinstance(scope.get(name), Kernel) and scope[name] is not self:
+                    scope[name] = scope[name].dispatcher()
+            rebound = types.FunctionType(f.__code__, scope, f.__name__, f.__defaults__)
+            rebound.__qualname__ = f.__qualname__
+            self._dispatcher = numba.njit(cache=True)(rebound)
+        return self._dispatcher
+
+    @property
+    def loaded(self) -> bool:
+        """True once this process compiled the kernel or loaded it from the cache."""
+        return self._dispatcher is not None and bool(self._dispatcher.overloads)
+
+    def cached(self) -> bool:
+        """Whether numba's cache holds a compiled version of the current source.
+
+        Reads numba's cache index, not a public interface of numba: anything unexpected
+        there counts as a cached kernel (no notice rather than a wrong one).
+        """
+        try:
+            return bool(self.dispatcher()._cache._cache_file._load_index())
+        except Exception:  # noqa: BLE001 - numba's internals changed: assume cached
+            return True
+
+
+def kernel(py_func: Callable[..., Any]) -> Kernel:
+    """Decorator: ``py_func`` becomes a :class:`Kernel` (numba ``njit(cache=True)`` on first
+    call)."""
+    return Kernel(py_func)
+
+
+@contextlib.contextmanager
+def as_python(enabled: bool = True) -> Iterator[None]:
+    """Within the block every kernel runs as plain Python (``enabled=False``: no change)."""
+    depth = getattr(_local, "python", 0)
+    _local.python = depth + bool(enabled)
+    try:
+        yield
+    finally:
+        _local.python = depth
+
+
+@contextlib.contextmanager
+def compile_notice(notify: Callable[[], None]) -> Iterator[None]:
+    """Within the block, call ``notify()`` once, just before the first kernel compilation
+    that numba's cache cannot spare (the command line prints a line on stderr)."""
+    _notice[:] = [notify]
+    try:
+        yield
+    finally:
+        _notice.clear()
