@@ -253,8 +253,14 @@ def controller_names() -> tuple[str, ...]:
 
 
 def make_controller(name: str, **options: object) -> Controller:
-    """A controller by name; an unknown name raises ValueError listing the known ones."""
-    _load_plugins()
+    """A controller by name; an unknown name raises ValueError listing the known ones.
+
+    The plugins (entry points) are loaded only for a name that is not built in: a built-in
+    name wins over a plugin's anyway, and loading the self-tuning plugin imports the
+    estimators.
+    """
+    if name not in _CONTROLLERS:
+        _load_plugins()
     try:
         factory = _CONTROLLERS[name]
     except KeyError:

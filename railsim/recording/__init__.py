@@ -30,7 +30,12 @@ Every reader salvages the complete chunks of a truncated file (a run killed befo
 :meth:`Recorder.close`) and reports the truncation with a :class:`LogTruncatedWarning`; every
 CRC the file carries is checked, and damage raises a one-line :class:`LogError` naming the
 byte offset.
+
+The readers, the export and the recovery (and numba, which the readers use) are imported
+on first use of their names, so writing a run does not load them.
 """
+
+import importlib
 
 from railsim.recording.errors import (
     LogDecodeWarning,
@@ -38,7 +43,6 @@ from railsim.recording.errors import (
     LogTimingWarning,
     LogTruncatedWarning,
 )
-from railsim.recording.export import export_foxglove, export_table
 from railsim.recording.format import (
     COLUMNS_SCHEMA_ENCODING,
     COLUMNS_SCHEMA_NAME,
@@ -50,23 +54,41 @@ from railsim.recording.format import (
     SCHEMA_VERSION,
     encode_columns,
 )
-from railsim.recording.info import format_info, log_info
-from railsim.recording.reader import (
-    LogSource,
-    OpenLog,
-    TopicData,
-    concatenate_batches,
-    iter_batches,
-    log_time_span,
-    log_topics,
-    read_attachments,
-    read_events,
-    read_log,
-    read_metadata,
-)
-from railsim.recording.recovery import Recovery, recover_log
 from railsim.recording.writer import Recorder
 from railsim.topics import EVENTS_TOPIC, group_of, unit_of
+
+_LAZY = {
+    "export_foxglove": "export",
+    "export_table": "export",
+    "format_info": "info",
+    "log_info": "info",
+    "LogSource": "reader",
+    "OpenLog": "reader",
+    "TopicData": "reader",
+    "concatenate_batches": "reader",
+    "iter_batches": "reader",
+    "log_time_span": "reader",
+    "log_topics": "reader",
+    "read_attachments": "reader",
+    "read_events": "reader",
+    "read_log": "reader",
+    "read_metadata": "reader",
+    "Recovery": "recovery",
+    "recover_log": "recovery",
+}
+
+
+def __getattr__(name: str) -> object:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     "COLUMNS_SCHEMA_ENCODING",
