@@ -814,6 +814,26 @@ def _interrupted(exc: KeyboardInterrupt, outer: BaseException | None = None) -> 
     return status
 
 
+def _compile_notice(quiet: bool):
+    """One line on stderr before the first compilation numba's cache cannot spare (the first
+    long run after an install): the pause is otherwise silent. ``--quiet`` drops it, as it
+    drops the progress bars."""
+    import contextlib
+
+    if quiet:
+        return contextlib.nullcontext()
+    from railsim.jit import compile_notice
+
+    return compile_notice(
+        lambda: print(
+            "railsim: compiling the simulator's kernels once (about 5 s; later runs load them "
+            "from numba's cache) ...",
+            file=sys.stderr,
+            flush=True,
+        )
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     import os
 
@@ -828,7 +848,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         with warnings.catch_warnings(), signals_as_interrupts():
             warnings.showwarning = _show_warning
             args = build_parser().parse_args(argv)
-            return args.func(args)
+            with _compile_notice(quiet=getattr(args, "quiet", False)):
+                return args.func(args)
     except (UsageError, OutputError) as exc:
         if debug:
             raise

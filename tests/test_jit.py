@@ -1,0 +1,46 @@
+"""railsim.jit through the command line: the compile notice and numba's on-disk cache."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from railsim.simulate import PYTHON_LOOP_MAX_SAMPLES
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTICE = "railsim: compiling the simulator's kernels once"
+#: long enough for the compiled loop (a shorter run's loop runs as Python and compiles nothing)
+DURATION_S = 12.0
+
+
+def _simulate(out: Path, cache: Path, *extra: str) -> str:
+    """``railsim simulate`` in a fresh process with numba's cache in ``cache``; its stderr."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(ROOT)}
+    done = subprocess.run(
+        [sys.executable, "-m", "railsim.cli", "simulate", "--duration", str(DURATION_S)]
+        + ["--seed", "3", "--out", str(out), "--force", *extra],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return done.stderr
+
+
+def test_compile_notice_once_on_a_cold_cache_and_the_same_bytes_from_the_cache(tmp_path):
+    assert DURATION_S * 300 > PYTHON_LOOP_MAX_SAMPLES  # the run compiles its loop
+    cache = tmp_path / "numba-cache"
+    cache.mkdir()
+    cold = _simulate(tmp_path / "cold.mcap", cache)
+    assert cold.count(NOTICE) == 1
+    assert any(cache.rglob("*.nbi"))  # numba wrote its index where NUMBA_CACHE_DIR points
+    warm = _simulate(tmp_path / "warm.mcap", cache)
+    assert NOTICE not in warm
+    # compiled there, loaded from the cache here: the same log, byte for byte
+    assert (tmp_path / "cold.mcap").read_bytes() == (tmp_path / "warm.mcap").read_bytes()
+
+
+def test_quiet_drops_the_compile_notice(tmp_path):
+    cache = tmp_path / "numba-cache"
+    cache.mkdir()
+    assert NOTICE not in _simulate(tmp_path / "x.mcap", cache, "--quiet")
