@@ -4,7 +4,8 @@ headline figures to ``benchmarks/results.json``.
 ``python -m benchmarks [--smoke] [--skip-report] [--only NAME ...]``: ``--smoke`` runs tiny
 sizes and writes nothing (what ``make test`` runs so that the benchmarks cannot rot);
 ``--skip-report`` leaves out the end-to-end ``railsim report paper`` (the longest by far);
-``--only`` picks benchmarks by name (estimator, lqr, simulate, end_to_end);
+``--only`` picks benchmarks by name (estimator, lqr, simulate, end_to_end, startup), and
+results.json keeps the figures of the others from its previous version;
 ``--report-s SECONDS`` records the wall time of a ``railsim report paper`` run measured
 outside (the one that wrote ``docs/results/paper``) as ``report_paper_s``, with
 ``--skip-report``, and says so in results.md.
@@ -17,9 +18,16 @@ import json
 import os
 import sys
 
-from benchmarks import bench_end_to_end, bench_estimator, bench_lqr, bench_simulate, common
+from benchmarks import (
+    bench_end_to_end,
+    bench_estimator,
+    bench_lqr,
+    bench_simulate,
+    bench_startup,
+    common,
+)
 
-BENCHMARKS = ("estimator", "lqr", "simulate", "end_to_end")
+BENCHMARKS = ("estimator", "lqr", "simulate", "end_to_end", "startup")
 #: the headline keys of results.json, in order (None where a benchmark was not run).
 HEADLINE_KEYS = (
     "estimator_tick_samples_per_s",
@@ -30,6 +38,7 @@ HEADLINE_KEYS = (
     "replay_1h_model2_s",
     "report_paper_s",
     "replay_peak_rss_mb",
+    "cli_simulate_1s_wall_s",
 )
 
 
@@ -46,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         "lqr": lambda: bench_lqr.main(smoke=args.smoke),
         "simulate": lambda: bench_simulate.main(smoke=args.smoke),
         "end_to_end": lambda: bench_end_to_end.main(smoke=args.smoke, skip_report=args.skip_report),
+        "startup": lambda: bench_startup.main(smoke=args.smoke),
     }
     for name in BENCHMARKS:
         if name in args.only:
@@ -75,16 +85,43 @@ def main(argv: list[str] | None = None) -> int:
         ]
     elif args.skip_report and "end_to_end" in args.only:
         header += ["`railsim report paper` was not run (`--skip-report`).", ""]
+    partial = set(args.only) != set(BENCHMARKS)
+    if partial and os.path.exists("benchmarks/results.md"):
+        with open("benchmarks/results.md") as f:
+            sections = _merge_sections(f.read(), sections)
+        header += [
+            f"Only {', '.join(args.only)} ran on {common.today()}; the other sections are "
+            "from the previous run.",
+            "",
+        ]
     if not args.smoke:
         with open("benchmarks/results.md", "w") as f:
             f.write("\n".join(header) + "\n" + "\n\n".join(sections) + "\n")
         results = {key: headline.get(key) for key in HEADLINE_KEYS}
+        if partial and os.path.exists("benchmarks/results.json"):
+            # a partial run: the figures of the benchmarks not run stay as they were
+            with open("benchmarks/results.json") as f:
+                previous = json.load(f)
+            kept = {k: v for k, v in previous.items() if k not in headline}
+            results = {k: kept.get(k) if k not in headline else v for k, v in results.items()}
+            results |= {k: v for k, v in kept.items() if k not in results}
         results |= {k: v for k, v in headline.items() if k not in results}
         results |= {"machine": common.machine(), "versions": versions, "date": common.today()}
         with open("benchmarks/results.json", "w") as f:
             json.dump(results, f, indent=2)
             f.write("\n")
     return 0
+
+
+def _merge_sections(previous: str, sections: list[str]) -> list[str]:
+    """The ``## `` sections of a previous results.md with those of this run put in place
+    (same title) or appended."""
+    fresh = {text.splitlines()[0]: text for text in sections}
+    merged = []
+    for part in previous.split("\n## ")[1:]:
+        text = "## " + part.strip("\n")
+        merged.append(fresh.pop(text.splitlines()[0], text))
+    return merged + list(fresh.values())
 
 
 if __name__ == "__main__":

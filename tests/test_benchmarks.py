@@ -30,3 +30,19 @@ def test_end_to_end_benchmark_smoke():
     text, headline = bench_end_to_end.main(smoke=True)
     assert "replay 10 s, parquet + rrd" in text and "sweep of 2 runs" in text
     assert headline["replay_1h_model2_s"] is None  # smoke sizes report no headline
+
+
+def test_startup_benchmark_smoke():
+    from benchmarks import bench_startup
+
+    text, headline = bench_startup.main(smoke=True)
+    assert "simulate --duration 1 (warm)" in text and "--help" in text
+    assert headline == {"cli_simulate_1s_wall_s": None}  # smoke sizes report no headline
+
+
+def test_partial_run_keeps_the_other_sections():
+    from benchmarks.__main__ import _merge_sections
+
+    previous = "# Benchmarks\n\nheader\n\n## A\n\nold a\n\n## B\n\nold b\n"
+    merged = _merge_sections(previous, ["## B\n\nnew b", "## C\n\nnew c"])
+    assert merged == ["## A\n\nold a", "## B\n\nnew b", "## C\n\nnew c"]
