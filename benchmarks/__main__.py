@@ -4,8 +4,9 @@ headline figures to ``benchmarks/results.json``.
 ``python -m benchmarks [--smoke] [--skip-report] [--only NAME ...]``: ``--smoke`` runs tiny
 sizes and writes nothing (what ``make test`` runs so that the benchmarks cannot rot);
 ``--skip-report`` leaves out the end-to-end ``railsim report paper`` (the longest by far);
-``--only`` picks benchmarks by name (estimator, lqr, simulate, end_to_end, startup), and
-results.json keeps the figures of the others from its previous version;
+``--only`` picks benchmarks by name (estimator, lqr, simulate, end_to_end, startup);
+results.json then keeps the figures of the others from its previous version, with their
+date and machine under ``kept``, and results.md their sections;
 ``--report-s SECONDS`` records the wall time of a ``railsim report paper`` run measured
 outside (the one that wrote ``docs/results/paper``) as ``report_paper_s``, with
 ``--skip-report``, and says so in results.md.
@@ -29,6 +30,8 @@ from benchmarks import (
 
 BENCHMARKS = ("estimator", "lqr", "simulate", "end_to_end", "startup")
 #: the headline keys of results.json, in order (None where a benchmark was not run).
+#: the keys of results.json that describe a run rather than measure something
+META = ("machine", "versions", "date", "kept")
 HEADLINE_KEYS = (
     "estimator_tick_samples_per_s",
     "padasip_rls_samples_per_s",
@@ -102,11 +105,21 @@ def main(argv: list[str] | None = None) -> int:
             # a partial run: the figures of the benchmarks not run stay as they were
             with open("benchmarks/results.json") as f:
                 previous = json.load(f)
-            kept = {k: v for k, v in previous.items() if k not in headline}
+            kept = {k: v for k, v in previous.items() if k not in headline and k not in META}
             results = {k: kept.get(k) if k not in headline else v for k, v in results.items()}
             results |= {k: v for k, v in kept.items() if k not in results}
+            # where the kept figures come from (older ones keep the provenance they had)
+            before = previous.get("kept", {})
+            results["kept"] = {
+                "date": before.get("date", previous.get("date")),
+                "machine": before.get("machine", previous.get("machine")),
+                "keys": sorted(k for k, v in kept.items() if v is not None),
+            }
         results |= {k: v for k, v in headline.items() if k not in results}
         results |= {"machine": common.machine(), "versions": versions, "date": common.today()}
+        results = {k: v for k, v in results.items() if k != "kept"} | (
+            {"kept": results["kept"]} if "kept" in results else {}
+        )
         with open("benchmarks/results.json", "w") as f:
             json.dump(results, f, indent=2)
             f.write("\n")
