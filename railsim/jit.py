@@ -54,6 +54,9 @@ class Kernel:
             _notice.pop()()
         return dispatcher(*args)
 
+    def __reduce__(self) -> str:
+        return self.__qualname__  # pickled by reference, as a function is
+
     def dispatcher(self) -> Any:
         """The numba dispatcher (imports numba; compiles nothing until it is called)."""
         if self._dispatcher is None:

@@ -1,10 +1,17 @@
 """railsim.jit through the command line: the compile notice and numba's on-disk cache."""
 
 import os
+import pickle
 import subprocess
 import sys
+from fractions import Fraction
 from pathlib import Path
 
+import numpy as np
+import pytest
+
+from railsim.controllers import control_law
+from railsim.jit import as_python
 from railsim.simulate import PYTHON_LOOP_MAX_SAMPLES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,3 +51,20 @@ def test_quiet_drops_the_compile_notice(tmp_path):
     cache = tmp_path / "numba-cache"
     cache.mkdir()
     assert NOTICE not in _simulate(tmp_path / "x.mcap", cache, "--quiet")
+
+
+def test_as_python_runs_the_plain_function():
+    """Fractions in object arrays: only the Python function can take them (numba cannot type
+    an object array), and it gives u = −K z (summed from the float 0.0, so a float)."""
+    K = np.array([[Fraction(1, 3), Fraction(-2, 7)]], dtype=object)
+    z = np.array([Fraction(3, 5), Fraction(7, 11)], dtype=object)
+    with as_python():
+        u = control_law(K, z, np.empty(1, dtype=object))
+    exact = -(Fraction(1, 3) * Fraction(3, 5) - Fraction(2, 7) * Fraction(7, 11))
+    assert u[0] == pytest.approx(float(exact), rel=1e-15)
+    with pytest.raises(Exception, match="(?i)object|typ"):
+        control_law(K, z, np.empty(1, dtype=object))  # compiled: numba refuses it
+
+
+def test_a_kernel_pickles_by_reference():
+    assert pickle.loads(pickle.dumps(control_law)) is control_law
