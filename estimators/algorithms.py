@@ -66,6 +66,10 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from railsim import jit
+
+jit.numba_imported()
+
 FORGETTING_PER = ("second", "sample")
 
 #: Kernel codes of the three algorithms.

@@ -826,8 +826,8 @@ def _compile_notice(quiet: bool):
 
     return compile_notice(
         lambda: print(
-            "railsim: compiling the simulator's kernels once (about 5 s; later runs load them "
-            "from numba's cache) ...",
+            "railsim: compiling numba kernels once (a few seconds; later runs load them from "
+            "numba's cache) ...",
             file=sys.stderr,
             flush=True,
         )

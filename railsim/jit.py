@@ -16,14 +16,16 @@ Notes
 -----
 A kernel that calls other kernels sees them, once compiled, as numba dispatchers: its
 function is rebuilt with the module's globals in which each :class:`Kernel` is replaced
-by its dispatcher. :func:`compile_notice` lets the command line say once that the cache
-is cold before the first compilation, since that pause is otherwise silent.
+by its dispatcher. :func:`compile_notice` lets the command line say once, before numba's
+first compilation (a cold cache), that it is compiling, since that pause is otherwise
+silent.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import sys
 import threading
 import types
 from collections.abc import Callable, Iterator
@@ -31,6 +33,7 @@ from typing import Any
 
 _local = threading.local()  # as_python() depth, per thread
 _notice: list[Callable[[], None]] = []  # the callback of the enclosing compile_notice()
+_listeners: list[Any] = []  # its listener of numba's compile event, once numba is imported
 
 
 class Kernel:
@@ -49,10 +52,7 @@ class Kernel:
     def __call__(self, *args: Any) -> Any:
         if getattr(_local, "python", 0):
             return self.py_func(*args)
-        dispatcher = self.dispatcher()
-        if not dispatcher.overloads and _notice and not self.cached():
-            _notice.pop()()
-        return dispatcher(*args)
+        return self.dispatcher()(*args)
 
     def __reduce__(self) -> str:
         return self.__qualname__  # pickled by reference, as a function is
@@ -70,23 +70,14 @@ class Kernel:
             rebound = types.FunctionType(f.__code__, scope, f.__name__, f.__defaults__)
             rebound.__qualname__ = f.__qualname__
             self._dispatcher = numba.njit(cache=True)(rebound)
+            if _notice:
+                _listen()
         return self._dispatcher
 
     @property
     def loaded(self) -> bool:
         """True once this process compiled the kernel or loaded it from the cache."""
         return self._dispatcher is not None and bool(self._dispatcher.overloads)
-
-    def cached(self) -> bool:
-        """Whether numba's cache holds a compiled version of the current source.
-
-        Reads numba's cache index, not a public interface of numba: anything unexpected
-        there counts as a cached kernel (no notice rather than a wrong one).
-        """
-        try:
-            return bool(self.dispatcher()._cache._cache_file._load_index())
-        except Exception:  # noqa: BLE001 - numba's internals changed: assume cached
-            return True
 
 
 def kernel(py_func: Callable[..., Any]) -> Kernel:
@@ -108,10 +99,46 @@ def as_python(enabled: bool = True) -> Iterator[None]:
 
 @contextlib.contextmanager
 def compile_notice(notify: Callable[[], None]) -> Iterator[None]:
-    """Within the block, call ``notify()`` once, just before the first kernel compilation
-    that numba's cache cannot spare (the command line prints a line on stderr)."""
+    """Within the block, call ``notify()`` once, just before the first compilation that
+    numba's cache cannot spare (the command line prints a line on stderr).
+
+    It listens to numba's ``numba:compile`` event, which numba raises only when a cache miss
+    makes it compile, from the moment numba is imported: now if it already is, else when a
+    kernel first imports it (so, without numba's import).
+    """
     _notice[:] = [notify]
+    if "numba" in sys.modules:
+        _listen()
     try:
         yield
     finally:
         _notice.clear()
+        while _listeners:
+            from numba.core import event
+
+            event.unregister("numba:compile", _listeners.pop())
+
+
+def numba_imported() -> None:
+    """For a module that imports numba for kernels of its own (plain ``numba.njit``), right
+    after its imports: a pending :func:`compile_notice` listens to numba from then on."""
+    if _notice:
+        _listen()
+
+
+def _listen() -> None:
+    """Call the pending notice at the start of numba's next compilation."""
+    if _listeners:
+        return
+    from numba.core import event
+
+    class Notice(event.Listener):
+        def on_start(self, ev: event.Event) -> None:
+            if _notice:
+                _notice.pop()()
+
+        def on_end(self, ev: event.Event) -> None:
+            pass
+
+    _listeners.append(Notice())
+    event.register("numba:compile", _listeners[-1])

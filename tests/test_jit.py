@@ -15,7 +15,7 @@ from railsim.jit import as_python
 from railsim.simulate import PYTHON_LOOP_MAX_SAMPLES
 
 ROOT = Path(__file__).resolve().parents[1]
-NOTICE = "railsim: compiling the simulator's kernels once"
+NOTICE = "railsim: compiling numba kernels once"
 #: long enough for the compiled loop (a shorter run's loop runs as Python and compiles nothing)
 DURATION_S = 12.0
 

@@ -20,6 +20,7 @@ import numpy as np
 from mcap.opcode import Opcode
 from mcap.records import Chunk, Message
 
+from railsim import jit
 from railsim.recording.records import (
     RECORD_HEAD_SIZE,
     Damage,
@@ -27,6 +28,8 @@ from railsim.recording.records import (
     decompress,
     opcode_name,
 )
+
+jit.numba_imported()
 
 MESSAGE_HEAD_SIZE = 2 + 4 + 8 + 8
 """A message record's body before its payload: channel id, sequence, log and publish time."""
