@@ -826,7 +826,7 @@ def _compile_notice(quiet: bool):
 
     return compile_notice(
         lambda: print(
-            "railsim: compiling numba kernels once (a few seconds; later runs load them from "
+            "railsim: compiling numba kernels once (several seconds; later runs load them from "
             "numba's cache) ...",
             file=sys.stderr,
             flush=True,
