@@ -3,13 +3,11 @@
 A sample goes in (:class:`WheelsetSample`), an estimate comes out (:class:`ContactEstimate`),
 and the estimator satisfies :class:`Estimator`: settings given at construction and never
 changed, learned state kept apart (``get_state``/``set_state`` for checkpoints), no history.
-
-Optional capabilities are declared protocols, checked with ``isinstance`` (never by looking
-a name up): :class:`BlockEstimator` (a block of samples in one call, :class:`WheelsetBlock`
-in, :class:`BlockOutput` out), :class:`DiagnosableEstimator` (identifiability),
-:class:`CovarianceEstimator` (identifiability from one covariance, decomposed in batches) and
-:class:`ChannelCheckedEstimator` (names the channels it needs and lacks). A variant with only
-:class:`Estimator` runs everywhere, sample by sample.
+An estimator that reads only (ψ̇, u) may also take a block of samples in one call
+(:class:`BlockEstimator`, ``update_many``). One that reads more channels may take a block of
+all of them in one call (:class:`SampleBlockEstimator`: :class:`WheelsetBlock` in,
+:class:`BlockOutput` out). Both are protocols, checked with ``isinstance``; a variant with
+only :class:`Estimator` runs everywhere, sample by sample.
 """
 
 from __future__ import annotations
@@ -72,6 +70,17 @@ class ContactEstimate(NamedTuple):
     valid: bool
 
 
+class ContactEstimates(NamedTuple):
+    """Estimates for a block of samples (:meth:`BlockEstimator.update_many`), arrays of (N,):
+    the fields of :class:`ContactEstimate` after each sample."""
+
+    f11_hat_N: np.ndarray
+    f22_hat_N: np.ndarray
+    f_wheel_hat_N: np.ndarray
+    conicity_hat: np.ndarray
+    valid: np.ndarray
+
+
 @runtime_checkable
 class Estimator(Protocol):
     """The protocol every wheelset estimator (built-in or user variant) satisfies."""
@@ -98,15 +107,18 @@ class Estimator(Protocol):
         ...
 
 
-class ContactEstimates(NamedTuple):
-    """Estimates for a block of samples (:meth:`BlockEstimator.update_block`), arrays of (N,)
-    named as the fields of :class:`ContactEstimate`."""
+@runtime_checkable
+class BlockEstimator(Estimator, Protocol):
+    """An :class:`Estimator` that reads only (ψ̇, u) and also takes a block of them at once.
 
-    f11_hat_N: np.ndarray
-    f22_hat_N: np.ndarray
-    f_wheel_hat_N: np.ndarray
-    conicity_hat: np.ndarray
-    valid: np.ndarray
+    ``update_many(ψ̇, u)`` gives the estimate after each sample: the same numbers as
+    :meth:`~Estimator.update` called sample by sample, and the estimator's state afterwards is
+    the same too, so blocks can follow one another and single samples.
+    """
+
+    def update_many(self, yaw_rate_rad_s: np.ndarray, torque_N_m: np.ndarray) -> ContactEstimates:
+        """Take (N,) evenly spaced samples of ψ̇ (rad/s) and u (N m); the estimate after each."""
+        ...
 
 
 class WheelsetBlock(NamedTuple):
@@ -173,13 +185,13 @@ class WheelsetBlock(NamedTuple):
 
 
 class BlockOutput(NamedTuple):
-    """What :meth:`BlockEstimator.update_block` returns.
+    """What :meth:`SampleBlockEstimator.update_samples` returns.
 
     Attributes
     ----------
     estimates : the estimate after each sample.
     identifiability : (M, 2) ``(condition_number, min_information)`` of the estimator (as
-        :meth:`DiagnosableEstimator.diagnostics`) after every sample whose 1-based index,
+        its ``diagnostics()``) after every sample whose 1-based index,
         counted from the first sample since :meth:`Estimator.reset`, is a multiple of
         ``snapshot_every``; M = 0 when ``snapshot_every`` is 0. NaN for an estimator without
         diagnostics.
@@ -190,57 +202,16 @@ class BlockOutput(NamedTuple):
 
 
 @runtime_checkable
-class BlockEstimator(Estimator, Protocol):
-    """An estimator that also takes a whole block of samples in one call (a compiled loop).
+class SampleBlockEstimator(Estimator, Protocol):
+    """An estimator that also takes a block of whole samples (every channel of
+    :class:`WheelsetSample`) in one call, a compiled loop.
 
-    The numbers are those of :meth:`Estimator.update` sample by sample; a block may be cut
-    anywhere (the state carries over).
+    The numbers are those of :meth:`Estimator.update` sample by sample, and the state
+    afterwards is the same too; a block may be cut anywhere (the state carries over).
     """
 
-    def update_block(self, block: WheelsetBlock, snapshot_every: int = 0) -> BlockOutput:
+    def update_samples(self, block: WheelsetBlock, snapshot_every: int = 0) -> BlockOutput:
         """Take ``block``; return the estimate after each sample, and the identifiability
         after every ``snapshot_every``-th sample (what a re-design every that many samples
         needs, without a call per re-design)."""
         ...
-
-
-@runtime_checkable
-class DiagnosableEstimator(Estimator, Protocol):
-    """An estimator that reports how well its data identify the contact."""
-
-    def diagnostics(self) -> dict[str, float]:
-        """At least ``condition_number`` and ``min_information`` of the information matrix
-        of its parameters now (``estimators.lif_estimator.information_diagnostics``)."""
-        ...
-
-
-@runtime_checkable
-class CovarianceEstimator(DiagnosableEstimator, Protocol):
-    """A diagnosable estimator whose diagnostics come from one covariance matrix, which a
-    caller may copy now and decompose later, many at once."""
-
-    def information_covariance(self) -> np.ndarray:
-        """A copy of the P whose ``information_diagnostics`` is :meth:`diagnostics`."""
-        ...
-
-
-@runtime_checkable
-class ChannelCheckedEstimator(Estimator, Protocol):
-    """An estimator that names the input channels it needs and has not been given."""
-
-    def missing_channels(self) -> tuple[str, ...]:
-        """Needed channels non-finite for long enough that no estimate can come from them
-        (replay names, ``yaw_angle``, ``body.lateral_velocity``, …)."""
-        ...
-
-
-def identifiability_of(estimator: Estimator) -> tuple[float, float]:
-    """``(condition_number, min_information)`` of a :class:`DiagnosableEstimator`, NaN for
-    any other."""
-    if not isinstance(estimator, DiagnosableEstimator):
-        return math.nan, math.nan
-    d = estimator.diagnostics()
-    return (
-        float(d.get("condition_number", math.nan)),
-        float(d.get("min_information", math.nan)),
-    )

@@ -14,6 +14,7 @@ built in one place, :func:`_blueprint`. Entity paths and the layout are document
 
 from __future__ import annotations
 
+import os
 import socket
 import sys
 import time
@@ -27,10 +28,15 @@ from urllib.parse import urlsplit
 import numpy as np
 import polars as pl
 import pyarrow as pa
-import rerun as rr
-import rerun.blueprint as rrb
 
-from railsim.topics import ESTIMATE_FIELDS, TRUTH_FIELDS, WHEELSETS, field_of
+# Rerun's own log lines (coloured, on stderr) are not ours to show: its failures reach us as
+# exceptions, which the commands report in one line naming the file.
+os.environ.setdefault("RUST_LOG", "off")
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
+
+from railsim.outputs import AtomicOutput, interruption  # noqa: E402
+from railsim.topics import ESTIMATE_FIELDS, TRUTH_FIELDS, WHEELSETS, field_of  # noqa: E402
 
 TIMELINE = "sim_time"
 SPAWN_PORT = 9876
@@ -203,8 +209,9 @@ class RecordingWriter:
     signals : the sensor channels (keys of ``SENSOR_SIGNALS``) the windows hold; one plot each
         in the "Sensors" tab.
     metadata : MCAP metadata records, ``name -> {key: value}``.
-    rrd : write the recording to this ``.rrd`` file (overwritten); the file is complete, footer
-        included, once :meth:`close` returns.
+    rrd : write the recording to this ``.rrd`` file: to ``rrd + ".partial"``, renamed to
+        ``rrd`` once complete, footer included, by :meth:`close`; :meth:`abort` (or leaving the
+        block with an exception) removes it and leaves what was at ``rrd`` as it was.
     spawn : spawn a viewer on port 9876 (or reuse the one there) and stream to it.
     connect : stream to a running viewer or server at this gRPC URL,
         e.g. ``"rerun+http://127.0.0.1:9876/proxy"``.
@@ -287,26 +294,36 @@ class RecordingWriter:
         self._f_wheel_from_f11 = True
         self._anchor: tuple[int, float] | None = None
         self._truth_stated: bool | None = None
-        with _strict_mode(strict):
-            rec = rr.RecordingStream(application_id)
-            try:
-                if spawn:
-                    rr.spawn(
-                        port=SPAWN_PORT, connect=False, executable_path=_rerun_cli(), recording=rec
+        self._output = None if rrd is None else AtomicOutput(rrd)
+        try:
+            with _strict_mode(strict):
+                rec = rr.RecordingStream(application_id)
+                try:
+                    if spawn:
+                        rr.spawn(
+                            port=SPAWN_PORT,
+                            connect=False,
+                            executable_path=_rerun_cli(),
+                            recording=rec,
+                        )
+                        _check_listening(
+                            SPAWN_URL, "the spawned Rerun viewer is not listening (no display?)"
+                        )
+                    partial = None if self._output is None else self._output.partial
+                    rec.set_sinks(*_sinks(partial, spawn, connect))
+                    rec.send_blueprint(
+                        _blueprint(
+                            self._wheelsets, self._signals, follow=realtime is not None, valid=valid
+                        )
                     )
-                    _check_listening(
-                        SPAWN_URL, "the spawned Rerun viewer is not listening (no display?)"
-                    )
-                rec.set_sinks(*_sinks(rrd, spawn, connect))
-                rec.send_blueprint(
-                    _blueprint(
-                        self._wheelsets, self._signals, follow=realtime is not None, valid=valid
-                    )
-                )
-                _send_run(rec, run_name, self._metadata)
-            except BaseException:
-                rec.disconnect()
-                raise
+                    _send_run(rec, run_name, self._metadata)
+                except BaseException:
+                    rec.disconnect()
+                    raise
+        except BaseException as exc:
+            if self._output is not None:
+                self._output.__exit__(type(exc), exc, exc.__traceback__)
+            raise
         self._rec: rr.RecordingStream | None = rec
 
     def send(
@@ -370,10 +387,39 @@ class RecordingWriter:
             if self._truth_stated is None:
                 with _strict_mode(self._strict):
                     self._send_document(has_truth=False)
-            _flush(self._rec, streaming=self._streaming)
-        finally:
-            rec, self._rec = self._rec, None
+            try:
+                _flush(self._rec, streaming=self._streaming)
+            except ConnectionError:
+                self._finish()  # a viewer fell behind: the file is complete all the same
+                raise
+            self._finish()
+        except BaseException as exc:
+            self.abort(exc)
+            if self._output is None or isinstance(exc, (OSError, ConnectionError)):
+                raise
+            if interruption(exc) is not None:
+                raise
+            # the file sink's own failures (a full disk) name no file
+            raise RuntimeError(f"cannot write {self._output.given}: {exc}") from exc
+
+    def _finish(self) -> None:
+        rec, self._rec = self._rec, None
+        if rec is not None:
             rec.disconnect()
+        if self._output is not None:
+            self._output.commit()
+
+    def abort(self, exc: BaseException | None = None) -> None:
+        """Disconnect without finishing: the partial ``.rrd`` is removed (idempotent); ``exc``,
+        the reason, gets a note saying what was kept."""
+        rec, self._rec = self._rec, None
+        if rec is not None:
+            rec.disconnect()
+        if self._output is not None:
+            if exc is None:
+                self._output.discard()
+            else:
+                self._output.__exit__(type(exc), exc, exc.__traceback__)
 
     def __enter__(self) -> RecordingWriter:
         return self
@@ -384,7 +430,10 @@ class RecordingWriter:
         exc: BaseException | None,
         traceback: TracebackType | None,
     ) -> None:
-        self.close()
+        if exc is None:
+            self.close()
+        else:
+            self.abort(exc)
 
     def _send_document(self, *, has_truth: bool) -> None:
         """``/run/metadata``, static: the run, stating ``has_truth``."""

@@ -41,7 +41,7 @@ def test_the_documented_specs_parse_to_the_faults():
 @pytest.mark.parametrize(
     "fault",
     [
-        F.Dropout("body.yaw_angle", 1.5),
+        F.Dropout("body.yaw_angle", 1.5, 4.0),
         F.Spikes("rear.lateral_velocity", 2.5, 1e-3, start_s=0.25, end_s=7.0),
         F.Stuck("front.yaw_rate", 0.0, 3.0),
         F.Bias("front.lateral_displacement", -2e-3, 4.0, 9.0),
@@ -114,6 +114,7 @@ MIXED = (
 )
 
 
+@pytest.mark.usefixtures("compiled_loop")
 @pytest.mark.parametrize("predict", [True, False], ids=["predicted", "held"])
 @pytest.mark.parametrize("model", [1, 2])
 def test_compiled_loop_equals_python_loop_with_faults(model, predict):
@@ -375,7 +376,7 @@ def test_cli_simulate_takes_repeatable_faults(tmp_path, capsys):
         ("dropout:front.yaw_rate:start=1,end=x", "end='x' is not a number"),
         ("spike:front.yaw_rate:rate=5", "spike needs size="),
         ("bias:rear.yaw_angle:value=1e-3", "Model 1 has no rear"),
-        ("stuck:front.yaw_rate:start=9", "starts at 9 s, after the run ends"),
+        ("stuck:front.yaw_rate:start=9,end=10", "starts at 9 s, after the run ends"),
     ],
 )
 def test_cli_refuses_a_bad_fault_in_one_line(tmp_path, capsys, spec, message):
