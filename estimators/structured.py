@@ -884,22 +884,6 @@ _INPUT_FIELDS = (
 )
 
 
-def _sample_inputs(sample: WheelsetSample) -> np.ndarray:
-    return np.array(
-        [
-            sample.yaw_rate_rad_s,
-            sample.yaw_angle_rad,
-            sample.lateral_displacement_m,
-            sample.torque_N_m,
-            sample.lateral_velocity_m_s,
-            sample.body_lateral_velocity_m_s,
-            sample.body_yaw_rate_rad_s,
-            sample.axle_position_m,
-        ],
-        dtype=float,
-    )
-
-
 def identifiability_pair(
     P_yaw: np.ndarray, P_lateral: np.ndarray, uses_lateral: bool
 ) -> np.ndarray:
@@ -923,16 +907,16 @@ class StructuredEstimator:
 
     Notes
     -----
-    Same protocol as :class:`~estimators.wheelset.LifEstimator` (a
-    :class:`~estimators.base.BlockEstimator` and :class:`~estimators.base.DiagnosableEstimator`):
-    samples evenly spaced at fs (``t_s`` is not used), no history, ``get_state``/``set_state``
-    for checkpoints. It needs the signals of :attr:`required_signals` (and, on a Model 2
-    wheelset, the body's :attr:`required_body_signals`); a channel that stays non-finite for a
-    whole LIF window is reported by :meth:`missing_channels` while the estimate stays
-    ``valid=False``. :meth:`update` and :meth:`update_block` run the compiled
-    :func:`~estimators.structured_kernel.structured_run`;
-    :class:`ReferenceStructuredEstimator` is the same estimator through the readable
-    :func:`structured_step`, its test oracle.
+    Same protocol as :class:`~estimators.wheelset.LifEstimator`: samples evenly spaced at fs
+    (``t_s`` is not used), no history, ``get_state``/``set_state`` for checkpoints. It needs the
+    signals of :attr:`required_signals` (and, on a Model 2 wheelset, the body's
+    :attr:`required_body_signals`); a channel that stays non-finite for a whole LIF window is
+    reported by :meth:`missing_channels` while the estimate stays ``valid=False``.
+
+    :meth:`update` is the readable reference, :func:`structured_step`, sample by sample.
+    :meth:`update_samples` (:class:`~estimators.base.SampleBlockEstimator`) takes a block in
+    one call of the compiled :func:`~estimators.structured_kernel.structured_run`: the same
+    estimates to rounding (``tests/test_structured_kernel.py``), and the same state after.
     """
 
     required_signals = REQUIRED_SIGNALS
@@ -945,50 +929,8 @@ class StructuredEstimator:
                 f"{type(settings).__name__}"
             )
         self._settings = settings
-        self._constants = kernel_constants(settings)
-        self._work = K.work(self._constants.taps.shape[0])
+        self._constants: K.Constants | None = None  # built at the first block
         self.reset()
-
-    @property
-    def _state(self) -> StructuredState:
-        return structured_state_of(self._kernel, self._settings)
-
-    @_state.setter
-    def _state(self, state: StructuredState) -> None:
-        self._kernel = kernel_state_of(state)
-
-    def update(self, sample: WheelsetSample) -> ContactEstimate:
-        """Take one sample; return the current estimate."""
-        out = np.empty(5)
-        K.structured_sample(self._constants, self._kernel, self._work, _sample_inputs(sample), out)
-        self._estimate = ContactEstimate(
-            float(out[0]), float(out[1]), float(out[2]), float(out[3]), bool(out[4])
-        )
-        return self._estimate
-
-    def update_block(self, block: WheelsetBlock, snapshot_every: int = 0) -> BlockOutput:
-        """A block of samples in one compiled call; the numbers of :meth:`update`
-        (:class:`~estimators.base.BlockEstimator`)."""
-        x = block_inputs(block)
-        n = x.shape[0]
-        done = int(self._kernel.counts[K.COUNT_SAMPLES_TAKEN])
-        snapshot_every = int(snapshot_every)
-        m = (done + n) // snapshot_every - done // snapshot_every if snapshot_every > 0 else 0
-        snaps_yaw = np.empty((m, *self._kernel.P_yaw.shape))
-        snaps_lat = np.empty((m, *self._kernel.P_lateral.shape))
-        out = np.empty((n, 5))
-        K.structured_run(
-            self._constants, self._kernel, self._work, x, out, snapshot_every, snaps_yaw,
-            snaps_lat,
-        )  # fmt: skip
-        if n:
-            last = out[-1]
-            self._estimate = ContactEstimate(
-                float(last[0]), float(last[1]), float(last[2]), float(last[3]), bool(last[4])
-            )
-        estimates = ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] > 0.5)
-        uses_lateral = self._settings.regression.uses_lateral
-        return BlockOutput(estimates, identifiability_pair(snaps_yaw, snaps_lat, uses_lateral))
 
     @property
     def settings(self) -> StructuredEstimatorSettings:
@@ -996,9 +938,46 @@ class StructuredEstimator:
 
     def reset(self) -> None:
         """Back to the initial guess, empty delay lines and zero counters."""
-        state = initial_structured_state(self._settings)
-        self._state = state
-        self._estimate = estimate_of(state, self._settings)
+        self._state = initial_structured_state(self._settings)
+        self._estimate = estimate_of(self._state, self._settings)
+
+    def update(self, sample: WheelsetSample) -> ContactEstimate:
+        """Take one sample; return the current estimate."""
+        self._state, self._estimate = structured_step(self._state, sample, self._settings)
+        return self._estimate
+
+    def update_samples(self, block: WheelsetBlock, snapshot_every: int = 0) -> BlockOutput:
+        """A block of samples in one compiled call; the numbers of :meth:`update` sample by
+        sample (:class:`~estimators.base.SampleBlockEstimator`).
+
+        Parameters
+        ----------
+        block : the samples (``t_s`` is not used).
+        snapshot_every : > 0: the identifiability (:meth:`diagnostics` ``condition_number``,
+            ``min_information``) after every sample whose 1-based index since :meth:`reset`
+            is a multiple of it; 0: none.
+        """
+        if self._constants is None:
+            self._constants = kernel_constants(self._settings)
+        x = block_inputs(block)
+        n = x.shape[0]
+        state = kernel_state_of(self._state)
+        done = int(state.counts[K.COUNT_SAMPLES_TAKEN])
+        every = int(snapshot_every)
+        m = (done + n) // every - done // every if every > 0 else 0
+        snaps_yaw = np.empty((m, *state.P_yaw.shape))
+        snaps_lat = np.empty((m, *state.P_lateral.shape))
+        out = np.empty((n, 5))
+        work = K.work(self._constants.taps.shape[0])
+        K.structured_run(self._constants, state, work, x, out, every, snaps_yaw, snaps_lat)
+        self._state = structured_state_of(state, self._settings)
+        if n:
+            self._estimate = ContactEstimate(
+                *(float(v) for v in out[-1, :4]), valid=bool(out[-1, 4] > 0.5)
+            )
+        estimates = ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] > 0.5)
+        uses_lateral = self._settings.regression.uses_lateral
+        return BlockOutput(estimates, identifiability_pair(snaps_yaw, snaps_lat, uses_lateral))
 
     @property
     def estimate(self) -> ContactEstimate:
@@ -1130,34 +1109,6 @@ class StructuredEstimator:
             noise_floor=arrays["noise_floor"],
         )
         self._estimate = estimate_of(self._state, self._settings)
-
-
-class ReferenceStructuredEstimator(StructuredEstimator):
-    """:class:`StructuredEstimator` through the readable :func:`structured_step` (LIF banks,
-    :func:`regressions_from_lif`, :func:`~estimators.algorithms.update_scaled`,
-    :func:`estimate_of`): the oracle of the compiled path, tens of µs a sample."""
-
-    def update(self, sample: WheelsetSample) -> ContactEstimate:
-        """Take one sample; return the current estimate."""
-        self._state, self._estimate = structured_step(self._state, sample, self._settings)
-        return self._estimate
-
-    def update_block(self, block: WheelsetBlock, snapshot_every: int = 0) -> BlockOutput:
-        """:meth:`update` sample by sample."""
-        rows, snaps = [], []
-        for k in range(block.size):
-            rows.append(self.update(block.sample(k)))
-            if snapshot_every > 0 and self._state.samples % snapshot_every == 0:
-                snaps.append((self._state.yaw.P, self._state.lateral.P))
-        cols = np.array([r[:4] for r in rows], dtype=float).reshape(-1, 4)
-        valid = np.array([r.valid for r in rows], dtype=bool)
-        n_yaw, n_lat = self._settings.regression.n_yaw, self._settings.regression.n_lateral
-        yaw = np.array([p for p, _ in snaps]).reshape(-1, n_yaw, n_yaw)
-        lat = np.array([p for _, p in snaps]).reshape(-1, n_lat, n_lat)
-        info = identifiability_pair(yaw, lat, self._settings.regression.uses_lateral)
-        return BlockOutput(
-            ContactEstimates(cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3], valid), info
-        )
 
 
 # ---------------------------------------------------------------------------------------------

@@ -6,7 +6,8 @@ spells out with :class:`~estimators.lif.LifBank`, :func:`~estimators.structured.
 regressions_from_lif`, :func:`~estimators.algorithms.update_scaled` and
 :func:`~estimators.structured.estimate_of`; ``tests/test_structured_kernel.py`` checks that
 both give the same estimates to 1e−12 relative (the FIR sums are taken in index order here,
-by BLAS in the reference). Compiled with numba *without* ``fastmath``.
+by BLAS in the reference). Each function is a :func:`railsim.jit.kernel`: compiled by numba
+*without* ``fastmath`` at its first call, plain Python inside :func:`railsim.jit.as_python`.
 
 The arguments are grouped: :class:`Constants` (what the settings imply, built once by
 :func:`constants`), :class:`KernelState` (the learned state, updated in place),
@@ -19,10 +20,10 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
 from estimators.algorithms import COUNT_RESETS, COUNT_UPDATES, _step_work
+from railsim.jit import kernel
 
 # --- input columns of a block (the raw channels, then the axle position)
 IN_YAW_RATE, IN_YAW_ANGLE, IN_DISPLACEMENT, IN_TORQUE, IN_LATERAL_VELOCITY = 0, 1, 2, 3, 4
@@ -171,7 +172,7 @@ def work(n_rows: int) -> Work:
     )  # fmt: skip
 
 
-@numba.njit(cache=True, inline="always")
+@kernel
 def _push_lines(c: Constants, s: KernelState, w: Work) -> None:
     """One sample (``w.line_in``) through every line's bank into ``w.lif``, then shift."""
     for r in range(c.taps.shape[0]):
@@ -187,7 +188,7 @@ def _push_lines(c: Constants, s: KernelState, w: Work) -> None:
             s.lines[i, 0] = w.line_in[i]
 
 
-@numba.njit(cache=True, inline="always")
+@kernel
 def _update(
     alg: np.ndarray,
     theta: np.ndarray,
@@ -221,7 +222,7 @@ def _update(
     return eps
 
 
-@numba.njit(cache=True, inline="always")
+@kernel
 def _reset_on_change(
     c: Constants, P: np.ndarray, counters: np.ndarray, error: float, run: int, threshold: float
 ) -> int:
@@ -239,7 +240,7 @@ def _reset_on_change(
     return run
 
 
-@numba.njit(cache=True, inline="always")
+@kernel
 def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     """Both scaled regressions from the LIF outputs and the Table 1 updates (structured_step)."""
     lif, t, k = w.lif, c.term, c.coef
@@ -291,7 +292,7 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
         s.noise_floor[1] += alpha * (min(abs(err), factor * floor1) - floor1)
 
 
-@numba.njit(cache=True, inline="always")
+@kernel
 def _estimate(c: Constants, s: KernelState, out: np.ndarray) -> None:
     """The mapping θ̃ → (f11, f22, f_wheel, λ) and ``valid`` into ``out`` (:func:`estimate_of`);
     a valid estimate becomes ``last_valid``."""
@@ -334,7 +335,7 @@ def _estimate(c: Constants, s: KernelState, out: np.ndarray) -> None:
             s.last_valid[i] = out[i]
 
 
-@numba.njit(cache=True)
+@kernel
 def structured_sample(c: Constants, s: KernelState, w: Work, x: np.ndarray, out: np.ndarray):
     """One sample ``x`` (N_INPUTS,) in place of ``structured_step``; estimate into ``out`` (5,)."""
     axle = x[IN_AXLE]
@@ -352,7 +353,7 @@ def structured_sample(c: Constants, s: KernelState, w: Work, x: np.ndarray, out:
     _estimate(c, s, out)
 
 
-@numba.njit(cache=True)
+@kernel
 def structured_run(
     c: Constants,
     s: KernelState,
