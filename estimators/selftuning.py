@@ -22,7 +22,14 @@ from typing import Any
 import numpy as np
 
 from estimators import registry
-from estimators.base import BlockEstimator, ContactEstimate, Estimator, WheelsetSample
+from estimators.base import (
+    BlockEstimator,
+    ContactEstimate,
+    Estimator,
+    SampleBlockEstimator,
+    WheelsetBlock,
+    WheelsetSample,
+)
 from estimators.wheelset import information_diagnostics_many
 from railsim.control import GainGuard, GuardSettings, LqrWeights
 from railsim.controllers import Channel, Event, GuardedLqr, control_law
@@ -73,6 +80,31 @@ def wheelset_sample(
         body_yaw_angle_rad=float(body[3]),
         axle_position_m=float(axle_position_m) if has_body else math.nan,
     )
+
+
+def wheelset_block(
+    t_s: np.ndarray, z: np.ndarray, offset: int, torque: np.ndarray, axle_position_m: float
+) -> WheelsetBlock:
+    """:func:`wheelset_sample` of every row of ``z`` (N, n_s), as one :class:`WheelsetBlock`."""
+    has_body = z.shape[1] >= BODY_OFFSET + 4
+    columns = {
+        "t_s": t_s,
+        "yaw_rate_rad_s": z[:, offset + 2],
+        "torque_N_m": torque,
+        "lateral_displacement_m": z[:, offset + 1],
+        "lateral_velocity_m_s": z[:, offset],
+        "yaw_angle_rad": z[:, offset + 3],
+    }
+    if has_body:
+        b = BODY_OFFSET
+        columns |= {
+            "body_lateral_velocity_m_s": z[:, b],
+            "body_lateral_displacement_m": z[:, b + 1],
+            "body_yaw_rate_rad_s": z[:, b + 2],
+            "body_yaw_angle_rad": z[:, b + 3],
+            "axle_position_m": axle_position_m,
+        }
+    return WheelsetBlock.of(**columns)
 
 
 def axle_positions(wheelsets: Sequence[str], vehicle: VehicleParams) -> tuple[float, ...]:
@@ -166,14 +198,17 @@ class EstimatorBank:
     ) -> tuple[np.ndarray, ...]:
         """Feed a block of samples (measured ``z`` (N, n_s), applied ``u`` (N, n_u)) to each
         wheelset's estimator; the estimates after each sample, (N, 5) per wheelset as
-        :data:`railsim.topics.ESTIMATE_FIELDS`. A :class:`~estimators.base.BlockEstimator` takes
-        the block in one call (the same numbers as sample by sample); any other takes it sample
-        by sample."""
+        :data:`railsim.topics.ESTIMATE_FIELDS`. A :class:`~estimators.base.BlockEstimator` or
+        :class:`~estimators.base.SampleBlockEstimator` takes the block in one call (the same
+        numbers as sample by sample); any other takes it sample by sample."""
         out = []
         for i, (ws, o) in enumerate(zip(self.wheelsets, offsets, strict=True)):
             est = self.estimators[ws]
-            if isinstance(est, BlockEstimator):
-                e = est.update_many(z[:, o + 2], u[:, i])
+            if isinstance(est, BlockEstimator | SampleBlockEstimator):
+                if isinstance(est, BlockEstimator):
+                    e = est.update_many(z[:, o + 2], u[:, i])
+                else:
+                    e = est.update_samples(wheelset_block(t_s, z, o, u[:, i], axles[i])).estimates
                 rows = np.column_stack(
                     (e.f11_hat_N, e.f22_hat_N, e.f_wheel_hat_N, e.conicity_hat, e.valid)
                 ).astype(float)

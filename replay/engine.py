@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from estimators.base import WheelsetSample
+from estimators.base import SampleBlockEstimator, WheelsetBlock, WheelsetSample
 from estimators.selftuning import (
     DEFAULT_REDESIGN_HZ,
     DEFAULT_STUCK_AFTER,
@@ -115,7 +115,7 @@ def measured_state(streams: Streams) -> np.ndarray:
 def self_paced(
     bank, scheduler, guard, samples, est, gains, implied, diag, z_all, held
 ) -> list[tuple[int, str]]:
-    """The per-sample path (estimators without ``update_block``): each sample through the
+    """The per-sample path (estimators without a block method): each sample through the
     bank, a re-design on every re-design sample. Fills the arrays in place (``held``: the
     identifiability of the last re-design, (n_ws, 2), updated in place) and returns the
     refusals as (sample index in the block, message)."""
@@ -189,6 +189,27 @@ def _per_sample_inputs(streams: Streams, axles: Mapping[str, float]) -> list[lis
     ]
 
 
+def _block_inputs(streams: Streams, ws: str, axle_position_m: float) -> WheelsetBlock:
+    """Wheelset ``ws``'s samples of ``streams`` as one block (those of
+    :func:`_per_sample_inputs`)."""
+    sig = streams.signals
+    columns = {
+        "yaw_rate_rad_s": sig.get(f"{ws}.yaw_rate"),
+        "torque_N_m": sig.get(f"{ws}.torque"),
+        "lateral_displacement_m": sig.get(f"{ws}.lateral_displacement"),
+        "lateral_velocity_m_s": sig.get(f"{ws}.lateral_velocity"),
+        "yaw_angle_rad": sig.get(f"{ws}.yaw_angle"),
+        "body_lateral_velocity_m_s": sig.get("body.lateral_velocity"),
+        "body_lateral_displacement_m": sig.get("body.lateral_displacement"),
+        "body_yaw_rate_rad_s": sig.get("body.yaw_rate"),
+        "body_yaw_angle_rad": sig.get("body.yaw_angle"),
+    }
+    n = len(streams.t_ns)
+    nan = np.full(n, np.nan)
+    columns = {k: nan if v is None else v for k, v in columns.items()}
+    return WheelsetBlock.of(t_s=streams.t_s, axle_position_m=axle_position_m, **columns)
+
+
 class _Lane:
     """One estimator's replay: its bank, guard and scheduler, carried from block to block."""
 
@@ -211,7 +232,10 @@ class _Lane:
         self.guard.propose(((c.f11_N, c.f22_N, c.conicity),) * len(wheelsets))
         self.every = redesign_every(fs, settings.redesign_hz)
         self.scheduler = GainScheduler(self.guard, self.every)
-        self.blockwise = all(hasattr(e, "update_block") for e in self.bank.estimators.values())
+        self.blockwise = all(
+            isinstance(e, SampleBlockEstimator) or hasattr(e, "update_block")
+            for e in self.bank.estimators.values()
+        )
         #: identifiability of the last re-design, held until the next (NaN before the first)
         self.held = np.full((len(wheelsets), 2), np.nan)
 
@@ -307,7 +331,14 @@ class Replayer:
             # samples only.
             snap_diag = []
             for i, ws in enumerate(self.wheelsets):
-                out, snaps = lane.bank.estimators[ws].update_block(
+                estimator = lane.bank.estimators[ws]
+                if isinstance(estimator, SampleBlockEstimator):
+                    block = _block_inputs(streams, ws, self.axles[ws])
+                    result = estimator.update_samples(block, snapshot_every=every)
+                    est[i] = np.column_stack(result.estimates)
+                    snap_diag.append(tuple(result.identifiability.T))
+                    continue
+                out, snaps = estimator.update_block(
                     streams.signals[f"{ws}.yaw_rate"],
                     streams.signals[f"{ws}.torque"],
                     snapshot_every=every,
