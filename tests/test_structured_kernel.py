@@ -169,3 +169,34 @@ def test_an_empty_block_changes_nothing(blocks):
     assert before.keys() == after.keys()
     for key, value in before.items():
         np.testing.assert_array_equal(after[key], value)
+
+
+def test_replay_through_the_kernel_equals_the_replay_sample_by_sample(tmp_path, monkeypatch):
+    """The replay's block path (the kernel, P snapshots at the re-designs) against its
+    per-sample path (the reference, the scheduler at every sample), on a Model 2 log."""
+    from estimators import structured as S
+    from railsim.controllers import make_controller
+    from railsim.run import record_run
+    from replay.run import replay_log
+
+    path = tmp_path / "st.mcap"
+    controller = make_controller("self-tuning", estimator="lae-vff")
+    settings = RunSettings(model=2, duration_s=4.0, seed=11)
+    record_run(settings, controller, path, controller_name="self-tuning")
+    names = ["structured-vff-fast", "structured-vff-adaptive"]
+    blockwise = replay_log(path, estimators=names)
+    monkeypatch.delattr(S.StructuredEstimator, "update_samples")
+    assert not isinstance(
+        estimators.create(names[0], vehicle=VEHICLE, sample_rate_hz=FS), SampleBlockEstimator
+    )
+    reference = replay_log(path, estimators=names)
+    a, b = blockwise.table, reference.table
+    assert a.columns == b.columns and a.height == b.height
+    assert a["valid"].to_list() == b["valid"].to_list()
+    assert a["valid"].any()
+    for column in ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat"):
+        np.testing.assert_allclose(a[column].to_numpy(), b[column].to_numpy(), rtol=RTOL)
+    for column in ("gain_norm", "implied_torque_N_m", "condition_number", "min_information"):
+        np.testing.assert_allclose(a[column].to_numpy(), b[column].to_numpy(), rtol=1e-8)
+    key = lambda e: (e["t_ns"], e["kind"], e["message"])  # noqa: E731
+    assert sorted(map(key, blockwise.events)) == sorted(map(key, reference.events))
