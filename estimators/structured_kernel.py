@@ -2,17 +2,23 @@
 covariance resetting, noise floors and the mapping in one allocation-free loop.
 
 :func:`structured_run` does, per sample, what :func:`estimators.structured.structured_step`
-spells out with :class:`~estimators.lif.LifBank`, :func:`~estimators.structured.
-regressions_from_lif`, :func:`~estimators.algorithms.update_scaled` and
-:func:`~estimators.structured.estimate_of`; ``tests/test_structured_kernel.py`` checks that
-both give the same estimates to 1e−12 relative (the FIR sums are taken in index order here,
-by BLAS in the reference). Each function is a :func:`railsim.jit.kernel`: compiled by numba
-*without* ``fastmath`` at its first call, plain Python inside :func:`railsim.jit.as_python`.
+spells out with :class:`~estimators.lif.LifBank`,
+:func:`~estimators.structured.regressions_from_lif`,
+:func:`~estimators.algorithms.update_scaled` and :func:`~estimators.structured.estimate_of`;
+``tests/test_structured_kernel.py`` checks that both give the same estimates to 1e−12
+relative on a 16 s run (the FIR sums are taken in index order here, by BLAS in the
+reference). Over longer runs the two part at the rounding level: the estimator amplifies a
+change in the last bit of one reading to per-cent differences some minutes later, as it does
+between two machines (``docs/structured.md``). Each function is a
+:func:`railsim.jit.kernel`: compiled by numba *without* ``fastmath`` at its first call, plain
+Python inside :func:`railsim.jit.as_python`.
 
-The arguments are grouped: :class:`Constants` (what the settings imply, built once by
-:func:`constants`), :class:`KernelState` (the learned state, updated in place),
-:class:`Work` (scratch arrays) and the block of :data:`CHANNELS` columns. Named indices
-(``TERM_*``, ``COEF_*``, ``ALG_*``, ``FLAG_*``, ``COUNT_*``) replace positional codes.
+The arguments are grouped: :class:`Constants` (what the settings imply, built once per
+settings by :func:`estimators.structured.kernel_constants`), :class:`KernelState` (the
+learned state, updated in place; :func:`estimators.structured.kernel_state_of` and
+:func:`~estimators.structured.structured_state_of` convert), :class:`Work` (scratch arrays)
+and the block of ``IN_*`` columns. Named indices (``TERM_*``, ``COEF_*``, ``ALG_*``,
+``FLAG_*``, ``COUNT_*``) replace positional codes.
 """
 
 from __future__ import annotations
