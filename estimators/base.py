@@ -164,6 +164,14 @@ class WheelsetBlock(NamedTuple):
             values[name] = value
         return cls(**values, axle_position_m=float(columns.get("axle_position_m", math.nan)))
 
+    @classmethod
+    def of_sample(cls, sample: WheelsetSample) -> WheelsetBlock:
+        """The block of one sample."""
+        columns = {
+            name: np.array([getattr(sample, name)], dtype=float) for name in cls._fields[:-1]
+        }
+        return cls(**columns, axle_position_m=float(sample.axle_position_m))
+
     @property
     def size(self) -> int:
         """Samples in the block, N."""

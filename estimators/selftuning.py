@@ -177,12 +177,25 @@ class EstimatorBank:
             )
             for ws in self.wheelsets
         }
+        self._sample_blocks = {
+            ws: isinstance(est, SampleBlockEstimator) for ws, est in self.estimators.items()
+        }
 
     def update(self, samples: Sequence[WheelsetSample]) -> tuple[ContactEstimate, ...]:
-        """Feed one sample to each wheelset's estimator, in wheelset order."""
-        return tuple(
-            self.estimators[ws].update(s) for ws, s in zip(self.wheelsets, samples, strict=True)
-        )
+        """Feed one sample to each wheelset's estimator, in wheelset order.
+
+        A :class:`~estimators.base.SampleBlockEstimator` takes it as a block of one, so that
+        sample by sample and block by block give the same bits (its compiled path; its own
+        ``update`` is the reference, equal to rounding)."""
+        out = []
+        for ws, sample in zip(self.wheelsets, samples, strict=True):
+            est = self.estimators[ws]
+            if self._sample_blocks[ws]:
+                est.update_samples(WheelsetBlock.of_sample(sample))
+                out.append(est.estimate)
+            else:
+                out.append(est.update(sample))
+        return tuple(out)
 
     @property
     def estimates(self) -> tuple[ContactEstimate, ...]:

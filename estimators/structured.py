@@ -930,7 +930,30 @@ class StructuredEstimator:
             )
         self._settings = settings
         self._constants: K.Constants | None = None  # built at the first block
+        # the state in one form or both: the reference's StructuredState, the kernel's arrays
+        self._python: StructuredState | None = None
+        self._kernel: K.KernelState | None = None
         self.reset()
+
+    @property
+    def _state(self) -> StructuredState:
+        """The learned state as the reference keeps it (taken from the kernel's arrays after
+        a block)."""
+        if self._python is None:
+            self._python = structured_state_of(self._kernel, self._settings)
+        return self._python
+
+    @_state.setter
+    def _state(self, state: StructuredState) -> None:
+        self._python, self._kernel = state, None
+
+    def _kernel_state(self) -> K.KernelState:
+        """The learned state as the kernel's arrays, which the next kernel call changes in
+        place (so the reference's form is dropped)."""
+        if self._kernel is None:
+            self._kernel = kernel_state_of(self._python)
+        self._python = None
+        return self._kernel
 
     @property
     def settings(self) -> StructuredEstimatorSettings:
@@ -959,18 +982,17 @@ class StructuredEstimator:
         """
         if self._constants is None:
             self._constants = kernel_constants(self._settings)
+            self._work = K.work(self._constants.taps.shape[0])
         x = block_inputs(block)
         n = x.shape[0]
-        state = kernel_state_of(self._state)
+        state = self._kernel_state()
         done = int(state.counts[K.COUNT_SAMPLES_TAKEN])
         every = int(snapshot_every)
         m = (done + n) // every - done // every if every > 0 else 0
         snaps_yaw = np.empty((m, *state.P_yaw.shape))
         snaps_lat = np.empty((m, *state.P_lateral.shape))
         out = np.empty((n, 5))
-        work = K.work(self._constants.taps.shape[0])
-        K.structured_run(self._constants, state, work, x, out, every, snaps_yaw, snaps_lat)
-        self._state = structured_state_of(state, self._settings)
+        K.structured_run(self._constants, state, self._work, x, out, every, snaps_yaw, snaps_lat)
         if n:
             self._estimate = ContactEstimate(
                 *(float(v) for v in out[-1, :4]), valid=bool(out[-1, 4] > 0.5)
