@@ -580,7 +580,7 @@ def _check_rate(value: float | None, flag: str) -> None:
 
 def cmd_import_csv(args: argparse.Namespace) -> int:
     from replay.fieldlog import import_csv, parse_csv_map, parse_scales
-    from replay.reader import ReplayInputError
+    from replay.reader import MapError, ReplayInputError
 
     _check_outputs({"--out": args.out}, [args.csv], force=args.force)
     _check_rate(args.resample, "--resample")
@@ -601,6 +601,8 @@ def cmd_import_csv(args: argparse.Namespace) -> int:
             scales=scales,
             resample_hz=args.resample,
         )
+    except MapError as exc:  # an option that does not fit the file: a usage error
+        raise UsageError(str(exc)) from None
     except ReplayInputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -627,6 +629,8 @@ def _run_report(experiment, args, compare_paper: bool) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise UsageError("--workers must be 1 or more (default: all cores)")
+    if args.wait and args.scheduler is None:
+        raise UsageError("--wait waits for the workers of a --scheduler; give --scheduler URL")
     _check_outputs(
         {"--out": args.out}, [getattr(args, "experiment", None)], force=args.force, folder=True
     )

@@ -49,7 +49,14 @@ from railsim.topics import (
     WHEELSETS,
     YAW_RATE,
 )
-from replay.reader import HELD_SIGNALS, ReplayInputError, even_clock, resample, split_map_entry
+from replay.reader import (
+    HELD_SIGNALS,
+    MapError,
+    ReplayInputError,
+    even_clock,
+    resample,
+    split_map_entry,
+)
 
 #: Nanoseconds per time unit.
 TIME_UNITS = {"s": 1_000_000_000, "ms": 1_000_000, "us": 1_000, "ns": 1}
@@ -229,10 +236,10 @@ def parse_times(
             )
         return stamps.dt.epoch("ns").to_numpy().astype(np.int64), "ISO-8601"
     if unit is not None and unit not in TIME_UNITS:
-        raise ReplayInputError(f"--time-unit must be one of {', '.join(TIME_UNITS)}, got {unit!r}")
+        raise MapError(f"--time-unit must be one of {', '.join(TIME_UNITS)}, got {unit!r}")
     named = _unit_from_name(column)
     if unit is not None and named is not None and unit != named:
-        raise ReplayInputError(
+        raise MapError(
             f"--time-unit {unit} contradicts the time column's name {column!r} ({named})"
         )
     parsed = _decimals(text, where, skip_rows)

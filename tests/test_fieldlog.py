@@ -526,7 +526,7 @@ def _bad_csv(kind: str, path: Path) -> list[str]:
         ("overflow", 1, r"line 7: time '99999999999999999999' in s is beyond the int64"),
         ("not_increasing", 1, r"line 7: the time column 't_s' is not strictly increasing"),
         ("units_row", 1, r"line 2: time 's' is neither a number .*give --skip-rows 1"),
-        ("unit_contradicts", 1, r"--time-unit ms contradicts the time column's name 't_s'"),
+        ("unit_contradicts", 2, r"--time-unit ms contradicts the time column's name 't_s'"),
         ("binary", 1, r"not a text CSV file \(a NUL byte at byte 0\)"),
     ],
 )

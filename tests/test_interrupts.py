@@ -309,6 +309,12 @@ def test_workers_below_one_is_a_usage_error(tmp_path, capsys, command, workers):
     assert not (tmp_path / "r").exists()
 
 
+def test_wait_without_a_scheduler_is_a_usage_error(tmp_path, capsys):
+    status, err = _run(["report", "paper", "--wait", "--out", str(tmp_path / "r")], capsys)
+    assert status == 2 and "--scheduler" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "r").exists()
+
+
 def test_an_existing_report_is_replaced_only_with_force_and_only_complete(tmp_path, capsys):
     toml = tmp_path / "short.toml"
     toml.write_text(SHORT)
