@@ -42,6 +42,11 @@ HEADLINE_KEYS = (
     "report_paper_s",
     "replay_peak_rss_mb",
     "cli_simulate_1s_wall_s",
+    "structured_tick_samples_per_s",
+    "ekf_tick_samples_per_s",
+    "sim_model2_selftuning_structured_x_realtime",
+    "replay_1h_model2_working_s",
+    "record_1h_model2_peak_rss_mb",
 )
 
 

@@ -16,6 +16,8 @@ import tempfile
 from benchmarks import common
 
 ESTIMATORS = ("lse", "lae", "lae-vff")
+#: The estimators that identify the contact, beside the paper's best (what a field user runs).
+WORKING_ESTIMATORS = ("structured-vff-fast", "ekf", "lae-vff")
 
 
 def main(smoke: bool = False, skip_report: bool = False) -> tuple[str, dict[str, float | None]]:
@@ -29,6 +31,7 @@ def main(smoke: bool = False, skip_report: bool = False) -> tuple[str, dict[str,
                  "oracle", "--out", log, "--quiet"]
             )  # fmt: skip
             samples = duration * 300.0
+            record_rss = rss
             rows.append(
                 (f"record {duration:g} s Model 2 (oracle)", wall, rss, f"{samples / wall:,.0f}")
             )
@@ -48,6 +51,16 @@ def main(smoke: bool = False, skip_report: bool = False) -> tuple[str, dict[str,
             )  # fmt: skip
         headline["replay_1h_model2_s"] = wall_rrd if not smoke else None
         headline["replay_peak_rss_mb"] = rss_rrd if not smoke else None
+        headline["record_1h_model2_peak_rss_mb"] = record_rss if not smoke else None
+        working = [a for e in WORKING_ESTIMATORS for a in ("--estimator", e)]
+        wall_w, rss_w = common.run_measured(
+            ["replay", log, *working, "--out", out, "--rrd", rrd, "--force", "--quiet"]
+        )
+        rows.append(
+            (f"replay {durations[-1]:g} s through {', '.join(WORKING_ESTIMATORS)}, parquet + rrd",
+             wall_w, rss_w, f"{durations[-1] * 300.0 / wall_w:,.0f}")
+        )  # fmt: skip
+        headline["replay_1h_model2_working_s"] = wall_w if not smoke else None
         if not skip_report:
             out_dir = os.path.join(tmp, "report")
             if smoke:

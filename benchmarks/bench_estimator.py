@@ -102,10 +102,61 @@ def main(smoke: bool = False) -> tuple[str, dict[str, float]]:
     ]
     for name, r in rate.items():
         lines.append(f"| {name} | {sizes[name]:,} | {r:,.0f} | {r / pad:.1f} |")
+    working_lines, working = working_ticks(smoke, reps)
+    lines += ["", *working_lines]
     headline = {
+        **working,
         "estimator_tick_samples_per_s": ours,
         "estimator_update_call_samples_per_s": rate["ours, compiled, one call per sample (update)"],
         "padasip_rls_samples_per_s": pad,
         "numpy_loop_samples_per_s": rate["numpy per-sample RLS loop (peer)"],
     }
     return "\n".join(lines), headline
+
+
+#: The estimators that identify the contact (docs/structured.md), timed as users run them.
+WORKING = {"structured-vff-fast": "structured_tick_samples_per_s", "ekf": "ekf_tick_samples_per_s"}
+
+
+def working_ticks(smoke: bool, reps: int) -> tuple[list[str], dict[str, float]]:
+    """Samples/s of the structured estimator and the EKF on the front wheelset of an oracle
+    Model 2 run (every state measured), one ``update`` call per sample, as replay and the
+    self-tuning loop feed them; the block path where the estimator has one."""
+    from estimators.base import BlockEstimator
+    from estimators.selftuning import axle_positions, wheelset_sample
+    from railsim.models import WHEELSET_OFFSET
+
+    duration = 2.0 if smoke else 20.0
+    r = simulate(RunSettings(model=2, duration_s=duration, seed=0), OracleLqr())
+    x_a = axle_positions(r.settings.wheelsets, VEHICLE)[0]
+    offset = WHEELSET_OFFSET["front"]
+    samples = [
+        wheelset_sample(float(t), r.z[k], offset, float(r.u[k, 0]), x_a)
+        for k, t in enumerate(r.t_s)
+    ]
+
+    def runner(name: str):
+        def run() -> None:
+            est = estimators.create(name, vehicle=VEHICLE, sample_rate_hz=300.0)
+            for sample in samples:
+                est.update(sample)
+
+        return run
+
+    medians = common.interleaved({name: runner(name) for name in WORKING}, reps)
+    lines = [
+        f"### The estimators that identify, one call per sample, median of {reps} rounds",
+        "",
+        f"Front wheelset of an oracle Model 2 run ({duration:g} s, every state measured).",
+        "",
+        "| estimator | samples | samples/s | block path |",
+        "|---|---:|---:|---|",
+    ]
+    figures = {}
+    for name, key in WORKING.items():
+        rate = len(samples) / medians[name]
+        est = estimators.create(name, vehicle=VEHICLE, sample_rate_hz=300.0)
+        block = "yes" if isinstance(est, BlockEstimator) else "no"
+        lines.append(f"| `{name}` | {len(samples):,} | {rate:,.0f} | {block} |")
+        figures[key] = rate
+    return lines, figures

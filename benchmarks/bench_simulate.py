@@ -79,6 +79,9 @@ def main(smoke: bool = False) -> tuple[str, dict[str, float]]:
         lines.append(f"| {name} | {med:.3f} | {duration / med:,.0f} |")
     headline = {
         "sim_model2_selftuning_x_realtime": duration / medians["self-tuning LAE+VFF"],
+        "sim_model2_selftuning_structured_x_realtime": (
+            duration / medians["self-tuning structured-vff-fast"]
+        ),
         "sim_model2_oracle_x_realtime": duration / medians["oracle, compiled loop"],
         "forced_response_x_realtime": duration / medians["python-control forced_response (peer)"],
     }
