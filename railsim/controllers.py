@@ -76,6 +76,52 @@ class Controller(Protocol):
         """Events since the last call."""
 
 
+# The optional hooks the simulator calls, declared: a controller that implements only
+# :class:`Controller` runs everywhere, sample by sample in the Python loop.
+
+
+@runtime_checkable
+class FixedGainController(Protocol):
+    """A law u = −K z with K constant until the next parameter change: the simulator may run
+    the whole run in its compiled loop."""
+
+    def fixed_gain(self) -> np.ndarray | None:
+        """K (n_u, n_z), or None when the gain is not fixed (then the Python loop runs)."""
+
+
+@runtime_checkable
+class PredictingController(Protocol):
+    """A controller that predicts a missing reading from its design plant, and counts them."""
+
+    #: channel-samples predicted so far (the simulator adds the compiled loop's).
+    predicted: int
+
+    def predictor(self) -> tuple[np.ndarray, np.ndarray]:
+        """(Φ, Γ) of the design plant: a missing z[i] is (Φ z_prev + Γ u_prev)[i]."""
+
+
+@runtime_checkable
+class BlockGainController(Protocol):
+    """A controller whose gain changes only at its re-designs (the self-tuning LQR): the
+    samples between two run in the compiled fixed-gain loop, then :meth:`observe_block`."""
+
+    def block_gain(self) -> tuple[np.ndarray, int] | None:
+        """(K, n): the gain in force and for how many samples; None: run sample by sample."""
+
+    def observe_block(
+        self, t_s: np.ndarray, z: np.ndarray, u_applied: np.ndarray
+    ) -> tuple[np.ndarray, ...]:
+        """The block's readings and applied torques; the channel values of every sample."""
+
+
+@runtime_checkable
+class AppliedTorqueObserver(Protocol):
+    """A controller told the torque the actuator applied (after saturation), every sample."""
+
+    def applied(self, t_s: float, u_applied: np.ndarray) -> None:
+        """The torque applied at ``t_s`` (what the estimators must be fed)."""
+
+
 @kernel
 def fill_missing(z, z_prev, Phi, Gamma, u_prev):  # pragma: no cover
     """Replace each non-finite ``z[i]`` by ``(Φ z_prev + Γ u_prev)[i]``, in place; returns

@@ -39,7 +39,17 @@ import numpy as np
 import scipy.linalg
 
 from railsim import faults, scenarios, track
-from railsim.controllers import Channel, Controller, Event, control_law, fill_missing
+from railsim.controllers import (
+    AppliedTorqueObserver,
+    BlockGainController,
+    Channel,
+    Controller,
+    Event,
+    FixedGainController,
+    PredictingController,
+    control_law,
+    fill_missing,
+)
 from railsim.jit import as_python, kernel
 from railsim.models import (
     BODY_OFFSET,
@@ -338,9 +348,10 @@ def simulate(
         ``docs/log-format.md`` for the topics); a run killed midway leaves every block written.
     progress : optional ``progress(done_samples, total_samples)`` callback, called per block.
     fast : run fixed-gain stretches in the compiled loop: the whole run of a controller whose
-        :func:`fixed_gain` is not None (oracle, nominal), and, for a controller with
-        ``block_gain()`` / ``observe_block()`` (the self-tuning LQR), the samples between two
-        of its re-designs, after which it takes the block's readings and applied torques.
+        :func:`fixed_gain` is not None (oracle, nominal), and, for a
+        :class:`~railsim.controllers.BlockGainController` (the self-tuning LQR), the samples
+        between two of its re-designs, after which it takes the block's readings and applied
+        torques.
         ``False`` keeps the plain Python loop, the reference the compiled one is tested
         against.
 
@@ -445,8 +456,8 @@ def _simulate(
     held = np.zeros(n_u, dtype=np.int64)
     z_used = np.zeros(len(stab))  # the reading the compiled control law used last
     n_predicted = np.zeros(1, dtype=np.int64)
-    notify = getattr(controller, "applied", None)
-    block_gain = getattr(controller, "block_gain", None)
+    notify = controller.applied if isinstance(controller, AppliedTorqueObserver) else None
+    block_gain = controller.block_gain if isinstance(controller, BlockGainController) else None
     block = max(1, round(settings.block_s * settings.sample_rate_hz))
     next_flush = block
 
@@ -534,7 +545,7 @@ def _simulate(
                     progress(k, N)
                 next_flush += block
 
-    if n_predicted[0] and hasattr(controller, "predicted"):
+    if n_predicted[0] and isinstance(controller, PredictingController):
         controller.predicted += int(n_predicted[0])
     fault_samples = plan.changed.copy()
     np.add.at(fault_samples, plan.saturation_fault, clipped)
@@ -546,20 +557,19 @@ def _simulate(
 def fixed_gain(controller: Controller) -> np.ndarray | None:
     """The constant gain K of a controller whose law is u = −K z until the next parameter change.
 
-    Controllers opt in with a ``fixed_gain()`` method; a controller with channels to record or
-    with internal dynamics (the self-tuning LQR) returns None and runs sample by sample.
+    Controllers opt in as a :class:`~railsim.controllers.FixedGainController`; a controller
+    with channels to record or with internal dynamics (the self-tuning LQR) returns None and
+    runs sample by sample.
     """
-    getter = getattr(controller, "fixed_gain", None)
-    return None if getter is None else getter()
+    return controller.fixed_gain() if isinstance(controller, FixedGainController) else None
 
 
 def predictor(controller: Controller) -> tuple[np.ndarray, np.ndarray]:
     """(Φ, Γ) a fixed-gain controller predicts a missing reading with (``predictor()``);
     empty arrays (no prediction) for a controller without one."""
-    getter = getattr(controller, "predictor", None)
-    if getter is None:
+    if not isinstance(controller, PredictingController):
         return np.zeros((0, 0)), np.zeros((0, 0))
-    Phi, Gamma = getter()
+    Phi, Gamma = controller.predictor()
     return np.ascontiguousarray(Phi, dtype=float), np.ascontiguousarray(Gamma, dtype=float)
 
 

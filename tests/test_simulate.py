@@ -162,3 +162,50 @@ def test_rear_sees_the_parameter_step_later():
     rear_steps = starts[1:][np.diff(values[:, 1, 2]) != 0]
     lag = (rear_steps - front_steps) / s.sample_rate_hz
     assert np.all(np.abs(lag - s.vehicle.rear_delay_s) <= 1 / s.sample_rate_hz)
+
+
+def test_the_controller_hooks_are_declared_protocols_and_a_plain_controller_runs():
+    """The built-in controllers declare the hooks the simulator uses; a controller with only
+    the Controller methods runs too (in the Python loop), giving the oracle's run when its
+    law is the oracle's."""
+    from railsim.controllers import (
+        AppliedTorqueObserver,
+        BlockGainController,
+        FixedGainController,
+        PredictingController,
+        make_controller,
+    )
+
+    oracle = make_controller("oracle")
+    tuned = make_controller("self-tuning", estimator="lae-vff")
+    assert isinstance(oracle, FixedGainController) and isinstance(oracle, PredictingController)
+    assert isinstance(tuned, BlockGainController) and isinstance(tuned, AppliedTorqueObserver)
+    assert not isinstance(oracle, BlockGainController)
+
+    class Plain:
+        """The oracle's law behind the bare Controller protocol: no hook."""
+
+        def __init__(self):
+            self.inner = make_controller("oracle")
+            self.channels = self.inner.channels
+
+        def start(self, settings):
+            self.inner.start(settings)
+
+        def on_parameters(self, t_s, contacts):
+            self.inner.on_parameters(t_s, contacts)
+
+        def step(self, t_s, z, u_applied):
+            return self.inner.step(t_s, z, u_applied)
+
+        def record(self):
+            return self.inner.record()
+
+        def drain_events(self):
+            return self.inner.drain_events()
+
+    plain = Plain()
+    assert not isinstance(plain, FixedGainController | BlockGainController)
+    s = RunSettings(duration_s=3.0, seed=4)
+    a, b = simulate(s, plain), simulate(s, make_controller("oracle"))
+    np.testing.assert_allclose(a.x, b.x, rtol=1e-9, atol=1e-15)
