@@ -24,7 +24,7 @@ import numpy as np
 from estimators import registry
 from estimators.base import BlockEstimator, ContactEstimate, Estimator, WheelsetSample
 from estimators.wheelset import information_diagnostics_many
-from railsim.control import GainGuard, GuardSettings, LqrWeights
+from railsim.control import GainGuard, GuardOutcome, GuardSettings, LqrWeights, Refusal
 from railsim.controllers import Channel, Event, GuardedLqr, control_law
 from railsim.models import BODY_OFFSET, WHEELSET_OFFSET
 from railsim.params import NOMINAL_CONTACT, ContactParams, RunSettings, VehicleParams
@@ -254,19 +254,20 @@ class GainScheduler:
         self.samples = 0
         self.not_ready = 0
 
-    def after_sample(self, estimates: Sequence[ContactEstimate]) -> tuple[bool, str] | None:
+    def after_sample(self, estimates: Sequence[ContactEstimate]) -> GuardOutcome | None:
         """Count one sample; on a re-design sample, propose a gain.
 
         Returns
         -------
-        None when this is not a re-design sample, else ``(accepted, reason)``.
+        None when this is not a re-design sample, else the :class:`GuardOutcome`
+        (``Refusal.NOT_VALID`` when an estimate is not valid: nothing is proposed).
         """
         self.samples += 1
         if self.samples % self.redesign_every:
             return None
         if not all(e.valid for e in estimates):
             self.not_ready += 1
-            return False, "estimate not valid"
+            return GuardOutcome(False, Refusal.NOT_VALID)
         return self.guard.propose(
             tuple((e.f11_hat_N, e.f22_hat_N, e.conicity_hat) for e in estimates)
         )
@@ -348,8 +349,9 @@ class SelfTuningLqr(GuardedLqr):
         )
         c = self.initial
         if not self.redesign(0.0, ((c.f11_N, c.f22_N, c.conicity),) * len(wheelsets)):
-            reason = self._events[-1].message.removeprefix("gain refused: ").split(";")[0]
-            raise ValueError(f"the initial parameters {c} are refused by the guard: {reason}")
+            raise ValueError(
+                f"the initial parameters {c} are refused by the guard: {self.guard.last.reason}"
+            )
         n_u, n_s = self.guard.K.shape
         self.channels = tuple(Channel(ESTIMATE.topic(ws), ESTIMATE.fields) for ws in wheelsets) + (
             Channel(GAIN_TOPIC, gain_fields(n_u, n_s)),
@@ -402,15 +404,14 @@ class SelfTuningLqr(GuardedLqr):
             if len(self._identifiability_raw) >= IDENTIFIABILITY_BATCH:
                 self._decompose()
             self._log_counters(t_s)
-            ok, reason = outcome
-            if ok:
+            if outcome.accepted:
                 rho = self.guard.design.sampled_spectral_radius
                 self._events.append(
                     Event(t_s, "redesign", f"gain accepted, sampled |z|max={rho:.4f}")
                 )
-            elif reason != "estimate not valid" or self.scheduler.not_ready == 1:
+            elif outcome.refusal is not Refusal.NOT_VALID or self.scheduler.not_ready == 1:
                 self._events.append(
-                    Event(t_s, "guard", f"gain refused: {reason}; last good gain kept")
+                    Event(t_s, "guard", outcome.message(), extra={"refusal": str(outcome.reason)})
                 )
 
     @property

@@ -25,7 +25,9 @@ Van Loan, C. F. (1978). Computing integrals involving the matrix exponential. IE
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -269,6 +271,38 @@ class GuardSettings:
             )
 
 
+class Refusal(enum.StrEnum):
+    """Why a proposed gain was refused (the value is the reason as logged and counted)."""
+
+    NOT_VALID = "estimate not valid"
+    NON_PHYSICAL = "non-physical estimate"
+    IMPLAUSIBLE_F11 = "implausible f11"
+    IMPLAUSIBLE_F22 = "implausible f22"
+    IMPLAUSIBLE_CONICITY = "implausible conicity"
+    RICCATI_FAILED = "riccati failed"
+    UNSTABLE = "unstable sampled loop"
+
+
+class GuardOutcome(NamedTuple):
+    """What the guard (or the re-design scheduler) made of a proposal: unpacks as
+    ``(accepted, reason)``, ``reason`` being ``"ok"`` or the :class:`Refusal`."""
+
+    accepted: bool
+    reason: Refusal | str
+
+    @property
+    def refusal(self) -> Refusal | None:
+        """The reason of a refusal, None for an accepted gain."""
+        return None if self.accepted else Refusal(self.reason)
+
+    def message(self) -> str:
+        """The event text of a refusal: ``"gain refused: REASON; last good gain kept"``."""
+        return f"gain refused: {self.reason}; last good gain kept"
+
+
+ACCEPTED = GuardOutcome(True, "ok")
+
+
 @dataclass
 class GainGuard:
     """Designs gains from (estimated) contact parameters and refuses unsafe ones.
@@ -288,12 +322,15 @@ class GainGuard:
     design: LqrDesign | None = None
     accepted: int = 0
     refusals: dict[str, int] = field(default_factory=dict)
+    #: the outcome of the last proposal (None before the first)
+    last: GuardOutcome | None = None
 
-    def _refuse(self, reason: str) -> tuple[bool, str]:
-        self.refusals[reason] = self.refusals.get(reason, 0) + 1
-        return False, reason
+    def _refuse(self, reason: Refusal) -> GuardOutcome:
+        self.refusals[reason.value] = self.refusals.get(reason.value, 0) + 1
+        self.last = GuardOutcome(False, reason)
+        return self.last
 
-    def check_contacts(self, contacts: tuple[ContactParams, ...]) -> str | None:
+    def check_contacts(self, contacts: tuple[ContactParams, ...]) -> Refusal | None:
         """The reason these estimates are implausible, or None if they are plausible."""
         f_lo, f_hi = self.settings.f_range_N
         c_lo, c_hi = self.settings.conicity_range
@@ -304,19 +341,20 @@ class GainGuard:
                 ("conicity", c.conicity, c_lo, c_hi),
             ):
                 if not (np.isfinite(value) and lo <= value <= hi):
-                    return f"implausible {name}"
+                    return Refusal(f"implausible {name}")
         return None
 
-    def propose(self, values: tuple[tuple[float, float, float], ...]) -> tuple[bool, str]:
+    def propose(self, values: tuple[tuple[float, float, float], ...]) -> GuardOutcome:
         """Try a design from ``(f11_N, f22_N, conicity)`` per wheelset.
 
         Returns
         -------
-        (accepted, reason) : reason is ``"ok"`` or why the gain was refused.
+        GuardOutcome : ``(accepted, reason)``, reason ``"ok"`` or the :class:`Refusal`; also
+            kept as :attr:`last`.
         """
         for f11, f22, lam in values:
             if not all(np.isfinite(v) and v > 0 for v in (f11, f22, lam)):
-                return self._refuse("non-physical estimate")
+                return self._refuse(Refusal.NON_PHYSICAL)
         contacts = tuple(ContactParams(f11, f22, lam) for f11, f22, lam in values)
         reason = self.check_contacts(contacts)
         if reason is not None:
@@ -325,14 +363,15 @@ class GainGuard:
             plant = build_model(self.model, self.vehicle, contacts)
             design = design_lqr(plant, self.model, self.weights, self.sample_period_s, self.method)
         except (np.linalg.LinAlgError, ValueError):
-            return self._refuse("riccati failed")
+            return self._refuse(Refusal.RICCATI_FAILED)
         if not np.all(np.isfinite(design.K)):
-            return self._refuse("riccati failed")
+            return self._refuse(Refusal.RICCATI_FAILED)
         if design.sampled_spectral_radius >= self.settings.max_spectral_radius:
-            return self._refuse("unstable sampled loop")
+            return self._refuse(Refusal.UNSTABLE)
         self.design = design
         self.accepted += 1
-        return True, "ok"
+        self.last = ACCEPTED
+        return ACCEPTED
 
     @property
     def refused(self) -> int:

@@ -221,13 +221,15 @@ class GuardedLqr:
         """Propose a gain from (f11, f22, λ) per wheelset; log the outcome as an event."""
         if self.guard is None:
             raise RuntimeError("start() must be called before redesign()")
-        ok, reason = self.guard.propose(values)
-        if ok:
+        outcome = self.guard.propose(values)
+        if outcome.accepted:
             rho = self.guard.design.sampled_spectral_radius
             self._events.append(Event(t_s, "redesign", f"gain accepted, sampled |z|max={rho:.4f}"))
         else:
-            self._events.append(Event(t_s, "guard", f"gain refused: {reason}; last good gain kept"))
-        return ok
+            self._events.append(
+                Event(t_s, "guard", outcome.message(), extra={"refusal": str(outcome.reason)})
+            )
+        return outcome.accepted
 
     def on_parameters(self, t_s: float, contacts: tuple[ContactParams, ...]) -> None:
         return None
@@ -255,9 +257,9 @@ class OracleLqr(GuardedLqr):
     def on_parameters(self, t_s: float, contacts: tuple[ContactParams, ...]) -> None:
         ok = self.redesign(t_s, tuple((c.f11_N, c.f22_N, c.conicity) for c in contacts))
         if not ok and self.guard.design is None:
-            reason = self._events[-1].message.removeprefix("gain refused: ").split(";")[0]
             raise ValueError(
-                f"the true parameters at t = {t_s:g} s are refused by the guard: {reason}"
+                f"the true parameters at t = {t_s:g} s are refused by the guard: "
+                f"{self.guard.last.reason}"
             )
 
 

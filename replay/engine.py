@@ -29,7 +29,7 @@ from estimators.selftuning import (
     redesign_every,
 )
 from estimators.wheelset import information_diagnostics_many
-from railsim.control import GainGuard, LqrWeights
+from railsim.control import GainGuard, LqrWeights, Refusal
 from railsim.params import NOMINAL_CONTACT, VehicleParams
 from replay.reader import Streams
 
@@ -130,8 +130,8 @@ def self_paced(
         outcome = scheduler.after_sample(estimates)
         if outcome is not None:
             held[:] = np.array(bank.diagnostics())
-            if not outcome[0] and outcome[1] != "estimate not valid":
-                queued.append((k, f"gain refused: {outcome[1]}; last good gain kept"))
+            if not outcome.accepted and outcome.refusal is not Refusal.NOT_VALID:
+                queued.append((k, outcome.message()))
         diag[:, k] = held
     return queued
 
@@ -324,13 +324,13 @@ class Replayer:
             switches = [(0, guard.K)]  # (first sample, gain in force from it)
             for j in np.flatnonzero(valid):
                 r = int(redesigns[j])
-                ok, reason = guard.propose(
+                outcome = guard.propose(
                     tuple((est[i, r, 0], est[i, r, 1], est[i, r, 3]) for i in range(n_ws))
                 )
-                if ok:
+                if outcome.accepted:
                     switches.append((r + 1, guard.K))
                 else:
-                    refusals.append((r, f"gain refused: {reason}; last good gain kept"))
+                    refusals.append((r, outcome.message()))
             scheduler.samples = off + N
             for (a, K), (b, _) in zip(switches, [*switches[1:], (N, None)], strict=True):
                 if b > a:

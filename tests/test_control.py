@@ -117,6 +117,26 @@ def test_guard_refuses_and_keeps_last_good_gain(values, reason):
     assert not ok and why == reason
     np.testing.assert_array_equal(g.K, K0)
     assert g.refused == 1 and g.refusals[reason] == 1
+    from railsim.control import Refusal
+
+    # the outcome is typed: the reason is a Refusal member, no text to parse back
+    assert g.last.refusal is Refusal(reason) and g.last.message().startswith("gain refused: ")
+
+
+def test_a_refusal_event_carries_its_reason_as_data():
+    """The self-tuning loop's guard events name the Refusal in their data, not only in text."""
+    from railsim.control import Refusal
+    from railsim.controllers import make_controller
+    from railsim.params import RunSettings
+    from railsim.simulate import simulate
+
+    controller = make_controller("self-tuning", estimator="lae-vff")
+    result = simulate(RunSettings(model=1, duration_s=5.0, seed=1), controller)
+    guard = [e for e in result.events if e.kind == "guard"]
+    assert guard, "the paper's LAE+VFF is never valid this early: a refusal is logged"
+    for e in guard:
+        refusal = Refusal(e.extra["refusal"])
+        assert e.message == f"gain refused: {refusal}; last good gain kept"
 
 
 def test_guard_refuses_an_unstable_sampled_loop():
@@ -126,3 +146,14 @@ def test_guard_refuses_an_unstable_sampled_loop():
     assert not ok and why == "unstable sampled loop"
     with pytest.raises(RuntimeError):
         g.K  # noqa: B018
+
+
+def test_the_log_format_doc_lists_every_refusal():
+    from pathlib import Path
+
+    from railsim.control import Refusal
+
+    doc = Path(__file__).resolve().parents[1].joinpath("docs", "log-format.md").read_text()
+    assert "`guard` (a proposed gain refused by the guard" in doc
+    for refusal in Refusal:
+        assert f"`{refusal}`" in doc, refusal
