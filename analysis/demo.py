@@ -16,7 +16,7 @@ def run_demo(out_dir: str | Path = "out", quiet: bool = False, duration_s: float
     through the three paper estimators and ``structured-vff-fast``, with a Rerun recording,
     the estimates table, a one-run report and a figure in ``out_dir``.
 
-    The folder is written as ``out_dir + ".partial"`` and renamed when complete (an existing
+    The folder is written as ``out_dir + ".tmp"`` and renamed when complete (an existing
     ``out_dir`` is replaced then): a failure or an interrupt leaves what was there as it was."""
     from railsim.outputs import AtomicOutput
 

@@ -209,7 +209,7 @@ class RecordingWriter:
     signals : the sensor channels (keys of ``SENSOR_SIGNALS``) the windows hold; one plot each
         in the "Sensors" tab.
     metadata : MCAP metadata records, ``name -> {key: value}``.
-    rrd : write the recording to this ``.rrd`` file: to ``rrd + ".partial"``, renamed to
+    rrd : write the recording to this ``.rrd`` file: to ``rrd + ".tmp"``, renamed to
         ``rrd`` once complete, footer included, by :meth:`close`; :meth:`abort` (or leaving the
         block with an exception) removes it and leaves what was at ``rrd`` as it was.
     spawn : spawn a viewer on port 9876 (or reuse the one there) and stream to it.

@@ -115,7 +115,7 @@ def replay_log(
     stays flat whatever the log's length; the result then holds no table (it is in the
     outputs), and the parquet table's rows come window by window (estimator, wheelset, time
     within each). The numbers are those of the in-memory replay. The outputs appear only once
-    complete: the table and the ``.rrd`` are written to ``NAME.partial`` and renamed at the
+    complete: the table and the ``.rrd`` are written to ``NAME.tmp`` and renamed at the
     end (:class:`railsim.outputs.AtomicOutput`); a failure or an interrupt removes them and
     leaves what was at their paths as it was. The table's
     parquet metadata ``railsim.replay`` (JSON) records the vehicle, the estimators, the time
