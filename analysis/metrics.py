@@ -31,6 +31,7 @@ from collections.abc import Sequence
 
 import polars as pl
 
+from analysis.control_metrics import CONTROL_COLUMNS
 from railsim.params import VARIATIONS
 from railsim.scenarios import segments as scenario_segments
 
@@ -73,11 +74,13 @@ TIME_TOLERANCE_S = 1e-9
 _RUN_METRIC_COLUMNS = ("samples", "missing_samples", "mape_pct", "steady_state_pct")
 #: per-run identifiability columns a sweep adds to the run metrics (``analysis.sweep``): run
 #: measurements, never cell keys.
-RUN_DIAGNOSTIC_COLUMNS = (
+IDENTIFIABILITY_COLUMNS = (
     "condition_number_median",
     "condition_number_p95",
     "min_information_median",
 )
+#: every per-run column a sweep adds: identifiability and control (never cell keys).
+RUN_DIAGNOSTIC_COLUMNS = (*IDENTIFIABILITY_COLUMNS, *CONTROL_COLUMNS)
 _SEGMENT_COLUMNS = ("segment", "start_s", "end_s")
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import polars as pl
 
+from analysis.control_metrics import control_markdown
 from analysis.experiments import Experiment
 from analysis.metrics import cell_metrics
 from analysis.paper import paper_values
@@ -158,11 +159,13 @@ def write_tables(
             + [""]
         )
     identifiability = identifiability_markdown(runs)
+    control = control_markdown(runs)
     (out / "tables.md").write_text(
         "\n".join(header)
         + "\n"
         + tables_markdown(both)
         + (f"\n{identifiability}\n" if identifiability else "")
+        + (f"\n{control}\n" if control else "")
     )
     return [out / "summary.csv", out / "tables.md"]
 

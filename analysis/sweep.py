@@ -28,8 +28,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import polars as pl
 
+from analysis.control_metrics import control_metrics
 from analysis.experiments import Cell, Experiment, with_cell_descriptors
-from analysis.metrics import RUN_DIAGNOSTIC_COLUMNS, run_metrics, settling_times
+from analysis.metrics import IDENTIFIABILITY_COLUMNS, run_metrics, settling_times
 
 #: The paper's ε_min = 0.08 (its Table 3 middle column, used in Table 4) was its calibrated
 #: mean a-priori error; ours, at fs = 300 Hz and l_f = 3, is the registry's DEFAULT_EPS_MIN.
@@ -106,10 +107,6 @@ def estimates_frame(result, estimator: str) -> pl.DataFrame:
     return pl.concat(frames)
 
 
-#: per-run identifiability columns of the run metrics (:func:`identifiability_frame`).
-IDENTIFIABILITY_COLUMNS = RUN_DIAGNOSTIC_COLUMNS
-
-
 def identifiability_frame(controller, wheelsets) -> pl.DataFrame:
     """Per wheelset, the median and 95th percentile of the estimator's condition number and
     the median of its smallest information eigenvalue over the run's re-design samples
@@ -167,8 +164,10 @@ def run_task(task: RunTask, keep_trace: bool = False) -> RunOutput:
             pl.lit(f"{cell.run_key}/{seed}").alias("run_id"), pl.lit(seed).alias("seed")
         )
         frame = with_cell_descriptors(frame, cell)
-        metrics = run_metrics(frame).join(
-            identifiability_frame(controller, settings.wheelsets), on="wheelset", how="left"
+        metrics = (
+            run_metrics(frame)
+            .join(identifiability_frame(controller, settings.wheelsets), on="wheelset", how="left")
+            .join(control_metrics(result), on="wheelset", how="left")
         )
         settling = settling_times(frame)
         trace = frame.gather_every(TRACE_EVERY) if keep_trace else None

@@ -1,0 +1,137 @@
+"""What a run's control did: the LQR cost, the tracking and the torque, and how close the
+loop came to instability (docs/metrics.md, "Control").
+
+Per wheelset of one run (:func:`control_metrics`):
+
+- ``lqr_cost_per_s``: the paper's cost (Eq. 12, its weights, :func:`railsim.control.
+  state_weight`) per second of run, ``mean_k (x_s,kᵀ Q x_s,k + u_kᵀ R u_k)`` over the samples,
+  on the true stabilisable states ``x_s`` and the applied torques (the whole vehicle's: the
+  same in the rows of both wheelsets);
+- ``rms_y_mm``, ``rms_psi_mrad``: RMS of the true y − y_t and ψ of the wheelset;
+- ``peak_torque_kN_m``: the largest |u| applied at the wheelset;
+- ``min_stability_margin``: 1 − the largest sampled spectral radius of the true plant under
+  the gain in force, over the run (the vehicle's; from the gain the controller records, so
+  NaN for a controller that records none). Below 0 the true loop was unstable for a while.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+
+from railsim.control import LqrWeights, state_weight, zoh
+from railsim.models import (
+    MODEL1_STABILISABLE,
+    MODEL2_STABILISABLE,
+    WHEELSET_OFFSET,
+    build_model,
+)
+from railsim.params import ContactParams
+from railsim.topics import GAIN_TOPIC
+
+#: The columns :func:`control_metrics` adds to a run's per-wheelset metrics.
+CONTROL_COLUMNS = (
+    "lqr_cost_per_s",
+    "rms_y_mm",
+    "rms_psi_mrad",
+    "peak_torque_kN_m",
+    "min_stability_margin",
+)
+
+
+def lqr_cost_per_s(result, weights: LqrWeights | None = None) -> float:
+    """The paper's quadratic cost per second of the run (true states, applied torques)."""
+    model = result.settings.model
+    Q, R = state_weight(model, weights or LqrWeights.paper(model))
+    x_s = result.x[:, list(MODEL1_STABILISABLE if model == 1 else MODEL2_STABILISABLE)]
+    stage = np.einsum("ki,ij,kj->k", x_s, Q, x_s) + np.einsum("ki,ij,kj->k", result.u, R, result.u)
+    return float(np.mean(stage))
+
+
+def sampled_radius(settings, contacts: tuple[ContactParams, ...], K: np.ndarray) -> float:
+    """max |eig(Φ − Γ K)| of the true plant with ``contacts`` under the gain ``K``."""
+    plant = build_model(settings.model, settings.vehicle, contacts)
+    A, B = plant.reduced()
+    Phi, Gamma = zoh(A, B, 1.0 / settings.sample_rate_hz)
+    return float(np.max(np.abs(np.linalg.eigvals(Phi - Gamma @ K))))
+
+
+def min_stability_margin(result) -> float:
+    """1 − the largest sampled spectral radius of the true loop over the run (NaN without a
+    recorded gain). Each distinct (true parameters, gain) pair is evaluated once."""
+    gains = result.records.get(GAIN_TOPIC)
+    if gains is None or len(gains) == 0:
+        return float("nan")
+    n_u = result.u.shape[1]
+    truth = result.truth.reshape(len(result.truth), -1)
+    both = np.concatenate([truth, gains], axis=1)
+    change = np.ones(len(both), dtype=bool)
+    change[1:] = np.any(both[1:] != both[:-1], axis=1)
+    worst = 0.0
+    for k in np.flatnonzero(change):
+        contacts = tuple(ContactParams(*row) for row in result.truth[k])
+        K = gains[k].reshape(n_u, -1)
+        worst = max(worst, sampled_radius(result.settings, contacts, K))
+    return 1.0 - worst
+
+
+def control_metrics(result, weights: LqrWeights | None = None) -> pl.DataFrame:
+    """One row per wheelset of ``result`` with the columns of :data:`CONTROL_COLUMNS`."""
+    cost = lqr_cost_per_s(result, weights)
+    margin = min_stability_margin(result)
+    rows = []
+    for i, ws in enumerate(result.settings.wheelsets):
+        o = WHEELSET_OFFSET[ws]
+        y, psi = result.x[:, o + 1], result.x[:, o + 3]
+        rows.append(
+            {
+                "wheelset": ws,
+                "lqr_cost_per_s": cost,
+                "rms_y_mm": float(np.sqrt(np.mean(y**2))) * 1e3,
+                "rms_psi_mrad": float(np.sqrt(np.mean(psi**2))) * 1e3,
+                "peak_torque_kN_m": float(np.max(np.abs(result.u[:, i]))) / 1e3,
+                "min_stability_margin": margin,
+            }
+        )
+    return pl.DataFrame(rows)
+
+
+def control_markdown(run_metrics: pl.DataFrame) -> str:
+    """The report's "Control" section: per cell and wheelset, the median over the runs of
+    each column of :data:`CONTROL_COLUMNS` ("" when the runs have none)."""
+    from analysis.tables import markdown_table
+
+    if run_metrics.is_empty() or any(c not in run_metrics.columns for c in CONTROL_COLUMNS):
+        return ""
+    keys = [
+        k
+        for k in ("table", "estimator", "model", "track", "variation", "wheelset")
+        if k in run_metrics.columns
+    ]
+    runs = run_metrics.unique(subset=["cell", "run_id", "wheelset"], maintain_order=True)
+    stats = (
+        runs.group_by(keys, maintain_order=True)
+        .agg(pl.len().alias("runs"), *(pl.col(c).median() for c in CONTROL_COLUMNS))
+        .with_columns(
+            *(pl.col(k).cast(pl.String) for k in keys),
+            *(
+                pl.col(c).map_elements(lambda v: f"{v:.4g}", return_dtype=pl.String).fill_null("—")
+                for c in CONTROL_COLUMNS
+            ),
+        )
+        .rename(
+            {
+                "lqr_cost_per_s": "LQR cost / s",
+                "rms_y_mm": "RMS y − y_t mm",
+                "rms_psi_mrad": "RMS ψ mrad",
+                "peak_torque_kN_m": "peak |u| kN m",
+                "min_stability_margin": "min margin",
+            }
+        )
+    )
+    return (
+        "## Control\n\nWhat each loop did (median over the runs): the paper's LQR cost per "
+        "second on the true states, the RMS of the true y − y_t and ψ, the peak torque, and the "
+        "smallest stability margin 1 − ρ of the true sampled loop under the gain in force "
+        '(docs/metrics.md, "Control").\n\n' + markdown_table(stats)
+    )
