@@ -76,6 +76,52 @@ class Controller(Protocol):
         """Events since the last call."""
 
 
+# The optional hooks the simulator calls, declared: a controller that implements only
+# :class:`Controller` runs everywhere, sample by sample in the Python loop.
+
+
+@runtime_checkable
+class FixedGainController(Protocol):
+    """A law u = −K z with K constant until the next parameter change: the simulator may run
+    the whole run in its compiled loop."""
+
+    def fixed_gain(self) -> np.ndarray | None:
+        """K (n_u, n_z), or None when the gain is not fixed (then the Python loop runs)."""
+
+
+@runtime_checkable
+class PredictingController(Protocol):
+    """A controller that predicts a missing reading from its design plant, and counts them."""
+
+    #: channel-samples predicted so far (the simulator adds the compiled loop's).
+    predicted: int
+
+    def predictor(self) -> tuple[np.ndarray, np.ndarray]:
+        """(Φ, Γ) of the design plant: a missing z[i] is (Φ z_prev + Γ u_prev)[i]."""
+
+
+@runtime_checkable
+class BlockGainController(Protocol):
+    """A controller whose gain changes only at its re-designs (the self-tuning LQR): the
+    samples between two run in the compiled fixed-gain loop, then :meth:`observe_block`."""
+
+    def block_gain(self) -> tuple[np.ndarray, int] | None:
+        """(K, n): the gain in force and for how many samples; None: run sample by sample."""
+
+    def observe_block(
+        self, t_s: np.ndarray, z: np.ndarray, u_applied: np.ndarray
+    ) -> tuple[np.ndarray, ...]:
+        """The block's readings and applied torques; the channel values of every sample."""
+
+
+@runtime_checkable
+class AppliedTorqueObserver(Protocol):
+    """A controller told the torque the actuator applied (after saturation), every sample."""
+
+    def applied(self, t_s: float, u_applied: np.ndarray) -> None:
+        """The torque applied at ``t_s`` (what the estimators must be fed)."""
+
+
 @kernel
 def fill_missing(z, z_prev, Phi, Gamma, u_prev):  # pragma: no cover
     """Replace each non-finite ``z[i]`` by ``(Φ z_prev + Γ u_prev)[i]``, in place; returns
@@ -175,13 +221,15 @@ class GuardedLqr:
         """Propose a gain from (f11, f22, λ) per wheelset; log the outcome as an event."""
         if self.guard is None:
             raise RuntimeError("start() must be called before redesign()")
-        ok, reason = self.guard.propose(values)
-        if ok:
+        outcome = self.guard.propose(values)
+        if outcome.accepted:
             rho = self.guard.design.sampled_spectral_radius
             self._events.append(Event(t_s, "redesign", f"gain accepted, sampled |z|max={rho:.4f}"))
         else:
-            self._events.append(Event(t_s, "guard", f"gain refused: {reason}; last good gain kept"))
-        return ok
+            self._events.append(
+                Event(t_s, "guard", outcome.message(), extra={"refusal": str(outcome.reason)})
+            )
+        return outcome.accepted
 
     def on_parameters(self, t_s: float, contacts: tuple[ContactParams, ...]) -> None:
         return None
@@ -209,9 +257,9 @@ class OracleLqr(GuardedLqr):
     def on_parameters(self, t_s: float, contacts: tuple[ContactParams, ...]) -> None:
         ok = self.redesign(t_s, tuple((c.f11_N, c.f22_N, c.conicity) for c in contacts))
         if not ok and self.guard.design is None:
-            reason = self._events[-1].message.removeprefix("gain refused: ").split(";")[0]
             raise ValueError(
-                f"the true parameters at t = {t_s:g} s are refused by the guard: {reason}"
+                f"the true parameters at t = {t_s:g} s are refused by the guard: "
+                f"{self.guard.last.reason}"
             )
 
 
