@@ -121,8 +121,8 @@ WORKING = {"structured-vff-fast": "structured_tick_samples_per_s", "ekf": "ekf_t
 def working_ticks(smoke: bool, reps: int) -> tuple[list[str], dict[str, float]]:
     """Samples/s of the structured estimator and the EKF on the front wheelset of an oracle
     Model 2 run (every state measured), one ``update`` call per sample, as replay and the
-    self-tuning loop feed them; the block path where the estimator has one."""
-    from estimators.base import BlockEstimator
+    self-tuning loop feed them, and the compiled block where the estimator has one."""
+    from estimators.base import SampleBlockEstimator, WheelsetBlock
     from estimators.selftuning import axle_positions, wheelset_sample
     from railsim.models import WHEELSET_OFFSET
 
@@ -135,7 +135,14 @@ def working_ticks(smoke: bool, reps: int) -> tuple[list[str], dict[str, float]]:
         for k, t in enumerate(r.t_s)
     ]
 
-    def runner(name: str):
+    columns = {
+        name: np.array([getattr(s, name) for s in samples], dtype=float)
+        for name in WheelsetSample._fields
+        if name != "axle_position_m"
+    }
+    block = WheelsetBlock.of(**columns, axle_position_m=x_a)
+
+    def per_sample(name: str):
         def run() -> None:
             est = estimators.create(name, vehicle=VEHICLE, sample_rate_hz=300.0)
             for sample in samples:
@@ -143,20 +150,32 @@ def working_ticks(smoke: bool, reps: int) -> tuple[list[str], dict[str, float]]:
 
         return run
 
-    medians = common.interleaved({name: runner(name) for name in WORKING}, reps)
-    lines = [
-        f"### The estimators that identify, one call per sample, median of {reps} rounds",
-        "",
-        f"Front wheelset of an oracle Model 2 run ({duration:g} s, every state measured).",
-        "",
-        "| estimator | samples | samples/s | block path |",
-        "|---|---:|---:|---|",
-    ]
-    figures = {}
-    for name, key in WORKING.items():
-        rate = len(samples) / medians[name]
+    def blockwise(name: str):
+        def run() -> None:
+            est = estimators.create(name, vehicle=VEHICLE, sample_rate_hz=300.0)
+            est.update_samples(block)
+
+        return run
+
+    cases = {}
+    for name in WORKING:
         est = estimators.create(name, vehicle=VEHICLE, sample_rate_hz=300.0)
-        block = "yes" if isinstance(est, BlockEstimator) else "no"
-        lines.append(f"| `{name}` | {len(samples):,} | {rate:,.0f} | {block} |")
-        figures[key] = rate
+        if isinstance(est, SampleBlockEstimator):
+            cases[f"`{name}`, compiled block (update_samples)"] = (name, blockwise(name))
+        cases[f"`{name}`, one call per sample (update)"] = (name, per_sample(name))
+    medians = common.interleaved({case: run for case, (_, run) in cases.items()}, reps)
+    lines = [
+        f"### The estimators that identify, median of {reps} rounds",
+        "",
+        f"Front wheelset of an oracle Model 2 run ({duration:g} s, every state measured); the "
+        "headline figure of each is its fastest path (what replay and the self-tuning loop use).",
+        "",
+        "| estimator, path | samples | samples/s |",
+        "|---|---:|---:|",
+    ]
+    figures: dict[str, float] = {}
+    for case, (name, _) in cases.items():
+        rate = len(samples) / medians[case]
+        lines.append(f"| {case} | {len(samples):,} | {rate:,.0f} |")
+        figures[WORKING[name]] = max(figures.get(WORKING[name], 0.0), rate)
     return lines, figures
