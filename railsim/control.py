@@ -32,6 +32,7 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg
 
+from railsim.jit import kernel
 from railsim.models import LinearModel, build_model
 from railsim.params import F_WHEEL_RANGE_N, ContactParams, VehicleParams
 
@@ -79,6 +80,8 @@ class LqrDesign:
     method : ``"continuous"`` or ``"sampled"``.
     Phi, Gamma : the design plant sampled with the torque held over T,
         ``x_s,k+1 = Φ x_s,k + Γ u_k`` (the controllers predict a missing reading with it).
+    newton_iterations : Lyapunov solves of the warm-started Newton–Kleinman iteration that
+        gave K; 0 when scipy's Riccati solver did.
     """
 
     K: np.ndarray
@@ -87,6 +90,7 @@ class LqrDesign:
     method: str
     Phi: np.ndarray
     Gamma: np.ndarray
+    newton_iterations: int = 0
 
     @property
     def sampled_spectral_radius(self) -> float:
@@ -149,6 +153,7 @@ def design_lqr(
     weights: LqrWeights,
     sample_period_s: float,
     method: str = "continuous",
+    K0: np.ndarray | None = None,
 ) -> LqrDesign:
     """Design the LQR of Eq. 12–14 on the stabilisable states of ``plant``.
 
@@ -160,6 +165,10 @@ def design_lqr(
     sample_period_s : T, the period the gain is applied at through a zero-order hold.
     method : ``"continuous"`` (CARE, the paper) or ``"sampled"`` (DARE of the exact
         sampled-data cost).
+    K0 : (n_u, n_s) warm start of the continuous design, e.g. the gain of the previous
+        design: the CARE is solved by :func:`care_newton` from it when A − B K0 is stable,
+        and by scipy's ``solve_continuous_are`` otherwise (or when the iteration fails).
+        Ignored by the sampled design.
 
     Raises
     ------
@@ -171,10 +180,18 @@ def design_lqr(
     Q, R = state_weight(model, weights)
     if method == "continuous":
         # Eq. 15 at steady state: AᵀP + PA − P B R⁻¹ Bᵀ P + Q = 0;  K = R⁻¹ Bᵀ P (Eq. 14)
-        P = scipy.linalg.solve_continuous_are(A, B, Q, R)
-        K = np.linalg.solve(R, B.T @ P)
+        iterations = 0
+        if K0 is not None:
+            try:
+                _, K, iterations = care_newton(A, B, Q, R, K0)
+            except np.linalg.LinAlgError:
+                iterations = 0
+        if iterations == 0:
+            P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+            K = np.linalg.solve(R, B.T @ P)
         Phi, Gamma = zoh(A, B, sample_period_s)
     else:
+        iterations = 0
         Phi, Gamma, Qd, Rd, Nd = sampled_cost(A, B, Q, R, sample_period_s)
         P = scipy.linalg.solve_discrete_are(Phi, Gamma, Qd, Rd, s=Nd)
         # K = (R_d + Γᵀ P Γ)⁻¹ (Γᵀ P Φ + N_dᵀ)
@@ -186,6 +203,7 @@ def design_lqr(
         method=method,
         Phi=Phi,
         Gamma=Gamma,
+        newton_iterations=iterations,
     )
 
 
@@ -194,45 +212,124 @@ def care_newton(
     B: np.ndarray,
     Q: np.ndarray,
     R: np.ndarray,
-    P0: np.ndarray,
+    K0: np.ndarray,
     *,
-    rtol: float = 1e-12,
-    max_iter: int = 30,
-) -> tuple[np.ndarray, int]:
-    """The continuous algebraic Riccati equation by Newton–Kleinman, warm-started at ``P0``.
+    rtol: float = 1e-10,
+    max_iter: int = 12,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The continuous algebraic Riccati equation by Newton–Kleinman, warm-started at ``K0``.
 
-    Each iteration solves one Lyapunov equation,
-    ``(A − B K_i)ᵀ P_(i+1) + P_(i+1) (A − B K_i) = −(Q + K_iᵀ R K_i)``, ``K_i = R⁻¹ Bᵀ P_i``; it
-    converges quadratically when ``A − B K_0`` is stable, e.g. from the solution for slightly
-    different parameters (a re-design after a small change of the estimates).
+    Each iteration solves one Lyapunov equation (compiled, see :func:`_lyapunov_symmetric`),
+
+        (A − B K_i)ᵀ P_(i+1) + P_(i+1) (A − B K_i) = −(Q + K_iᵀ R K_i),
+        K_(i+1) = R⁻¹ Bᵀ P_(i+1);
+
+    from a stabilising ``K0`` every iterate stabilises and the iteration converges
+    quadratically to the stabilising solution (Kleinman 1968), in a few steps from the gain of
+    a neighbouring design (a re-design after a small change of the estimates).
+
+    Parameters
+    ----------
+    A, B : (n, n) and (n, m) plant on the stabilisable states.
+    Q, R : (n, n) state and (m, m) input weights of the cost ∫ xᵀQx + uᵀRu dt.
+    K0 : (m, n) initial gain; A − B K0 must be stable (every eigenvalue with Re < 0).
+    rtol : converged once ``max |P_(i+1) − P_i| <= rtol · max |P_(i+1)|``. The change
+        measures the error of P_i; convergence being quadratic, that of P_(i+1) is about its
+        square, i.e. at the rounding floor of the Lyapunov solve (1e−13 to 1e−12 relative on
+        Model 2, so a tolerance that low would stall).
+    max_iter : at most this many Lyapunov solves.
 
     Returns
     -------
-    (P, iterations) once ``max |P_(i+1) − P_i| <= rtol · max |P_(i+1)|``.
+    (P, K, iterations) : the solution, its gain R⁻¹BᵀP and the number of Lyapunov solves.
 
     Raises
     ------
-    numpy.linalg.LinAlgError : no convergence within ``max_iter`` iterations, or a non-finite
-        iterate (``A − B K_0`` not stable).
+    numpy.linalg.LinAlgError : ``A − B K0`` is not stable, a non-finite iterate, or no
+        convergence within ``max_iter`` solves (the caller falls back to scipy's CARE).
 
     References
     ----------
     D. L. Kleinman, "On an iterative technique for Riccati equation computations", IEEE TAC
     13(1), 1968.
     """
-    P = np.asarray(P0, dtype=float)
-    R_inv_Bt = np.linalg.solve(R, B.T)
+    A = np.ascontiguousarray(A, dtype=float)
+    B = np.ascontiguousarray(B, dtype=float)
+    K0 = np.ascontiguousarray(K0, dtype=float)
+    if not np.all(np.isfinite(K0)) or np.max(np.linalg.eigvals(A - B @ K0).real) >= 0.0:
+        raise np.linalg.LinAlgError("Newton-Kleinman: A - B K0 is not stable")
+    Q = np.ascontiguousarray(Q, dtype=float)
+    R = np.ascontiguousarray(R, dtype=float)
+    R_inv_Bt = np.ascontiguousarray(np.linalg.solve(R, B.T))
+    P, K, iterations = _newton_kleinman(A, B, Q, R, R_inv_Bt, K0, rtol, max_iter)
+    if iterations < 0:
+        raise np.linalg.LinAlgError(
+            f"Newton-Kleinman did not converge in {max_iter} Lyapunov solves"
+        )
+    return P, K, iterations
+
+
+@kernel
+def _lyapunov_symmetric(F, C):  # pragma: no cover
+    """The symmetric P with ``Fᵀ P + P F = −C`` (C symmetric), by a direct solve.
+
+    The n(n+1)/2 equations (i ≤ j) in the unknowns P_ij (i ≤ j),
+    ``Σ_k F_ki P_kj + Σ_k P_ik F_kj = −C_ij``, are the Kronecker form
+    ``(I ⊗ Fᵀ + Fᵀ ⊗ I) vec P = −vec C`` folded onto the upper triangle; LU with partial
+    pivoting solves them (n ≤ 12 here: 78 unknowns).
+    """
+    n = F.shape[0]
+    m = n * (n + 1) // 2
+    index = np.empty((n, n), dtype=np.int64)
+    r = 0
+    for i in range(n):
+        for j in range(i, n):
+            index[i, j] = r
+            index[j, i] = r
+            r += 1
+    M = np.zeros((m, m))
+    rhs = np.empty(m)
+    for i in range(n):
+        for j in range(i, n):
+            r = index[i, j]
+            rhs[r] = -C[i, j]
+            for k in range(n):
+                M[r, index[k, j]] += F[k, i]  # (Fᵀ P)_ij
+                M[r, index[i, k]] += F[k, j]  # (P F)_ij
+    x = np.linalg.solve(M, rhs)
+    P = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = x[index[i, j]]
+    return P
+
+
+@kernel
+def _newton_kleinman(A, B, Q, R, R_inv_Bt, K0, rtol, max_iter):  # pragma: no cover
+    """The iteration of :func:`care_newton`: ``(P, K, iterations)``, iterations −1 when it
+    did not converge or an iterate is not finite."""
+    n = A.shape[0]
+    K = K0.copy()
+    P = np.zeros((n, n))
     for i in range(1, max_iter + 1):
-        K = R_inv_Bt @ P
-        closed = A - B @ K
-        P_new = scipy.linalg.solve_continuous_lyapunov(closed.T, -(Q + K.T @ R @ K))
-        P_new = 0.5 * (P_new + P_new.T)
+        # Kleinman 1968: F_i = A − B K_i,  C_i = Q + K_iᵀ R K_i
+        F = A - B @ K
+        RK = R @ K
+        C = Q.copy()
+        for a in range(n):
+            for b in range(n):
+                for c in range(K.shape[0]):
+                    C[a, b] += K[c, a] * RK[c, b]
+        # F_iᵀ P_(i+1) + P_(i+1) F_i = −C_i;  K_(i+1) = R⁻¹ Bᵀ P_(i+1)
+        P_new = _lyapunov_symmetric(F, C)
         if not np.all(np.isfinite(P_new)):
-            raise np.linalg.LinAlgError("Newton-Kleinman iterate is not finite")
-        if np.max(np.abs(P_new - P)) <= rtol * np.max(np.abs(P_new)):
-            return P_new, i
+            return P_new, K, -1
+        K = R_inv_Bt @ P_new
+        change = np.max(np.abs(P_new - P))
         P = P_new
-    raise np.linalg.LinAlgError(f"Newton-Kleinman did not converge in {max_iter} iterations")
+        if change <= rtol * np.max(np.abs(P)):
+            return P, K, i
+    return P, K, -1
 
 
 @dataclass(frozen=True)
@@ -311,6 +408,11 @@ class GainGuard:
     non-positive or outside the plausible ranges, when the Riccati solve fails, or when the
     sampled closed loop of the design plant is not stable within the margin. Every refusal is
     counted by reason.
+
+    With ``warm_start`` (the default) a continuous design starts Newton–Kleinman from the last
+    accepted gain (:func:`design_lqr` with ``K0``), which agrees with scipy's CARE to rounding
+    and costs a few Lyapunov solves; the first design, and any whose warm start does not
+    stabilise the new plant, is scipy's.
     """
 
     model: int
@@ -319,6 +421,7 @@ class GainGuard:
     weights: LqrWeights
     method: str = "continuous"
     settings: GuardSettings = field(default_factory=GuardSettings)
+    warm_start: bool = True
     design: LqrDesign | None = None
     accepted: int = 0
     refusals: dict[str, int] = field(default_factory=dict)
@@ -361,7 +464,10 @@ class GainGuard:
             return self._refuse(reason)
         try:
             plant = build_model(self.model, self.vehicle, contacts)
-            design = design_lqr(plant, self.model, self.weights, self.sample_period_s, self.method)
+            K0 = self.design.K if self.warm_start and self.design is not None else None
+            design = design_lqr(
+                plant, self.model, self.weights, self.sample_period_s, self.method, K0
+            )
         except (np.linalg.LinAlgError, ValueError):
             return self._refuse(Refusal.RICCATI_FAILED)
         if not np.all(np.isfinite(design.K)):
