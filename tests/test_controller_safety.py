@@ -123,7 +123,11 @@ def test_only_gains_that_passed_the_guard_reach_the_actuator(adversarial, model)
         assert valid == 1.0
         design = independent_design(model, [(f11, f22, lam)] * len(s.wheelsets), s)
         assert design.sampled_spectral_radius < 0.999
-        np.testing.assert_allclose(gains[k + 1], design.K.ravel(), rtol=1e-9)
+        # the guard's design is warm-started (Newton–Kleinman), this one scipy's CARE: they
+        # agree to 1e-9 relative to the largest gain (scipy's smallest entries are accurate
+        # only to about 1e-6 of themselves)
+        K = design.K.ravel()
+        assert np.max(np.abs(gains[k + 1] - K)) <= 1e-9 * np.max(np.abs(K)), k
     assert np.isfinite(gains).all()
     # the counts match the script, reason by reason (the last sample's proposal included)
     expected: dict[str, int] = {}
