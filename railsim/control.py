@@ -273,35 +273,39 @@ def care_newton(
 def _lyapunov_symmetric(F, C):  # pragma: no cover
     """The symmetric P with ``Fᵀ P + P F = −C`` (C symmetric), by a direct solve.
 
-    The n(n+1)/2 equations (i ≤ j) in the unknowns P_ij (i ≤ j),
-    ``Σ_k F_ki P_kj + Σ_k P_ik F_kj = −C_ij``, are the Kronecker form
-    ``(I ⊗ Fᵀ + Fᵀ ⊗ I) vec P = −vec C`` folded onto the upper triangle; LU with partial
-    pivoting solves them (n ≤ 12 here: 78 unknowns).
+    With the row-major vec, ``vec(Fᵀ P + P F) = (Fᵀ ⊗ I + I ⊗ Fᵀ) vec P``; folded onto the
+    n(n+1)/2 unknowns P_ij (i ≤ j) and the equations i ≤ j, LAPACK's LU with partial
+    pivoting (``gesv``, as numpy calls it) solves them: 78 unknowns for n = 12. Written with
+    whole-array operations so that the plain-Python run costs little more than the compiled;
+    each coefficient is a sum of at most two entries of F, so it has the same bits either
+    way.
     """
     n = F.shape[0]
     m = n * (n + 1) // 2
-    index = np.empty((n, n), dtype=np.int64)
+    rows = np.empty(m, dtype=np.int64)  # flat index i·n + j of each (i ≤ j)
+    mirror = np.empty(m, dtype=np.int64)  # flat index j·n + i
+    off = np.empty(m)  # 1 off the diagonal, 0 on it
+    index = np.empty(n * n, dtype=np.int64)  # flat index -> unknown
     r = 0
     for i in range(n):
         for j in range(i, n):
-            index[i, j] = r
-            index[j, i] = r
+            rows[r] = i * n + j
+            mirror[r] = j * n + i
+            off[r] = 1.0 if j > i else 0.0
+            index[i * n + j] = r
+            index[j * n + i] = r
             r += 1
-    M = np.zeros((m, m))
-    rhs = np.empty(m)
+    Ft = np.ascontiguousarray(F.T)
+    full = np.zeros((n, n, n, n))
     for i in range(n):
-        for j in range(i, n):
-            r = index[i, j]
-            rhs[r] = -C[i, j]
-            for k in range(n):
-                M[r, index[k, j]] += F[k, i]  # (Fᵀ P)_ij
-                M[r, index[i, k]] += F[k, j]  # (P F)_ij
-    x = np.linalg.solve(M, rhs)
-    P = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            P[i, j] = x[index[i, j]]
-    return P
+        full[i, :, i, :] += Ft  # I ⊗ Fᵀ
+    for j in range(n):
+        full[:, j, :, j] += Ft  # Fᵀ ⊗ I
+    lower = full.reshape(n * n, n * n)[rows]
+    # the coefficient of P_ij (i < j) is that of vec entry (i, j) plus that of (j, i)
+    M = lower[:, rows] + lower[:, mirror] * off
+    x = np.linalg.solve(M, -C.ravel()[rows])
+    return x[index].reshape(n, n)
 
 
 @kernel
@@ -314,12 +318,7 @@ def _newton_kleinman(A, B, Q, R, R_inv_Bt, K0, rtol, max_iter):  # pragma: no co
     for i in range(1, max_iter + 1):
         # Kleinman 1968: F_i = A − B K_i,  C_i = Q + K_iᵀ R K_i
         F = A - B @ K
-        RK = R @ K
-        C = Q.copy()
-        for a in range(n):
-            for b in range(n):
-                for c in range(K.shape[0]):
-                    C[a, b] += K[c, a] * RK[c, b]
+        C = Q + np.ascontiguousarray(K.T) @ (R @ K)
         # F_iᵀ P_(i+1) + P_(i+1) F_i = −C_i;  K_(i+1) = R⁻¹ Bᵀ P_(i+1)
         P_new = _lyapunov_symmetric(F, C)
         if not np.all(np.isfinite(P_new)):

@@ -88,15 +88,18 @@ def test_newton_equals_scipy_care_on_the_plausible_grid(model):
         assert np.max(np.linalg.eigvals(A - B @ K).real) < 0
 
 
-def test_python_kernels_give_the_compiled_result():
-    Q, R = state_weight(2, LqrWeights.paper(2))
-    A, B = plant(2, (5e6, 8e6, 0.2))
-    K0 = care_gain(*plant(2, (5.1e6, 7.9e6, 0.21)), Q, R)
-    _, K, n = care_newton(A, B, Q, R, K0)
+@pytest.mark.parametrize("model", [1, 2])
+def test_python_kernels_give_the_compiled_bits(model):
+    """A short run executes the kernels as Python (railsim.jit.as_python): the same gains."""
+    Q, R = state_weight(model, LqrWeights.paper(model))
+    A, B = plant(model, (5e6, 8e6, 0.2))
+    K0 = care_gain(*plant(model, (5.1e6, 7.9e6, 0.21)), Q, R)
+    P, K, n = care_newton(A, B, Q, R, K0)
     with as_python():
-        _, K_py, n_py = care_newton(A, B, Q, R, K0)
+        P_py, K_py, n_py = care_newton(A, B, Q, R, K0)
     assert n_py == n
-    assert relative(K_py, K) <= 1e-12
+    np.testing.assert_array_equal(P_py, P)
+    np.testing.assert_array_equal(K_py, K)
 
 
 def test_a_warm_start_that_does_not_stabilise_falls_back_to_scipy():
