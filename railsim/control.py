@@ -25,6 +25,7 @@ Van Loan, C. F. (1978). Computing integrals involving the matrix exponential. IE
 
 from __future__ import annotations
 
+import contextlib
 import enum
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -182,10 +183,8 @@ def design_lqr(
         # Eq. 15 at steady state: AᵀP + PA − P B R⁻¹ Bᵀ P + Q = 0;  K = R⁻¹ Bᵀ P (Eq. 14)
         iterations = 0
         if K0 is not None:
-            try:
+            with contextlib.suppress(np.linalg.LinAlgError):  # not stabilising: scipy's
                 _, K, iterations = care_newton(A, B, Q, R, K0)
-            except np.linalg.LinAlgError:
-                iterations = 0
         if iterations == 0:
             P = scipy.linalg.solve_continuous_are(A, B, Q, R)
             K = np.linalg.solve(R, B.T @ P)
