@@ -5,8 +5,8 @@ headline figures to ``benchmarks/results.json``.
 sizes and writes nothing (what ``make test`` runs so that the benchmarks cannot rot);
 ``--skip-report`` leaves out the end-to-end ``railsim report paper`` (the longest by far);
 ``--only`` picks benchmarks by name (estimator, lqr, simulate, end_to_end, startup);
-results.json then keeps the figures of the others from its previous version, with their
-date and machine under ``kept``, and results.md their sections;
+results.json then keeps the figures of the others from its previous version, with the date
+and machine of the run that measured each under ``kept``, and results.md their sections;
 ``--report-s SECONDS`` records the wall time of a ``railsim report paper`` run measured
 outside (the one that wrote ``docs/results/paper``) as ``report_paper_s``, with
 ``--skip-report``, and says so in results.md.
@@ -113,12 +113,11 @@ def main(argv: list[str] | None = None) -> int:
             kept = {k: v for k, v in previous.items() if k not in headline and k not in META}
             results = {k: kept.get(k) if k not in headline else v for k, v in results.items()}
             results |= {k: v for k, v in kept.items() if k not in results}
-            # where the kept figures come from (older ones keep the provenance they had)
-            before = previous.get("kept", {})
+            # where each kept figure comes from: the run that measured it
             results["kept"] = {
-                "date": before.get("date", previous.get("date")),
-                "machine": before.get("machine", previous.get("machine")),
-                "keys": sorted(k for k, v in kept.items() if v is not None),
+                k: _provenance(previous, k)
+                for k in sorted(kept)
+                if kept[k] is not None and k in HEADLINE_KEYS
             }
         results |= {k: v for k, v in headline.items() if k not in results}
         results |= {"machine": common.machine(), "versions": versions, "date": common.today()}
@@ -129,6 +128,18 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(results, f, indent=2)
             f.write("\n")
     return 0
+
+
+def _provenance(previous: dict, key: str) -> dict[str, str]:
+    """``{"date", "machine"}`` of the run that measured ``key`` of a previous results.json:
+    its own entry under ``kept`` if it was kept there too (also the older form, one date and
+    machine for a list of ``keys``), else the previous run's."""
+    kept = previous.get("kept") or {}
+    if isinstance(kept.get(key), dict):
+        return kept[key]
+    if key in kept.get("keys", ()):
+        return {"date": kept.get("date"), "machine": kept.get("machine")}
+    return {"date": previous.get("date"), "machine": previous.get("machine")}
 
 
 def _merge_sections(previous: str, sections: list[str]) -> list[str]:

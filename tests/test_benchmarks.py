@@ -46,3 +46,18 @@ def test_partial_run_keeps_the_other_sections():
     previous = "# Benchmarks\n\nheader\n\n## A\n\nold a\n\n## B\n\nold b\n"
     merged = _merge_sections(previous, ["## B\n\nnew b", "## C\n\nnew c"])
     assert merged == ["## A\n\nold a", "## B\n\nnew b", "## C\n\nnew c"]
+
+
+def test_a_kept_figure_keeps_the_date_and_machine_of_the_run_that_measured_it():
+    from benchmarks.__main__ import _provenance
+
+    old_form = {
+        "date": "2026-12-20",
+        "machine": "B",
+        "kept": {"date": "2026-12-16", "machine": "A", "keys": ["report_paper_s"]},
+    }
+    assert _provenance(old_form, "report_paper_s") == {"date": "2026-12-16", "machine": "A"}
+    assert _provenance(old_form, "cli_simulate_1s_wall_s") == {"date": "2026-12-20", "machine": "B"}
+    new_form = {"date": "2026-12-21", "machine": "C", "kept": {"x": {"date": "d", "machine": "m"}}}
+    assert _provenance(new_form, "x") == {"date": "d", "machine": "m"}
+    assert _provenance(new_form, "y") == {"date": "2026-12-21", "machine": "C"}
