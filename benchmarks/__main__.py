@@ -115,9 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             results |= {k: v for k, v in kept.items() if k not in results}
             # where each kept figure comes from: the run that measured it
             results["kept"] = {
-                k: _provenance(previous, k)
-                for k in sorted(kept)
-                if kept[k] is not None and k in HEADLINE_KEYS
+                k: _provenance(previous, k) for k in sorted(kept) if kept[k] is not None
             }
         results |= {k: v for k, v in headline.items() if k not in results}
         results |= {"machine": common.machine(), "versions": versions, "date": common.today()}
