@@ -210,6 +210,35 @@ class BlockOutput(NamedTuple):
 
 
 @runtime_checkable
+class DiagnosableEstimator(Protocol):
+    """An estimator that says how identifiable its parameters are now."""
+
+    def diagnostics(self) -> dict[str, float]:
+        """At least ``condition_number`` and ``min_information`` of its information matrix."""
+        ...
+
+
+@runtime_checkable
+class CovarianceEstimator(Protocol):
+    """An estimator whose identifiability comes from one covariance, decomposed later (in
+    batches) rather than at every re-design."""
+
+    def information_covariance(self) -> np.ndarray:
+        """A copy of the covariance P whose inverse is the information matrix."""
+        ...
+
+
+@runtime_checkable
+class ChannelCheckedEstimator(Protocol):
+    """An estimator that needs more than ψ̇ and the torque, and names what it lacks."""
+
+    def missing_channels(self) -> tuple[str, ...]:
+        """The channels it needs that have been non-finite for longer than it can bridge
+        (empty when it has what it needs)."""
+        ...
+
+
+@runtime_checkable
 class SampleBlockEstimator(Estimator, Protocol):
     """An estimator that also takes a block of whole samples (every channel of
     :class:`WheelsetSample`) in one call, a compiled loop.

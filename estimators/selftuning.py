@@ -25,6 +25,8 @@ from estimators import registry
 from estimators.base import (
     BlockEstimator,
     ContactEstimate,
+    CovarianceEstimator,
+    DiagnosableEstimator,
     Estimator,
     SampleBlockEstimator,
     WheelsetBlock,
@@ -254,14 +256,15 @@ class EstimatorBank:
         out: list[Any] = []
         for ws in self.wheelsets:
             est = self.estimators[ws]
-            cov = getattr(est, "information_covariance", None)
-            out.append(cov() if callable(cov) else self._diagnostics_of(est))
+            if isinstance(est, CovarianceEstimator):
+                out.append(est.information_covariance())
+            else:
+                out.append(self._diagnostics_of(est))
         return tuple(out)
 
     @staticmethod
     def _diagnostics_of(est: Estimator) -> tuple[float, float]:
-        method = getattr(est, "diagnostics", None)
-        d = method() if callable(method) else {}
+        d = est.diagnostics() if isinstance(est, DiagnosableEstimator) else {}
         return (
             float(d.get("condition_number", math.nan)),
             float(d.get("min_information", math.nan)),

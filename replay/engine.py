@@ -18,7 +18,12 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from estimators.base import SampleBlockEstimator, WheelsetBlock, WheelsetSample
+from estimators.base import (
+    ChannelCheckedEstimator,
+    SampleBlockEstimator,
+    WheelsetBlock,
+    WheelsetSample,
+)
 from estimators.selftuning import (
     DEFAULT_REDESIGN_HZ,
     DEFAULT_STUCK_AFTER,
@@ -423,8 +428,8 @@ class Replayer:
         for lane in self.lanes:
             name = lane.name
             for ws in self.wheelsets:
-                check = getattr(lane.bank.estimators[ws], "missing_channels", None)
-                missing = check() if callable(check) else ()
+                est = lane.bank.estimators[ws]
+                missing = est.missing_channels() if isinstance(est, ChannelCheckedEstimator) else ()
                 if missing:
                     events.append(
                         {

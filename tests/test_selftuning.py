@@ -165,3 +165,29 @@ def test_a_stuck_sensor_is_kept_from_the_estimators():
             assert est.skipped == 0
     assert errors["kept"] < 0.015
     assert errors["fooled"] > 0.10
+
+
+def test_the_optional_capabilities_are_declared_protocols():
+    """The bank asks for identifiability and missing channels through declared protocols:
+    the EKF has all three, the structured estimator two, the paper's LSE none of those."""
+    from estimators import registry
+    from estimators.base import (
+        ChannelCheckedEstimator,
+        CovarianceEstimator,
+        DiagnosableEstimator,
+    )
+    from railsim.params import VehicleParams
+
+    def make(name):
+        return registry.create(name, vehicle=VehicleParams(), sample_rate_hz=300.0)
+
+    ekf, structured = make("ekf"), make("structured-vff-fast")
+    for capability in (DiagnosableEstimator, CovarianceEstimator, ChannelCheckedEstimator):
+        assert isinstance(ekf, capability)
+    assert isinstance(structured, DiagnosableEstimator | ChannelCheckedEstimator)
+    assert not isinstance(structured, CovarianceEstimator)
+    from estimators.base import WheelsetSample
+
+    for k in range(600):  # ψ̇ and u only: the state channels it needs are missing
+        structured.update(WheelsetSample(t_s=k / 300, yaw_rate_rad_s=1e-3, torque_N_m=10.0))
+    assert "lateral_displacement" in " ".join(structured.missing_channels())
