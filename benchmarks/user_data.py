@@ -421,17 +421,17 @@ def exiting_estimator(**options):
     raise SystemExit(0)
 
 
-def junk_estimator(**options):
-    """An estimator whose update returns no estimate (a case above)."""
+def _lse_with_update(update: Callable, options: dict):
+    """The ``lse`` estimator with its ``update`` replaced (the plugins of the cases above)."""
     from estimators.registry import resolve
 
     inner = resolve("lse")(**options)
 
-    class Junk:
+    class Plugin:
         estimate = inner.estimate
 
         def update(self, sample):
-            return "junk"
+            return update(sample)
 
         def reset(self):
             inner.reset()
@@ -442,31 +442,21 @@ def junk_estimator(**options):
         def set_state(self, state):
             inner.set_state(state)
 
-    return Junk()
+    return Plugin()
+
+
+def junk_estimator(**options):
+    """An estimator whose update returns no estimate (a case above)."""
+    return _lse_with_update(lambda sample: "junk", options)
 
 
 def failing_estimator(**options):
     """An estimator factory whose estimator raises at its first sample (a case above)."""
-    from estimators.registry import resolve
 
-    inner = resolve("lse")(**options)
+    def update(sample):
+        raise RuntimeError("this estimator always fails")
 
-    class Failing:
-        estimate = inner.estimate
-
-        def update(self, sample):
-            raise RuntimeError("this estimator always fails")
-
-        def reset(self):
-            inner.reset()
-
-        def get_state(self):
-            return inner.get_state()
-
-        def set_state(self, state):
-            inner.set_state(state)
-
-    return Failing()
+    return _lse_with_update(update, options)
 
 
 def _command(argv: Sequence[str]) -> list[str]:

@@ -1052,8 +1052,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt as exc:
         return _interrupted(exc)
     except Exception as exc:  # noqa: BLE001 - the CLI's one-line contract
-        if interruption(exc) is not None:
-            return _interrupted(interruption(exc), exc)
+        interrupt = interruption(exc)
+        if interrupt is not None:
+            return _interrupted(interrupt, exc)
         if debug:
             raise
         from railsim.errors import describe

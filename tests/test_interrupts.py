@@ -355,16 +355,21 @@ def scheduler_without_workers():
         yield cluster
 
 
-def test_a_scheduler_without_workers_fails_in_one_line(
-    tmp_path, capsys, monkeypatch, scheduler_without_workers
-):
+def _no_worker_sweep(tmp_path, monkeypatch, cluster):
+    """(experiment file, scheduler address, output folder) of a sweep sent to ``cluster``,
+    with the no-worker timeout at 0.5 s."""
     import analysis.sweep
 
     monkeypatch.setattr(analysis.sweep, "NO_WORKERS_TIMEOUT_S", 0.5)
     toml = tmp_path / "short.toml"
     toml.write_text(SHORT)
-    address = scheduler_without_workers.scheduler_address
-    out = tmp_path / "r"
+    return toml, cluster.scheduler_address, tmp_path / "r"
+
+
+def test_a_scheduler_without_workers_fails_in_one_line(
+    tmp_path, capsys, monkeypatch, scheduler_without_workers
+):
+    toml, address, out = _no_worker_sweep(tmp_path, monkeypatch, scheduler_without_workers)
     args = ["sweep", str(toml), "--scheduler", address, "--out", str(out), "--quiet"]
     # in a thread, so that a sweep waiting forever fails the test instead of hanging it
     ended: list[int] = []
@@ -384,13 +389,7 @@ def test_a_scheduler_without_workers_fails_in_one_line(
 def test_with_wait_a_sweep_waits_for_a_worker(
     tmp_path, capsys, monkeypatch, scheduler_without_workers
 ):
-    import analysis.sweep
-
-    monkeypatch.setattr(analysis.sweep, "NO_WORKERS_TIMEOUT_S", 0.5)
-    toml = tmp_path / "short.toml"
-    toml.write_text(SHORT)
-    address = scheduler_without_workers.scheduler_address
-    out = tmp_path / "r"
+    toml, address, out = _no_worker_sweep(tmp_path, monkeypatch, scheduler_without_workers)
     # the worker joins well after the timeout the sweep would fail at without --wait
     joins = threading.Timer(2.0, scheduler_without_workers.scale, (1,))
     joins.start()

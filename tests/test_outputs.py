@@ -151,37 +151,13 @@ def test_a_failing_simulate_leaves_the_existing_file_as_it_was(tmp_path):
     out.write_bytes(b"yesterday's run")
     failing = [
         "simulate", "--duration", "2", "--out", out, "--force",
-        "--controller", "self-tuning", "--estimator", "tests.test_outputs:raising_estimator",
+        "--controller", "self-tuning", "--estimator", "benchmarks.user_data:failing_estimator",
     ]  # fmt: skip
     proc = run_cli(*failing)
     assert proc.returncode == 1, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert out.read_bytes() == b"yesterday's run"
     assert leftovers(tmp_path) == []
-
-
-def raising_estimator(**options):
-    """An estimator factory whose estimator fails on its first sample (for the test above)."""
-    from estimators.registry import resolve
-
-    inner = resolve("lse")(**options)
-
-    class Raising:
-        estimate = inner.estimate
-
-        def update(self, sample):
-            raise RuntimeError("this estimator always fails")
-
-        def reset(self):
-            inner.reset()
-
-        def get_state(self):
-            return inner.get_state()
-
-        def set_state(self, state):
-            inner.set_state(state)
-
-    return Raising()
 
 
 def wait_for(path: Path, size: int, proc: subprocess.Popen, timeout_s: float = 120) -> None:
