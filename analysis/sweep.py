@@ -110,7 +110,7 @@ def estimates_frame(result, estimator: str) -> pl.DataFrame:
 def identifiability_frame(controller, wheelsets) -> pl.DataFrame:
     """Per wheelset, the median and 95th percentile of the estimator's condition number and
     the median of its smallest information eigenvalue over the run's re-design samples
-    (:meth:`estimators.selftuning.EstimatorBank.diagnostics`; null for a variant without
+    (:meth:`estimators.lanes.EstimatorBank.diagnostics`; null for a variant without
     diagnostics)."""
 
     values = np.array([d for _, d in controller.identifiability], dtype=float)
@@ -140,7 +140,8 @@ def run_task(task: RunTask, keep_trace: bool = False) -> RunOutput:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     cell, seed = task.cell, task.seed
     try:
-        from estimators.selftuning import DEFAULT_REDESIGN_HZ, SelfTuningLqr
+        from estimators.lanes import DEFAULT_REDESIGN_HZ
+        from estimators.selftuning import SelfTuningLqr
         from railsim.params import RunSettings, SensorNoise
         from railsim.simulate import simulate
 

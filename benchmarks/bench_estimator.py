@@ -123,7 +123,7 @@ def working_ticks(smoke: bool, reps: int) -> tuple[list[str], dict[str, float]]:
     Model 2 run (every state measured), one ``update`` call per sample, as replay and the
     self-tuning loop feed them, and the compiled block where the estimator has one."""
     from estimators.base import SampleBlockEstimator, WheelsetBlock
-    from estimators.selftuning import axle_positions, wheelset_sample
+    from estimators.lanes import axle_positions, wheelset_sample
     from railsim.models import WHEELSET_OFFSET
 
     duration = 2.0 if smoke else 20.0

@@ -215,7 +215,7 @@ def survival(duration_s: float, seed: int, models: Sequence[int]) -> str:
 
 def estimators_table(duration_s: float, seed: int, models: Sequence[int]) -> str:
     from estimators import create
-    from estimators.selftuning import axle_positions, wheelset_sample
+    from estimators.lanes import axle_positions, wheelset_sample
     from railsim.models import WHEELSET_OFFSET
 
     rows = [
@@ -334,7 +334,7 @@ def thresholds(duration_s: float, seed: int, models: Sequence[int]) -> str:
 def commanded_torque(seed: int) -> str:
     """structured-vff-fast fed the applied or the commanded torque of saturated oracle runs."""
     from estimators import create
-    from estimators.selftuning import wheelset_sample
+    from estimators.lanes import wheelset_sample
 
     rows = [
         "| saturation | samples clipped | plant max \\|y − y_t\\| mm | torque fed | "

@@ -121,6 +121,21 @@ class BlockEstimator(Estimator, Protocol):
         ...
 
 
+@runtime_checkable
+class SnapshotBlockEstimator(BlockEstimator, Protocol):
+    """A :class:`BlockEstimator` that also hands out its covariance at given samples of a
+    block (the identifiability at each re-design, without a call per re-design)."""
+
+    def update_block(
+        self, yaw_rate_rad_s: np.ndarray, torque_N_m: np.ndarray, snapshot_every: int = 0
+    ) -> tuple[ContactEstimates, np.ndarray]:
+        """:meth:`~BlockEstimator.update_many`, and P (M, n, n) after every sample whose
+        1-based index since :meth:`~Estimator.reset` is a multiple of ``snapshot_every``
+        (M = 0 when it is 0); the identifiability is that of
+        :func:`estimators.wheelset.information_diagnostics` of each P."""
+        ...
+
+
 class WheelsetBlock(NamedTuple):
     """A block of evenly spaced samples of one wheelset: the fields of :class:`WheelsetSample`
     as (N,) arrays (None: not measured, read as NaN), the axle position as one number.

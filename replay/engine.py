@@ -1,8 +1,8 @@
 """The replay engine: recorded samples through independent estimators and the LQR they imply.
 
 For each requested estimator, the engine runs the very parts the self-tuning controller runs
-inside the simulation (:class:`~estimators.selftuning.EstimatorBank`,
-:class:`~estimators.selftuning.GainScheduler` and railsim's guard): one independent instance
+inside the simulation (:class:`~estimators.lanes.EstimatorBank`,
+:class:`~estimators.lanes.GainScheduler` and railsim's guard): one independent instance
 per wheelset fed (ψ̇, u) and the measured states, a re-design every ``redesign_every`` samples,
 and the torque the gain in force would command, ``−K z``, beside the recorded torque. Replaying
 a self-tuning run through its own estimator therefore reproduces its recorded estimates.
@@ -18,13 +18,8 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from estimators.base import (
-    ChannelCheckedEstimator,
-    SampleBlockEstimator,
-    WheelsetBlock,
-    WheelsetSample,
-)
-from estimators.selftuning import (
+from estimators.base import ChannelCheckedEstimator, WheelsetBlock
+from estimators.lanes import (
     DEFAULT_REDESIGN_HZ,
     DEFAULT_STUCK_AFTER,
     EstimatorBank,
@@ -33,7 +28,6 @@ from estimators.selftuning import (
     axle_positions,
     redesign_every,
 )
-from estimators.wheelset import information_diagnostics_many
 from railsim.control import GainGuard, LqrWeights, Refusal
 from railsim.params import NOMINAL_CONTACT, VehicleParams
 from replay.reader import Streams
@@ -55,7 +49,7 @@ class ReplaySettings:
     method : LQR design method.
     stuck_after : a state channel that repeats the same value this many samples in a row
         reaches the estimators as NaN, as in the self-tuning LQR
-        (:class:`~estimators.selftuning.StuckChannels`; None: off).
+        (:class:`~estimators.lanes.StuckChannels`; None: off).
     """
 
     estimators: tuple[str, ...] = ("lse", "lae", "lae-vff")
@@ -117,30 +111,6 @@ def measured_state(streams: Streams) -> np.ndarray:
     return np.column_stack(cols)
 
 
-def self_paced(
-    bank, scheduler, guard, samples, est, gains, implied, diag, z_all, held
-) -> list[tuple[int, str]]:
-    """The per-sample path (estimators without a block method): each sample through the
-    bank, a re-design on every re-design sample. Fills the arrays in place (``held``: the
-    identifiability of the last re-design, (n_ws, 2), updated in place) and returns the
-    refusals as (sample index in the block, message)."""
-    queued = []
-    for k, per_wheelset in enumerate(samples):
-        K = guard.K
-        gains[k] = K
-        implied[k] = -(K @ z_all[k])
-        estimates = bank.update(per_wheelset)
-        for i, x in enumerate(estimates):
-            est[i, k] = x
-        outcome = scheduler.after_sample(estimates)
-        if outcome is not None:
-            held[:] = np.array(bank.diagnostics())
-            if not outcome.accepted and outcome.refusal is not Refusal.NOT_VALID:
-                queued.append((k, outcome.message()))
-        diag[:, k] = held
-    return queued
-
-
 def _without_stuck(streams: Streams, z_all: np.ndarray, stuck: StuckChannels) -> Streams:
     """The streams with the stuck readings of the measured states ``z_all`` as NaN (the
     recorded torque and the truth untouched)."""
@@ -159,44 +129,8 @@ def _without_stuck(streams: Streams, z_all: np.ndarray, stuck: StuckChannels) ->
     return dataclasses.replace(streams, signals=signals)
 
 
-def _per_sample_inputs(streams: Streams, axles: Mapping[str, float]) -> list[list[WheelsetSample]]:
-    """The WheelsetSample of every wheelset at every sample of ``streams``."""
-    N = len(streams.t_ns)
-    nan = np.full(N, np.nan)
-    sig = streams.signals
-    t_s = streams.t_s
-    cols = {
-        ws: [
-            sig.get(f"{ws}.{s}", nan)
-            for s in ("yaw_rate", "torque", "lateral_displacement", "lateral_velocity", "yaw_angle")
-        ]
-        for ws in streams.wheelsets
-    }
-    body = [sig.get(f"body.{s}", nan) for s in STATE_SIGNALS]
-    return [
-        [
-            WheelsetSample(
-                t_s=float(t_s[k]),
-                yaw_rate_rad_s=float(c[0][k]),
-                torque_N_m=float(c[1][k]),
-                lateral_displacement_m=float(c[2][k]),
-                lateral_velocity_m_s=float(c[3][k]),
-                yaw_angle_rad=float(c[4][k]),
-                body_lateral_velocity_m_s=float(body[0][k]),
-                body_lateral_displacement_m=float(body[1][k]),
-                body_yaw_rate_rad_s=float(body[2][k]),
-                body_yaw_angle_rad=float(body[3][k]),
-                axle_position_m=axles[ws],
-            )
-            for ws, c in cols.items()
-        ]
-        for k in range(N)
-    ]
-
-
 def _block_inputs(streams: Streams, ws: str, axle_position_m: float) -> WheelsetBlock:
-    """Wheelset ``ws``'s samples of ``streams`` as one block (those of
-    :func:`_per_sample_inputs`)."""
+    """Wheelset ``ws``'s samples of ``streams`` as one block."""
     sig = streams.signals
     columns = {
         "yaw_rate_rad_s": sig.get(f"{ws}.yaw_rate"),
@@ -237,10 +171,6 @@ class _Lane:
         self.guard.propose(((c.f11_N, c.f22_N, c.conicity),) * len(wheelsets))
         self.every = redesign_every(fs, settings.redesign_hz)
         self.scheduler = GainScheduler(self.guard, self.every)
-        self.blockwise = all(
-            isinstance(e, SampleBlockEstimator) or hasattr(e, "update_block")
-            for e in self.bank.estimators.values()
-        )
         #: identifiability of the last re-design, held until the next (NaN before the first)
         self.held = np.full((len(wheelsets), 2), np.nan)
 
@@ -285,18 +215,11 @@ class Replayer:
                 self.stuck = StuckChannels(z_all.shape[1], self.settings.stuck_after)
             # the estimators get the stuck readings as NaN; the implied torque uses them
             streams = _without_stuck(streams, z_all, self.stuck)
-        cache: list[list[list[WheelsetSample]]] = []
-
-        def samples() -> list[list[WheelsetSample]]:
-            # built once per block, for the first estimator that goes sample by sample
-            if not cache:
-                cache.append(_per_sample_inputs(streams, self.axles))
-            return cache[0]
-
+        blocks = [_block_inputs(streams, ws, self.axles[ws]) for ws in self.wheelsets]
         frames: list[pl.DataFrame] = []
         events: list[dict[str, Any]] = []
         for lane in self.lanes:
-            est, gains, implied, diag, refusals = self._run_lane(lane, streams, z_all, samples)
+            est, gains, implied, diag, refusals = self._run_lane(lane, blocks, z_all)
             for k, message in refusals:
                 events.append(
                     {
@@ -312,77 +235,36 @@ class Replayer:
         self.last_t_ns = int(streams.t_ns[-1])
         return pl.concat(frames, how="vertical"), events
 
-    def _run_lane(
-        self,
-        lane: _Lane,
-        streams: Streams,
-        z_all: np.ndarray,
-        samples: Callable[[], list[list[WheelsetSample]]],
-    ):
-        N = len(streams.t_ns)
+    def _run_lane(self, lane: _Lane, blocks: list[WheelsetBlock], z_all: np.ndarray):
+        """One estimator's block: the estimates of every sample first (the estimators see only
+        the recorded samples, never the gain), then the scheduler's decisions at the
+        re-design samples in it, then the gain in force and the torque it implies at each
+        sample."""
+        N = z_all.shape[0]
         n_ws = len(self.wheelsets)
         n_u, n_s = lane.guard.K.shape
-        est = np.empty((n_ws, N, 5))
         gains = np.empty((N, n_u, n_s))
         implied = np.empty((N, n_u))
         diag = np.empty((n_ws, N, 2))
+        est, identifiability = lane.bank.update_blocks(blocks, snapshot_every=lane.every)
+        redesigns = lane.scheduler.redesign_positions(N)
+        switches = [(0, lane.guard.K)]  # (first sample, gain in force from it)
         refusals: list[tuple[int, str]] = []
-        # every lane has replayed the same samples before this block
-        guard, scheduler, every, off = lane.guard, lane.scheduler, lane.every, self.samples
-        if lane.blockwise:
-            # The estimators see only the recorded samples, never the gain: a block-capable
-            # estimator takes the block in one call (the same numbers as sample by sample),
-            # with P at every re-design sample; the scheduler then visits the re-design
-            # samples only.
-            snap_diag = []
-            for i, ws in enumerate(self.wheelsets):
-                estimator = lane.bank.estimators[ws]
-                if isinstance(estimator, SampleBlockEstimator):
-                    block = _block_inputs(streams, ws, self.axles[ws])
-                    result = estimator.update_samples(block, snapshot_every=every)
-                    est[i] = np.column_stack(result.estimates)
-                    snap_diag.append(tuple(result.identifiability.T))
-                    continue
-                out, snaps = estimator.update_block(
-                    streams.signals[f"{ws}.yaw_rate"],
-                    streams.signals[f"{ws}.torque"],
-                    snapshot_every=every,
-                )
-                est[i] = np.column_stack(out)
-                snap_diag.append(information_diagnostics_many(snaps))
-            # re-design samples: absolute index r with (r + 1) a multiple of `every`
-            first = (every - 1 - off) % every
-            redesigns = np.arange(first, N, every)
-            valid = np.all(est[:, redesigns, 4] > 0.5, axis=0)
-            # GainScheduler.after_sample at each re-design sample: a re-design without valid
-            # estimates only counts (not_ready); the others propose their gain to the guard
-            scheduler.not_ready += int(np.count_nonzero(~valid))
-            switches = [(0, guard.K)]  # (first sample, gain in force from it)
-            for j in np.flatnonzero(valid):
-                r = int(redesigns[j])
-                outcome = guard.propose(
-                    tuple((est[i, r, 0], est[i, r, 1], est[i, r, 3]) for i in range(n_ws))
-                )
-                if outcome.accepted:
-                    switches.append((r + 1, guard.K))
-                else:
-                    refusals.append((r, outcome.message()))
-            scheduler.samples = off + N
-            for (a, K), (b, _) in zip(switches, [*switches[1:], (N, None)], strict=True):
-                if b > a:
-                    gains[a:b] = K
-                    implied[a:b] = -(z_all[a:b] @ K.T)
-            # identifiability: that of the last re-design at or before each sample
-            for i in range(n_ws):
-                values = np.column_stack(snap_diag[i])  # (len(redesigns), 2)
-                values = np.vstack((lane.held[i][None, :], values))
-                which = np.searchsorted(redesigns, np.arange(N), side="right")
-                diag[i] = values[which]
-                lane.held[i] = values[-1]
-        else:
-            refusals = self_paced(
-                lane.bank, scheduler, guard, samples(), est, gains, implied, diag, z_all, lane.held
-            )
+        for r, outcome, K in lane.scheduler.over_block(est):
+            if outcome.accepted:
+                switches.append((r + 1, K))
+            elif outcome.refusal is not Refusal.NOT_VALID:
+                refusals.append((r, outcome.message()))
+        for (a, K), (b, _) in zip(switches, [*switches[1:], (N, None)], strict=True):
+            if b > a:
+                gains[a:b] = K
+                implied[a:b] = -(z_all[a:b] @ K.T)
+        # identifiability: that of the last re-design at or before each sample
+        which = np.searchsorted(redesigns, np.arange(N), side="right")
+        for i in range(n_ws):
+            values = np.vstack((lane.held[i][None, :], identifiability[i]))
+            diag[i] = values[which]
+            lane.held[i] = values[-1]
         return est, gains, implied, diag, refusals
 
     def _frames(self, name, streams, est, gains, implied, diag) -> list[pl.DataFrame]:

@@ -14,7 +14,8 @@ import pytest
 
 from estimators import registry
 from estimators.base import ContactEstimate
-from estimators.selftuning import GainScheduler, SelfTuningLqr
+from estimators.lanes import GainScheduler
+from estimators.selftuning import SelfTuningLqr
 from railsim.control import GainGuard, GuardSettings, LqrWeights, design_lqr
 from railsim.models import build_model
 from railsim.params import ContactParams, RunSettings, VehicleParams

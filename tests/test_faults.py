@@ -339,7 +339,7 @@ def faulty_signals():
 @pytest.mark.parametrize("name", ["lse", "lae", "lae-vff", "structured-vff-fast", "ekf"])
 def test_estimators_fed_faulty_signals_keep_finite_theta_and_P(faulty_signals, name):
     from estimators import create
-    from estimators.selftuning import wheelset_sample
+    from estimators.lanes import wheelset_sample
 
     r = faulty_signals
     est = create(name, vehicle=r.settings.vehicle, sample_rate_hz=FS)

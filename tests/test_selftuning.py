@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from estimators.base import ContactEstimate
-from estimators.selftuning import GainScheduler, SelfTuningLqr, redesign_every
+from estimators.lanes import GainScheduler, redesign_every
+from estimators.selftuning import SelfTuningLqr
 from railsim.control import GainGuard, LqrWeights
 from railsim.controllers import controller_names, make_controller
 from railsim.params import RunSettings, VehicleParams
@@ -118,7 +119,7 @@ def test_the_plausible_range_is_set_from_the_controller():
 
 
 def test_stuck_channels_are_found_the_same_in_blocks_as_sample_by_sample():
-    from estimators.selftuning import StuckChannels
+    from estimators.lanes import StuckChannels
 
     rng = np.random.default_rng(0)
     z = rng.normal(size=(200, 3))

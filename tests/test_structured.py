@@ -13,7 +13,8 @@ from estimators import structured as S
 from estimators.algorithms import run as run_algorithm
 from estimators.base import Estimator, WheelsetSample
 from estimators.ekf import EkfEstimator
-from estimators.selftuning import SelfTuningLqr, wheelset_sample
+from estimators.lanes import wheelset_sample
+from estimators.selftuning import SelfTuningLqr
 from railsim.controllers import OracleLqr, make_controller
 from railsim.params import ContactParams, RunSettings, SensorNoise, VehicleParams
 from railsim.run import record_run
