@@ -154,6 +154,8 @@ DESCRIPTOR_SCHEMA: dict[str, pl.DataType] = {
 }
 
 
+#: The cell settings that change what is estimated but not what is simulated.
+ESTIMATOR_KEYS = ("estimator", "lf", "overrides", "eps_min_paper", "kappa_paper", "eps_min_scale")
 #: The plant rate of a sweep's runs, as a multiple of fs (:func:`analysis.sweep.run_task`).
 INTERNAL_RATE_FACTOR = 10
 #: CPU seconds per simulated sample of one sweep run, by model and estimator family: measured
@@ -265,6 +267,16 @@ class Cell:
         cells of different tables with the same run_key can share their runs."""
         digest = _digest(self._content())
         return f"{self._slug()}_{digest}"
+
+    @property
+    def plant_key(self) -> str:
+        """Stable id of what is simulated, whatever is estimated: the :meth:`run_key` content
+        without the estimator and its settings (:data:`ESTIMATOR_KEYS`) and the seeds. The
+        runs of cells with one plant key and seed differ only through the gains their
+        estimators imply (:func:`analysis.sweep.run_group`)."""
+        content = {k: v for k, v in self._content().items() if k not in ESTIMATOR_KEYS}
+        content.pop("seeds")
+        return _digest(content)
 
     @property
     def key(self) -> str:

@@ -29,7 +29,7 @@ import numpy as np
 import polars as pl
 
 from analysis.control_metrics import control_metrics
-from analysis.experiments import Cell, Experiment, with_cell_descriptors
+from analysis.experiments import INTERNAL_RATE_FACTOR, Cell, Experiment, with_cell_descriptors
 from analysis.metrics import IDENTIFIABILITY_COLUMNS, run_metrics, settling_times
 
 #: The paper's ε_min = 0.08 (its Table 3 middle column, used in Table 4) was its calibrated
@@ -83,11 +83,12 @@ def estimator_options(cell: Cell) -> dict:
     return options
 
 
-def estimates_frame(result, estimator: str) -> pl.DataFrame:
-    """The tidy estimates table of one in-memory run (all wheelsets)."""
+def estimates_frame(result, estimator: str, estimates: np.ndarray | None = None) -> pl.DataFrame:
+    """The tidy estimates table of one in-memory run (all wheelsets): the estimates its
+    controller recorded, or ``estimates`` (wheelsets, N, ≥ 4) in their place."""
     frames = []
     for i, ws in enumerate(result.settings.wheelsets):
-        est = result.records[f"/{ws}/estimate"]
+        est = result.records[f"/{ws}/estimate"] if estimates is None else estimates[i]
         frames.append(
             pl.DataFrame(
                 {
@@ -107,14 +108,14 @@ def estimates_frame(result, estimator: str) -> pl.DataFrame:
     return pl.concat(frames)
 
 
-def identifiability_frame(controller, wheelsets) -> pl.DataFrame:
+def identifiability_frame(values: np.ndarray, wheelsets) -> pl.DataFrame:
     """Per wheelset, the median and 95th percentile of the estimator's condition number and
     the median of its smallest information eigenvalue over the run's re-design samples
-    (:meth:`estimators.lanes.EstimatorBank.diagnostics`; null for a variant without
+    (``values``: (re-designs, wheelsets, 2) ``(condition_number, min_information)``, as
+    :meth:`estimators.lanes.EstimatorBank.diagnostics`; null for a variant without
     diagnostics)."""
 
-    values = np.array([d for _, d in controller.identifiability], dtype=float)
-    values = values.reshape(-1, len(wheelsets), 2)
+    values = np.asarray(values, dtype=float).reshape(-1, len(wheelsets), 2)
     rows = []
     for i, ws in enumerate(wheelsets):
         cond, info = values[:, i, 0], values[:, i, 1]
@@ -135,53 +136,185 @@ def identifiability_frame(controller, wheelsets) -> pl.DataFrame:
     )
 
 
+def run_settings(cell: Cell, seed: int):
+    """The :class:`railsim.params.RunSettings` of a cell's run with ``seed``."""
+    from railsim.params import RunSettings, SensorNoise
+
+    return RunSettings(
+        model=cell.model,
+        variation=cell.variation,
+        track=cell.track,
+        duration_s=cell.duration_s,
+        seed=seed,
+        sample_rate_hz=cell.fs_hz,
+        internal_rate_hz=cell.fs_hz * INTERNAL_RATE_FACTOR,
+        noise=SensorNoise.scaled(cell.noise_scale),
+    )
+
+
 def run_task(task: RunTask, keep_trace: bool = False) -> RunOutput:
     """Simulate one (cell, seed) and measure it; never raises (the error is returned)."""
+    return _simulated(task.cell, task.seed, keep_trace)[0]
+
+
+def _simulated(cell: Cell, seed: int, keep_trace: bool) -> tuple[RunOutput, object | None]:
+    """:func:`run_task`, and the run (None when it failed)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    cell, seed = task.cell, task.seed
     try:
         from estimators.lanes import DEFAULT_REDESIGN_HZ
         from estimators.selftuning import SelfTuningLqr
-        from railsim.params import RunSettings, SensorNoise
         from railsim.simulate import simulate
 
-        settings = RunSettings(
-            model=cell.model,
-            variation=cell.variation,
-            track=cell.track,
-            duration_s=cell.duration_s,
-            seed=seed,
-            sample_rate_hz=cell.fs_hz,
-            internal_rate_hz=cell.fs_hz * 10,
-            noise=SensorNoise.scaled(cell.noise_scale),
-        )
+        settings = run_settings(cell, seed)
         controller = SelfTuningLqr(
             estimator=cell.estimator,
             redesign_hz=cell.redesign_hz or DEFAULT_REDESIGN_HZ,
             estimator_options=estimator_options(cell),
         )
         result = simulate(settings, controller)
-        frame = estimates_frame(result, cell.estimator).with_columns(
-            pl.lit(f"{cell.run_key}/{seed}").alias("run_id"), pl.lit(seed).alias("seed")
-        )
-        frame = with_cell_descriptors(frame, cell)
-        metrics = (
-            run_metrics(frame)
-            .join(identifiability_frame(controller, settings.wheelsets), on="wheelset", how="left")
-            .join(control_metrics(result), on="wheelset", how="left")
-        )
-        settling = settling_times(frame)
-        trace = frame.gather_every(TRACE_EVERY) if keep_trace else None
+        estimates = np.stack([result.records[f"/{ws}/estimate"] for ws in settings.wheelsets])
+        identifiability = np.array([d for _, d in controller.identifiability], dtype=float)
         guard = dict(controller.guard.refusals)
         guard["accepted"] = controller.guard.accepted
         guard["not_ready"] = controller.scheduler.not_ready
-        return RunOutput(cell.run_key, seed, metrics, settling, trace, guard=guard)
+        out = _measured(cell, seed, result, estimates, identifiability, guard, keep_trace)
+        return out, result
     except Exception:  # noqa: BLE001 - a failed run is reported, the sweep goes on
-        return RunOutput(cell.run_key, seed, error=traceback.format_exc(limit=3).strip())
+        return RunOutput(cell.run_key, seed, error=traceback.format_exc(limit=3).strip()), None
 
 
-def _run_traced(task: RunTask) -> RunOutput:
-    return run_task(task, keep_trace=True)
+def _measured(cell, seed, result, estimates, identifiability, guard, keep_trace) -> RunOutput:
+    """The metrics of one run of ``cell``: ``estimates`` (wheelsets, N, 5) after each sample,
+    ``identifiability`` (re-designs, wheelsets, 2), the guard's counts."""
+    wheelsets = result.settings.wheelsets
+    frame = estimates_frame(result, cell.estimator, estimates).with_columns(
+        pl.lit(f"{cell.run_key}/{seed}").alias("run_id"), pl.lit(seed).alias("seed")
+    )
+    frame = with_cell_descriptors(frame, cell)
+    metrics = (
+        run_metrics(frame)
+        .join(identifiability_frame(identifiability, wheelsets), on="wheelset", how="left")
+        .join(control_metrics(result), on="wheelset", how="left")
+    )
+    settling = settling_times(frame)
+    trace = frame.gather_every(TRACE_EVERY) if keep_trace else None
+    return RunOutput(cell.run_key, seed, metrics, settling, trace, guard=guard)
+
+
+#: The estimates table's columns of an estimate, in the order of ``ESTIMATE_FIELDS``.
+ESTIMATE_COLUMNS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
+#: The estimates table's columns of the identifiability at the last re-design.
+IDENTIFIABILITY_SOURCE = ("condition_number", "min_information")
+#: Samples of a shared run replayed before the gains are first compared (an estimator whose
+#: gains part from the run's is found out within the first windows); each window after is
+#: twice as long.
+SHARE_WINDOW_SAMPLES = 600
+
+
+def replayed_task(cell: Cell, seed: int, result, keep_trace: bool = False) -> RunOutput | None:
+    """``cell``'s run with ``seed``, from the run ``result`` of another cell with the same
+    plant (:attr:`analysis.experiments.Cell.plant_key`), or None when it cannot be.
+
+    The estimator of ``cell`` replays ``result`` (:class:`replay.engine.Replayer`, the parts
+    the self-tuning controller runs); if the gain it implies equals the gain ``result``'s
+    controller had in force at every sample, its own closed loop would have applied the same
+    torques to the same plant with the same track and noise, so that loop *is* ``result``, and
+    its estimates are those of the replay (a replay of a self-tuning run reproduces its
+    estimates sample for sample, ``tests/test_replay.py``). The comparison is exact; the
+    replay stops at the first window where the gains part (None).
+    """
+    from estimators.lanes import DEFAULT_REDESIGN_HZ
+    from railsim.topics import GAIN_TOPIC
+    from replay.engine import Replayer, ReplaySettings, streams_of_run, window_of
+
+    if result.settings != run_settings(cell, seed):
+        return None
+    recorded = result.records.get(GAIN_TOPIC)
+    if recorded is None:
+        return None
+    settings = ReplaySettings(
+        estimators=(cell.estimator,),
+        vehicle=result.settings.vehicle,
+        redesign_hz=cell.redesign_hz or DEFAULT_REDESIGN_HZ,
+        estimator_options={cell.estimator: estimator_options(cell)},
+    )
+    streams = streams_of_run(result)
+    wheelsets = streams.wheelsets
+    replayer = Replayer(settings, wheelsets, streams.sample_rate_hz)
+    lane = replayer.lanes[0]
+    n_u, n_s = lane.guard.K.shape
+    N = len(streams.t_ns)
+    estimates = np.empty((len(wheelsets), N, 5))
+    diagnostics = np.empty((len(wheelsets), N, 2))
+    a, window = 0, SHARE_WINDOW_SAMPLES
+    while a < N:
+        b, window = min(a + window, N), 2 * window
+        table, _ = replayer.feed(window_of(streams, a, b))
+        for i, ws in enumerate(wheelsets):
+            rows = table.filter(pl.col("wheelset") == ws)
+            gains = rows.select([f"k_{c}" for c in range(n_s)]).to_numpy()
+            if not np.array_equal(gains, recorded[a:b].reshape(b - a, n_u, n_s)[:, i]):
+                return None
+            estimates[i, a:b] = rows.select(*ESTIMATE_COLUMNS).to_numpy()
+            diagnostics[i, a:b] = rows.select(*IDENTIFIABILITY_SOURCE).to_numpy()
+        a = b
+    # the identifiability at each re-design sample, as the controller keeps it
+    redesigns = np.arange(lane.every - 1, N, lane.every)
+    identifiability = np.swapaxes(diagnostics[:, redesigns], 0, 1)
+    guard = dict(lane.guard.refusals)
+    guard["accepted"] = lane.guard.accepted
+    guard["not_ready"] = lane.scheduler.not_ready
+    return _measured(cell, seed, result, estimates, identifiability, guard, keep_trace)
+
+
+@dataclass(frozen=True)
+class GroupTask:
+    """The runs of one seed of cells with one plant (:attr:`Cell.plant_key`), done by one
+    worker so that they can share simulations (:func:`run_group`); ``traced``: which keep a
+    trace for the figures."""
+
+    runs: tuple[RunTask, ...]
+    traced: tuple[bool, ...]
+
+    @property
+    def size(self) -> int:
+        return len(self.runs)
+
+
+def run_group(group: GroupTask) -> list[RunOutput]:
+    """Every run of ``group``, each simulated in its own closed loop only when no run already
+    simulated in the group is its closed loop too (:func:`replayed_task`: the estimator's
+    replay of that run implies, at every sample, the gain that run had in force). The
+    numbers are those of :func:`run_task` for each run alone; never raises."""
+    simulated: list[object] = []
+    outputs = []
+    for task, keep_trace in zip(group.runs, group.traced, strict=True):
+        out = None
+        for result in simulated:
+            try:
+                out = replayed_task(task.cell, task.seed, result, keep_trace)
+            except Exception:  # noqa: BLE001 - then it runs in its own loop (and fails there)
+                out = None
+            if out is not None:
+                break
+        if out is None:
+            out, result = _simulated(task.cell, task.seed, keep_trace)
+            if result is not None:
+                simulated.append(result)
+        outputs.append(out)
+    return outputs
+
+
+def group_tasks(experiment: Experiment) -> list[GroupTask]:
+    """:func:`unique_tasks` grouped by plant and seed (the first seed of each cell traced)."""
+    first_seed = {c.run_key: c.seeds[0] for c in experiment.cells}
+    groups: dict[tuple[str, int], list[RunTask]] = {}
+    for task in unique_tasks(experiment):
+        groups.setdefault((task.cell.plant_key, task.seed), []).append(task)
+    return [
+        GroupTask(tuple(runs), tuple(t.seed == first_seed[t.cell.run_key] for t in runs))
+        for runs in groups.values()
+    ]
 
 
 @dataclass
@@ -241,23 +374,22 @@ def run_sweep(
     """
     if workers is not None and workers < 1:
         raise ValueError(f"workers must be 1 or more, got {workers}")
-    tasks = unique_tasks(experiment)
-    first_seed = {c.run_key: c.seeds[0] for c in experiment.cells}
-    traced = [t.seed == first_seed[t.cell.run_key] for t in tasks]
+    groups = group_tasks(experiment)
+    total = sum(g.size for g in groups)
     done = [0]
 
-    def counted(n: int, total: int) -> None:
+    def counted(n: int, _total: int) -> None:
         done[0] = n
         if progress:
             progress(n, total)
 
     try:
         if scheduler is not None:
-            outputs = _run_dask(tasks, traced, scheduler, counted, wait)
+            outputs = _run_dask(groups, scheduler, counted, wait)
         else:
-            outputs = _run_local(tasks, traced, workers or os.cpu_count() or 1, counted)
+            outputs = _run_local(groups, workers or os.cpu_count() or 1, counted)
     except KeyboardInterrupt as exc:
-        exc.add_note(f"{done[0]} of {len(tasks)} runs done")
+        exc.add_note(f"{done[0]} of {total} runs done")
         raise
     by_key: dict[str, list[RunOutput]] = {}
     failures = []
@@ -301,15 +433,14 @@ def _descriptor_names(frame: pl.DataFrame) -> list[str]:
     return [c for c in DESCRIPTOR_SCHEMA if c in frame.columns and c != "estimator"]
 
 
-def _run_local(
-    tasks: Sequence[RunTask], traced: Sequence[bool], workers: int, progress
-) -> list[RunOutput]:
+def _run_local(groups: Sequence[GroupTask], workers: int, progress) -> list[RunOutput]:
     outputs: list[RunOutput] = []
+    total = sum(g.size for g in groups)
     if workers <= 1:
-        for i, (task, tr) in enumerate(zip(tasks, traced, strict=True)):
-            outputs.append(run_task(task, keep_trace=tr))
+        for group in groups:
+            outputs += run_group(group)
             if progress:
-                progress(i + 1, len(tasks))
+                progress(len(outputs), total)
         return outputs
     # spawn, not fork: polars' and OpenBLAS's thread pools do not survive a fork
     context = multiprocessing.get_context("spawn")
@@ -320,13 +451,12 @@ def _run_local(
     )
     try:
         # no interrupt while the pool starts a worker: one started but not yet known to the
-        # pool could not be stopped
+        # pool could not be stopped; the largest groups first, so that no worker is left
+        # with a long one at the end
+        order = sorted(groups, key=lambda g: -g.size)
         with _interrupts_deferred():
-            futures = [
-                pool.submit(_run_traced if tr else run_task, task)
-                for task, tr in zip(tasks, traced, strict=True)
-            ]
-        outputs = _collect(futures, tasks, as_completed, progress)
+            futures = [pool.submit(run_group, group) for group in order]
+        outputs = _collect(futures, order, as_completed, progress)
     except BaseException:
         with _signals_ignored():
             _stop_pool(pool)
@@ -407,26 +537,29 @@ def _signals_ignored() -> Iterator[None]:
             signal.signal(s, h)
 
 
-def _collect(futures, tasks, completed, progress) -> list[RunOutput]:
-    """Results as they complete; a future that raised (a dead worker) becomes a failed run."""
-    task_of = {id(f): t for f, t in zip(futures, tasks, strict=True)}
+def _collect(futures, groups, completed, progress) -> list[RunOutput]:
+    """Results as they complete; a future that raised (a dead worker) fails its runs."""
+    group_of = {id(f): g for f, g in zip(futures, groups, strict=True)}
+    total = sum(g.size for g in groups)
     outputs: list[RunOutput] = []
-    for done, fut in enumerate(completed(futures), 1):
+    for fut in completed(futures):
         try:
-            outputs.append(fut.result())
+            outputs += fut.result()
         except Exception as exc:  # noqa: BLE001 - a worker that died
-            task = task_of[id(fut)]
-            outputs.append(
-                RunOutput(
-                    task.cell.run_key, task.seed, error=f"worker died: {type(exc).__name__}: {exc}"
+            for task in group_of[id(fut)].runs:
+                outputs.append(
+                    RunOutput(
+                        task.cell.run_key,
+                        task.seed,
+                        error=f"worker died: {type(exc).__name__}: {exc}",
+                    )
                 )
-            )
         if progress:
-            progress(done, len(tasks))
+            progress(len(outputs), total)
     return outputs
 
 
-def _run_dask(tasks, traced, scheduler: str, progress, wait) -> list[RunOutput]:
+def _run_dask(groups, scheduler: str, progress, wait) -> list[RunOutput]:
     try:
         from distributed import Client
         from distributed import as_completed as dask_completed
@@ -436,12 +569,9 @@ def _run_dask(tasks, traced, scheduler: str, progress, wait) -> list[RunOutput]:
         ) from None
     with Client(scheduler) as client:
         _wait_for_a_worker(client, scheduler, wait)
-        futures = [
-            client.submit(_run_traced if tr else run_task, task, pure=False)
-            for task, tr in zip(tasks, traced, strict=True)
-        ]
+        futures = [client.submit(run_group, group, pure=False) for group in groups]
         try:
-            return _collect(futures, tasks, dask_completed, progress)
+            return _collect(futures, groups, dask_completed, progress)
         except BaseException:
             with _signals_ignored(), contextlib.suppress(Exception):
                 client.cancel(futures)

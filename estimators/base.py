@@ -13,6 +13,7 @@ only :class:`Estimator` runs everywhere, sample by sample.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
@@ -240,6 +241,21 @@ class CovarianceEstimator(Protocol):
 
     def information_covariance(self) -> np.ndarray:
         """A copy of the covariance P whose inverse is the information matrix."""
+        ...
+
+
+@runtime_checkable
+class DeferredDiagnosticsEstimator(Protocol):
+    """An estimator whose identifiability is taken as a cheap record now and decomposed later,
+    many records in one batch (:meth:`estimators.lanes.EstimatorBank.decompose`)."""
+
+    def diagnostics_record(self) -> Any:
+        """A copy of what :meth:`DiagnosableEstimator.diagnostics` needs now."""
+        ...
+
+    def diagnostics_many(self, records: Sequence[Any]) -> np.ndarray:
+        """(M, 2) ``(condition_number, min_information)`` of each record: the numbers
+        ``diagnostics()`` gave when it was taken."""
         ...
 
 

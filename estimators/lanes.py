@@ -31,6 +31,7 @@ from estimators.base import (
     BlockEstimator,
     ContactEstimate,
     CovarianceEstimator,
+    DeferredDiagnosticsEstimator,
     DiagnosableEstimator,
     Estimator,
     SampleBlockEstimator,
@@ -159,6 +160,33 @@ class StuckChannels:
         return np.where(stuck, np.nan, z)
 
 
+#: The ways an estimator takes a block (:func:`_way_of`), fastest first.
+_SAMPLES, _SNAPSHOTS, _MANY, _UPDATE = "samples", "snapshots", "many", "update"
+
+
+def _way_of(est: Estimator) -> str:
+    """The fastest block method ``est`` declares (estimators.base)."""
+    if isinstance(est, SampleBlockEstimator):
+        return _SAMPLES
+    if isinstance(est, SnapshotBlockEstimator):
+        return _SNAPSHOTS
+    if isinstance(est, BlockEstimator):
+        return _MANY
+    return _UPDATE
+
+
+#: How an estimator's identifiability is kept between re-designs (:func:`_diagnostics_kind`).
+_DEFERRED, _COVARIANCE, _NOW = "deferred", "covariance", "now"
+
+
+def _diagnostics_kind(est: Estimator) -> str:
+    if isinstance(est, DeferredDiagnosticsEstimator):
+        return _DEFERRED
+    if isinstance(est, CovarianceEstimator):
+        return _COVARIANCE
+    return _NOW
+
+
 class EstimatorBank:
     """One independent estimator per wheelset, all of the same registered variant."""
 
@@ -181,8 +209,11 @@ class EstimatorBank:
             )
             for ws in self.wheelsets
         }
-        self._sample_blocks = {
-            ws: isinstance(est, SampleBlockEstimator) for ws, est in self.estimators.items()
+        # what each estimator declares, looked up once (an isinstance on a protocol is slow)
+        self._way = {ws: _way_of(est) for ws, est in self.estimators.items()}
+        self._diagnostics_kind = {ws: _diagnostics_kind(est) for ws, est in self.estimators.items()}
+        self._diagnosable = {
+            ws: isinstance(est, DiagnosableEstimator) for ws, est in self.estimators.items()
         }
         #: samples fed since the bank was built
         self.samples = 0
@@ -196,7 +227,7 @@ class EstimatorBank:
         out = []
         for ws, sample in zip(self.wheelsets, samples, strict=True):
             est = self.estimators[ws]
-            if self._sample_blocks[ws]:
+            if self._way[ws] is _SAMPLES:
                 est.update_samples(WheelsetBlock.of_sample(sample))
                 out.append(est.estimate)
             else:
@@ -253,12 +284,13 @@ class EstimatorBank:
             est = self.estimators[ws]
             if block.size != n:
                 raise ValueError(f"the blocks differ in length: {block.size} and {n}")
-            if isinstance(est, SampleBlockEstimator):
+            way = self._way[ws]
+            if way is _SAMPLES:
                 result = est.update_samples(block, snapshot_every=snapshot_every)
                 out[i] = np.column_stack(result.estimates)
                 identifiability.append(np.asarray(result.identifiability, dtype=float))
                 continue
-            if isinstance(est, SnapshotBlockEstimator):
+            if way is _SNAPSHOTS:
                 e, snaps = est.update_block(
                     block.yaw_rate_rad_s, block.torque_N_m, snapshot_every=snapshot_every
                 )
@@ -269,18 +301,20 @@ class EstimatorBank:
             values, a = [], 0
             for b in (*(ends + 1).tolist(), n):
                 if b > a:
-                    out[i, a:b] = self._update_stretch(est, block, a, b)
+                    out[i, a:b] = self._update_stretch(est, way, block, a, b)
                 if len(values) < ends.size:
-                    values.append(self._diagnostics_of(est))
+                    values.append(self._diagnostics_of(ws))
                 a = b
             identifiability.append(np.array(values, dtype=float).reshape(-1, 2))
         self.samples += n
         return out, identifiability
 
     @staticmethod
-    def _update_stretch(est: Estimator, block: WheelsetBlock, a: int, b: int) -> np.ndarray:
+    def _update_stretch(
+        est: Estimator, way: str, block: WheelsetBlock, a: int, b: int
+    ) -> np.ndarray:
         """Samples ``a:b`` of ``block`` through ``est``; (b − a, 5) estimates."""
-        if isinstance(est, BlockEstimator):
+        if way is _MANY:
             e = est.update_many(block.yaw_rate_rad_s[a:b], block.torque_N_m[a:b])
             return np.column_stack(e)
         columns = [block.column(name)[a:b] for name in WheelsetSample._fields[:-1]]
@@ -306,20 +340,42 @@ class EstimatorBank:
 
     def diagnostics_record(self) -> tuple[Any, ...]:
         """What :meth:`diagnostics` needs, taken now and decomposed later by
-        :func:`diagnostics_of`: per wheelset a copy of P from ``information_covariance()``
-        where the estimator has one, else its ``(condition_number, min_information)``."""
+        :meth:`decompose`: per wheelset the estimator's ``diagnostics_record()`` where it
+        defers its diagnostics, a copy of P from ``information_covariance()`` where it has
+        one, else its ``(condition_number, min_information)``."""
         out: list[Any] = []
         for ws in self.wheelsets:
-            est = self.estimators[ws]
-            if isinstance(est, CovarianceEstimator):
-                out.append(est.information_covariance())
+            kind = self._diagnostics_kind[ws]
+            if kind is _DEFERRED:
+                out.append(self.estimators[ws].diagnostics_record())
+            elif kind is _COVARIANCE:
+                out.append(self.estimators[ws].information_covariance())
             else:
-                out.append(self._diagnostics_of(est))
+                out.append(self._diagnostics_of(ws))
         return tuple(out)
 
-    @staticmethod
-    def _diagnostics_of(est: Estimator) -> tuple[float, float]:
-        d = est.diagnostics() if isinstance(est, DiagnosableEstimator) else {}
+    def decompose(
+        self, records: Sequence[tuple[Any, ...]]
+    ) -> list[tuple[tuple[float, float], ...]]:
+        """:meth:`diagnostics` at each of ``records`` (:meth:`diagnostics_record`), those of
+        one wheelset decomposed in one batch (the same numbers as one at a time)."""
+        if not records:
+            return []
+        columns = []
+        for i, ws in enumerate(self.wheelsets):
+            items = [r[i] for r in records]
+            kind = self._diagnostics_kind[ws]
+            if kind is _DEFERRED:
+                values = np.asarray(self.estimators[ws].diagnostics_many(items), dtype=float)
+                items = [(float(c), float(m)) for c, m in values.reshape(-1, 2)]
+            elif kind is _COVARIANCE:
+                cond, info = information_diagnostics_many(np.stack(items))
+                items = list(zip(cond.tolist(), info.tolist(), strict=True))
+            columns.append(items)
+        return [tuple(col[j] for col in columns) for j in range(len(records))]
+
+    def _diagnostics_of(self, ws: str) -> tuple[float, float]:
+        d = self.estimators[ws].diagnostics() if self._diagnosable[ws] else {}
         return (
             float(d.get("condition_number", math.nan)),
             float(d.get("min_information", math.nan)),
@@ -328,25 +384,7 @@ class EstimatorBank:
     def diagnostics(self) -> tuple[tuple[float, float], ...]:
         """``(condition_number, min_information)`` of each wheelset's estimator, from its
         optional ``diagnostics()`` method (NaN, NaN for a variant without one)."""
-        return tuple(self._diagnostics_of(self.estimators[ws]) for ws in self.wheelsets)
-
-
-def diagnostics_of(
-    records: Sequence[tuple[Any, ...]],
-) -> list[tuple[tuple[float, float], ...]]:
-    """:meth:`EstimatorBank.diagnostics` of each :meth:`EstimatorBank.diagnostics_record`, the
-    covariances of one wheelset decomposed in one batch (the same numbers as one at a time)."""
-    if not records:
-        return []
-    n_ws = len(records[0])
-    columns = []
-    for i in range(n_ws):
-        items = [r[i] for r in records]
-        if isinstance(items[0], np.ndarray):  # one wheelset: one estimator, one kind
-            cond, info = information_diagnostics_many(np.stack(items))
-            items = list(zip(cond.tolist(), info.tolist(), strict=True))
-        columns.append(items)
-    return [tuple(col[j] for col in columns) for j in range(len(records))]
+        return tuple(self._diagnostics_of(ws) for ws in self.wheelsets)
 
 
 #: The outcomes a decision is stored as (its index): accepted, then each refusal.

@@ -26,7 +26,6 @@ from estimators.lanes import (
     GainScheduler,
     StuckChannels,
     axle_positions,
-    diagnostics_of,
     redesign_every,
     wheelset_sample,
 )
@@ -183,7 +182,7 @@ class SelfTuningLqr(GuardedLqr):
     def _decompose(self) -> None:
         """The pending covariances of the identifiability record, decomposed in one batch
         (so that the record holds two numbers per wheelset and re-design, not a P)."""
-        self._identifiability += diagnostics_of(self._identifiability_raw)
+        self._identifiability += self.bank.decompose(self._identifiability_raw)
         self._identifiability_raw = []
 
     def block_gain(self) -> tuple[np.ndarray, int] | None:

@@ -1070,6 +1070,20 @@ class StructuredEstimator:
         out["min_information"] = float(np.nanmin([yaw_min, lat_min]))
         return out
 
+    def diagnostics_record(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of both P: what :meth:`diagnostics` needs (decomposed later, in batches, by
+        :meth:`diagnostics_many`)."""
+        return self._state.yaw.P.copy(), self._state.lateral.P.copy()
+
+    def diagnostics_many(self, records) -> np.ndarray:
+        """(M, 2) ``condition_number``, ``min_information`` of :meth:`diagnostics` at each
+        :meth:`diagnostics_record` (:func:`identifiability_pair`)."""
+        if not records:
+            return np.empty((0, 2))
+        yaw = np.stack([r[0] for r in records])
+        lateral = np.stack([r[1] for r in records])
+        return identifiability_pair(yaw, lateral, self._settings.regression.uses_lateral)
+
     def get_state(self) -> dict[str, Any]:
         """A copy of the learned state: ``line_<name>`` delay lines, ``yaw_<field>`` and
         ``lateral_<field>`` (:class:`~estimators.algorithms.AlgorithmState` fields),

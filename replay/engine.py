@@ -29,10 +29,10 @@ from estimators.lanes import (
     redesign_every,
 )
 from railsim.control import GainGuard, LqrWeights, Refusal
+from railsim.models import BODY_OFFSET, WHEELSET_OFFSET
 from railsim.params import NOMINAL_CONTACT, VehicleParams
+from railsim.topics import STATE_SIGNALS, TRUTH_SIGNALS
 from replay.reader import Streams
-
-STATE_SIGNALS = ("lateral_velocity", "lateral_displacement", "yaw_rate", "yaw_angle")
 
 
 @dataclass(frozen=True)
@@ -109,6 +109,42 @@ def measured_state(streams: Streams) -> np.ndarray:
             key = f"{g}.{s}"
             cols.append(streams.signals.get(key, np.full(len(streams.t_ns), np.nan)))
     return np.column_stack(cols)
+
+
+def streams_of_run(result) -> Streams:
+    """The streams a log of the in-memory run ``result`` (a
+    :class:`railsim.simulate.RunResult`) gives: the measured states ``z``, the applied torques
+    and the true parameters, on the run's clock (t0 = 0)."""
+    signals: dict[str, np.ndarray] = {}
+    wheelsets = tuple(result.settings.wheelsets)
+    groups = [(ws, WHEELSET_OFFSET[ws]) for ws in wheelsets]
+    if result.z.shape[1] >= BODY_OFFSET + len(STATE_SIGNALS):
+        groups.append(("body", BODY_OFFSET))
+    for group, offset in groups:
+        for j, name in enumerate(STATE_SIGNALS):
+            signals[f"{group}.{name}"] = result.z[:, offset + j]
+    for i, ws in enumerate(wheelsets):
+        signals[f"{ws}.torque"] = result.u[:, i]
+        for j, name in enumerate(TRUTH_SIGNALS):
+            signals[f"{ws}.{name}"] = result.truth[:, i, j]
+    n = len(result.t_ns)
+    return Streams(
+        t_ns=np.asarray(result.t_ns, dtype=np.int64),
+        t0_ns=0,
+        sample_rate_hz=float(result.settings.sample_rate_hz),
+        wheelsets=wheelsets,
+        signals=signals,
+        total_samples=n,
+    )
+
+
+def window_of(streams: Streams, a: int, b: int) -> Streams:
+    """Samples ``a:b`` of ``streams`` (views, not copies)."""
+    return dataclasses.replace(
+        streams,
+        t_ns=streams.t_ns[a:b],
+        signals={k: v[a:b] for k, v in streams.signals.items()},
+    )
 
 
 def _without_stuck(streams: Streams, z_all: np.ndarray, stuck: StuckChannels) -> Streams:
