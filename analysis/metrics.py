@@ -21,7 +21,7 @@ References
 ----------
 Selamat, Yusof & Goodall, *Estimation of the wheel-rail contact parameters for a conical
 solid-axle railway wheelset using linear integral filter method*, Jurnal Teknologi,
-section 3.0 (Λ_j and E_m); ``paper/NOTES.md`` correction 6 (E_m divides by m).
+section 3.0 (Λ_j and E_m); ``docs/assumptions.md`` correction 6 (E_m divides by m).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The paper's published results, Tables 2–5, as one tidy table.
 
 Every number of Tables 2, 3, 4 and 5 of Selamat, Yusof & Goodall (section 3.0), as listed in
-``paper/NOTES.md`` "Results the paper reports", with the descriptors of the cell it belongs to.
+``docs/assumptions.md`` "Results the paper reports", with the descriptors of the cell it belongs to.
 Interpretations (see ``docs/metrics.md``):
 
 - **Model 1** has one wheelset; it is called ``"front"`` here, as in the simulator.

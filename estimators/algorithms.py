@@ -1,4 +1,4 @@
-"""Recursive estimators of Table 1: LSE, LAE and LAE+VFF (with NOTES.md corrections 8, 9).
+"""Recursive estimators of Table 1: LSE, LAE and LAE+VFF (corrections 8, 9 of docs/assumptions.md).
 
 Each algorithm is a pure update function ``(state, phi, y, settings) -> (new_state, output)``
 (:func:`lse_update`, :func:`lae_update`, :func:`lae_vff_update`, or :func:`update` for any
@@ -23,7 +23,7 @@ LSE (Table 1)::
 
 The covariance update is written with the outer product of ``g = Pφ`` with itself, which
 keeps P exactly symmetric; the textbook ``P − g (φᵀP)`` drifts and diverges at 300 Hz with
-forgetting < 1 (DESIGN.md).
+forgetting < 1 within seconds.
 
 LAE (Table 1, corrected)::
 
@@ -37,7 +37,7 @@ Because ``ξ_k`` is ``φ_k`` times a positive scalar, multiplying numerator and 
 ``|ε̃_k|`` gives the same update as ``g ε / (γ|ε̃| + φᵀg)`` and ``(P − g gᵀ/(γ|ε̃| + φᵀg))/γ``
 with ``g = Pφ``: symmetric, and free of the division by a small ``|ε̃|``. The paper's
 ``ξ = 0`` branch would still divide P by γ (covariance wind-up while nothing is learnt); as in
-NOTES.md correction 8 θ *and* P are kept.
+docs/assumptions.md correction 8 θ *and* P are kept.
 
 LAE+VFF: as LAE with ``μ = μ1 if |ε_k| > κ else μ2`` and ``γ_k = μ^T``.
 
@@ -246,7 +246,7 @@ class LaeSettings(_CommonSettings):
     forgetting : μ in (0, 1]; the paper uses 0.99.
     eps_min : ε_min >= 0, threshold on ``|ε̃|`` below which θ and P are kept. An absolute
         threshold in the units of the (scaled) equation error: calibrate it
-        (:func:`estimators.calibration.calibrate_eps_min`, NOTES.md correction 9).
+        (:func:`estimators.calibration.calibrate_eps_min`, docs/assumptions.md correction 9).
     """
 
     forgetting: float = 0.99

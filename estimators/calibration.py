@@ -1,4 +1,4 @@
-"""Calibration of the LAE thresholds: the paper's procedure (NOTES.md correction 9).
+"""Calibration of the LAE thresholds: the paper's procedure (docs/assumptions.md correction 9).
 
 ε_min (and κ) are absolute thresholds on the equation error, so their meaning depends on the
 scaling of the regression. The paper sets ε_min to the mean a-priori error of a run whose

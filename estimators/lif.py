@@ -11,7 +11,7 @@ normal (spline) integration of Kowalczuk & Kozłowski. Two signal classes are co
 
 * a smooth signal, interpolated between samples by a spline of order ``a`` (``a = 1``:
   piecewise linear, the trapezoidal rule) — :func:`lif_taps`, Eq. 7 with the corrected
-  normalisation (NOTES.md correction 7)::
+  normalisation (docs/assumptions.md correction 7)::
 
       J_i^n(q⁻¹) = a! T^k / (a + k)! · D_lf(q⁻¹)^k · N_(a+k)(q⁻¹) · N_b(q⁻¹) · (1 − q^(−l_f))^i
 
@@ -49,7 +49,7 @@ References
 ----------
 Z. Kowalczuk, J. Kozłowski, "Integrated squared error and integrated absolute error in
 recursive identification of continuous-time plants", UKACC Control 1998, pp. 693–698.
-Selamat, Yusof & Goodall, Jurnal Teknologi, Eq. 6–8 (``paper/``, NOTES.md correction 7).
+Selamat, Yusof & Goodall, Jurnal Teknologi, Eq. 6–8 (``paper/``, docs/assumptions.md correction 7).
 """
 
 from __future__ import annotations
@@ -148,7 +148,7 @@ def lif_taps(i: int, n: int, lf: int, T: float, a: int = 1, b: int = 1) -> np.nd
 
     Notes
     -----
-    Eq. 7 (NOTES.md correction 7), with ``k = n − i``::
+    Eq. 7 (docs/assumptions.md correction 7), with ``k = n − i``::
 
         J_i^n = a! T^k / (a + k)! · D_lf^k · N_(a+k) · N_b · (1 − q^(−l_f))^i
 

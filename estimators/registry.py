@@ -29,8 +29,8 @@ run inside the replay or the simulation. So that a broken plugin is one line nam
 
 The built-ins (the names registered by this module) are neither wrapped nor checked.
 
-Defaults of the built-ins (the paper's, with NOTES.md corrections 8 and 9)
---------------------------------------------------------------------------
+Defaults of the built-ins (the paper's, with docs/assumptions.md corrections 8 and 9)
+-------------------------------------------------------------------------------------
 fs = 300 Hz and l_f = 3 are the paper's; n = 5 is fixed by the model. Forgetting ``γ = μ^T``.
 
 * ``lse``: μ = 0.99.

@@ -2,9 +2,9 @@
 f11·λ and f22, on the recursive algorithms of Table 1.
 
 The paper's estimators fit the 8 coefficients of the ψ̇/u transfer function, in which the
-track enters like the torque (NOTES.md 4). With the lateral states measured, each equation of
-motion of the wheelset is itself a regression with *no* unmeasured input and only one or two
-physical unknowns.
+track enters like the torque (docs/assumptions.md 4). With the lateral states measured, each
+equation of motion of the wheelset is itself a regression with *no* unmeasured input and only
+one or two physical unknowns.
 
 Yaw (Eq. 1b, 2b, 2d; the same in Model 1 and Model 2)::
 
@@ -61,8 +61,9 @@ Mapping
 
 References
 ----------
-Selamat, Yusof & Goodall, Eq. 1, 2, 6, 7 and Table 1 (``paper/``, NOTES.md corrections 2, 4,
-7, 8); Kowalczuk & Kozłowski, UKACC Control 1998 (the spline integration operators).
+Selamat, Yusof & Goodall, Eq. 1, 2, 6, 7 and Table 1 (``paper/``, corrections 2, 4,
+7, 8 of docs/assumptions.md); Kowalczuk & Kozłowski, UKACC Control 1998 (the spline
+integration operators).
 """
 
 from __future__ import annotations
@@ -122,8 +123,8 @@ LATERAL_THETA = ("f22", "curving_force_rate")
 F22_SOURCES = ("lateral", "f11")
 
 #: ε_min (LAE, LAE+VFF) and κ (LAE+VFF) of each regression, in its scaled units (kN m for the
-#: yaw equation, kN at 10 Hz for the lateral one): the mean |ε| of the true θ (NOTES.md 9),
-#: measured in ``docs/structured.md`` (section "Thresholds").
+#: yaw equation, kN at 10 Hz for the lateral one): the mean |ε| of the true θ
+#: (docs/assumptions.md 9), measured in ``docs/structured.md`` (section "Thresholds").
 DEFAULT_EPS_MIN_YAW = 0.027
 DEFAULT_EPS_MIN_LATERAL = 0.024
 #: ``structured-vff-fast``: μ1 per second (γ1 = μ1^T = 0.858 at 300 Hz, a 22 ms memory), so
@@ -452,7 +453,7 @@ def a_priori_errors(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Scaled errors ``ε = ỹ − φ̃ᵀ θ̃_true`` of both regressions with θ at the true contact
     (straight track: intercepts 0), after the warm-up: the paper's calibration of ε_min and κ
-    (NOTES.md 9). ``columns`` as for :func:`regressions`; returns (ε_yaw, ε_lat)."""
+    (docs/assumptions.md 9). ``columns`` as for :func:`regressions`; returns (ε_yaw, ε_lat)."""
     y_yaw, phi_yaw, y_lat, phi_lat = regressions(columns, settings)
     theta_yaw, theta_lat = theta_from_contact(contact, settings)
     start = operators(settings).warmup

@@ -1,6 +1,6 @@
 """The LIF regression of one wheelset (Eq. 9, 10) and the mapping θ → (f11, f22, λ).
 
-Model 1 seen from the yaw rate ψ̇ and the yaw torque u (Eq. 9, NOTES.md correction 1)::
+Model 1 seen from the yaw rate ψ̇ and the yaw torque u (Eq. 9, docs/assumptions.md correction 1)::
 
     (p⁵ + a4 p⁴ + a3 p³ + a2 p² + a1 p + a0) ψ̇ = (b4 p⁴ + b3 p³ + b2 p²) u
 

@@ -8,9 +8,9 @@ each wheelset:
 
 with the paper's weights Q = diag(5, 10), R = 1e−12 (Model 1) and Q = diag(5, 10, 5, 10),
 R = diag(1e−12, 1e−12) (Model 2). The control law is u = −K x_s (Eq. 13–14) on the
-stabilisable states x_s (all but the track integrators y_t, which no input reaches; NOTES.md
-correction 10). The paper's Eq. 15 is the differential Riccati equation; with slowly varying
-estimates the algebraic solution at each re-design is used.
+stabilisable states x_s (all but the track integrators y_t, which no input reaches;
+docs/assumptions.md correction 10). The paper's Eq. 15 is the differential Riccati equation;
+with slowly varying estimates the algebraic solution at each re-design is used.
 
 Two designs are offered: ``"continuous"`` (the algebraic Riccati equation of the continuous
 plant, as in the paper) and ``"sampled"`` (the exact sampled-data equivalent of the same

@@ -1,7 +1,7 @@
 """Linear models of the wheelset (Model 1, Eq. 1) and of the two-axle vehicle (Model 2, Eq. 2).
 
 Both are built from the known :class:`~railsim.params.VehicleParams` and the contact
-parameters (f11, f22, λ) of each wheelset, with the corrections of the reading notes
+parameters (f11, f22, λ) of each wheelset, with the corrections of ``docs/assumptions.md``
 (``+2 f22 ψ`` in the lateral equations, the semi-wheelbase ``l_B`` where ``I_B`` was printed,
 the rear wheelset acting at ``−l_B``).
 
@@ -185,7 +185,7 @@ def model2(vehicle: VehicleParams, front: ContactParams, rear: ContactParams) ->
     − u_F − u_R``   (2f)
 
     The sign of ``2 f22 l_B / R`` is + at the front and − at the rear: the printed equations
-    carry + on both, which breaks the fore-aft symmetry the notes ask to check (an assumption,
+    carry + on both, which breaks the fore-aft symmetry Model 2 must have (an assumption,
     listed in ``docs/assumptions.md``).
     """
     ws, body = vehicle.wheelset, vehicle.body

@@ -44,7 +44,7 @@ class WheelsetParams:
 
     Attributes
     ----------
-    mass_kg : m, wheelset mass. Assumption (NOTES.md default, unconfirmed): 1250 kg.
+    mass_kg : m, wheelset mass. Assumption (unconfirmed, docs/assumptions.md): 1250 kg.
     yaw_inertia_kg_m2 : I, yaw moment of inertia. Assumption: 700 kg m².
     half_gauge_m : l, half the lateral distance between the contact points. Assumption: 0.7 m.
     rolling_radius_m : r0, centred rolling radius. Assumption: 0.45 m.
@@ -191,13 +191,13 @@ class TrackSettings:
 
     The track's lateral displacement has the spatial PSD ``S(n) = A / n²`` (n in cycles/m),
     so at speed v its lateral *velocity* is white with one-sided PSD ``(2π)² A v`` in
-    (m/s)²/Hz (NOTES.md correction 5, ``psd_form="standard"``). ``psd_form="printed"`` uses the
-    paper's printed Eq. 3, ``(2π)² A v² / f``, which is not dimensionally consistent with A in
-    metres and is kept only to reproduce the paper's text.
+    (m/s)²/Hz (docs/assumptions.md correction 5, ``psd_form="standard"``).
+    ``psd_form="printed"`` uses the paper's printed Eq. 3, ``(2π)² A v² / f``, which is not
+    dimensionally consistent with A in metres and is kept only to reproduce the paper's text.
 
     Attributes
     ----------
-    roughness_m : A_lat. Assumption: 1e-8 m (NOTES.md: "1e-8 m order"); about 1.2 mm rms
+    roughness_m : A_lat. Assumption: 1e-8 m (docs/assumptions.md: "1e-8 m order"); about 1.2 mm rms
         displacement over the default band at 83 m/s.
     psd_form : ``"standard"`` (default) or ``"printed"``.
     min_wavelength_m, max_wavelength_m : the band kept, 3 m to 150 m (the EN 13848-5 D1-D3
@@ -250,7 +250,7 @@ class CurveSettings:
 
     @classmethod
     def published(cls) -> CurveSettings:
-        """The 1500 m, 7° curve of the reading notes' published choice."""
+        """The published 1500 m, 7° curve (``docs/assumptions.md``, "The curve")."""
         return cls(radius_m=1500.0, cant_rad=math.radians(7.0))
 
 

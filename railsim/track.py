@@ -3,7 +3,7 @@
 The irregularity is one band-limited Gaussian realisation of the track's lateral displacement
 ``y_t``, synthesised by the spectral (FFT) method and seen by every wheelset, each delayed by
 the time it takes to reach the same point of track (the rear wheelset ``2 l_B / v`` after the
-front one, NOTES.md correction 4). The curve is a straight, a clothoid transition with a
+front one, docs/assumptions.md correction 4). The curve is a straight, a clothoid transition with a
 linear cant ramp, and a constant-radius canted curve. See ``docs/track.md``.
 """
 
@@ -104,7 +104,7 @@ def velocity_psd(settings: TrackSettings, speed_m_s: float, f_hz: np.ndarray) ->
 
     Notes
     -----
-    Standard form (NOTES.md correction 5): the spatial displacement PSD ``S(n) = A / n²``
+    Standard form (docs/assumptions.md correction 5): the spatial displacement PSD ``S(n) = A / n²``
     becomes ``S_y(f) = S(f / v) / v = A v / f²`` in time, and the velocity PSD is
     ``(2π f)² S_y(f) = (2π)² A v``: white. Printed form (the paper's Eq. 3 as printed):
     ``(2π)² A v² / f``.

@@ -48,7 +48,7 @@ def test_lse_equals_weighted_least_squares_with_prior(mu):
 
 
 def _table1_lae(theta, P, phi, y, gamma, eps_min):
-    """Table 1, LAE, transcribed literally (with the corrections of NOTES.md 8)."""
+    """Table 1, LAE, transcribed literally (with correction 8 of docs/assumptions.md)."""
     eps = y - phi @ theta
     eps_post = eps - (1 / gamma) * (phi @ P @ phi) * np.sign(eps)
     if abs(eps_post) < eps_min:

@@ -10,8 +10,8 @@ from analysis.experiments import ExperimentError, load_experiment, paper_experim
 from analysis.paper import PAPER_TABLES, paper_values
 from analysis.tables import SUMMARY_COLUMNS, side_by_side, summary_csv_frame, tables_markdown
 
-# Every number of NOTES.md "Results the paper reports", copied by hand.
-NOTES_NUMBERS = {
+# Every number of docs/assumptions.md "Results the paper reports", copied by hand.
+PRINTED_NUMBERS = {
     "Table 2": [16.97, 13.85, 13.54, 10.98, 13.63, 6.35, 48.04, 31.22, 20.24, 27.41, 19.68,
                 17.04, 15.61, 20.33, 24.61, 16.77, 28.02, 23.23, 36.37, 32.61],
     "Table 3": [14.24, 3.92, 23.39, 11.22, 10.24, 14.49, 33.119, 16.30, 85.62, 29.97, 23.10,
@@ -250,10 +250,10 @@ def test_with_cell_descriptors_types_even_null_columns() -> None:
 # ---- the paper's values -------------------------------------------------------------------
 
 
-def test_paper_values_hold_every_number_of_the_notes() -> None:
+def test_paper_values_hold_every_printed_number() -> None:
     values = paper_values()
     assert values.height == 50
-    for table, numbers in NOTES_NUMBERS.items():
+    for table, numbers in PRINTED_NUMBERS.items():
         rows = values.filter(pl.col("table") == table)
         got = sorted(
             set(rows["e_m_pct"].to_list()) | set(rows["steady_state_pct"].drop_nulls().to_list())
@@ -261,7 +261,7 @@ def test_paper_values_hold_every_number_of_the_notes() -> None:
         assert got == sorted(set(numbers)), table
     unique = values.unique(subset=[c for c in values.columns if c != "wheelset"])
     count = unique["e_m_pct"].count() + unique["steady_state_pct"].count()
-    assert count == sum(len(n) for n in NOTES_NUMBERS.values()) == 58
+    assert count == sum(len(n) for n in PRINTED_NUMBERS.values()) == 58
 
 
 def _paper(**where: object) -> dict:

@@ -72,7 +72,7 @@ def test_klingel_kinematic_frequency(lam):
     wavelength = 2 * np.pi * np.sqrt(ws.rolling_radius_m * ws.half_gauge_m / lam)
     f_klingel = v / wavelength
     assert np.max(np.abs(slow.imag)) / (2 * np.pi) == pytest.approx(f_klingel, rel=1e-3)
-    if lam == 0.2:  # the notes' worked number
+    if lam == 0.2:  # worked by hand: 2π √(0.45 · 0.7 / 0.2), 83 m/s over it
         assert wavelength == pytest.approx(7.885, abs=1e-3)
         assert f_klingel == pytest.approx(10.5, abs=0.05)
 

@@ -414,7 +414,7 @@ def test_implausible_estimates_are_not_valid_and_hold_the_last_valid_numbers(ora
 
 
 def test_default_thresholds_are_the_calibration_of_the_simulator():
-    # NOTES.md 9: ε_min = mean |ε| of the true θ on a run with known parameters (Model 1,
+    # docs/assumptions.md 9: ε_min = mean |ε| of the true θ on a run with known parameters (Model 1,
     # Variation A, oracle LQR, default noise), averaged over the four segments; the defaults
     # are the mean over seeds 0–2 (0.0269, 0.0235): one seed is within 3 %
     r = simulate(RunSettings(model=1, duration_s=120.0, seed=0), OracleLqr())
