@@ -94,7 +94,7 @@ class EkfSettings:
     sample_rate_hz : fs.
     sensor_noise : measurement noise standard deviations (R); default the simulator's.
     track_velocity_psd_m2_s : one-sided PSD of the track velocity ẏ_t, (m/s)²/Hz; default
-        ``(2π)² A v`` for A = 1e-8 m, v = 83 m/s (the simulator's track, NOTES.md 5).
+        ``(2π)² A v`` for A = 1e-8 m, v = 83 m/s (the simulator's track, docs/assumptions.md 5).
     force_walk_N : random-walk intensity of F, N/√s.
     moment_walk_N_m : random-walk intensity of M, N m/√s.
     force_rate_walk_N_s, moment_rate_walk_N_m_s : random-walk intensities of the rates Ḟ_c,
