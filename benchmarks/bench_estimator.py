@@ -1,8 +1,8 @@
 """Estimator tick: samples per second of one wheelset estimator, ours beside its peers.
 
-Ours: the compiled path of ``lae-vff`` (:mod:`estimators.fast`: LIF update, Table 1 update
-and mapping per sample), as a block (``update_many``) and sample by sample (``update``, one
-call per sample, as the self-tuning loop uses it), and the step-by-step Python reference.
+Ours: the compiled path of ``lae-vff`` (:mod:`estimators.paper_lif_kernel`: LIF update, Table 1
+update and mapping per sample), as a block (``update_many``) and sample by sample (``update``,
+one call per sample, as the self-tuning loop uses it), and the step-by-step Python reference.
 Peers: padasip's ``FilterRLS`` (plain RLS, n = 8) and a straightforward numpy per-sample RLS
 loop on the same regressors. One core (BLAS and numba threads 1); the data are the
 measured yaw rate and torque of an oracle-controlled Model 1 run.
@@ -16,7 +16,7 @@ import padasip
 import estimators
 from benchmarks import common
 from estimators.base import WheelsetSample
-from estimators.wheelset import ReferenceLifEstimator, regression
+from estimators.paper_lif import ReferenceLifEstimator, regression
 from railsim.controllers import OracleLqr
 from railsim.params import RunSettings, VehicleParams
 from railsim.simulate import simulate

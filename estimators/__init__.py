@@ -1,7 +1,7 @@
 """The paper's continuous-time estimators of the wheel-rail contact parameters.
 
 * :mod:`estimators.lif` — the linear integral filter operators (Eq. 7) and their streaming form.
-* :mod:`estimators.wheelset` — the regression of one wheelset (Eq. 9, 10), its scaling, the
+* :mod:`estimators.paper_lif` — the regression of one wheelset (Eq. 9, 10), its scaling, the
   mapping θ → (f11, f22, λ) and :class:`LifEstimator`.
 * :mod:`estimators.algorithms` — LSE, LAE and LAE+VFF (Table 1) as pure update functions.
 * :mod:`estimators.base` — the :class:`Estimator` and :class:`BlockEstimator` protocols,
@@ -24,8 +24,8 @@ from estimators.base import (
     Estimator,
     WheelsetSample,
 )
+from estimators.paper_lif import LifEstimator, LifEstimatorSettings, RegressionSettings
 from estimators.registry import available, create, register
-from estimators.wheelset import LifEstimator, LifEstimatorSettings, RegressionSettings
 
 __all__ = [
     "BlockEstimator",

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from estimators.wheelset import (
+from estimators.paper_lif import (
     RegressionSettings,
     regression,
     scale_theta,
@@ -41,7 +41,7 @@ def a_priori_errors(
     vehicle : known vehicle parameters.
     sample_rate_hz : fs.
     lf : LIF window length factor.
-    **regression_options : further :class:`~estimators.wheelset.RegressionSettings` fields
+    **regression_options : further :class:`~estimators.paper_lif.RegressionSettings` fields
         (``torque_operator``, ``yaw_rate_scale_rad_s``, …), to match the estimator.
 
     Returns

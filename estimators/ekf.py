@@ -52,8 +52,8 @@ import numpy as np
 import scipy.linalg
 
 from estimators.base import ContactEstimate, WheelsetSample
+from estimators.paper_lif import information_diagnostics
 from estimators.structured import REQUIRED_BODY_SIGNALS, REQUIRED_SIGNALS
-from estimators.wheelset import information_diagnostics
 from railsim.params import NOMINAL_CONTACT, ContactParams, SensorNoise, VehicleParams
 
 STATE_NAMES = (

@@ -63,7 +63,7 @@ from typing import Any
 
 from estimators.algorithms import LaeSettings, LaeVffSettings, LseSettings
 from estimators.base import ContactEstimate, Estimator, WheelsetSample
-from estimators.wheelset import (
+from estimators.paper_lif import (
     THETA_NAMES,
     LifEstimator,
     LifEstimatorSettings,

@@ -32,7 +32,7 @@ from estimators.base import (
     WheelsetBlock,
     WheelsetSample,
 )
-from estimators.wheelset import information_diagnostics_many
+from estimators.paper_lif import information_diagnostics_many
 from railsim.control import GainGuard, GuardOutcome, GuardSettings, LqrWeights, Refusal
 from railsim.controllers import Channel, Event, GuardedLqr, control_law
 from railsim.models import BODY_OFFSET, WHEELSET_OFFSET

@@ -96,7 +96,7 @@ from estimators.base import (
     WheelsetSample,
 )
 from estimators.lif import LifBank, lif_taps, lif_taps_zoh
-from estimators.wheelset import information_diagnostics, information_diagnostics_many
+from estimators.paper_lif import information_diagnostics, information_diagnostics_many
 from railsim.params import NOMINAL_CONTACT, ContactParams, VehicleParams
 
 AlgorithmSettings = LseSettings | LaeSettings | LaeVffSettings
@@ -908,7 +908,7 @@ class StructuredEstimator:
 
     Notes
     -----
-    Same protocol as :class:`~estimators.wheelset.LifEstimator`: samples evenly spaced at fs
+    Same protocol as :class:`~estimators.paper_lif.LifEstimator`: samples evenly spaced at fs
     (``t_s`` is not used), no history, ``get_state``/``set_state`` for checkpoints. It needs the
     signals of :attr:`required_signals` (and, on a Model 2 wheelset, the body's
     :attr:`required_body_signals`); a channel that stays non-finite for a whole LIF window is

@@ -24,6 +24,7 @@ from estimators.base import (
     WheelsetBlock,
     WheelsetSample,
 )
+from estimators.paper_lif import information_diagnostics_many
 from estimators.selftuning import (
     DEFAULT_REDESIGN_HZ,
     DEFAULT_STUCK_AFTER,
@@ -33,7 +34,6 @@ from estimators.selftuning import (
     axle_positions,
     redesign_every,
 )
-from estimators.wheelset import information_diagnostics_many
 from railsim.control import GainGuard, LqrWeights, Refusal
 from railsim.params import NOMINAL_CONTACT, VehicleParams
 from replay.reader import Streams

@@ -1,17 +1,17 @@
 """The compiled path of the paper's estimators: LIF, regression, Table 1 update and mapping in
 one loop.
 
-:func:`lif_estimator_run` does, per sample, exactly what :class:`~estimators.wheelset.LifEstimator`
+:func:`lif_estimator_run` does, per sample, exactly what :class:`~estimators.paper_lif.LifEstimator`
 spells out step by step with :func:`~estimators.lif.lif_step`,
-:func:`~estimators.wheelset.regression_from_lif`, :func:`~estimators.algorithms.update` and
-:func:`~estimators.wheelset.contact_arrays`: push ψ̇ and u into their delay lines, form the
+:func:`~estimators.paper_lif.regression_from_lif`, :func:`~estimators.algorithms.update` and
+:func:`~estimators.paper_lif.contact_arrays`: push ψ̇ and u into their delay lines, form the
 scaled (ỹ, φ̃) of Eq. 10, update θ̃ and P, and map θ to (f11, f22, f_wheel, λ). It allocates
 nothing per sample, and it is compiled with numba *without* ``fastmath`` (which would let the
 compiler reassociate the covariance update and break P's exact symmetry).
 
-The readable reference is :class:`~estimators.wheelset.ReferenceLifEstimator` (the same steps
+The readable reference is :class:`~estimators.paper_lif.ReferenceLifEstimator` (the same steps
 as separate Python functions, the Table 1 update run as plain Python):
-``tests/test_fast.py`` checks that both give the same estimates to 1e−12 relative.
+``tests/test_paper_lif_kernel.py`` checks that both give the same estimates to 1e−12 relative.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def _map(
     known_b: bool,
     out: np.ndarray,
 ) -> bool:
-    """θ̃ → (f11, f22, f_wheel, λ) into ``out[:4]`` (:func:`~estimators.wheelset.contact_arrays`);
+    """θ̃ → (f11, f22, f_wheel, λ) into ``out[:4]`` (:func:`~estimators.paper_lif.contact_arrays`);
     returns whether all four are finite and positive."""
     a4 = theta[0] * scale[0]
     a1 = theta[3] * scale[3]

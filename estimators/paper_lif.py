@@ -75,8 +75,8 @@ from estimators.algorithms import (
     initial_state,
 )
 from estimators.base import ContactEstimate, ContactEstimates, WheelsetSample
-from estimators.fast import lif_estimator_run
 from estimators.lif import LifBank
+from estimators.paper_lif_kernel import lif_estimator_run
 from railsim.models import yaw_rate_transfer_coefficients
 from railsim.params import NOMINAL_CONTACT, ContactParams, VehicleParams
 
@@ -489,7 +489,7 @@ class LifEstimator:
         return estimate._replace(valid=estimate.valid and ready)
 
     def _kernel_args(self) -> tuple:
-        """The constant arguments of :func:`estimators.fast.lif_estimator_run`."""
+        """The constant arguments of :func:`estimators.paper_lif_kernel.lif_estimator_run`."""
         args = getattr(self, "_constant_args", None)
         if args is None:
             s, reg = self._settings, self._settings.regression
@@ -519,7 +519,7 @@ class LifEstimator:
         self, yaw: np.ndarray, torque: np.ndarray, snapshot_every: int = 0
     ) -> tuple[np.ndarray, np.ndarray]:
         """N samples through the compiled kernel: (N, 5) estimates after each, and the P
-        snapshots (see :func:`~estimators.fast.lif_estimator_run`)."""
+        snapshots (see :func:`~estimators.paper_lif_kernel.lif_estimator_run`)."""
         yaw_taps, torque_taps, weight, s_y, algorithm, vehicle, c, known_b = self._kernel_args()
         out = np.empty((yaw.size, 5))
         n_snap = 0

@@ -15,8 +15,8 @@ import scipy.signal
 
 import estimators
 from estimators import algorithms as al
+from estimators import paper_lif as W
 from estimators import registry
-from estimators import wheelset as W
 from estimators.base import ContactEstimate, Estimator, WheelsetSample
 from estimators.calibration import a_priori_errors, calibrate_eps_min
 from estimators.lif import lif_taps

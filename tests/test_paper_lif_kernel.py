@@ -1,4 +1,4 @@
-"""The compiled estimator path against its step-by-step reference (estimators/fast.py)."""
+"""The compiled estimator path (estimators/paper_lif_kernel.py) against its reference."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from estimators import registry
 from estimators.base import WheelsetSample
-from estimators.wheelset import LifEstimator, ReferenceLifEstimator
+from estimators.paper_lif import LifEstimator, ReferenceLifEstimator
 from railsim.controllers import OracleLqr
 from railsim.params import RunSettings, VehicleParams
 from railsim.simulate import simulate
