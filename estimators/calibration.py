@@ -54,7 +54,7 @@ def a_priori_errors(
     )
     y, phi = regression(yaw_rate, torque, settings)
     start = warmup_samples(settings)
-    theta = scale_theta(theta_from_contact(vehicle, contact), settings)
+    theta = scale_theta(theta_from_contact(contact, vehicle), settings)
     return y[start:] - phi[start:] @ theta
 
 

@@ -154,7 +154,7 @@ class RegressionSettings:
         return self.yaw_rate_scale_rad_s * abs(2.0 * math.sin(omega_window / 2.0)) ** ORDER
 
 
-def theta_from_contact(vehicle: VehicleParams, contact: ContactParams) -> np.ndarray:
+def theta_from_contact(contact: ContactParams, vehicle: VehicleParams) -> np.ndarray:
     """Physical θ = [a4 a3 a2 a1 a0 b4 b3 b2] of Eq. 9 (correction 1)."""
     coefficients = yaw_rate_transfer_coefficients(vehicle, contact)
     return np.array([coefficients[name] for name in THETA_NAMES])
@@ -162,7 +162,7 @@ def theta_from_contact(vehicle: VehicleParams, contact: ContactParams) -> np.nda
 
 def theta_scale(settings: RegressionSettings) -> np.ndarray:
     """Column scales c (8,): ``θ̃ = θ / c`` (see the module docstring)."""
-    c = np.abs(theta_from_contact(settings.vehicle, settings.reference_contact))
+    c = np.abs(theta_from_contact(settings.reference_contact, settings.vehicle))
     a0, a1 = THETA_NAMES.index("a0"), THETA_NAMES.index("a1")
     c[a0] = c[a1] * 2.0 * math.pi * settings.reference_frequency_hz
     return c
@@ -464,7 +464,7 @@ class LifEstimator:
         """Back to the initial guess, empty delay lines and zero counters."""
         s = self._settings
         theta0 = scale_theta(
-            theta_from_contact(s.regression.vehicle, s.initial_contact), s.regression
+            theta_from_contact(s.initial_contact, s.regression.vehicle), s.regression
         )
         self._set_algorithm(initial_state(theta0, s.initial_covariance))
         self._yaw_line = self._yaw_bank.initial_state()

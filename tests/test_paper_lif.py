@@ -78,7 +78,7 @@ def test_mapping_round_trip_with_the_closed_form_coefficients():
             f22_N=rng.uniform(5e6, 10e6),
             conicity=rng.uniform(0.05, 0.5),
         )
-        estimate = W.contact_from_theta(W.theta_from_contact(VEHICLE, contact), VEHICLE)
+        estimate = W.contact_from_theta(W.theta_from_contact(contact, VEHICLE), VEHICLE)
         assert estimate.valid
         assert estimate.f11_hat_N == pytest.approx(contact.f11_N, rel=1e-12)
         assert estimate.f22_hat_N == pytest.approx(contact.f22_N, rel=1e-12)
@@ -92,14 +92,14 @@ def test_theta_matches_ss2tf_of_model1():
     num, den = scipy.signal.ss2tf(model.A, model.B_u, np.eye(5)[[2]], np.zeros((1, 1)))
     num, den = np.trim_zeros(np.ravel(num), "f"), np.ravel(den)
     num, den = np.pad(num, (5 - len(num), 0)) / den[0], den / den[0]
-    theta = W.theta_from_contact(VEHICLE, TRUE)
+    theta = W.theta_from_contact(TRUE, VEHICLE)
     np.testing.assert_allclose(den[1:], theta[:5], rtol=1e-8, atol=1e-6 * theta[3])
     np.testing.assert_allclose(num[:3], theta[5:], rtol=1e-8)
     np.testing.assert_allclose(num[3:], 0.0, atol=1e-5 * theta[7])
 
 
 def test_mapping_is_blind_to_a_common_scale_error_of_the_b_coefficients():
-    theta = W.theta_from_contact(VEHICLE, TRUE)
+    theta = W.theta_from_contact(TRUE, VEHICLE)
     scaled = theta.copy()
     scaled[5:] *= 1.3  # e.g. a torque gain error
     a, b = W.contact_from_theta(theta, VEHICLE), W.contact_from_theta(scaled, VEHICLE)
@@ -107,7 +107,7 @@ def test_mapping_is_blind_to_a_common_scale_error_of_the_b_coefficients():
 
 
 def test_known_inertia_normalisation_round_trips_but_takes_a_gain_error():
-    theta = W.theta_from_contact(VEHICLE, TRUE)
+    theta = W.theta_from_contact(TRUE, VEHICLE)
     known = W.contact_from_theta(theta, VEHICLE, b_normalisation="known")
     assert known.f22_hat_N == pytest.approx(TRUE.f22_N, rel=1e-12)
     assert known.conicity_hat == pytest.approx(TRUE.conicity, rel=1e-12)
@@ -120,7 +120,7 @@ def test_known_inertia_normalisation_round_trips_but_takes_a_gain_error():
 
 
 def test_mapping_flags_unphysical_theta():
-    theta = W.theta_from_contact(VEHICLE, TRUE)
+    theta = W.theta_from_contact(TRUE, VEHICLE)
     theta[0] = 0.0  # a4 = 0 makes f11 negative
     assert not W.contact_from_theta(theta, VEHICLE).valid
     assert not W.contact_from_theta(np.full(8, np.nan), VEHICLE).valid
@@ -131,9 +131,9 @@ def test_mapping_flags_unphysical_theta():
 
 def test_scaling_makes_the_reference_theta_ones():
     settings = W.RegressionSettings(vehicle=VEHICLE)
-    scaled = W.scale_theta(W.theta_from_contact(VEHICLE, params.NOMINAL_CONTACT), settings)
+    scaled = W.scale_theta(W.theta_from_contact(params.NOMINAL_CONTACT, VEHICLE), settings)
     np.testing.assert_allclose(scaled, [1, 1, 1, 1, 0, 1, 1, 1], rtol=1e-14)
-    theta = W.theta_from_contact(VEHICLE, TRUE)
+    theta = W.theta_from_contact(TRUE, VEHICLE)
     np.testing.assert_allclose(W.unscale_theta(W.scale_theta(theta, settings), settings), theta)
     # |ỹ| = 1 for a 10 Hz yaw rate of amplitude ψ̇_ref, at any fs and l_f
     for fs, lf in ((300, 3), (100, 1), (500, 6)):
@@ -192,7 +192,7 @@ def test_lse_recovers_theta_within_the_operator_error_and_improves_with_fs(runs)
         start = W.warmup_samples(settings)
         y, phi = y[start:], phi[start:]
         lse = al.LseSettings(forgetting=1.0, forgetting_per="sample")
-        theta0 = W.scale_theta(W.theta_from_contact(VEHICLE, params.NOMINAL_CONTACT), settings)
+        theta0 = W.scale_theta(W.theta_from_contact(params.NOMINAL_CONTACT, VEHICLE), settings)
         state, _ = al.run(al.initial_state(theta0, 1e6), phi, y, lse)
         batch = np.linalg.lstsq(phi, y, rcond=None)[0]
         for out, theta in ((errors, state.theta), (ls_errors, batch)):
@@ -464,7 +464,7 @@ def test_calibrated_eps_min_matches_the_closed_form_for_white_noise(runs):
     sigma = 2e-3
     noisy = yaw_rate + sigma * np.random.default_rng(9).standard_normal(yaw_rate.size)
     settings = W.RegressionSettings(vehicle=VEHICLE)
-    theta = W.theta_from_contact(VEHICLE, TRUE)
+    theta = W.theta_from_contact(TRUE, VEHICLE)
     T = settings.sample_period_s
     h = lif_taps(5, 5, 3, T) + sum(
         theta[col] * lif_taps(i, 5, 3, T) for col, i in enumerate((4, 3, 2, 1, 0))
