@@ -67,6 +67,7 @@ import numba
 import numpy as np
 
 from railsim import jit
+from railsim.validate import require_positive
 
 jit.numba_imported()
 
@@ -159,14 +160,6 @@ def _non_negative(obj: object, name: str) -> None:
         )
 
 
-def _positive(obj: object, name: str) -> None:
-    value = getattr(obj, name)
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
-        raise ValueError(
-            f"{type(obj).__name__}.{name} must be a positive finite number, got {value!r}"
-        )
-
-
 @dataclass(frozen=True, kw_only=True)
 class _CommonSettings:
     """Settings shared by the three algorithms.
@@ -197,9 +190,9 @@ class _CommonSettings:
                     "got None"
                 )
         else:
-            _positive(self, "sample_period_s")
-        _positive(self, "covariance_trace_max")
-        _positive(self, "covariance_reset")
+            require_positive(self, "sample_period_s")
+        require_positive(self, "covariance_trace_max")
+        require_positive(self, "covariance_reset")
 
     def gamma_of(self, mu: float) -> float:
         """Per-sample forgetting factor of μ: ``μ^T`` or ``μ``."""

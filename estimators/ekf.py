@@ -55,6 +55,7 @@ from estimators.base import ContactEstimate, WheelsetSample
 from estimators.paper_lif import information_diagnostics
 from estimators.structured import REQUIRED_BODY_SIGNALS, REQUIRED_SIGNALS
 from railsim.params import NOMINAL_CONTACT, ContactParams, SensorNoise, VehicleParams
+from railsim.validate import require_positive
 
 STATE_NAMES = (
     "lateral_velocity",
@@ -77,11 +78,6 @@ N = N_DYN + N_PAR
 STATE_SCALE = np.array([1e-2, 1e-3, 1e-2, 1e-3, 1e3, 1e3, 1e3, 1e3, 1.0, 1.0, 1.0])
 #: A channel non-finite for this many consecutive samples is reported missing.
 MISSING_AFTER_SAMPLES = 30
-
-
-def _positive(name: str, value: object) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise ValueError(f"EkfSettings.{name} must be a positive finite number, got {value!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -152,7 +148,7 @@ class EkfSettings:
             "acceleration_noise",
             "initial_parameter_std",
         ):
-            _positive(name, getattr(self, name))
+            require_positive(self, name)
         if not isinstance(self.sensor_noise, SensorNoise):
             raise ValueError(
                 f"EkfSettings.sensor_noise must be SensorNoise, got {self.sensor_noise!r}"

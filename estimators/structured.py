@@ -98,6 +98,7 @@ from estimators.base import (
 from estimators.lif import LifBank, lif_taps, lif_taps_zoh
 from estimators.paper_lif import information_diagnostics, information_diagnostics_many
 from railsim.params import NOMINAL_CONTACT, ContactParams, VehicleParams
+from railsim.validate import require_positive
 
 AlgorithmSettings = LseSettings | LaeSettings | LaeVffSettings
 
@@ -143,11 +144,6 @@ FAST_THRESHOLDS = {
     "kappa_yaw": 0.054,
     "kappa_lateral": 0.048,
 }
-
-
-def _positive(cls: str, name: str, value: object) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{cls}.{name} must be a positive finite number, got {value!r}")
 
 
 def _integer(cls: str, name: str, value: object, minimum: int) -> None:
@@ -199,7 +195,7 @@ class StructuredRegressionSettings:
             "force_scale_N",
             "reference_frequency_hz",
         ):
-            _positive(name, attr, getattr(self, attr))
+            require_positive(self, attr)
         _integer(name, "lf", self.lf, 1)
         _integer(name, "spline_order", self.spline_order, 0)
         _integer(name, "yaw_order", self.yaw_order, 1)
@@ -574,10 +570,10 @@ class StructuredEstimatorSettings:
             raise ValueError(
                 f"{name}.initial_contact must be ContactParams, got {self.initial_contact!r}"
             )
-        _positive(name, "initial_covariance", self.initial_covariance)
+        require_positive(self, "initial_covariance")
         _integer(name, "min_updates", self.min_updates, 0)
         _integer(name, "change_reset_samples", self.change_reset_samples, 0)
-        _positive(name, "change_reset_factor", self.change_reset_factor)
+        require_positive(self, "change_reset_factor")
         if not (isinstance(self.noise_floor_time_s, int | float) and self.noise_floor_time_s >= 0):
             raise ValueError(
                 f"{name}.noise_floor_time_s must be >= 0, got {self.noise_floor_time_s!r}"

@@ -15,6 +15,8 @@ import sys
 import warnings
 from collections.abc import Callable, Sequence
 
+from railsim.validate import is_positive
+
 
 class UsageError(Exception):
     """A bad value given by the user: exit status 2."""
@@ -73,7 +75,7 @@ def _number(text: str) -> float:
 def _positive(text: str) -> float:
     """``type=`` of an option that takes a positive finite number."""
     value = _number(text)
-    if not (math.isfinite(value) and value > 0):
+    if not is_positive(value):
         raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
     return value
 

@@ -12,21 +12,13 @@ import os
 from dataclasses import dataclass, field, fields
 
 from railsim.faults import Fault, check_faults
+from railsim.validate import require_positive
 
 #: Operating speed stated in the paper (about 300 km/h).
 PAPER_SPEED_M_S = 83.0
 #: Ranges of the true parameters stated in the paper's text.
 F_WHEEL_RANGE_N = (5.0e6, 10.0e6)
 CONICITY_RANGE = (0.05, 0.5)
-
-
-def _positive(obj: object, *names: str) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-            raise ValueError(
-                f"{type(obj).__name__}.{name} must be a positive finite number, got {value!r}"
-            )
 
 
 def _non_negative(obj: object, *names: str) -> None:
@@ -56,7 +48,7 @@ class WheelsetParams:
     rolling_radius_m: float = 0.45
 
     def __post_init__(self) -> None:
-        _positive(self, "mass_kg", "yaw_inertia_kg_m2", "half_gauge_m", "rolling_radius_m")
+        require_positive(self, "mass_kg", "yaw_inertia_kg_m2", "half_gauge_m", "rolling_radius_m")
 
 
 @dataclass(frozen=True)
@@ -74,7 +66,7 @@ class SuspensionParams:
     lateral_damping_N_s_m: float = 1.0e4
 
     def __post_init__(self) -> None:
-        _positive(self, "lateral_stiffness_N_m")
+        require_positive(self, "lateral_stiffness_N_m")
         _non_negative(self, "lateral_damping_N_s_m")
 
 
@@ -95,7 +87,7 @@ class BodyParams:
     semi_wheelbase_m: float = 4.5
 
     def __post_init__(self) -> None:
-        _positive(self, "mass_kg", "yaw_inertia_kg_m2", "semi_wheelbase_m")
+        require_positive(self, "mass_kg", "yaw_inertia_kg_m2", "semi_wheelbase_m")
 
 
 @dataclass(frozen=True)
@@ -118,7 +110,7 @@ class VehicleParams:
     gravity_m_s2: float = 9.8
 
     def __post_init__(self) -> None:
-        _positive(self, "speed_m_s", "gravity_m_s2")
+        require_positive(self, "speed_m_s", "gravity_m_s2")
 
     @property
     def rear_delay_s(self) -> float:
@@ -142,7 +134,7 @@ class ContactParams:
     conicity: float
 
     def __post_init__(self) -> None:
-        _positive(self, "f11_N", "f22_N", "conicity")
+        require_positive(self, "f11_N", "f22_N", "conicity")
 
     @classmethod
     def wheel(cls, f_wheel_N: float, conicity: float) -> ContactParams:
@@ -211,7 +203,7 @@ class TrackSettings:
 
     def __post_init__(self) -> None:
         _non_negative(self, "roughness_m")
-        _positive(self, "min_wavelength_m", "max_wavelength_m")
+        require_positive(self, "min_wavelength_m", "max_wavelength_m")
         if self.psd_form not in ("standard", "printed"):
             raise ValueError(
                 f"TrackSettings.psd_form must be 'standard' or 'printed', got {self.psd_form!r}"
@@ -245,7 +237,7 @@ class CurveSettings:
     transition_m: float = 600.0
 
     def __post_init__(self) -> None:
-        _positive(self, "radius_m")
+        require_positive(self, "radius_m")
         _non_negative(self, "cant_rad", "straight_m", "transition_m")
 
     @classmethod
@@ -370,7 +362,7 @@ class RunSettings:
             raise ValueError(
                 "RunSettings.track='curved' needs model=2: Model 1 is a wheelset tied to ground"
             )
-        _positive(
+        require_positive(
             self,
             "duration_s",
             "sample_rate_hz",
