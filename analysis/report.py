@@ -168,7 +168,3 @@ def write_tables(
         + (f"\n{control}\n" if control else "")
     )
     return [out / "summary.csv", out / "tables.md"]
-
-
-def summary_table(sweep: SweepResult) -> pl.DataFrame:
-    return cell_metrics(sweep.run_metrics)

@@ -1,10 +1,11 @@
 """Recursive estimators of Table 1: LSE, LAE and LAE+VFF (corrections 8, 9 of docs/assumptions.md).
 
 Each algorithm is a pure update function ``(state, phi, y, settings) -> (new_state, output)``
-(:func:`lse_update`, :func:`lae_update`, :func:`lae_vff_update`, or :func:`update` for any
-of them), and :func:`run` is its batch form over a block of samples (same kernel, same
-numbers). The state is an :class:`AlgorithmState` (θ, P and event counters); the settings are
-frozen dataclasses (:class:`LseSettings`, :class:`LaeSettings`, :class:`LaeVffSettings`).
+(:func:`update` for any of them, or :func:`lae_update`, :func:`lae_vff_update`, which also
+check the settings type), and :func:`run` is its batch form over a block of samples (same
+kernel, same numbers). The state is an :class:`AlgorithmState` (θ, P and event counters); the
+settings are frozen dataclasses (:class:`LseSettings`, :class:`LaeSettings`,
+:class:`LaeVffSettings`).
 
 Forgetting
 ----------
@@ -625,15 +626,6 @@ def update_scaled(
         p_reset,
     )
     return _pack(theta, P, counters), StepOutput(float(eps), float(gamma), int(event))
-
-
-def lse_update(
-    state: AlgorithmState, phi: np.ndarray, y: float, settings: LseSettings
-) -> tuple[AlgorithmState, StepOutput]:
-    """Table 1, LSE: one sample. See :func:`update`."""
-    if not isinstance(settings, LseSettings):
-        raise TypeError(f"lse_update needs LseSettings, got {type(settings).__name__}")
-    return update(state, phi, y, settings)
 
 
 def lae_update(

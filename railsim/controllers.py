@@ -17,8 +17,10 @@ reading used at the previous sample and the applied torque), and count the repla
 channel-samples in ``predicted``. Estimators are never given the predictions.
 ``railsim`` itself ships two: ``oracle`` (LQR from the true parameters, re-designed whenever
 they change) and ``nominal`` (LQR from fixed nominal parameters). The self-tuning controller
-comes from the ``estimators`` package through :func:`register_controller`; ``railsim`` never
-imports it.
+comes from the ``estimators`` package through the ``railsim.controllers`` entry-point group
+(``self-tuning = "estimators.selftuning:SelfTuningLqr"`` in ``pyproject.toml``), loaded by
+:func:`make_controller` and :func:`controller_names` only when asked for; no module of
+``railsim`` imports ``estimators``.
 """
 
 from __future__ import annotations
@@ -288,11 +290,6 @@ class NominalLqr(GuardedLqr):
 
 ControllerFactory = Callable[..., Controller]
 _CONTROLLERS: dict[str, ControllerFactory] = {"oracle": OracleLqr, "nominal": NominalLqr}
-
-
-def register_controller(name: str, factory: ControllerFactory) -> None:
-    """Make a controller available by name (the estimators package registers ``self-tuning``)."""
-    _CONTROLLERS[name] = factory
 
 
 def controller_names() -> tuple[str, ...]:

@@ -164,10 +164,6 @@ class Streams:
     def has_truth(self) -> bool:
         return all(self.has(f"{ws}.{s}") for ws in self.wheelsets for s in TRUTH_SIGNALS)
 
-    @property
-    def has_body(self) -> bool:
-        return all(self.has(f"body.{s}") for s in BODY_SIGNALS)
-
 
 def split_map_entry(entry: str, what: str) -> tuple[str, str]:
     """``"yaw_rate=X"`` → ``("front.yaw_rate", "X")``, the key checked against the signals.
