@@ -2,7 +2,9 @@
 
 import dataclasses
 import itertools
+import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -13,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
-import rerun as rr
 from polars.testing import assert_frame_equal
 from rerun.chunk import RrdReader
 
@@ -229,13 +230,32 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_streams_to_a_grpc_server(tmp_path):
-    server = rr.RecordingStream("railsim_test_server")
-    url = server.serve_grpc(grpc_port=_free_port())
+    """A ``rerun --save`` server (a viewer's gRPC endpoint that writes what it receives) gets
+    every row that a file recording of the same sources holds."""
+    port = _free_port()
+    received = tmp_path / "received.rrd"
+    server = subprocess.Popen(
+        [str(RERUN_CLI), "--save", str(received), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # the CLI wrapper starts the viewer binary as a child
+    )
     try:
-        write_recording(_sources(), connect=url, strict=True)
+        for _ in range(200):
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.1).close()
+                break
+            except OSError:
+                time.sleep(0.05)
+        write_recording(_sources(), connect=f"rerun+http://127.0.0.1:{port}/proxy", strict=True)
     finally:
-        server.disconnect()
+        os.killpg(server.pid, signal.SIGINT)  # the server writes out what it holds and exits
+        server.wait(timeout=30)
+    rows, static = _rows(received)
+    assert rows == _rows(_write(tmp_path, _sources()))[0]
+    assert "/run/metadata" in static
 
 
 def test_unreachable_viewer_fails_fast_before_writing(tmp_path):

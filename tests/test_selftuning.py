@@ -23,9 +23,22 @@ def test_unknown_estimator_is_refused_by_name():
 
 @pytest.mark.parametrize("model", [1, 2])
 @pytest.mark.parametrize("variation", ["A", "B"])
-def test_self_tuning_closed_loop_stays_stable(model, variation):
+# lae-vff identifies nothing in this loop (the initial gain stays); structured-vff-fast
+# re-designs at every re-design sample
+@pytest.mark.parametrize("estimator", ["lae-vff", "structured-vff-fast"])
+def test_self_tuning_closed_loop_stays_stable(model, variation, estimator, monkeypatch):
+    accepted = []  # the gain of every design the guard accepted, in order
+    propose = GainGuard.propose
+
+    def propose_and_keep(guard, values):
+        outcome = propose(guard, values)
+        if outcome.accepted:
+            accepted.append(guard.K.ravel().copy())
+        return outcome
+
+    monkeypatch.setattr(GainGuard, "propose", propose_and_keep)
     s = RunSettings(model=model, variation=variation, duration_s=30.0, seed=2)
-    c = make_controller("self-tuning", estimator="lae-vff")
+    c = make_controller("self-tuning", estimator=estimator)
     r = simulate(s, c)
     for ws in s.wheelsets:
         st = r.state(ws)
@@ -35,8 +48,11 @@ def test_self_tuning_closed_loop_stays_stable(model, variation):
         assert est.shape == (s.n_samples, 5)
     # every gain that was used passed the guard: it is one of the accepted designs
     gains = r.records["/controller/gain"]
-    assert np.isfinite(gains).all()
-    assert c.guard.accepted >= 1
+    assert gains.shape == (s.n_samples, c.guard.K.size)
+    assert len(accepted) == c.guard.accepted >= 1
+    designs = np.array(accepted)
+    for used in np.unique(gains, axis=0):
+        assert (designs == used).all(axis=1).any(), used
 
 
 def test_a_non_physical_estimate_never_reaches_the_actuator():
