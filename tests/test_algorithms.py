@@ -29,6 +29,7 @@ def test_forgetting_is_per_second_by_default():
     assert T / (1 - vff.gamma_of(vff.forgetting_fast)) == pytest.approx(4.48, abs=0.01)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mu", [1.0, 0.9])
 def test_lse_equals_weighted_least_squares_with_prior(mu):
     """θ_N = argmin γ^N |θ − θ0|²_{P0⁻¹} + Σ γ^(N−k) (y_k − φ_kᵀθ)², in closed form."""

@@ -1,5 +1,7 @@
 """The benchmarks run in smoke mode (tiny sizes) so they cannot rot; no timing is asserted."""
 
+import pytest
+
 from benchmarks import bench_end_to_end, bench_estimator, bench_lqr, bench_simulate
 
 
@@ -26,6 +28,7 @@ def test_lqr_benchmark_smoke():
     assert all(v > 0 for v in headline.values())
 
 
+@pytest.mark.slow
 def test_end_to_end_benchmark_smoke():
     text, headline = bench_end_to_end.main(smoke=True)
     assert "replay 10 s, parquet + rrd" in text and "sweep of 2 runs" in text

@@ -213,6 +213,7 @@ def test_sigint_stops_a_sweep_its_workers_and_writes_nothing(tmp_path, long_toml
         print(f"\nsweep: SIGINT to exit {result.seconds:.2f} s, {done} of 40 runs done")
 
 
+@pytest.mark.slow
 def test_sigterm_stops_a_sweep_and_leaves_the_old_report_as_it_was(tmp_path, long_toml, capsys):
     out = tmp_path / "report"
     out.mkdir()
@@ -230,6 +231,7 @@ def test_sigterm_stops_a_sweep_and_leaves_the_old_report_as_it_was(tmp_path, lon
         print(f"\nsweep: SIGTERM to exit {result.seconds:.2f} s: {result.stderr.strip()}")
 
 
+@pytest.mark.slow
 def test_sigint_stops_the_paper_report_and_leaves_the_old_one(tmp_path, capsys):
     out = tmp_path / "paper"
     out.mkdir()
@@ -246,6 +248,7 @@ def test_sigint_stops_the_paper_report_and_leaves_the_old_one(tmp_path, capsys):
         print(f"\nreport: SIGINT to exit {result.seconds:.2f} s: {result.stderr.strip()}")
 
 
+@pytest.mark.slow
 def test_ctrl_c_to_the_process_group_is_decided_by_the_parent(tmp_path, long_toml, capsys):
     out = tmp_path / "report"
     args = ["sweep", str(long_toml), "--workers", "2", "--out", str(out), "--quiet"]

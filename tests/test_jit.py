@@ -34,6 +34,7 @@ def _simulate(out: Path, cache: Path, *extra: str) -> str:
     return done.stderr
 
 
+@pytest.mark.slow
 def test_compile_notice_once_on_a_cold_cache_and_the_same_bytes_from_the_cache(tmp_path):
     assert DURATION_S * 300 > PYTHON_LOOP_MAX_SAMPLES  # the run compiles its loop
     cache = tmp_path / "numba-cache"
@@ -47,6 +48,7 @@ def test_compile_notice_once_on_a_cold_cache_and_the_same_bytes_from_the_cache(t
     assert (tmp_path / "cold.mcap").read_bytes() == (tmp_path / "warm.mcap").read_bytes()
 
 
+@pytest.mark.slow
 def test_quiet_drops_the_compile_notice(tmp_path):
     cache = tmp_path / "numba-cache"
     cache.mkdir()

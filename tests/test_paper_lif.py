@@ -478,15 +478,11 @@ def test_calibrated_eps_min_matches_the_closed_form_for_white_noise(runs):
         calibrate_eps_min(yaw_rate[:10], torque[:10], TRUE, VEHICLE, 300.0)
 
 
-def test_default_eps_min_is_the_calibration_of_the_simulator():
+def test_default_eps_min_is_the_calibration_of_the_simulator(calibration_run):
     """Re-derives DEFAULT_EPS_MIN as documented in estimators/registry.py (one seed)."""
     from railsim import scenarios
-    from railsim.controllers import OracleLqr
-    from railsim.simulate import simulate
 
-    run = simulate(
-        params.RunSettings(model=1, variation="A", duration_s=120.0, seed=0), OracleLqr()
-    )
+    run = calibration_run
     z, u, fs = run.measured("front"), run.u[:, 0], run.settings.sample_rate_hz
     means = []
     for start_s, end_s in scenarios.segments("A", 120.0):

@@ -144,6 +144,7 @@ def reference(killed) -> dict:
     return read_log(killed["full"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size", KILL_AFTER_BYTES)
 def test_info_on_a_killed_run_reports_the_truncation(killed, size):
     path = killed["runs"][size]
@@ -166,6 +167,7 @@ def test_info_on_a_killed_run_reports_the_truncation(killed, size):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size", KILL_AFTER_BYTES)
 def test_recover_a_killed_run_keeps_every_sample_of_its_complete_chunks(
     killed, reference, size, tmp_path, capsys
@@ -204,6 +206,7 @@ def test_recover_a_killed_run_keeps_every_sample_of_its_complete_chunks(
     assert log_info(fixed)["truncated"] is False
 
 
+@pytest.mark.slow
 def test_recover_refuses_an_existing_output_unless_forced(killed, tmp_path, capsys):
     path = killed["runs"][KILL_AFTER_BYTES[0]]
     fixed = tmp_path / "fixed.mcap"
@@ -218,6 +221,7 @@ def test_recover_refuses_an_existing_output_unless_forced(killed, tmp_path, caps
     assert "is the input" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_replay_reads_a_killed_run_directly(killed, tmp_path, capsys):
     path = killed["runs"][KILL_AFTER_BYTES[1]]
     out = tmp_path / "est.parquet"

@@ -19,16 +19,6 @@ from replay.reader import ReplayInputError, parse_map, read_streams
 from replay.run import Outputs, replay_log
 
 
-@pytest.fixture(scope="module")
-def self_tuning_log(tmp_path_factory):
-    path = tmp_path_factory.mktemp("replay") / "st.mcap"
-    s = RunSettings(model=2, duration_s=4.0, seed=11)
-    result = record_run(
-        s, make_controller("self-tuning", estimator="lae-vff"), path, controller_name="self-tuning"
-    )
-    return path, result
-
-
 def test_replay_reproduces_the_recorded_self_tuning_estimates(self_tuning_log):
     path, result = self_tuning_log
     out = replay_log(path, estimators=["lae-vff"])

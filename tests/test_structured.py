@@ -289,6 +289,7 @@ def _ekf_final(stream, **overrides):
     return est
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size", [0.5, 5.0, 500.0, 1e300])
 def test_the_ekf_gate_keeps_yaw_rate_spikes_out(oracle_runs, size):
     """±size rad/s on every 60th ψ̇ reading (5/s, the plant does not see them): the gated EKF
@@ -313,6 +314,7 @@ def test_the_ekf_gate_keeps_yaw_rate_spikes_out(oracle_runs, size):
         assert abs(ungated.estimate.f11_hat_N / ref.estimate.f11_hat_N - 1) > 0.05
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("noise", [10.0, 100.0])
 def test_the_ekf_gate_widens_with_a_noisier_sensor_than_it_assumes(oracle_runs, noise):
     """Sensors 10× and 100× noisier than the EKF's R: the gate follows the innovations'
@@ -413,11 +415,11 @@ def test_implausible_estimates_are_not_valid_and_hold_the_last_valid_numbers(ora
     assert finals[True] >= 0.2 and abs(finals[False] - 0.05) < 0.005
 
 
-def test_default_thresholds_are_the_calibration_of_the_simulator():
+def test_default_thresholds_are_the_calibration_of_the_simulator(calibration_run):
     # docs/assumptions.md 9: ε_min = mean |ε| of the true θ on a run with known parameters (Model 1,
     # Variation A, oracle LQR, default noise), averaged over the four segments; the defaults
     # are the mean over seeds 0–2 (0.0269, 0.0235): one seed is within 3 %
-    r = simulate(RunSettings(model=1, duration_s=120.0, seed=0), OracleLqr())
+    r = calibration_run
     settings = S.StructuredRegressionSettings(vehicle=VEHICLE)
     data, n = columns(r), len(r.t_s)
     means = []

@@ -171,18 +171,13 @@ def test_an_empty_block_changes_nothing(blocks):
         np.testing.assert_array_equal(after[key], value)
 
 
-def test_replay_through_the_kernel_equals_the_replay_sample_by_sample(tmp_path, monkeypatch):
+def test_replay_through_the_kernel_equals_the_replay_sample_by_sample(self_tuning_log, monkeypatch):
     """The replay's block path (the kernel, P snapshots at the re-designs) against its
     per-sample path (the reference, the scheduler at every sample), on a Model 2 log."""
     from estimators import structured as S
-    from railsim.controllers import make_controller
-    from railsim.run import record_run
     from replay.run import replay_log
 
-    path = tmp_path / "st.mcap"
-    controller = make_controller("self-tuning", estimator="lae-vff")
-    settings = RunSettings(model=2, duration_s=4.0, seed=11)
-    record_run(settings, controller, path, controller_name="self-tuning")
+    path, _ = self_tuning_log
     names = ["structured-vff-fast", "structured-vff-adaptive"]
     blockwise = replay_log(path, estimators=names)
     monkeypatch.delattr(S.StructuredEstimator, "update_samples")

@@ -43,6 +43,7 @@ def test_local_pool_and_serial_give_identical_results():
     assert_frame_equal(serial.run_metrics, pooled.run_metrics)
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_gives_the_same_results():
     distributed = pytest.importorskip("distributed")
     exp = loads_experiment(SMALL, "small.toml")
@@ -70,6 +71,7 @@ def test_cells_sharing_runs_run_once():
     assert len(tasks) < sum(c.runs for c in exp.cells)
 
 
+@pytest.mark.slow
 def test_report_writes_every_cell_of_tables_2_to_5_beside_the_paper(tmp_path):
     exp = with_runs(paper_experiment(), 1, duration_s=2.0)
     outcome = write_report(exp, tmp_path, workers=2)
