@@ -467,9 +467,9 @@ def cell_metrics(
     -------
     pl.DataFrame
         One row per ``keys..., wheelset, estimator, parameter``, sorted, with ``e_m_pct``
-        (``(1/m) Σ_j Λ_j``, NOTES correction 6), ``e_m_std_pct`` (sample std, ddof = 1; null
-        for one run), ``e_m_min_pct``, ``e_m_max_pct``, ``steady_state_pct`` (mean over the
-        runs) and ``runs`` (m: runs with a Λ_j).
+        (``(1/m) Σ_j Λ_j``, docs/assumptions.md correction 6), ``e_m_std_pct`` (sample std,
+        ddof = 1; null for one run), ``e_m_min_pct``, ``e_m_max_pct``, ``steady_state_pct``
+        (mean over the runs) and ``runs`` (m: runs with a Λ_j).
 
     Notes
     -----
@@ -486,7 +486,7 @@ def cell_metrics(
     return (
         frame.group_by(group)
         .agg(
-            # E_m = (1/m) Σ_j Λ_j   (section 3, (ii); NOTES correction 6)
+            # E_m = (1/m) Σ_j Λ_j   (section 3, (ii); docs/assumptions.md correction 6)
             lam.mean().alias("e_m_pct"),
             lam.std(ddof=1).alias("e_m_std_pct"),
             lam.min().alias("e_m_min_pct"),

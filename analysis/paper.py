@@ -8,7 +8,7 @@ Interpretations (see ``docs/metrics.md``):
 - **Table 2** prints the column (fs = 300 Hz, l_f = 3) twice, once in each half; it is one
   cell here.
 - **Table 4** prints ε_min = 0.02 for LAE, but its numbers equal Table 3's ε_min = 0.08 column
-  (NOTES 9): the cell carries ``eps_min_paper = 0.08`` and says so in ``note``.
+  (docs/assumptions.md 9): the cell carries ``eps_min_paper = 0.08`` and says so in ``note``.
 - **Table 5** headers read "On straight track | On curved track", the caption and the text say
   Model 1 is compared with Model 2. Column 1 repeats Table 4's LAE+VFF, Variation A numbers
   exactly, so it is Model 1 on straight track; column 2 is Model 2 on curved track. The paper
@@ -54,7 +54,9 @@ PAPER_TABLES: dict[str, str] = {
     "Table 5": "E_m produced by the same LAE + VFF estimator used on Models 1 and 2",
 }
 
-_TABLE4_LAE_NOTE = "printed eps_min = 0.02; the numbers equal Table 3's eps_min = 0.08 (NOTES 9)"
+_TABLE4_LAE_NOTE = (
+    "printed eps_min = 0.02; the numbers equal Table 3's eps_min = 0.08 (docs/assumptions.md 9)"
+)
 
 # Table 2, LSE: (fs_hz, lf) -> (f_wheel A, f_wheel B, conicity A, conicity B), E10 in %.
 _TABLE2: dict[tuple[float, int], tuple[float, float, float, float]] = {

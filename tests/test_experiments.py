@@ -87,7 +87,7 @@ def test_paper_settings_of_table_4() -> None:
     by = {(c.table, c.estimator, c.variation): c for c in exp.cells}
     assert by["Table 4", "lse", "A"].estimator_options() == {"lf": 3, "mu": 0.99}
     lae = by["Table 4", "lae", "A"]
-    assert lae.eps_min_paper == 0.08  # printed 0.02, numbers of 0.08 (NOTES 9)
+    assert lae.eps_min_paper == 0.08  # printed 0.02, numbers of 0.08 (docs/assumptions.md 9)
     vff = by["Table 4", "lae-vff", "B"]
     assert (vff.eps_min_paper, vff.kappa_paper) == (0.08, 0.08)
     assert vff.estimator_options() == {"lf": 3, "mu1": 0.8, "mu2": 0.99}
@@ -296,7 +296,7 @@ def test_paper_values_spot_checks() -> None:
 
 def test_paper_values_repeat_where_the_paper_repeats() -> None:
     values = paper_values()
-    # NOTES 9: Table 4's LAE equals Table 3's eps_min = 0.08 column
+    # docs/assumptions.md 9: Table 4's LAE equals Table 3's eps_min = 0.08 column
     t3 = values.filter((pl.col("table") == "Table 3") & (pl.col("eps_min_paper") == 0.08))
     t4 = values.filter((pl.col("table") == "Table 4") & (pl.col("estimator") == "lae"))
     cols = ["variation", "parameter", "e_m_pct"]
