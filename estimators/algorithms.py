@@ -1,10 +1,11 @@
-"""Recursive estimators of Table 1: LSE, LAE and LAE+VFF (with NOTES.md corrections 8, 9).
+"""Recursive estimators of Table 1: LSE, LAE and LAE+VFF (corrections 8, 9 of docs/assumptions.md).
 
 Each algorithm is a pure update function ``(state, phi, y, settings) -> (new_state, output)``
-(:func:`lse_update`, :func:`lae_update`, :func:`lae_vff_update`, or :func:`update` for any
-of them), and :func:`run` is its batch form over a block of samples (same kernel, same
-numbers). The state is an :class:`AlgorithmState` (θ, P and event counters); the settings are
-frozen dataclasses (:class:`LseSettings`, :class:`LaeSettings`, :class:`LaeVffSettings`).
+(:func:`update` for any of them, or :func:`lae_update`, :func:`lae_vff_update`, which also
+check the settings type), and :func:`run` is its batch form over a block of samples (same
+kernel, same numbers). The state is an :class:`AlgorithmState` (θ, P and event counters); the
+settings are frozen dataclasses (:class:`LseSettings`, :class:`LaeSettings`,
+:class:`LaeVffSettings`).
 
 Forgetting
 ----------
@@ -23,7 +24,7 @@ LSE (Table 1)::
 
 The covariance update is written with the outer product of ``g = Pφ`` with itself, which
 keeps P exactly symmetric; the textbook ``P − g (φᵀP)`` drifts and diverges at 300 Hz with
-forgetting < 1 (DESIGN.md).
+forgetting < 1 within seconds.
 
 LAE (Table 1, corrected)::
 
@@ -37,7 +38,7 @@ Because ``ξ_k`` is ``φ_k`` times a positive scalar, multiplying numerator and 
 ``|ε̃_k|`` gives the same update as ``g ε / (γ|ε̃| + φᵀg)`` and ``(P − g gᵀ/(γ|ε̃| + φᵀg))/γ``
 with ``g = Pφ``: symmetric, and free of the division by a small ``|ε̃|``. The paper's
 ``ξ = 0`` branch would still divide P by γ (covariance wind-up while nothing is learnt); as in
-NOTES.md correction 8 θ *and* P are kept.
+docs/assumptions.md correction 8 θ *and* P are kept.
 
 LAE+VFF: as LAE with ``μ = μ1 if |ε_k| > κ else μ2`` and ``γ_k = μ^T``.
 
@@ -67,6 +68,7 @@ import numba
 import numpy as np
 
 from railsim import jit
+from railsim.validate import require_positive
 
 jit.numba_imported()
 
@@ -159,14 +161,6 @@ def _non_negative(obj: object, name: str) -> None:
         )
 
 
-def _positive(obj: object, name: str) -> None:
-    value = getattr(obj, name)
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
-        raise ValueError(
-            f"{type(obj).__name__}.{name} must be a positive finite number, got {value!r}"
-        )
-
-
 @dataclass(frozen=True, kw_only=True)
 class _CommonSettings:
     """Settings shared by the three algorithms.
@@ -197,9 +191,9 @@ class _CommonSettings:
                     "got None"
                 )
         else:
-            _positive(self, "sample_period_s")
-        _positive(self, "covariance_trace_max")
-        _positive(self, "covariance_reset")
+            require_positive(self, "sample_period_s")
+        require_positive(self, "covariance_trace_max")
+        require_positive(self, "covariance_reset")
 
     def gamma_of(self, mu: float) -> float:
         """Per-sample forgetting factor of μ: ``μ^T`` or ``μ``."""
@@ -246,7 +240,7 @@ class LaeSettings(_CommonSettings):
     forgetting : μ in (0, 1]; the paper uses 0.99.
     eps_min : ε_min >= 0, threshold on ``|ε̃|`` below which θ and P are kept. An absolute
         threshold in the units of the (scaled) equation error: calibrate it
-        (:func:`estimators.calibration.calibrate_eps_min`, NOTES.md correction 9).
+        (:func:`estimators.calibration.calibrate_eps_min`, docs/assumptions.md correction 9).
     """
 
     forgetting: float = 0.99
@@ -632,15 +626,6 @@ def update_scaled(
         p_reset,
     )
     return _pack(theta, P, counters), StepOutput(float(eps), float(gamma), int(event))
-
-
-def lse_update(
-    state: AlgorithmState, phi: np.ndarray, y: float, settings: LseSettings
-) -> tuple[AlgorithmState, StepOutput]:
-    """Table 1, LSE: one sample. See :func:`update`."""
-    if not isinstance(settings, LseSettings):
-        raise TypeError(f"lse_update needs LseSettings, got {type(settings).__name__}")
-    return update(state, phi, y, settings)
 
 
 def lae_update(

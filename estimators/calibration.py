@@ -1,4 +1,4 @@
-"""Calibration of the LAE thresholds: the paper's procedure (NOTES.md correction 9).
+"""Calibration of the LAE thresholds: the paper's procedure (docs/assumptions.md correction 9).
 
 ε_min (and κ) are absolute thresholds on the equation error, so their meaning depends on the
 scaling of the regression. The paper sets ε_min to the mean a-priori error of a run whose
@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from estimators.wheelset import (
+from estimators.paper_lif import (
     RegressionSettings,
     regression,
     scale_theta,
@@ -41,7 +41,7 @@ def a_priori_errors(
     vehicle : known vehicle parameters.
     sample_rate_hz : fs.
     lf : LIF window length factor.
-    **regression_options : further :class:`~estimators.wheelset.RegressionSettings` fields
+    **regression_options : further :class:`~estimators.paper_lif.RegressionSettings` fields
         (``torque_operator``, ``yaw_rate_scale_rad_s``, …), to match the estimator.
 
     Returns
@@ -54,7 +54,7 @@ def a_priori_errors(
     )
     y, phi = regression(yaw_rate, torque, settings)
     start = warmup_samples(settings)
-    theta = scale_theta(theta_from_contact(vehicle, contact), settings)
+    theta = scale_theta(theta_from_contact(contact, vehicle), settings)
     return y[start:] - phi[start:] @ theta
 
 

@@ -52,9 +52,10 @@ import numpy as np
 import scipy.linalg
 
 from estimators.base import ContactEstimate, WheelsetSample
+from estimators.paper_lif import information_diagnostics
 from estimators.structured import REQUIRED_BODY_SIGNALS, REQUIRED_SIGNALS
-from estimators.wheelset import information_diagnostics
 from railsim.params import NOMINAL_CONTACT, ContactParams, SensorNoise, VehicleParams
+from railsim.validate import require_positive
 
 STATE_NAMES = (
     "lateral_velocity",
@@ -79,11 +80,6 @@ STATE_SCALE = np.array([1e-2, 1e-3, 1e-2, 1e-3, 1e3, 1e3, 1e3, 1e3, 1.0, 1.0, 1.
 MISSING_AFTER_SAMPLES = 30
 
 
-def _positive(name: str, value: object) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise ValueError(f"EkfSettings.{name} must be a positive finite number, got {value!r}")
-
-
 @dataclass(frozen=True, kw_only=True)
 class EkfSettings:
     """Settings of :class:`EkfEstimator` (never changed after construction).
@@ -94,7 +90,7 @@ class EkfSettings:
     sample_rate_hz : fs.
     sensor_noise : measurement noise standard deviations (R); default the simulator's.
     track_velocity_psd_m2_s : one-sided PSD of the track velocity ẏ_t, (m/s)²/Hz; default
-        ``(2π)² A v`` for A = 1e-8 m, v = 83 m/s (the simulator's track, NOTES.md 5).
+        ``(2π)² A v`` for A = 1e-8 m, v = 83 m/s (the simulator's track, docs/assumptions.md 5).
     force_walk_N : random-walk intensity of F, N/√s.
     moment_walk_N_m : random-walk intensity of M, N m/√s.
     force_rate_walk_N_s, moment_rate_walk_N_m_s : random-walk intensities of the rates Ḟ_c,
@@ -152,7 +148,7 @@ class EkfSettings:
             "acceleration_noise",
             "initial_parameter_std",
         ):
-            _positive(name, getattr(self, name))
+            require_positive(self, name)
         if not isinstance(self.sensor_noise, SensorNoise):
             raise ValueError(
                 f"EkfSettings.sensor_noise must be SensorNoise, got {self.sensor_noise!r}"

@@ -39,7 +39,7 @@ from estimators.base import (
     WheelsetBlock,
     WheelsetSample,
 )
-from estimators.wheelset import information_diagnostics_many
+from estimators.paper_lif import information_diagnostics_many
 from railsim.control import ACCEPTED, GainGuard, GuardOutcome, Refusal
 from railsim.models import BODY_OFFSET
 from railsim.params import VehicleParams

@@ -2,9 +2,9 @@
 f11·λ and f22, on the recursive algorithms of Table 1.
 
 The paper's estimators fit the 8 coefficients of the ψ̇/u transfer function, in which the
-track enters like the torque (NOTES.md 4). With the lateral states measured, each equation of
-motion of the wheelset is itself a regression with *no* unmeasured input and only one or two
-physical unknowns.
+track enters like the torque (docs/assumptions.md 4). With the lateral states measured, each
+equation of motion of the wheelset is itself a regression with *no* unmeasured input and only
+one or two physical unknowns.
 
 Yaw (Eq. 1b, 2b, 2d; the same in Model 1 and Model 2)::
 
@@ -61,8 +61,9 @@ Mapping
 
 References
 ----------
-Selamat, Yusof & Goodall, Eq. 1, 2, 6, 7 and Table 1 (``paper/``, NOTES.md corrections 2, 4,
-7, 8); Kowalczuk & Kozłowski, UKACC Control 1998 (the spline integration operators).
+Selamat, Yusof & Goodall, Eq. 1, 2, 6, 7 and Table 1 (``paper/``, corrections 2, 4,
+7, 8 of docs/assumptions.md); Kowalczuk & Kozłowski, UKACC Control 1998 (the spline
+integration operators).
 """
 
 from __future__ import annotations
@@ -95,8 +96,9 @@ from estimators.base import (
     WheelsetSample,
 )
 from estimators.lif import LifBank, lif_taps, lif_taps_zoh
-from estimators.wheelset import information_diagnostics, information_diagnostics_many
+from estimators.paper_lif import information_diagnostics, information_diagnostics_many
 from railsim.params import NOMINAL_CONTACT, ContactParams, VehicleParams
+from railsim.validate import require_positive
 
 AlgorithmSettings = LseSettings | LaeSettings | LaeVffSettings
 
@@ -122,8 +124,8 @@ LATERAL_THETA = ("f22", "curving_force_rate")
 F22_SOURCES = ("lateral", "f11")
 
 #: ε_min (LAE, LAE+VFF) and κ (LAE+VFF) of each regression, in its scaled units (kN m for the
-#: yaw equation, kN at 10 Hz for the lateral one): the mean |ε| of the true θ (NOTES.md 9),
-#: measured in ``docs/structured.md`` (section "Thresholds").
+#: yaw equation, kN at 10 Hz for the lateral one): the mean |ε| of the true θ
+#: (docs/assumptions.md 9), measured in ``docs/structured.md`` (section "Thresholds").
 DEFAULT_EPS_MIN_YAW = 0.027
 DEFAULT_EPS_MIN_LATERAL = 0.024
 #: ``structured-vff-fast``: μ1 per second (γ1 = μ1^T = 0.858 at 300 Hz, a 22 ms memory), so
@@ -142,11 +144,6 @@ FAST_THRESHOLDS = {
     "kappa_yaw": 0.054,
     "kappa_lateral": 0.048,
 }
-
-
-def _positive(cls: str, name: str, value: object) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{cls}.{name} must be a positive finite number, got {value!r}")
 
 
 def _integer(cls: str, name: str, value: object, minimum: int) -> None:
@@ -198,7 +195,7 @@ class StructuredRegressionSettings:
             "force_scale_N",
             "reference_frequency_hz",
         ):
-            _positive(name, attr, getattr(self, attr))
+            require_positive(self, attr)
         _integer(name, "lf", self.lf, 1)
         _integer(name, "spline_order", self.spline_order, 0)
         _integer(name, "yaw_order", self.yaw_order, 1)
@@ -452,7 +449,7 @@ def a_priori_errors(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Scaled errors ``ε = ỹ − φ̃ᵀ θ̃_true`` of both regressions with θ at the true contact
     (straight track: intercepts 0), after the warm-up: the paper's calibration of ε_min and κ
-    (NOTES.md 9). ``columns`` as for :func:`regressions`; returns (ε_yaw, ε_lat)."""
+    (docs/assumptions.md 9). ``columns`` as for :func:`regressions`; returns (ε_yaw, ε_lat)."""
     y_yaw, phi_yaw, y_lat, phi_lat = regressions(columns, settings)
     theta_yaw, theta_lat = theta_from_contact(contact, settings)
     start = operators(settings).warmup
@@ -573,10 +570,10 @@ class StructuredEstimatorSettings:
             raise ValueError(
                 f"{name}.initial_contact must be ContactParams, got {self.initial_contact!r}"
             )
-        _positive(name, "initial_covariance", self.initial_covariance)
+        require_positive(self, "initial_covariance")
         _integer(name, "min_updates", self.min_updates, 0)
         _integer(name, "change_reset_samples", self.change_reset_samples, 0)
-        _positive(name, "change_reset_factor", self.change_reset_factor)
+        require_positive(self, "change_reset_factor")
         if not (isinstance(self.noise_floor_time_s, int | float) and self.noise_floor_time_s >= 0):
             raise ValueError(
                 f"{name}.noise_floor_time_s must be >= 0, got {self.noise_floor_time_s!r}"
@@ -907,7 +904,7 @@ class StructuredEstimator:
 
     Notes
     -----
-    Same protocol as :class:`~estimators.wheelset.LifEstimator`: samples evenly spaced at fs
+    Same protocol as :class:`~estimators.paper_lif.LifEstimator`: samples evenly spaced at fs
     (``t_s`` is not used), no history, ``get_state``/``set_state`` for checkpoints. It needs the
     signals of :attr:`required_signals` (and, on a Model 2 wheelset, the body's
     :attr:`required_body_signals`); a channel that stays non-finite for a whole LIF window is

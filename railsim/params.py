@@ -12,21 +12,13 @@ import os
 from dataclasses import dataclass, field, fields
 
 from railsim.faults import Fault, check_faults
+from railsim.validate import require_positive
 
 #: Operating speed stated in the paper (about 300 km/h).
 PAPER_SPEED_M_S = 83.0
 #: Ranges of the true parameters stated in the paper's text.
 F_WHEEL_RANGE_N = (5.0e6, 10.0e6)
 CONICITY_RANGE = (0.05, 0.5)
-
-
-def _positive(obj: object, *names: str) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-            raise ValueError(
-                f"{type(obj).__name__}.{name} must be a positive finite number, got {value!r}"
-            )
 
 
 def _non_negative(obj: object, *names: str) -> None:
@@ -44,7 +36,7 @@ class WheelsetParams:
 
     Attributes
     ----------
-    mass_kg : m, wheelset mass. Assumption (NOTES.md default, unconfirmed): 1250 kg.
+    mass_kg : m, wheelset mass. Assumption (unconfirmed, docs/assumptions.md): 1250 kg.
     yaw_inertia_kg_m2 : I, yaw moment of inertia. Assumption: 700 kg m².
     half_gauge_m : l, half the lateral distance between the contact points. Assumption: 0.7 m.
     rolling_radius_m : r0, centred rolling radius. Assumption: 0.45 m.
@@ -56,7 +48,7 @@ class WheelsetParams:
     rolling_radius_m: float = 0.45
 
     def __post_init__(self) -> None:
-        _positive(self, "mass_kg", "yaw_inertia_kg_m2", "half_gauge_m", "rolling_radius_m")
+        require_positive(self, "mass_kg", "yaw_inertia_kg_m2", "half_gauge_m", "rolling_radius_m")
 
 
 @dataclass(frozen=True)
@@ -74,7 +66,7 @@ class SuspensionParams:
     lateral_damping_N_s_m: float = 1.0e4
 
     def __post_init__(self) -> None:
-        _positive(self, "lateral_stiffness_N_m")
+        require_positive(self, "lateral_stiffness_N_m")
         _non_negative(self, "lateral_damping_N_s_m")
 
 
@@ -95,7 +87,7 @@ class BodyParams:
     semi_wheelbase_m: float = 4.5
 
     def __post_init__(self) -> None:
-        _positive(self, "mass_kg", "yaw_inertia_kg_m2", "semi_wheelbase_m")
+        require_positive(self, "mass_kg", "yaw_inertia_kg_m2", "semi_wheelbase_m")
 
 
 @dataclass(frozen=True)
@@ -118,7 +110,7 @@ class VehicleParams:
     gravity_m_s2: float = 9.8
 
     def __post_init__(self) -> None:
-        _positive(self, "speed_m_s", "gravity_m_s2")
+        require_positive(self, "speed_m_s", "gravity_m_s2")
 
     @property
     def rear_delay_s(self) -> float:
@@ -142,7 +134,7 @@ class ContactParams:
     conicity: float
 
     def __post_init__(self) -> None:
-        _positive(self, "f11_N", "f22_N", "conicity")
+        require_positive(self, "f11_N", "f22_N", "conicity")
 
     @classmethod
     def wheel(cls, f_wheel_N: float, conicity: float) -> ContactParams:
@@ -191,13 +183,13 @@ class TrackSettings:
 
     The track's lateral displacement has the spatial PSD ``S(n) = A / n²`` (n in cycles/m),
     so at speed v its lateral *velocity* is white with one-sided PSD ``(2π)² A v`` in
-    (m/s)²/Hz (NOTES.md correction 5, ``psd_form="standard"``). ``psd_form="printed"`` uses the
-    paper's printed Eq. 3, ``(2π)² A v² / f``, which is not dimensionally consistent with A in
-    metres and is kept only to reproduce the paper's text.
+    (m/s)²/Hz (docs/assumptions.md correction 5, ``psd_form="standard"``).
+    ``psd_form="printed"`` uses the paper's printed Eq. 3, ``(2π)² A v² / f``, which is not
+    dimensionally consistent with A in metres and is kept only to reproduce the paper's text.
 
     Attributes
     ----------
-    roughness_m : A_lat. Assumption: 1e-8 m (NOTES.md: "1e-8 m order"); about 1.2 mm rms
+    roughness_m : A_lat. Assumption: 1e-8 m (docs/assumptions.md: "1e-8 m order"); about 1.2 mm rms
         displacement over the default band at 83 m/s.
     psd_form : ``"standard"`` (default) or ``"printed"``.
     min_wavelength_m, max_wavelength_m : the band kept, 3 m to 150 m (the EN 13848-5 D1-D3
@@ -211,7 +203,7 @@ class TrackSettings:
 
     def __post_init__(self) -> None:
         _non_negative(self, "roughness_m")
-        _positive(self, "min_wavelength_m", "max_wavelength_m")
+        require_positive(self, "min_wavelength_m", "max_wavelength_m")
         if self.psd_form not in ("standard", "printed"):
             raise ValueError(
                 f"TrackSettings.psd_form must be 'standard' or 'printed', got {self.psd_form!r}"
@@ -245,12 +237,12 @@ class CurveSettings:
     transition_m: float = 600.0
 
     def __post_init__(self) -> None:
-        _positive(self, "radius_m")
+        require_positive(self, "radius_m")
         _non_negative(self, "cant_rad", "straight_m", "transition_m")
 
     @classmethod
     def published(cls) -> CurveSettings:
-        """The 1500 m, 7° curve of the reading notes' published choice."""
+        """The published 1500 m, 7° curve (``docs/assumptions.md``, "The curve")."""
         return cls(radius_m=1500.0, cant_rad=math.radians(7.0))
 
 
@@ -370,7 +362,7 @@ class RunSettings:
             raise ValueError(
                 "RunSettings.track='curved' needs model=2: Model 1 is a wheelset tied to ground"
             )
-        _positive(
+        require_positive(
             self,
             "duration_s",
             "sample_rate_hz",

@@ -29,6 +29,7 @@ def test_forgetting_is_per_second_by_default():
     assert T / (1 - vff.gamma_of(vff.forgetting_fast)) == pytest.approx(4.48, abs=0.01)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mu", [1.0, 0.9])
 def test_lse_equals_weighted_least_squares_with_prior(mu):
     """θ_N = argmin γ^N |θ − θ0|²_{P0⁻¹} + Σ γ^(N−k) (y_k − φ_kᵀθ)², in closed form."""
@@ -48,7 +49,7 @@ def test_lse_equals_weighted_least_squares_with_prior(mu):
 
 
 def _table1_lae(theta, P, phi, y, gamma, eps_min):
-    """Table 1, LAE, transcribed literally (with the corrections of NOTES.md 8)."""
+    """Table 1, LAE, transcribed literally (with correction 8 of docs/assumptions.md)."""
     eps = y - phi @ theta
     eps_post = eps - (1 / gamma) * (phi @ P @ phi) * np.sign(eps)
     if abs(eps_post) < eps_min:

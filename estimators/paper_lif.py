@@ -1,6 +1,6 @@
 """The LIF regression of one wheelset (Eq. 9, 10) and the mapping θ → (f11, f22, λ).
 
-Model 1 seen from the yaw rate ψ̇ and the yaw torque u (Eq. 9, NOTES.md correction 1)::
+Model 1 seen from the yaw rate ψ̇ and the yaw torque u (Eq. 9, docs/assumptions.md correction 1)::
 
     (p⁵ + a4 p⁴ + a3 p³ + a2 p² + a1 p + a0) ψ̇ = (b4 p⁴ + b3 p³ + b2 p²) u
 
@@ -75,8 +75,8 @@ from estimators.algorithms import (
     initial_state,
 )
 from estimators.base import ContactEstimate, ContactEstimates, WheelsetSample
-from estimators.fast import lif_estimator_run
 from estimators.lif import LifBank
+from estimators.paper_lif_kernel import lif_estimator_run
 from railsim.models import yaw_rate_transfer_coefficients
 from railsim.params import NOMINAL_CONTACT, ContactParams, VehicleParams
 
@@ -154,7 +154,7 @@ class RegressionSettings:
         return self.yaw_rate_scale_rad_s * abs(2.0 * math.sin(omega_window / 2.0)) ** ORDER
 
 
-def theta_from_contact(vehicle: VehicleParams, contact: ContactParams) -> np.ndarray:
+def theta_from_contact(contact: ContactParams, vehicle: VehicleParams) -> np.ndarray:
     """Physical θ = [a4 a3 a2 a1 a0 b4 b3 b2] of Eq. 9 (correction 1)."""
     coefficients = yaw_rate_transfer_coefficients(vehicle, contact)
     return np.array([coefficients[name] for name in THETA_NAMES])
@@ -162,7 +162,7 @@ def theta_from_contact(vehicle: VehicleParams, contact: ContactParams) -> np.nda
 
 def theta_scale(settings: RegressionSettings) -> np.ndarray:
     """Column scales c (8,): ``θ̃ = θ / c`` (see the module docstring)."""
-    c = np.abs(theta_from_contact(settings.vehicle, settings.reference_contact))
+    c = np.abs(theta_from_contact(settings.reference_contact, settings.vehicle))
     a0, a1 = THETA_NAMES.index("a0"), THETA_NAMES.index("a1")
     c[a0] = c[a1] * 2.0 * math.pi * settings.reference_frequency_hz
     return c
@@ -464,7 +464,7 @@ class LifEstimator:
         """Back to the initial guess, empty delay lines and zero counters."""
         s = self._settings
         theta0 = scale_theta(
-            theta_from_contact(s.regression.vehicle, s.initial_contact), s.regression
+            theta_from_contact(s.initial_contact, s.regression.vehicle), s.regression
         )
         self._set_algorithm(initial_state(theta0, s.initial_covariance))
         self._yaw_line = self._yaw_bank.initial_state()
@@ -489,7 +489,7 @@ class LifEstimator:
         return estimate._replace(valid=estimate.valid and ready)
 
     def _kernel_args(self) -> tuple:
-        """The constant arguments of :func:`estimators.fast.lif_estimator_run`."""
+        """The constant arguments of :func:`estimators.paper_lif_kernel.lif_estimator_run`."""
         args = getattr(self, "_constant_args", None)
         if args is None:
             s, reg = self._settings, self._settings.regression
@@ -519,7 +519,7 @@ class LifEstimator:
         self, yaw: np.ndarray, torque: np.ndarray, snapshot_every: int = 0
     ) -> tuple[np.ndarray, np.ndarray]:
         """N samples through the compiled kernel: (N, 5) estimates after each, and the P
-        snapshots (see :func:`~estimators.fast.lif_estimator_run`)."""
+        snapshots (see :func:`~estimators.paper_lif_kernel.lif_estimator_run`)."""
         yaw_taps, torque_taps, weight, s_y, algorithm, vehicle, c, known_b = self._kernel_args()
         out = np.empty((yaw.size, 5))
         n_snap = 0
