@@ -133,7 +133,7 @@ class SnapshotBlockEstimator(BlockEstimator, Protocol):
         """:meth:`~BlockEstimator.update_many`, and P (M, n, n) after every sample whose
         1-based index since :meth:`~Estimator.reset` is a multiple of ``snapshot_every``
         (M = 0 when it is 0); the identifiability is that of
-        :func:`estimators.wheelset.information_diagnostics` of each P."""
+        :func:`estimators.paper_lif.information_diagnostics` of each P."""
         ...
 
 
