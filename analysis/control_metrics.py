@@ -50,15 +50,15 @@ def lqr_cost_per_s(result, weights: LqrWeights | None = None) -> float:
 
 def sampled_radius(settings, contacts: tuple[ContactParams, ...], K: np.ndarray) -> float:
     """max |eig(Φ − Γ K)| of the true plant with ``contacts`` under the gain ``K``."""
-    plant = build_model(settings.model, settings.vehicle, contacts)
-    A, B = plant.reduced()
-    Phi, Gamma = zoh(A, B, 1.0 / settings.sample_rate_hz)
+    Phi, Gamma = _sampled_plant(settings, contacts)
     return float(np.max(np.abs(np.linalg.eigvals(Phi - Gamma @ K))))
 
 
 def min_stability_margin(result) -> float:
     """1 − the largest sampled spectral radius of the true loop over the run (NaN without a
-    recorded gain). Each distinct (true parameters, gain) pair is evaluated once."""
+    recorded gain). Each distinct (true parameters, gain) pair is evaluated once, the sampled
+    plant of each distinct true parameters once, and the eigenvalues in one batch (the same
+    numbers as :func:`sampled_radius` one pair at a time)."""
     gains = result.records.get(GAIN_TOPIC)
     if gains is None or len(gains) == 0:
         return float("nan")
@@ -67,12 +67,24 @@ def min_stability_margin(result) -> float:
     both = np.concatenate([truth, gains], axis=1)
     change = np.ones(len(both), dtype=bool)
     change[1:] = np.any(both[1:] != both[:-1], axis=1)
-    worst = 0.0
+    plants: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+    loops = []
     for k in np.flatnonzero(change):
-        contacts = tuple(ContactParams(*row) for row in result.truth[k])
-        K = gains[k].reshape(n_u, -1)
-        worst = max(worst, sampled_radius(result.settings, contacts, K))
-    return 1.0 - worst
+        key = truth[k].tobytes()
+        if key not in plants:
+            contacts = tuple(ContactParams(*row) for row in result.truth[k])
+            plants[key] = _sampled_plant(result.settings, contacts)
+        Phi, Gamma = plants[key]
+        loops.append(Phi - Gamma @ gains[k].reshape(n_u, -1))
+    radii = np.max(np.abs(np.linalg.eigvals(np.stack(loops))), axis=1)
+    return 1.0 - max(0.0, float(np.max(radii)))
+
+
+def _sampled_plant(settings, contacts: tuple[ContactParams, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(Φ, Γ) of the true plant with ``contacts``, the torque held over a sample."""
+    plant = build_model(settings.model, settings.vehicle, contacts)
+    A, B = plant.reduced()
+    return zoh(A, B, 1.0 / settings.sample_rate_hz)
 
 
 def control_metrics(result, weights: LqrWeights | None = None) -> pl.DataFrame:

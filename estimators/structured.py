@@ -1070,7 +1070,9 @@ class StructuredEstimator:
     def diagnostics_record(self) -> tuple[np.ndarray, np.ndarray]:
         """Copies of both P: what :meth:`diagnostics` needs (decomposed later, in batches, by
         :meth:`diagnostics_many`)."""
-        return self._state.yaw.P.copy(), self._state.lateral.P.copy()
+        if self._python is None:  # the kernel's state is the current one
+            return self._kernel.P_yaw.copy(), self._kernel.P_lateral.copy()
+        return self._python.yaw.P.copy(), self._python.lateral.P.copy()
 
     def diagnostics_many(self, records) -> np.ndarray:
         """(M, 2) ``condition_number``, ``min_information`` of :meth:`diagnostics` at each
