@@ -44,6 +44,7 @@ IEEE TAC 23(3), 1978 (integrals of the matrix exponential).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -51,9 +52,16 @@ from typing import Any, NamedTuple
 import numpy as np
 import scipy.linalg
 
-from estimators.base import ContactEstimate, WheelsetSample
+from estimators import ekf_kernel as K
+from estimators.base import (
+    BlockOutput,
+    ContactEstimate,
+    ContactEstimates,
+    WheelsetBlock,
+    WheelsetSample,
+)
 from estimators.structured import REQUIRED_BODY_SIGNALS, REQUIRED_SIGNALS
-from estimators.wheelset import information_diagnostics
+from estimators.wheelset import information_diagnostics, information_diagnostics_many
 from railsim.params import NOMINAL_CONTACT, ContactParams, SensorNoise, VehicleParams
 
 STATE_NAMES = (
@@ -472,12 +480,101 @@ def contact_of(state: EkfState, settings: EkfSettings) -> ContactEstimate:
     return ContactEstimate(f11, f22, f_wheel, lam, valid)
 
 
+def kernel_constants(settings: EkfSettings) -> K.Constants:
+    """The :class:`~estimators.ekf_kernel.Constants` of ``settings`` (cached)."""
+    return _kernel_constants(settings)
+
+
+@functools.lru_cache(maxsize=32)
+def _kernel_constants(settings: EkfSettings) -> K.Constants:
+    model = _model(settings)
+    A_f22, A_f11, A_f11lam = model.dA
+    coef = np.zeros(K.N_COEF)
+    coef[K.COEF_T] = settings.sample_period_s
+    coef[K.COEF_Q_THETA] = model.q_theta
+    coef[K.COEF_GATE] = settings.innovation_gate
+    coef[K.COEF_GATE_WEIGHT] = 1.0 / settings.gate_memory_samples
+    coef[K.COEF_F_REF] = NOMINAL_CONTACT.f11_N
+    coef[K.COEF_CONICITY_REF] = NOMINAL_CONTACT.conicity
+    flags = np.zeros(K.N_FLAGS, dtype=np.int64)
+    flags[K.FLAG_MIN_SAMPLES] = settings.min_samples
+    flags[K.FLAG_RELEASE_SAMPLES] = settings.gate_release_samples
+    constants = K.Constants(
+        A0=model.A0.copy(),
+        dA=np.array([A_f11, A_f22, A_f11lam]),  # θ order, as _transition's partials
+        B=model.B.copy(),
+        Qc=model.Qc.copy(),
+        R=model.R.copy(),
+        scale=STATE_SCALE[: len(MEASURED)].copy(),
+        coef=coef,
+        flags=flags,
+    )
+    for array in constants:
+        array.setflags(write=False)
+    return constants
+
+
+def kernel_state_of(state: EkfState) -> K.KernelState:
+    """The arrays the kernel updates in place, from an :class:`EkfState` (copies)."""
+    counts = np.array([getattr(state, name) for name in K.COUNT_FIELDS], dtype=np.int64)
+    return K.KernelState(
+        x=np.array(state.x, dtype=float),
+        P=np.array(state.P, dtype=float),
+        counts=counts,
+        nan_runs=np.array(state.nan_runs, dtype=np.int64),
+        gate_runs=np.array(state.gate_runs, dtype=np.int64),
+        innovation_scale=np.array(state.innovation_scale, dtype=float),
+    )
+
+
+def ekf_state_of(k: K.KernelState) -> EkfState:
+    """The :class:`EkfState` of kernel arrays (copies)."""
+    counts = {name: int(k.counts[i]) for i, name in enumerate(K.COUNT_FIELDS)}
+    return EkfState(
+        x=k.x.copy(),
+        P=k.P.copy(),
+        nan_runs=k.nan_runs.copy(),
+        gate_runs=k.gate_runs.copy(),
+        innovation_scale=k.innovation_scale.copy(),
+        **counts,
+    )
+
+
+#: the WheelsetSample fields of the kernel inputs, in ``IN_*`` order (the axle comes last)
+_INPUT_FIELDS = (
+    "lateral_velocity_m_s",
+    "lateral_displacement_m",
+    "yaw_rate_rad_s",
+    "yaw_angle_rad",
+    "torque_N_m",
+    "body_lateral_velocity_m_s",
+    "body_yaw_rate_rad_s",
+)
+
+
+def block_inputs(block: WheelsetBlock) -> np.ndarray:
+    """The (N, N_INPUTS) kernel input of a block (:mod:`estimators.ekf_kernel` ``IN_*``)."""
+    out = np.empty((block.size, K.N_INPUTS))
+    for c, name in enumerate(_INPUT_FIELDS):
+        out[:, c] = block.column(name)
+    out[:, K.IN_AXLE] = block.axle_position_m
+    return out
+
+
 class EkfEstimator:
     """Joint state–parameter EKF of one wheelset (module notes); the Estimator protocol.
 
     Parameters
     ----------
     settings : :class:`EkfSettings`.
+
+    Notes
+    -----
+    :meth:`update` is the readable reference, :func:`ekf_step` sample by sample (scipy's
+    ``expm``). :meth:`update_samples` (:class:`~estimators.base.SampleBlockEstimator`) takes
+    a block in one call of the compiled :func:`~estimators.ekf_kernel.ekf_run`: the same
+    estimates to rounding (``tests/test_ekf_kernel.py``), and the same state after. The
+    self-tuning loop feeds it blocks of one sample.
     """
 
     required_signals = REQUIRED_SIGNALS
@@ -488,7 +585,32 @@ class EkfEstimator:
             raise TypeError(f"EkfEstimator needs EkfSettings, got {type(settings).__name__}")
         self._settings = settings
         self._model = _model(settings)
+        self._constants: K.Constants | None = None  # built at the first block
+        self._work: K.Work | None = None
+        # the state in one form or both: the reference's EkfState, the kernel's arrays
+        self._python: EkfState | None = None
+        self._kernel: K.KernelState | None = None
         self.reset()
+
+    @property
+    def _state(self) -> EkfState:
+        """The learned state as the reference keeps it (taken from the kernel's arrays after
+        a block)."""
+        if self._python is None:
+            self._python = ekf_state_of(self._kernel)
+        return self._python
+
+    @_state.setter
+    def _state(self, state: EkfState) -> None:
+        self._python, self._kernel = state, None
+
+    def _kernel_state(self) -> K.KernelState:
+        """The learned state as the kernel's arrays, which the next kernel call changes in
+        place (so the reference's form is dropped)."""
+        if self._kernel is None:
+            self._kernel = kernel_state_of(self._python)
+        self._python = None
+        return self._kernel
 
     @property
     def settings(self) -> EkfSettings:
@@ -504,6 +626,36 @@ class EkfEstimator:
             self._state = ekf_step(self._state, sample, self._settings, self._model)
         self._estimate = contact_of(self._state, self._settings)
         return self._estimate
+
+    def update_samples(self, block: WheelsetBlock, snapshot_every: int = 0) -> BlockOutput:
+        """A block of samples in one compiled call; the numbers of :meth:`update` sample by
+        sample (:class:`~estimators.base.SampleBlockEstimator`).
+
+        Parameters
+        ----------
+        block : the samples (``t_s`` is not used).
+        snapshot_every : > 0: the identifiability (:meth:`diagnostics` ``condition_number``,
+            ``min_information``) after every sample whose 1-based index since :meth:`reset`
+            is a multiple of it; 0: none.
+        """
+        if self._constants is None:
+            self._constants = kernel_constants(self._settings)
+            self._work = K.work()
+        x = block_inputs(block)
+        n = x.shape[0]
+        state = self._kernel_state()
+        done = int(state.counts[K.COUNT_SAMPLES])
+        every = int(snapshot_every)
+        m = (done + n) // every - done // every if every > 0 else 0
+        snapshots = np.empty((m, N_PAR, N_PAR))
+        out = np.empty((n, len(K.OUT_COLUMNS)))
+        K.ekf_run(self._constants, state, self._work, x, out, every, snapshots)
+        if n:
+            self._estimate = ContactEstimate(
+                *(float(v) for v in out[-1, :4]), valid=bool(out[-1, 4] > 0.5)
+            )
+        estimates = ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] > 0.5)
+        return BlockOutput(estimates, np.column_stack(information_diagnostics_many(snapshots)))
 
     @property
     def estimate(self) -> ContactEstimate:
