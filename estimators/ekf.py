@@ -489,6 +489,7 @@ def kernel_constants(settings: EkfSettings) -> K.Constants:
 def _kernel_constants(settings: EkfSettings) -> K.Constants:
     model = _model(settings)
     A_f22, A_f11, A_f11lam = model.dA
+    dA = np.array([A_f11, A_f22, A_f11lam])  # θ order, as _transition's partials
     coef = np.zeros(K.N_COEF)
     coef[K.COEF_T] = settings.sample_period_s
     coef[K.COEF_Q_THETA] = model.q_theta
@@ -501,7 +502,8 @@ def _kernel_constants(settings: EkfSettings) -> K.Constants:
     flags[K.FLAG_RELEASE_SAMPLES] = settings.gate_release_samples
     constants = K.Constants(
         A0=model.A0.copy(),
-        dA=np.array([A_f11, A_f22, A_f11lam]),  # θ order, as _transition's partials
+        dA=dA,
+        dA_nonzero=np.argwhere(dA != 0.0).astype(np.int64),
         B=model.B.copy(),
         Qc=model.Qc.copy(),
         R=model.R.copy(),

@@ -94,11 +94,11 @@ OUT_COLUMNS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid
 
 #: [13/13] Padé coefficients of the exponential, b_0 … b_13 (Higham 2005, Table 2.3 of
 #: scipy's ``expm``)
-PADE = (
+PADE = np.array((
     64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0,
     129060195264000.0, 10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0,
     40840800.0, 960960.0, 16380.0, 182.0, 1.0,
-)  # fmt: skip
+))  # fmt: skip
 #: ‖X‖₁ up to which r₁₃ gives e^X and its Fréchet derivative to unit roundoff (Al-Mohy &
 #: Higham 2009, Table 6.1)
 THETA_13 = 4.74
@@ -114,6 +114,8 @@ class Constants(NamedTuple):
     ----------
     A0 : (N_DYN, N_DYN) θ-independent part of A.
     dA : (N_PAR, N_DYN, N_DYN) ∂A/∂θ in θ order (f11, f22, f11 λ).
+    dA_nonzero : (n, 3) the (p, i, j) of the non-zero entries of dA (each ∂A/∂θ has one or
+        two).
     B : (N_DYN, N_U) input matrix.
     Qc : (N_DYN, N_DYN) continuous process noise intensity of ξ.
     R : (N_MEAS,) measurement variances.
@@ -124,6 +126,7 @@ class Constants(NamedTuple):
 
     A0: np.ndarray
     dA: np.ndarray
+    dA_nonzero: np.ndarray
     B: np.ndarray
     Qc: np.ndarray
     R: np.ndarray
@@ -176,9 +179,9 @@ class Work(NamedTuple):
     big: np.ndarray  # (N_BIG_SLOTS, N, N)
     piv_aug: np.ndarray  # (N_AUG,) pivots of the LU factors of q(Z)
     piv_dyn: np.ndarray  # (2, N_DYN) pivots of q(X), q(Y)
-    powers: np.ndarray  # (14, 1 + N_PAR, N_AUG) M^k of a vector [a; s_1; s_2; s_3]
-    vec: np.ndarray  # (4, 1 + N_PAR, N_AUG) the vector of a sub-step, p(M) of it, q(M) part
-    dE: np.ndarray  # (N_PAR, N_DYN, N_DYN) E_i / 2^s
+    vec: np.ndarray  # (4, 1 + N_PAR, N_AUG) [a; s_1; s_2; s_3] of a sub-step, p(M) of it,
+    # the q(M) part, and scratch
+    dE: np.ndarray  # (n,) the non-zero entries of E_i / 2^s (Constants.dA_nonzero)
     J: np.ndarray  # (N_DYN, N) Jacobian of the transition w.r.t. [ξ, θ]
     xi: np.ndarray  # (N_DYN,) predicted ξ
     y: np.ndarray  # (N_MEAS,) innovations, then those of the rows taken
@@ -191,6 +194,7 @@ class Work(NamedTuple):
     z: np.ndarray  # (N_MEAS,)
     v: np.ndarray  # (N_U,)
     L: np.ndarray  # (N_PAR, N_AUG, N_AUG) Fréchet derivatives, when s > MAX_VECTOR_SQUARINGS
+    xi_v: np.ndarray  # (N_AUG,) w = [ξ; v]
 
 
 def work() -> Work:
@@ -198,12 +202,12 @@ def work() -> Work:
     return Work(
         np.zeros((N_AUG_SLOTS, N_AUG, N_AUG)), np.zeros((N_DYN_SLOTS, N_DYN, N_DYN)),
         np.zeros((N_BIG_SLOTS, N, N)), np.zeros(N_AUG, dtype=np.int64),
-        np.zeros((2, N_DYN), dtype=np.int64), np.zeros((14, 1 + N_PAR, N_AUG)),
-        np.zeros((4, 1 + N_PAR, N_AUG)), np.zeros((N_PAR, N_DYN, N_DYN)), np.zeros((N_DYN, N)),
+        np.zeros((2, N_DYN), dtype=np.int64), np.zeros((4, 1 + N_PAR, N_AUG)),
+        np.zeros(N_PAR * N_DYN * N_DYN), np.zeros((N_DYN, N)),
         np.zeros(N_DYN), np.zeros(N_MEAS), np.zeros(N_MEAS, dtype=np.int64),
         np.zeros((N_MEAS, N_MEAS)), np.zeros(N_MEAS, dtype=np.int64), np.zeros((N_MEAS, N)),
         np.zeros(N), np.zeros(N_MEAS), np.zeros(N_MEAS), np.zeros(N_U),
-        np.zeros((N_PAR, N_AUG, N_AUG)),
+        np.zeros((N_PAR, N_AUG, N_AUG)), np.zeros(N_AUG),
     )  # fmt: skip
 
 
@@ -384,66 +388,61 @@ def _pade_quotient(U: np.ndarray, V: np.ndarray, q: np.ndarray, r: np.ndarray, p
 
 
 @kernel
-def _m_times(w: Work, src: np.ndarray, dst: np.ndarray) -> None:
+def _m_times(c: Constants, w: Work, src: np.ndarray, dst: np.ndarray) -> None:
     """dst = M src for the scaled block matrix M (``Z`` on the diagonal, ``E_i`` below it),
-    src and dst (1 + N_PAR, N_AUG): ``dst_0 = Z a``, ``dst_i = E_i a + Z s_i``."""
+    src and dst (1 + N_PAR, N_AUG): ``dst_0 = Z a``, ``dst_i = E_i a + Z s_i`` (the input
+    rows of Z are 0, and so are the input entries of s_i)."""
     Z = w.aug[AUG_Z]
-    for blk in range(1 + N_PAR):
+    for i in range(N_DYN):
+        acc = 0.0
+        for j in range(N_AUG):
+            acc += Z[i, j] * src[0, j]
+        dst[0, i] = acc
+    for blk in range(1, 1 + N_PAR):
         for i in range(N_DYN):
             acc = 0.0
-            for j in range(N_AUG):
+            for j in range(N_DYN):
                 acc += Z[i, j] * src[blk, j]
             dst[blk, i] = acc
+    for blk in range(1 + N_PAR):
         for i in range(N_DYN, N_AUG):
-            dst[blk, i] = 0.0  # the rows of the held inputs in Z are 0
-    for p in range(N_PAR):
-        E = w.dE[p]
-        for i in range(N_DYN):
-            acc = dst[1 + p, i]
-            for j in range(N_DYN):
-                e = E[i, j]
-                if e != 0.0:
-                    acc += e * src[0, j]
-            dst[1 + p, i] = acc
+            dst[blk, i] = 0.0
+    nz = c.dA_nonzero
+    for k in range(nz.shape[0]):
+        p, i, j = nz[k, 0], nz[k, 1], nz[k, 2]
+        dst[1 + p, i] += w.dE[k] * src[0, j]
 
 
 @kernel
-def _powers(w: Work, x: np.ndarray) -> None:
-    """w.powers[k] = M^k x, k = 0 … 13."""
-    w.powers[0, :, :] = x
-    for k in range(13):
-        _m_times(w, w.powers[k], w.powers[k + 1])
-
-
-@kernel
-def _sensitivity_step(w: Work) -> None:
-    """w.vec[0] ← r(M) w.vec[0] with the Padé approximant of the scaled M, by block forward
-    substitution: ``q(M) y = p(M) x`` with ``q(M) = [[q(Z), 0], [Lq_i, q(Z)]]``."""
+def _horner(c: Constants, w: Work, x: np.ndarray, out: np.ndarray, sign: float) -> None:
+    """out = Σ_k (sign)^k b_k M^k x (Horner): p(M) x for sign = 1, q(M) x for sign = −1."""
     b = PADE
-    x, px, qy = w.vec[0], w.vec[1], w.vec[2]
-    _powers(w, x)
-    # p(M) x = Σ b_j M^j x
+    tmp = w.vec[3]
     for blk in range(1 + N_PAR):
         for i in range(N_AUG):
-            acc = 0.0
-            for k in range(13, -1, -1):
-                acc += b[k] * w.powers[k, blk, i]
-            px[blk, i] = acc
+            out[blk, i] = sign * b[13] * x[blk, i]  # (sign)^13 = sign
+    for k in range(12, -1, -1):
+        _m_times(c, w, out, tmp)
+        ck = b[k] if k % 2 == 0 else sign * b[k]
+        for blk in range(1 + N_PAR):
+            for i in range(N_AUG):
+                out[blk, i] = tmp[blk, i] + ck * x[blk, i]
+
+
+@kernel
+def _sensitivity_step(c: Constants, w: Work) -> None:
+    """w.vec[0] ← r(M) w.vec[0] with the Padé approximant of the scaled M, by block forward
+    substitution: ``q(M) y = p(M) x`` with ``q(M) = [[q(Z), 0], [Lq_i, q(Z)]]``."""
+    x, px, qy = w.vec[0], w.vec[1], w.vec[2]
+    _horner(c, w, x, px, 1.0)
     # y_0 = q(Z)⁻¹ (p x)_0
     for i in range(N_AUG):
         x[0, i] = px[0, i]
         for blk in range(1, 1 + N_PAR):
             x[blk, i] = 0.0
     _lu_solve(w.aug[AUG_Q], w.piv_aug, x[0], N_AUG)
-    # (q(M) [y_0; 0])_i = Lq_i y_0, q(M) = Σ (−1)^j b_j M^j
-    _powers(w, x)
-    for blk in range(1, 1 + N_PAR):
-        for i in range(N_AUG):
-            acc = 0.0
-            for k in range(13, -1, -1):
-                c = b[k] if k % 2 == 0 else -b[k]
-                acc += c * w.powers[k, blk, i]
-            qy[blk, i] = acc
+    # (q(M) [y_0; 0])_i = Lq_i y_0
+    _horner(c, w, x, qy, -1.0)
     # y_i = q(Z)⁻¹ ((p x)_i − Lq_i y_0)
     for blk in range(1, 1 + N_PAR):
         for i in range(N_AUG):
@@ -452,16 +451,17 @@ def _sensitivity_step(w: Work) -> None:
 
 
 @kernel
-def _sensitivity_matrices(w: Work, sq: int) -> None:
+def _sensitivity_matrices(c: Constants, w: Work, sq: int) -> None:
     """Many squarings: the Fréchet derivatives ``L_i`` of r at the scaled Z as matrices (the
     blocks of r(M) applied to each unit vector), squared with r(Z) as
     ``[[R, 0], [L_i, R]]² = [[R², 0], [L_i R + R L_i, R²]]``, then applied to ``w.vec[0]``."""
     vec, R, tmp = w.vec[0], w.aug[AUG_R], w.aug[AUG_TMP]
-    w.vec[3, 0, :] = vec[0]
+    wv = w.xi_v
+    wv[:] = vec[0]
     for j in range(N_AUG):
         vec[:, :] = 0.0
         vec[0, j] = 1.0
-        _sensitivity_step(w)
+        _sensitivity_step(c, w)
         for p in range(N_PAR):
             for i in range(N_AUG):
                 w.L[p, i, j] = vec[1 + p, i]
@@ -476,7 +476,7 @@ def _sensitivity_matrices(w: Work, sq: int) -> None:
         for i in range(N_AUG):
             acc = 0.0
             for j in range(N_AUG):
-                acc += w.L[p, i, j] * w.vec[3, 0, j]
+                acc += w.L[p, i, j] * wv[j]
             vec[1 + p, i] = acc
 
 
@@ -603,9 +603,9 @@ def _transition(c: Constants, s: KernelState, w: Work) -> bool:
     for i in range(N_DYN):
         for j in range(N_AUG):
             Z[i, j] *= scale
-        for p in range(N_PAR):
-            for j in range(N_DYN):
-                w.dE[p, i, j] = c.dA[p, i, j] * T * scale
+    nz = c.dA_nonzero
+    for k in range(nz.shape[0]):
+        w.dE[k] = c.dA[nz[k, 0], nz[k, 1], nz[k, 2]] * T * scale
     a = w.aug
     _pade_even(Z, a[AUG_Z2], a[AUG_Z4], a[AUG_Z6], a[AUG_W1], a[AUG_Z1], a[AUG_W], a[AUG_U],
                a[AUG_V])  # fmt: skip
@@ -623,13 +623,13 @@ def _transition(c: Constants, s: KernelState, w: Work) -> bool:
     R, tmp = a[AUG_R], a[AUG_TMP]
     if sq <= MAX_VECTOR_SQUARINGS:
         for _ in range(2**sq):
-            _sensitivity_step(w)
+            _sensitivity_step(c, w)
         # e^(ZT) = r(Z)^(2^s): Φ, Γ
         for _ in range(sq):
             _matmul(R, R, tmp)
             R[:, :] = tmp
     else:
-        _sensitivity_matrices(w, sq)
+        _sensitivity_matrices(c, w, sq)
     # x⁻ = Φ ξ + Γ v; J = [Φ, s_1, s_2, s_3]
     for i in range(N_DYN):
         acc = 0.0
