@@ -490,6 +490,16 @@ def _kernel_constants(settings: EkfSettings) -> K.Constants:
     model = _model(settings)
     A_f22, A_f11, A_f11lam = model.dA
     dA = np.array([A_f11, A_f22, A_f11lam])  # θ order, as _transition's partials
+    # a power-of-two balance of Z at the initial θ (LAPACK gebal): exact to apply
+    theta0 = initial_ekf_state(settings).x[N_DYN:]
+    Z = np.zeros((K.N_AUG, K.N_AUG))
+    Z[:N_DYN, :N_DYN] = model.A0 + np.tensordot(theta0, dA, axes=1)
+    Z[:N_DYN, N_DYN:] = model.B
+    _, (balance, _) = scipy.linalg.matrix_balance(
+        Z * settings.sample_period_s, permute=False, separate=True
+    )
+    if not np.all(np.frexp(balance)[0] == 0.5):
+        raise ValueError(f"the balance of Z must be powers of two, got {balance}")
     coef = np.zeros(K.N_COEF)
     coef[K.COEF_T] = settings.sample_period_s
     coef[K.COEF_Q_THETA] = model.q_theta
@@ -506,6 +516,7 @@ def _kernel_constants(settings: EkfSettings) -> K.Constants:
         dA_nonzero=np.argwhere(dA != 0.0).astype(np.int64),
         B=model.B.copy(),
         Qc=model.Qc.copy(),
+        balance=np.asarray(balance, dtype=float),
         R=model.R.copy(),
         scale=STATE_SCALE[: len(MEASURED)].copy(),
         coef=coef,

@@ -118,6 +118,9 @@ class Constants(NamedTuple):
         two).
     B : (N_DYN, N_U) input matrix.
     Qc : (N_DYN, N_DYN) continuous process noise intensity of ξ.
+    balance : (N_AUG,) powers of two ``d``: the exponentials are taken of the balanced
+        ``D⁻¹ Z D`` (D = diag d), whose norm is some four times smaller (fewer squarings);
+        scaling by a power of two is exact, so this changes the result by rounding only.
     R : (N_MEAS,) measurement variances.
     scale : (N_MEAS,) state scale of the measured channels.
     coef : (N_COEF,) the ``COEF_*`` numbers.
@@ -129,6 +132,7 @@ class Constants(NamedTuple):
     dA_nonzero: np.ndarray
     B: np.ndarray
     Qc: np.ndarray
+    balance: np.ndarray
     R: np.ndarray
     scale: np.ndarray
     coef: np.ndarray
@@ -482,8 +486,10 @@ def _sensitivity_matrices(c: Constants, w: Work, sq: int) -> None:
 
 @kernel
 def _van_loan(c: Constants, w: Work, T: float) -> bool:
-    """Q_d = ∫_0^T e^(Aτ) Q_c e^(Aᵀτ) dτ into ``w.dyn[DYN_QD]`` (A in ``w.dyn[DYN_A]``), from
-    ``G = exp([[−A, Q_c], [0, Aᵀ]] T)`` as ``Q_d = G_22ᵀ G_12``; False if it fails."""
+    """Q_d = ∫_0^T e^(Aτ) Q_c e^(Aᵀτ) dτ into ``w.dyn[DYN_QD]`` (the balanced D⁻¹ A D in
+    ``w.dyn[DYN_A]``), from ``G = exp([[−A, Q_c], [0, Aᵀ]] T)`` as ``Q_d = G_22ᵀ G_12``, the
+    balanced way: ``Q_d = D Q_d' D`` with Q_d' of D⁻¹ A D and D⁻¹ Q_c D⁻¹; False if it
+    fails."""
     d = w.dyn
     A = d[DYN_A]
     X, Y, C = d[DYN_X], d[DYN_Y], d[DYN_C]
@@ -502,7 +508,7 @@ def _van_loan(c: Constants, w: Work, T: float) -> bool:
         for j in range(N_DYN):
             X[i, j] = -(A[i, j] * h)
             Y[i, j] = A[j, i] * h
-            C[i, j] = c.Qc[i, j] * h
+            C[i, j] = c.Qc[i, j] * h / (c.balance[i] * c.balance[j])
     _pade_even(X, d[DYN_X2], d[DYN_X4], d[DYN_X6], d[DYN_XW1], d[DYN_XZ1], d[DYN_XW],
                d[DYN_XU], d[DYN_XV])  # fmt: skip
     _pade_even(Y, d[DYN_Y2], d[DYN_Y4], d[DYN_Y6], d[DYN_YW1], d[DYN_YZ1], d[DYN_YW],
@@ -532,7 +538,14 @@ def _van_loan(c: Constants, w: Work, T: float) -> bool:
     QX, QY, RX, RY, RC = d[DYN_QX], d[DYN_QY], d[DYN_RX], d[DYN_RY], d[DYN_RC]
     if not _pade_quotient(d[DYN_YU], d[DYN_YV], QY, RY, w.piv_dyn[1]):
         return False
-    if not _pade_quotient(d[DYN_XU], d[DYN_XV], QX, RX, w.piv_dyn[0]):
+    if s == 0:
+        # R_X is needed only for squaring; the LU factors of q(X) are
+        for i in range(N_DYN):
+            for j in range(N_DYN):
+                QX[i, j] = d[DYN_XV][i, j] - d[DYN_XU][i, j]
+        if not _lu(QX, w.piv_dyn[0], N_DYN):
+            return False
+    elif not _pade_quotient(d[DYN_XU], d[DYN_XV], QX, RX, w.piv_dyn[0]):
         return False
     # r_12 = q_11⁻¹ (p_12 − q_12 r_22), p_12 = V_12 + U_12, q_12 = V_12 − U_12
     tmp = d[DYN_TMP]
@@ -567,7 +580,7 @@ def _van_loan(c: Constants, w: Work, T: float) -> bool:
             tmp[i, j] = acc
     for i in range(N_DYN):
         for j in range(N_DYN):
-            Q[i, j] = 0.5 * (tmp[i, j] + tmp[j, i])
+            Q[i, j] = 0.5 * (tmp[i, j] + tmp[j, i]) * (c.balance[i] * c.balance[j])
     return True
 
 
@@ -578,15 +591,16 @@ def _transition(c: Constants, s: KernelState, w: Work) -> bool:
     False if an exponential fails (non-finite or singular)."""
     T = c.coef[COEF_T]
     theta = s.x[N_DYN:]
+    d = c.balance
     A = w.dyn[DYN_A]
-    # A = A0 + θ_f11 A_f11 + θ_f22 A_f22 + θ_f11λ A_f11λ
+    # A = A0 + θ_f11 A_f11 + θ_f22 A_f22 + θ_f11λ A_f11λ, balanced: D⁻¹ A D
     for i in range(N_DYN):
         for j in range(N_DYN):
             acc = 0.0
             for p in range(N_PAR):
                 acc += theta[p] * c.dA[p, i, j]
-            A[i, j] = c.A0[i, j] + acc
-    # Z = [[A, B], [0, 0]] T, scaled by 2^−s
+            A[i, j] = (c.A0[i, j] + acc) * (d[j] / d[i])
+    # Z = D⁻¹ [[A, B], [0, 0]] D T, scaled by 2^−s
     Z = w.aug[AUG_Z]
     for i in range(N_AUG):
         for j in range(N_AUG):
@@ -595,7 +609,7 @@ def _transition(c: Constants, s: KernelState, w: Work) -> bool:
         for j in range(N_DYN):
             Z[i, j] = A[i, j] * T
         for j in range(N_U):
-            Z[i, N_DYN + j] = c.B[i, j] * T
+            Z[i, N_DYN + j] = c.B[i, j] * T * (d[N_DYN + j] / d[i])
     sq = _squarings(_norm1(Z))
     if sq < 0:
         return False
@@ -605,7 +619,8 @@ def _transition(c: Constants, s: KernelState, w: Work) -> bool:
             Z[i, j] *= scale
     nz = c.dA_nonzero
     for k in range(nz.shape[0]):
-        w.dE[k] = c.dA[nz[k, 0], nz[k, 1], nz[k, 2]] * T * scale
+        p, i, j = nz[k, 0], nz[k, 1], nz[k, 2]
+        w.dE[k] = c.dA[p, i, j] * T * scale * (d[j] / d[i])
     a = w.aug
     _pade_even(Z, a[AUG_Z2], a[AUG_Z4], a[AUG_Z6], a[AUG_W1], a[AUG_Z1], a[AUG_W], a[AUG_U],
                a[AUG_V])  # fmt: skip
@@ -617,9 +632,9 @@ def _transition(c: Constants, s: KernelState, w: Work) -> bool:
         for i in range(N_AUG):
             vec[blk, i] = 0.0
     for i in range(N_DYN):
-        vec[0, i] = s.x[i]
+        vec[0, i] = s.x[i] / d[i]
     for j in range(N_U):
-        vec[0, N_DYN + j] = w.v[j]
+        vec[0, N_DYN + j] = w.v[j] / d[N_DYN + j]
     R, tmp = a[AUG_R], a[AUG_TMP]
     if sq <= MAX_VECTOR_SQUARINGS:
         for _ in range(2**sq):
@@ -630,17 +645,18 @@ def _transition(c: Constants, s: KernelState, w: Work) -> bool:
             R[:, :] = tmp
     else:
         _sensitivity_matrices(c, w, sq)
-    # x⁻ = Φ ξ + Γ v; J = [Φ, s_1, s_2, s_3]
+    # x⁻ = Φ ξ + Γ v; J = [Φ, s_1, s_2, s_3] (D e^(D⁻¹ZD) D⁻¹ = e^Z)
     for i in range(N_DYN):
         acc = 0.0
         for j in range(N_DYN):
-            acc += R[i, j] * s.x[j]
-            w.J[i, j] = R[i, j]
+            phi = R[i, j] * (d[i] / d[j])
+            acc += phi * s.x[j]
+            w.J[i, j] = phi
         for j in range(N_U):
-            acc += R[i, N_DYN + j] * w.v[j]
+            acc += R[i, N_DYN + j] * (d[i] / d[N_DYN + j]) * w.v[j]
         w.xi[i] = acc
         for p in range(N_PAR):
-            w.J[i, N_DYN + p] = vec[1 + p, i]
+            w.J[i, N_DYN + p] = vec[1 + p, i] * d[i]
     return _van_loan(c, w, T)
 
 

@@ -16,7 +16,7 @@ import pytest
 import estimators
 from estimators import ekf_kernel as EK
 from estimators.base import SampleBlockEstimator, WheelsetBlock
-from estimators.ekf import N_DYN, EkfEstimator, kernel_constants
+from estimators.ekf import N_DYN, EkfEstimator, _model, _transition, kernel_constants
 from railsim import faults as F
 from railsim.controllers import OracleLqr
 from railsim.jit import as_python
@@ -190,32 +190,31 @@ def test_the_kernel_as_python_gives_the_bits_of_the_compiled_kernel(blocks):
         np.testing.assert_array_equal(outs[1][2][key], value, err_msg=key)
 
 
-@pytest.mark.parametrize(
-    ("theta_f22", "squarings", "rtol"), [(1.0, 0, RTOL), (3.0, 2, RTOL), (40.0, 6, 1e-9)]
-)
-def test_prediction_with_many_squarings_equals_the_reference(blocks, theta_f22, squarings, rtol):
-    """A stiffer lateral contact needs more squarings (s = 6: the sensitivities as matrices,
-    not as vectors through the sub-steps); two samples of each path from the same state give
-    the same x and P. At θ_f22 = 40 the exponential itself is known to about 1e−14 (scipy's
-    ``expm`` of Z T and the 64th power of ``expm(Z T / 64)`` differ by that much), and the
-    update from that state amplifies it some thousand times."""
-    block = blocks[2]
+@pytest.mark.parametrize(("theta_f22", "squarings"), [(1.0, 0), (20.0, 2), (200.0, 5)])
+def test_the_transition_with_many_squarings_is_the_reference(blocks, theta_f22, squarings):
+    """A stiffer lateral contact needs more squarings (s = 5: the sensitivities as matrices,
+    not as vectors through the sub-steps): ξ⁻, the Jacobian [Φ, ∂ξ⁻/∂θ] and Q_d of the
+    kernel against ``estimators.ekf._transition`` (scipy's ``expm`` of the whole matrices).
+
+    Q_d is compared up to s = 2 only: the Van Loan matrix holds ``e^(−AT)``, which grows as
+    ``e^(|λ| T)`` with the stiff eigenvalues, and at θ_f22 = 200 neither exponential gives
+    Q_d to more than a few digits."""
     est = create()
-    est.update_samples(part(block, 0, 300))
-    state = est.get_state()
-    state["x"][N_DYN + 1] = theta_f22
-    c = kernel_constants(est.settings)
-    A = c.A0 + np.tensordot(state["x"][N_DYN:], c.dA, axes=1)
-    Z = np.hstack((A, c.B)) * c.coef[EK.COEF_T]
+    est.update_samples(part(blocks[2], 0, 300))
+    c, state, w = kernel_constants(est.settings), est._kernel_state(), EK.work()
+    state.x[N_DYN + 1] = theta_f22
+    d = c.balance
+    A = c.A0 + np.tensordot(state.x[N_DYN:], c.dA, axes=1)
+    Z = np.hstack((A, c.B)) * c.coef[EK.COEF_T] * (d[None, :] / d[:N_DYN, None])
     assert EK._squarings(np.max(np.sum(np.abs(Z), axis=0))) == squarings
-    compiled, reference = create(), create()
-    compiled.set_state(state)
-    reference.set_state(state)
-    compiled.update_samples(part(block, 300, 302))
-    reference.update(block.sample(300))
-    reference.update(block.sample(301))
-    assert reference.recoveries == compiled.recoveries == 0
-    assert_same_state(compiled, reference, rtol)
+    w.v[:] = (850.0, 0.02)  # torque, N m; body velocity at the axle, m/s
+    assert EK._transition(c, state, w)
+    settings = est.settings
+    xi, J, Q = _transition(
+        _model(settings), state.x[N_DYN:], state.x[:N_DYN], w.v, settings.sample_period_s
+    )
+    for got, want in ((w.xi, xi), (w.J, J)) + (((w.dyn[EK.DYN_QD], Q),) if squarings < 4 else ()):
+        np.testing.assert_allclose(got, want, rtol=0.0, atol=RTOL * np.max(np.abs(want)))
 
 
 def test_identifiability_snapshots_are_the_diagnostics_at_those_samples(blocks):
