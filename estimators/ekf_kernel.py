@@ -22,14 +22,16 @@ blocks:
   below it) are the Fréchet derivatives of the exponential at ``Z`` in the directions
   ``E_i``, and only their product with ``w = [ξ; v]`` is needed: ``r(M) [w; 0]`` is taken
   with matrix–vector products by ``M`` and block forward substitution with the LU factors
-  of ``q(Z)``, once per ``2^s`` sub-step (``e^M = (e^(M/2^s))^(2^s)``);
+  of ``q(Z)``, once per ``2^s`` sub-step (``e^M = (e^(M/2^s))^(2^s)``; beyond
+  :data:`MAX_VECTOR_SQUARINGS` squarings, as matrices formed column by column and squared);
 * the Van Loan matrix ``[[−A, Q_c], [0, Aᵀ]] T`` is block upper triangular: its Padé
   approximant is evaluated with 8-square blocks (the off-diagonal block by the product rule,
   as the Fréchet derivative of Al-Mohy & Higham) and squared blockwise.
 
-The degree is 13 and ``s = max(0, ⌈log₂(‖·‖₁ / θ₁₃)⌉)`` for every step size, so the result is
-the exponential to rounding, as ``scipy.linalg.expm`` gives it, not an approximation of order
-T^k.
+The matrices are first balanced by a fixed power-of-two diagonal (``Constants.balance``; exact),
+which brings ‖Z‖₁ from 4 to about 1 at the nominal contact. The degree is 13 and
+``s = max(0, ⌈log₂(‖·‖₁ / θ₁₃)⌉)`` for every step size, so the result is the exponential to
+rounding, as ``scipy.linalg.expm`` gives it, not an approximation of order T^k.
 
 The arguments are grouped: :class:`Constants` (what the settings imply, built once per
 settings by :func:`estimators.ekf.kernel_constants`), :class:`KernelState` (the learned
