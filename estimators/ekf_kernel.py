@@ -164,8 +164,8 @@ class KernelState(NamedTuple):
 
 # --- slots of Work.aug (N_AUG-square matrices)
 AUG_Z, AUG_Z2, AUG_Z4, AUG_Z6, AUG_W1, AUG_Z1, AUG_W, AUG_U, AUG_V = 0, 1, 2, 3, 4, 5, 6, 7, 8
-AUG_Q, AUG_R, AUG_TMP = 9, 10, 11
-N_AUG_SLOTS = 12
+AUG_Q, AUG_R, AUG_TMP, AUG_ZT = 9, 10, 11, 12
+N_AUG_SLOTS = 13
 # --- slots of Work.dyn (N_DYN-square matrices; the Van Loan blocks X = −AT, Y = AᵀT, C = Q_c T)
 DYN_A, DYN_X, DYN_X2, DYN_X4, DYN_X6, DYN_XW1, DYN_XZ1, DYN_XW, DYN_XU, DYN_XV = range(10)
 DYN_Y, DYN_Y2, DYN_Y4, DYN_Y6, DYN_YW1, DYN_YZ1, DYN_YW, DYN_YU, DYN_YV = range(10, 19)
@@ -245,6 +245,20 @@ def _matmul_add(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
             if aik != 0.0:
                 for j in range(p):
                     out[i, j] += aik * b[k, j]
+
+
+@kernel
+def _times_transpose(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """out = a @ bᵀ (square, ``out`` distinct from both), row by row as sums of the rows of
+    bᵀ: each entry sums in the order of k, without a chain of dependent additions."""
+    n = a.shape[0]
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 0.0
+        for k in range(n):
+            aik = a[i, k]
+            for j in range(n):
+                out[i, j] += aik * b[j, k]
 
 
 @kernel
@@ -397,22 +411,22 @@ def _pade_quotient(U: np.ndarray, V: np.ndarray, q: np.ndarray, r: np.ndarray, p
 def _m_times(c: Constants, w: Work, src: np.ndarray, dst: np.ndarray) -> None:
     """dst = M src for the scaled block matrix M (``Z`` on the diagonal, ``E_i`` below it),
     src and dst (1 + N_PAR, N_AUG): ``dst_0 = Z a``, ``dst_i = E_i a + Z s_i`` (the input
-    rows of Z are 0, and so are the input entries of s_i)."""
-    Z = w.aug[AUG_Z]
-    for i in range(N_DYN):
-        acc = 0.0
-        for j in range(N_AUG):
-            acc += Z[i, j] * src[0, j]
-        dst[0, i] = acc
-    for blk in range(1, 1 + N_PAR):
-        for i in range(N_DYN):
-            acc = 0.0
-            for j in range(N_DYN):
-                acc += Z[i, j] * src[blk, j]
-            dst[blk, i] = acc
+    rows of Z are 0, and so are the input entries of s_i). Column by column, from Zᵀ: each
+    entry sums in the order of j, as a dot product would, but the entries of a column go
+    side by side (no chain of dependent additions)."""
+    ZT = w.aug[AUG_ZT]
     for blk in range(1 + N_PAR):
-        for i in range(N_DYN, N_AUG):
+        for i in range(N_AUG):
             dst[blk, i] = 0.0
+    for j in range(N_AUG):
+        a = src[0, j]
+        for i in range(N_DYN):
+            dst[0, i] += ZT[j, i] * a
+    for blk in range(1, 1 + N_PAR):
+        for j in range(N_DYN):
+            a = src[blk, j]
+            for i in range(N_DYN):
+                dst[blk, i] += ZT[j, i] * a
     nz = c.dA_nonzero
     for k in range(nz.shape[0]):
         p, i, j = nz[k, 0], nz[k, 1], nz[k, 2]
@@ -623,6 +637,10 @@ def _transition(c: Constants, s: KernelState, w: Work) -> bool:
     for k in range(nz.shape[0]):
         p, i, j = nz[k, 0], nz[k, 1], nz[k, 2]
         w.dE[k] = c.dA[p, i, j] * T * scale * (d[j] / d[i])
+    ZT = w.aug[AUG_ZT]
+    for i in range(N_AUG):
+        for j in range(N_AUG):
+            ZT[j, i] = Z[i, j]
     a = w.aug
     _pade_even(Z, a[AUG_Z2], a[AUG_Z4], a[AUG_Z6], a[AUG_W1], a[AUG_Z1], a[AUG_W], a[AUG_U],
                a[AUG_V])  # fmt: skip
@@ -709,15 +727,13 @@ def _measurement_update(c: Constants, s: KernelState, w: Work, n: int) -> bool:
         for a in range(n):
             F[i, rows[a]] -= K[a, i]
     _matmul(F, P, T1)
+    _times_transpose(T1, F, T2)
     for i in range(N):
         for j in range(N):
-            acc = 0.0
-            for k in range(N):
-                acc += T1[i, k] * F[j, k]
             kr = 0.0
             for a in range(n):
                 kr += K[a, i] * c.R[rows[a]] * K[a, j]
-            T2[i, j] = acc + kr
+            T2[i, j] = T2[i, j] + kr
     if not (_all_finite(w.x_new) and _all_finite(T2)):
         return False
     s.x[:] = w.x_new
@@ -735,18 +751,15 @@ def _predict(c: Constants, s: KernelState, w: Work) -> bool:
         for j in range(N):
             F[i, j] = w.J[i, j] if i < N_DYN else (1.0 if i == j else 0.0)
     _matmul(F, s.P, T1)
+    _times_transpose(T1, F, T2)
     Qd = w.dyn[DYN_QD]
     q_theta = c.coef[COEF_Q_THETA]
     for i in range(N):
         for j in range(N):
-            acc = 0.0
-            for k in range(N):
-                acc += T1[i, k] * F[j, k]
             if i < N_DYN and j < N_DYN:
-                acc += Qd[i, j]
+                T2[i, j] += Qd[i, j]
             elif i == j:
-                acc += q_theta
-            T2[i, j] = acc
+                T2[i, j] += q_theta
     for i in range(N):
         for j in range(i + 1):
             v = 0.5 * (T2[i, j] + T2[j, i])
