@@ -320,6 +320,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             controller_name=args.controller,
             controller_options={k: str(v) for k, v in options.items()},
             progress=update,
+            keep="summary",
         )
     finally:
         close()

@@ -10,11 +10,10 @@ from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
-import numpy as np
-
 from railsim.controllers import Controller
 from railsim.params import RunSettings
 from railsim.simulate import RunResult, simulate
+from railsim.topics import TORQUE, TRUE_STATES
 
 
 def settings_dict(settings: RunSettings) -> dict[str, Any]:
@@ -84,10 +83,15 @@ def record_run(
     controller_name: str,
     controller_options: dict[str, str] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    keep: str = "all",
 ) -> RunResult:
     """Simulate and record to ``out``; a failed run leaves no file behind, an interrupted one
     (KeyboardInterrupt) its partial log ``out + ".partial"``, and either leaves what was at
     ``out`` as it was.
+
+    ``keep`` is :func:`~railsim.simulate.simulate`'s: ``"summary"`` records with one block of
+    samples in memory at a time (what ``railsim simulate`` does) and returns the run's
+    statistics only; the log is the same either way.
 
     The log carries the metadata records ``run`` (every setting, flattened), ``controller``
     and ``versions``, and the attachment ``config.json`` (the full configuration, which
@@ -108,17 +112,18 @@ def record_run(
     }
     attachments = {"config.json": json.dumps(config, indent=2, sort_keys=True).encode()}
     with Recorder(out, metadata=metadata, attachments=attachments, keep_interrupted=True) as rec:
-        return simulate(settings, controller, sink=rec, progress=progress)
+        return simulate(settings, controller, sink=rec, progress=progress, keep=keep)
 
 
 def summary(result: RunResult) -> dict[str, float]:
-    """A few numbers worth printing after a run (rms of the controlled outputs, peak torque)."""
+    """A few numbers worth printing after a run (rms of the controlled outputs, peak torque),
+    from its statistics (:attr:`~railsim.simulate.RunResult.stats`), kept or not."""
     out: dict[str, float] = {}
     for ws in result.settings.wheelsets:
-        s = result.state(ws)
-        out[f"{ws}_rms_lateral_displacement_mm"] = float(np.sqrt(np.mean(s[:, 1] ** 2)) * 1e3)
-        out[f"{ws}_rms_yaw_angle_mrad"] = float(np.sqrt(np.mean(s[:, 3] ** 2)) * 1e3)
-        out[f"{ws}_peak_torque_kN_m"] = float(
-            np.max(np.abs(result.u[:, result.wheelset_index(ws)])) / 1e3
-        )
+        true_states = result.stats[TRUE_STATES.topic(ws)]
+        torque = result.stats[TORQUE.topic(ws)][TORQUE.fields[0]]
+        y, psi = TRUE_STATES.fields[1], TRUE_STATES.fields[3]
+        out[f"{ws}_rms_lateral_displacement_mm"] = true_states[y].rms * 1e3
+        out[f"{ws}_rms_yaw_angle_mrad"] = true_states[psi].rms * 1e3
+        out[f"{ws}_peak_torque_kN_m"] = max(abs(torque.min), abs(torque.max)) / 1e3
     return out

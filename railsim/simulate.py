@@ -91,45 +91,163 @@ class Sink(Protocol):
     def write_event(self, t_ns: int, kind: str, **fields: object) -> None: ...
 
 
+#: What :func:`simulate` keeps of a run: ``"all"`` its samples (:class:`RunResult` arrays),
+#: ``"summary"`` only per-field statistics, events and counts (a recording's memory stays flat).
+KEEP = ("all", "summary")
+
+
+class NotKeptError(LookupError):
+    """A run's samples were asked for, but the run kept only its summary."""
+
+
 @dataclass
-class RunResult:
-    """A run's samples at fs, kept in memory.
+class Samples:
+    """Consecutive samples of a run (K of them), as the loop fills them.
 
     Attributes
     ----------
-    t_s : (N,) sample times.
-    t_ns : (N,) sample times in integer nanoseconds, ``round(k·1e9/fs)``.
-    x : (N, n) true state at each sample.
-    z : (N, n_s) measured stabilisable state (what the controller saw).
-    u : (N, n_u) torque applied over [t_k, t_k + T).
-    u_command : (N, n_u) torque commanded by the controller (differs from ``u`` only under a
-        torque saturation, or where the command was not finite and the last torque was held).
-    truth : (N, n_ws, 3) true f11_N, f22_N, conicity of each wheelset.
-    track_velocity : (N, n_ws) mean track lateral velocity over the sample (m/s).
-    curve : (N, n_ws, 2) curvature (1/m) and cant (rad) at each wheelset.
-    records : controller channels, topic -> (N, n_fields).
+    x : (K, n) true state at each sample.
+    z : (K, n_s) measured stabilisable state (what the controller saw).
+    u : (K, n_u) torque applied over [t_k, t_k + T).
+    u_command : (K, n_u) torque commanded by the controller.
+    truth : (K, n_ws, 3) true f11_N, f22_N, conicity of each wheelset.
+    track_velocity : (K, n_ws) mean track lateral velocity over the sample (m/s).
+    curve : (K, n_ws, 2) curvature (1/m) and cant (rad) at each wheelset.
+    records : controller channels, topic -> (K, n_fields).
+    """
+
+    x: np.ndarray
+    z: np.ndarray
+    u: np.ndarray
+    u_command: np.ndarray
+    truth: np.ndarray
+    track_velocity: np.ndarray
+    curve: np.ndarray
+    records: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @classmethod
+    def empty(
+        cls, k: int, n: int, n_s: int, n_u: int, n_ws: int, channels: tuple[Channel, ...]
+    ) -> Samples:
+        return cls(
+            x=np.empty((k, n)),
+            z=np.empty((k, n_s)),
+            u=np.empty((k, n_u)),
+            u_command=np.empty((k, n_u)),
+            truth=np.empty((k, n_ws, 3)),
+            track_velocity=np.empty((k, n_ws)),
+            curve=np.empty((k, n_ws, 2)),
+            records={ch.topic: np.empty((k, len(ch.fields))) for ch in channels},
+        )
+
+    def arrays(self) -> list[np.ndarray]:
+        """Every array, the records last in topic order (the order :meth:`like` takes)."""
+        fixed = [self.x, self.z, self.u, self.u_command, self.truth, self.track_velocity]
+        return [*fixed, self.curve, *self.records.values()]
+
+    def like(self, arrays: list[np.ndarray]) -> Samples:
+        """Samples of the same layout holding ``arrays`` (in the order of :meth:`arrays`)."""
+        return Samples(*arrays[:7], records=dict(zip(self.records, arrays[7:], strict=True)))
+
+    def __getitem__(self, rows: slice) -> Samples:
+        return self.like([a[rows] for a in self.arrays()])
+
+
+@dataclass(frozen=True)
+class FieldStats:
+    """One field of a topic over a run: its values that are not NaN (a missing reading).
+
+    ``count`` values; ``min``, ``max``, ``mean`` and ``rms`` NaN if there are none.
+    """
+
+    count: int
+    min: float
+    max: float
+    mean: float
+    rms: float
+
+
+@dataclass
+class RunResult:
+    """A run: its summary always, its samples at fs if it kept them (``keep="all"``).
+
+    Attributes
+    ----------
+    settings : the run.
+    channels : the controller's channels (the topics and fields of ``records``).
+    samples : every sample (:class:`Samples`), or None for a run that kept only its summary
+        (``keep="summary"``); then the array attributes below raise :class:`NotKeptError`.
+    stats : topic -> field -> :class:`FieldStats` of every topic of :func:`sample_topics`.
     events : controller events, then the fault and actuator events, block by block.
     fault_samples : (n_faults,) samples each fault of ``settings.faults`` changed: dropped,
         spiked, held or biased readings, clipped torques.
     held_commands : (n_u,) samples at which a non-finite command was not applied.
-    channels : the controller's channels (the topics and fields of ``records``).
+
+    The arrays (``x``, ``z``, ``u``, ``u_command``, ``truth``, ``track_velocity``, ``curve``,
+    ``records``) are those of :class:`Samples`; ``t_s`` and ``t_ns`` (sample times,
+    ``round(k·1e9/fs)`` ns) are there either way. ``u_command`` differs from ``u`` only under
+    a torque saturation, or where the command was not finite and the last torque was held.
     """
 
     settings: RunSettings
-    t_s: np.ndarray
-    t_ns: np.ndarray
-    x: np.ndarray
-    z: np.ndarray
-    u: np.ndarray
-    truth: np.ndarray
-    track_velocity: np.ndarray
-    curve: np.ndarray
-    u_command: np.ndarray
-    records: dict[str, np.ndarray] = field(default_factory=dict)
+    channels: tuple[Channel, ...] = ()
+    samples: Samples | None = None
+    stats: dict[str, dict[str, FieldStats]] = field(default_factory=dict)
     events: list[Event] = field(default_factory=list)
     fault_samples: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     held_commands: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    channels: tuple[Channel, ...] = ()
+
+    @property
+    def kept(self) -> Samples:
+        """The samples; :class:`NotKeptError` for a run that kept only its summary."""
+        if self.samples is None:
+            raise NotKeptError(
+                "this run kept only its summary (simulate(..., keep='summary'), what "
+                "`railsim simulate` and record_run(..., keep='summary') do): its samples are "
+                "in the log it wrote (railsim.recording.read_log); simulate with keep='all' "
+                "to have them in memory"
+            )
+        return self.samples
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return np.arange(self.settings.n_samples) * self.settings.sample_period_s
+
+    @property
+    def t_ns(self) -> np.ndarray:
+        return sample_times_ns(self.settings)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.kept.x
+
+    @property
+    def z(self) -> np.ndarray:
+        return self.kept.z
+
+    @property
+    def u(self) -> np.ndarray:
+        return self.kept.u
+
+    @property
+    def u_command(self) -> np.ndarray:
+        return self.kept.u_command
+
+    @property
+    def truth(self) -> np.ndarray:
+        return self.kept.truth
+
+    @property
+    def track_velocity(self) -> np.ndarray:
+        return self.kept.track_velocity
+
+    @property
+    def curve(self) -> np.ndarray:
+        return self.kept.curve
+
+    @property
+    def records(self) -> dict[str, np.ndarray]:
+        return self.kept.records
 
     def wheelset_index(self, wheelset: str) -> int:
         return self.settings.wheelsets.index(wheelset)
@@ -161,15 +279,21 @@ class RunResult:
             same columns and the same numbers, built by the same code
             (:func:`topic_columns`, :func:`railsim.recording.export.tidy_table`), without a
             file. Events are not in the table (:attr:`events`).
+
+        Raises
+        ------
+        NotKeptError
+            For a run that kept only its summary.
         """
         from railsim.recording.export import tidy_table
         from railsim.recording.reader import TopicData
 
+        t_ns = self.t_ns
         data = [
-            TopicData(topic, self.t_ns, columns)
-            for topic, columns in topic_columns(self, 0, len(self.t_ns))
+            TopicData(topic, t_ns, columns)
+            for topic, columns in topic_columns(self.settings, self.channels, self.kept)
         ]
-        return tidy_table(data, start_ns=int(self.t_ns[0]) if len(self.t_ns) else 0)
+        return tidy_table(data, start_ns=int(t_ns[0]) if len(t_ns) else 0)
 
 
 def sample_topics(
@@ -196,43 +320,45 @@ def sample_topics(
     return out
 
 
-def topic_columns(result: RunResult, a: int, b: int) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
-    """The samples ``a <= k < b`` of every topic of :func:`sample_topics`, field by field:
-    what the recorder writes of them and what :meth:`RunResult.to_polars` tabulates."""
-    for topic, fields in sample_topics(result.settings, result.channels):
-        if topic in result.records:
-            values = list(result.records[topic][a:b].T)
+def topic_columns(
+    settings: RunSettings, channels: tuple[Channel, ...], samples: Samples
+) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
+    """Every topic of :func:`sample_topics` of ``samples``, field by field: what the recorder
+    writes of a block and what :meth:`RunResult.to_polars` tabulates."""
+    for topic, fields in sample_topics(settings, channels):
+        if topic in samples.records:
+            values = list(samples.records[topic].T)
         else:
-            values = _plant_columns(result, topic, a, b)
+            values = _plant_columns(settings, samples, topic)
         yield topic, dict(zip(fields, values, strict=True))
 
 
-def _plant_columns(result: RunResult, topic: str, a: int, b: int) -> list[np.ndarray]:
+def _plant_columns(settings: RunSettings, samples: Samples, topic: str) -> list[np.ndarray]:
     """The plant's values of a wheelset or body topic, in the order of its fields."""
     _, group, name = topic.split("/")
-    X, Z = result.x[a:b], result.z[a:b]
+    X, Z = samples.x, samples.z
     if group == BODY:
         values = Z if name == BODY_STATES.name else X
         return [values[:, BODY_OFFSET + j] for j in range(len(BODY_STATES.fields))]
-    i, o = result.wheelset_index(group), WHEELSET_OFFSET[group]
+    i, o = settings.wheelsets.index(group), WHEELSET_OFFSET[group]
     match name:
         case YAW_RATE.name:
             return [Z[:, o + 2]]
         case STATES.name:
             return [Z[:, o], Z[:, o + 1], Z[:, o + 3]]
         case TORQUE.name:
-            return [result.u[a:b, i]]
+            return [samples.u[:, i]]
         case TORQUE_COMMAND.name:
-            return [result.u_command[a:b, i]]
+            return [samples.u_command[:, i]]
         case TRACK.name:
-            n, n_ws = X.shape[1], len(result.settings.wheelsets)
-            return [X[:, n - n_ws + i], result.track_velocity[a:b, i]]
+            n, n_ws = X.shape[1], len(settings.wheelsets)
+            return [X[:, n - n_ws + i], samples.track_velocity[:, i]]
         case TRUTH.name:
-            return list(result.truth[a:b, i].T)
+            return list(samples.truth[:, i].T)
         case TRUE_STATES.name:
             return [X[:, o + j] for j in range(len(TRUE_STATES.fields))]
         case CURVE.name:
-            return list(result.curve[a:b, i].T)
+            return list(samples.curve[:, i].T)
     raise ValueError(f"{topic} is not a topic of the simulator")
 
 
@@ -320,15 +446,89 @@ def exogenous_response(seg: Segment, exo: np.ndarray, oversample: int) -> np.nda
     (K, n) contribution to x_{k+1}.
     """
     K = exo.shape[0] // oversample
+    n_exo = seg.B_exo_h.shape[1]
+    return exo.reshape(K, oversample * n_exo) @ lifted_exogenous(seg, oversample)
+
+
+def lifted_exogenous(seg: Segment, oversample: int) -> np.ndarray:
+    """(M·n_exo, n): the stacked ``G_j = Φ_h^{M−1−j} B_exo,h``, so that the response of a
+    sample is its M internal inputs, one row, times this."""
     n = seg.Phi_h.shape[0]
     G = np.empty((oversample, n, seg.B_exo_h.shape[1]))
     G[-1] = seg.B_exo_h
     for j in range(oversample - 2, -1, -1):
         G[j] = seg.Phi_h @ G[j + 1]
     # Σ_j G_j e_{kM+j} for all k at once: one (K, M·n_exo) × (M·n_exo, n) product
-    n_exo = seg.B_exo_h.shape[1]
-    lifted = G.transpose(0, 2, 1).reshape(oversample * n_exo, n)
-    return exo.reshape(K, oversample * n_exo) @ lifted
+    return G.transpose(0, 2, 1).reshape(oversample * G.shape[2], n)
+
+
+#: Samples of a segment whose exogenous response is formed at a time, counted from the
+#: segment's start. A multiple of 8: BLAS groups the rows of a product so, and a piece of the
+#: product then gives the bits of the whole segment's (``tests/test_streaming_record.py``).
+EXO_ROWS = 1024
+
+
+class _TrackInputs:
+    """The exogenous inputs of any stretch of samples, from the track displacement at each
+    wheelset on the internal grid (:func:`railsim.track.displacement`): the held track
+    velocity and, for Model 2, the curve, as the whole run's would give them."""
+
+    def __init__(self, settings: RunSettings, displacement_m: np.ndarray) -> None:
+        self.settings, self.y = settings, displacement_m
+        self.delays = _delays(settings)
+
+    def _curve(self, j0: int, j1: int, step: int = 1) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(curvature, cant) per wheelset at the internal steps ``j0, j0 + step, ... < j1``."""
+        s = self.settings
+        t = np.arange(j0, j1, step) * (1.0 / s.internal_rate_hz)
+        if s.track == "curved":
+            return [track.curve_profile(s.curve, s.vehicle.speed_m_s, t, d) for d in self.delays]
+        return [track.straight_profile(t) for _ in self.delays]
+
+    def exogenous(self, a: int, b: int) -> np.ndarray:
+        """((b − a)·M, n_exo) inputs e held over the internal steps of samples a..b−1."""
+        M = self.settings.oversample
+        w = track.held_velocity(self.y, self.settings.internal_rate_hz, a * M, b * M).T
+        if self.settings.model == 1:
+            return w
+        c = self._curve(a * M, b * M)
+        # d = [1/R_F, 1/R_R, θ_cF, θ_cR]
+        d = np.column_stack([c[0][0], c[1][0], c[0][1], c[1][1]])
+        return np.hstack([w, d])
+
+    def per_sample(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mean track velocity over each sample a..b−1, (b − a, n_ws), and the curve at each,
+        (b − a, n_ws, 2)."""
+        M, n_ws = self.settings.oversample, len(self.delays)
+        w = track.held_velocity(self.y, self.settings.internal_rate_hz, a * M, b * M)
+        velocity = w.reshape(n_ws, b - a, M).mean(axis=2).T
+        curve = np.stack([np.column_stack(c) for c in self._curve(a * M, b * M, M)], axis=1)
+        return velocity, curve
+
+
+class _SegmentResponse:
+    """The exogenous response (:func:`exogenous_response`) of one segment, samples ``s0 <= k
+    < s1``, formed :data:`EXO_ROWS` samples at a time as the loop reaches them."""
+
+    def __init__(self, seg: Segment, inputs: _TrackInputs, s0: int, s1: int) -> None:
+        self.inputs, self.s0, self.s1 = inputs, s0, s1
+        self.lifted = lifted_exogenous(seg, inputs.settings.oversample)
+        self.c0 = self.c1 = s0
+        self.values = np.zeros((0, self.lifted.shape[1]))
+
+    def rows(self, k0: int, k1: int) -> np.ndarray:
+        """(k1 − k0, n) response of the samples ``k0 <= k < k1``."""
+        M, parts = self.inputs.settings.oversample, []
+        while k0 < k1:
+            if not self.c0 <= k0 < self.c1:
+                self.c0 = self.s0 + (k0 - self.s0) // EXO_ROWS * EXO_ROWS
+                self.c1 = min(self.c0 + EXO_ROWS, self.s1)
+                e = self.inputs.exogenous(self.c0, self.c1)
+                self.values = e.reshape(self.c1 - self.c0, M * e.shape[1]) @ self.lifted
+            stop = min(k1, self.c1)
+            parts.append(self.values[k0 - self.c0 : stop - self.c0])
+            k0 = stop
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
 def simulate(
@@ -337,8 +537,9 @@ def simulate(
     sink: Sink | None = None,
     progress: Callable[[int, int], None] | None = None,
     fast: bool = True,
+    keep: str = "all",
 ) -> RunResult:
-    """Run one closed loop and return its samples.
+    """Run one closed loop and return its samples, or only its summary.
 
     Parameters
     ----------
@@ -354,6 +555,14 @@ def simulate(
         torques.
         ``False`` keeps the plain Python loop, the reference the compiled one is tested
         against.
+    keep : ``"all"`` (every sample in the result) or ``"summary"`` (per-field statistics,
+        events and fault counts only: the run holds one block of samples at a time, for a
+        recording whose samples are in its ``sink``).
+
+    Raises
+    ------
+    ValueError
+        If ``keep`` is not one of :data:`KEEP`.
 
     Notes
     -----
@@ -361,10 +570,18 @@ def simulate(
     loaded the compiled loop yet, runs the loop's kernels as plain Python
     (:func:`railsim.jit.as_python`): same bits, and no numba start-up, which costs more than
     such a run.
+
+    What a run holds besides its kept samples: the track displacement at each wheelset on the
+    internal grid (8 bytes per wheelset and internal step; its whole-run spectral synthesis
+    needs about four times that for one wheelset, :func:`railsim.track.displacement`), and,
+    for a run with faults, its sensor noise (:func:`railsim.faults.plan` folds them into it).
+    Everything else is formed block by block, with the numbers a whole-run computation gives.
     """
+    if keep not in KEEP:
+        raise ValueError(f"keep must be one of {KEEP}, got {keep!r}")
     python = fast and settings.n_samples <= PYTHON_LOOP_MAX_SAMPLES and not _fixed_gain_loop.loaded
     with as_python(python):
-        return _simulate(settings, controller, sink, progress, fast)
+        return _simulate(settings, controller, sink, progress, fast, keep)
 
 
 def _simulate(
@@ -373,46 +590,35 @@ def _simulate(
     sink: Sink | None,
     progress: Callable[[int, int], None] | None,
     fast: bool,
+    keep: str,
 ) -> RunResult:
     rng = np.random.default_rng(settings.seed)
     vehicle, model = settings.vehicle, settings.model
     n_ws = len(settings.wheelsets)
     N, M, T = settings.n_samples, settings.oversample, settings.sample_period_s
     h = 1.0 / settings.internal_rate_hz
-    delays = _delays(settings)
 
-    # Track irregularity (drawn first) and curve inputs, on the internal grid.
-    irr = track.irregularity(
-        settings.track_settings, vehicle.speed_m_s, N * T, settings.internal_rate_hz, delays, rng
-    )
-    t_int = np.arange(N * M) * h
-    if settings.track == "curved":
-        curve_int = [
-            track.curve_profile(settings.curve, vehicle.speed_m_s, t_int, d) for d in delays
-        ]
-    else:
-        curve_int = [track.straight_profile(t_int) for _ in delays]
-    w_int = irr.velocity_m_s[:, : N * M].T  # (N·M, n_ws)
-    if model == 2:
-        # d = [1/R_F, 1/R_R, θ_cF, θ_cR]
-        d_int = np.column_stack(
-            [curve_int[0][0], curve_int[1][0], curve_int[0][1], curve_int[1][1]]
-        )
-        exo_int = np.hstack([w_int, d_int])
-    else:
-        exo_int = w_int
+    # Track irregularity (drawn first) on the internal grid; the inputs are formed from it
+    # block by block.
+    y_t = track.displacement(
+        settings.track_settings, vehicle.speed_m_s, N * T, settings.internal_rate_hz,
+        _delays(settings), rng,
+    )  # fmt: skip
+    inputs = _TrackInputs(settings, y_t)
 
     starts, values = contact_schedule(settings)
     ends = np.append(starts[1:], N)
 
-    # Sensor noise (drawn second), with the additive sensor faults folded in.
+    # Sensor noise (drawn second: block by block, the numbers of one (N, n_s) draw), with the
+    # additive sensor faults folded in: a run with faults draws it whole for that.
     plant0 = build_model(model, vehicle, _contacts(values[0]))
     stab = np.asarray(plant0.stabilisable)
-    sigma = _noise_vector(settings, len(stab))
-    noise = rng.standard_normal((N, len(stab))) * sigma
+    n_s = len(stab)
+    sigma = _noise_vector(settings, n_s)
+    noise = rng.standard_normal((N, n_s)) * sigma if settings.faults else None
     plan = faults.plan(
         settings.faults,
-        noise,
+        noise if noise is not None else np.empty((N, 0)),
         sample_rate_hz=settings.sample_rate_hz,
         seed=settings.seed,
         z_index=_z_index(settings),
@@ -421,56 +627,51 @@ def _simulate(
 
     n = plant0.n_states
     x = np.zeros(n)
-    x[n - n_ws :] = irr.displacement_m[:, 0]  # wheelsets start centred on the track
+    x[n - n_ws :] = y_t[:, 0]  # wheelsets start centred on the track
     n_u = plant0.B_u.shape[1]
 
-    X = np.empty((N, n))
-    Z = np.empty((N, len(stab)))
-    U = np.empty((N, n_u))
-    U_cmd = np.empty((N, n_u))
-    truth = np.empty((N, n_ws, 3))
     controller.start(settings)
-    records = {ch.topic: np.empty((N, len(ch.fields))) for ch in controller.channels}
+    channels = tuple(controller.channels)
+    block = max(1, round(settings.block_s * settings.sample_rate_hz))
+    # the samples the loop fills: the whole run's (keep="all"), or one block at a time
+    layout = (n, n_s, n_u, n_ws, channels)
+    whole = Samples.empty(N, *layout) if keep == "all" else None
+    buffer = Samples.empty(min(block, N), *layout) if whole is None else None
     events: list[Event] = []
-    # the arrays the loop fills, and the exogenous inputs per sample, as the result holds them
-    result = RunResult(
-        settings=settings,
-        t_s=np.arange(N) * T,
-        t_ns=sample_times_ns(settings),
-        x=X,
-        z=Z,
-        u=U,
-        truth=truth,
-        track_velocity=irr.velocity_m_s[:, : N * M].reshape(n_ws, N, M).mean(axis=2).T,
-        curve=np.stack([np.column_stack([c[0][::M], c[1][::M]]) for c in curve_int], axis=1)[:N],
-        u_command=U_cmd,
-        records=records,
-        events=events,
-        channels=tuple(controller.channels),
-    )
-    writer = _BlockWriter(result, sink) if sink is not None else None
+    summary = _Summary()
+    writer = _BlockWriter(settings, channels, sink) if sink is not None else None
     notes = _FaultEvents(settings, plan, n_u)
     u = np.zeros(n_u)
-    z_last = np.zeros(len(stab))  # the reading of the previous sample (a stuck channel's)
+    z_last = np.zeros(n_s)  # the reading of the previous sample (a stuck channel's)
     clipped = np.zeros(len(plan.limits), dtype=np.int64)
     held = np.zeros(n_u, dtype=np.int64)
-    z_used = np.zeros(len(stab))  # the reading the compiled control law used last
+    z_used = np.zeros(n_s)  # the reading the compiled control law used last
     n_predicted = np.zeros(1, dtype=np.int64)
     notify = controller.applied if isinstance(controller, AppliedTorqueObserver) else None
     block_gain = controller.block_gain if isinstance(controller, BlockGainController) else None
-    block = max(1, round(settings.block_s * settings.sample_rate_hz))
-    next_flush = block
+    i_seg = -1
 
-    for s0, s1, vals in zip(starts, ends, values, strict=True):
-        contacts = _contacts(vals)
-        seg = discretise(build_model(model, vehicle, contacts), h, M)
-        exo = exogenous_response(seg, exo_int[s0 * M : s1 * M], M)
-        truth[s0:s1] = vals
-        controller.on_parameters(s0 * T, contacts)
-        Phi, Gamma_u = seg.Phi, seg.Gamma_u
-        k = s0
-        while k < s1:
-            k_end = min(s1, next_flush)
+    for a in range(0, N, block):
+        b = min(a + block, N)
+        blk = whole[a:b] if whole is not None else buffer[: b - a]
+        X, Z, U, U_cmd, records = blk.x, blk.z, blk.u, blk.u_command, blk.records
+        blk.track_velocity[:], blk.curve[:] = inputs.per_sample(a, b)
+        if noise is not None:
+            block_noise = noise[a:b]
+        else:
+            block_noise = rng.standard_normal((b - a, n_s)) * sigma
+        k = a
+        while k < b:
+            if i_seg + 1 < len(starts) and starts[i_seg + 1] == k:
+                i_seg += 1
+                s0, s1 = int(starts[i_seg]), int(ends[i_seg])
+                contacts = _contacts(values[i_seg])
+                seg = discretise(build_model(model, vehicle, contacts), h, M)
+                response = _SegmentResponse(seg, inputs, s0, s1)
+                controller.on_parameters(s0 * T, contacts)
+                Phi, Gamma_u = seg.Phi, seg.Gamma_u
+            k_end = min(b, s1)
+            blk.truth[k - a : k_end - a] = values[i_seg]
             gain = fixed_gain(controller) if fast else None
             blockwise = None
             if gain is None and fast and block_gain is not None:
@@ -479,6 +680,7 @@ def _simulate(
                 if blockwise is not None:
                     gain, n_fixed = blockwise
                     k_end = min(k_end, k + n_fixed)
+            exo = response.rows(k, k_end)
             if gain is not None:
                 # compiled path: u = −K z until the next parameter change (oracle, nominal)
                 # or the next re-design (self-tuning)
@@ -495,7 +697,7 @@ def _simulate(
                     Gamma_u,
                     gain,
                     stab,
-                    noise,
+                    block_noise,
                     exo,
                     X,
                     Z,
@@ -506,52 +708,56 @@ def _simulate(
                     plan.limits,
                     clipped,
                     held,
-                    s0,
+                    a,
                     k,
                     k_end,
                 )
                 if blockwise is not None:
-                    values = controller.observe_block(
-                        np.arange(k, k_end) * T, Z[k:k_end], U[k:k_end]
+                    values_k = controller.observe_block(
+                        np.arange(k, k_end) * T, Z[k - a : k_end - a], U[k - a : k_end - a]
                     )
-                    for topic, value in zip(records, values, strict=True):
-                        records[topic][k:k_end] = value
+                    for topic, value in zip(records, values_k, strict=True):
+                        records[topic][k - a : k_end - a] = value
             else:
                 for j in range(k, k_end):
-                    zk = x[stab] + noise[j]
+                    zk = x[stab] + block_noise[j - a]
                     _hold(zk, z_last, plan.holds, j)
                     command = np.asarray(controller.step(j * T, zk, u), dtype=float).reshape(n_u)
                     u = _actuate(command, u, plan.saturation, plan.limits, clipped, held, j)
                     if notify is not None:
                         notify(j * T, u.copy())
-                    X[j] = x
-                    Z[j] = zk
-                    U[j] = u
-                    U_cmd[j] = command
+                    X[j - a] = x
+                    Z[j - a] = zk
+                    U[j - a] = u
+                    U_cmd[j - a] = command
                     z_last[:] = zk
                     for topic, value in zip(records, controller.record(), strict=True):
-                        records[topic][j] = value
+                        records[topic][j - a] = value
                     # exact ZOH update over one sample
-                    x = plant_step(Phi, Gamma_u, x, u, exo[j - s0])
+                    x = plant_step(Phi, Gamma_u, x, u, exo[j - k])
             k = k_end
-            if k == next_flush or k == N:
-                a = next_flush - block
-                new_events = controller.drain_events() + notes.between(a, k, U_cmd, clipped)
-                new_events.sort(key=lambda ev: ev.t_s)
-                events.extend(new_events)
-                if writer is not None:
-                    writer.flush(a, k, new_events)
-                if progress is not None:
-                    progress(k, N)
-                next_flush += block
+        new_events = controller.drain_events() + notes.between(a, b, U_cmd, clipped)
+        new_events.sort(key=lambda ev: ev.t_s)
+        events.extend(new_events)
+        summary.add(blk)
+        if writer is not None:
+            writer.flush(a, b, blk, new_events)
+        if progress is not None:
+            progress(b, N)
 
     if n_predicted[0] and isinstance(controller, PredictingController):
         controller.predicted += int(n_predicted[0])
     fault_samples = plan.changed.copy()
     np.add.at(fault_samples, plan.saturation_fault, clipped)
-    result.fault_samples = fault_samples
-    result.held_commands = held
-    return result
+    return RunResult(
+        settings=settings,
+        channels=channels,
+        samples=whole,
+        stats=summary.stats(settings, channels),
+        events=events,
+        fault_samples=fault_samples,
+        held_commands=held,
+    )
 
 
 def fixed_gain(controller: Controller) -> np.ndarray | None:
@@ -621,10 +827,12 @@ def _fixed_gain_loop(
     limits,
     clipped,
     held,
-    s0,
+    base,
     k0,
     k1,
 ):  # pragma: no cover
+    """Samples ``k0 <= k < k1``: ``noise``, ``X``, ``Z``, ``U`` and ``U_cmd`` hold the samples
+    from ``base`` on, ``exo`` those from ``k0`` on."""
     n_u, n_s = K.shape[0], stab.shape[0]
     x = x.copy()
     command = np.empty(n_u)
@@ -632,7 +840,7 @@ def _fixed_gain_loop(
     zc = np.empty(n_s)
     for k in range(k0, k1):
         for i in range(n_s):
-            z[i] = x[stab[i]] + noise[k, i]
+            z[i] = x[stab[i]] + noise[k - base, i]
         _hold(z, z_last, holds, k)
         # the reading the law uses: a missing entry predicted from the design plant
         zc[:] = z
@@ -640,12 +848,12 @@ def _fixed_gain_loop(
         z_used[:] = zc
         control_law(K, zc, command)
         u = _actuate(command, u, saturation, limits, clipped, held, k)
-        X[k] = x
-        Z[k] = z
-        U[k] = u
-        U_cmd[k] = command
+        X[k - base] = x
+        Z[k - base] = z
+        U[k - base] = u
+        U_cmd[k - base] = command
         z_last[:] = z
-        x = plant_step(Phi, Gamma_u, x, u, exo[k - s0])
+        x = plant_step(Phi, Gamma_u, x, u, exo[k - k0])
     return x, u
 
 
@@ -714,7 +922,8 @@ class _FaultEvents:
         self.not_applied_since = [-1] * n_u
 
     def between(self, a: int, b: int, U_cmd: np.ndarray, clipped: np.ndarray) -> list[Event]:
-        """The events of the samples ``a <= k < b`` (after those samples ran)."""
+        """The events of the samples ``a <= k < b`` (after those samples ran), whose commanded
+        torques are ``U_cmd``, (b − a, n_u)."""
         s, plan, fs = self.settings, self.plan, self.settings.sample_rate_hz
         out = []
         for k, j, phase in self.marks:
@@ -741,7 +950,7 @@ class _FaultEvents:
                 )
             out.append(Event(k / fs, "fault", message, part, extra))
         for r, ws in enumerate(s.wheelsets):
-            bad = ~np.isfinite(U_cmd[a:b, r])
+            bad = ~np.isfinite(U_cmd[:, r])
             # samples whose command is finite where the previous one was not, or the reverse
             before = np.concatenate(([self.not_applied_since[r] >= 0], bad[:-1]))
             for c in np.flatnonzero(bad != before):
@@ -762,14 +971,17 @@ class _FaultEvents:
 class _BlockWriter:
     """Hands each block of samples to the sink, topic by topic (:func:`topic_columns`)."""
 
-    def __init__(self, result: RunResult, sink: Sink) -> None:
-        self.result, self.sink = result, sink
-        for topic, fields in sample_topics(result.settings, result.channels):
+    def __init__(self, settings: RunSettings, channels: tuple[Channel, ...], sink: Sink) -> None:
+        self.settings, self.channels, self.sink = settings, channels, sink
+        self.t_ns = 1e9 / settings.sample_rate_hz
+        for topic, fields in sample_topics(settings, channels):
             sink.add_topic(topic, fields)
 
-    def flush(self, a: int, b: int, events: list[Event]) -> None:
-        t = self.result.t_ns[a:b]
-        for topic, columns in topic_columns(self.result, a, b):
+    def flush(self, a: int, b: int, samples: Samples, events: list[Event]) -> None:
+        """Write the samples ``a <= k < b`` (``samples``) and the events of that block."""
+        # t_k = round(k·1e9/fs), as sample_times_ns
+        t = np.round(np.arange(a, b, dtype=np.int64) * self.t_ns).astype(np.int64)
+        for topic, columns in topic_columns(self.settings, self.channels, samples):
             self.sink.write(topic, t, columns)
         for ev in events:
             self.sink.write_event(
@@ -779,3 +991,58 @@ class _BlockWriter:
                 wheelset=ev.wheelset,
                 **ev.extra,
             )
+
+
+class _Summary:
+    """Per array element of :class:`Samples`: the count, min, max, sum and sum of squares of
+    its values that are not NaN, block by block."""
+
+    def __init__(self) -> None:
+        self.layout: Samples | None = None
+        self.acc: list[list[np.ndarray]] = []
+
+    def add(self, block: Samples) -> None:
+        arrays = block.arrays()
+        if self.layout is None:
+            self.layout = block
+            shapes = [v.shape[1:] for v in arrays]
+            self.acc = [
+                [np.zeros(s, dtype=np.int64) for s in shapes],
+                [np.full(s, np.inf) for s in shapes],
+                [np.full(s, -np.inf) for s in shapes],
+                [np.zeros(s) for s in shapes],
+                [np.zeros(s) for s in shapes],
+            ]
+        count, lo, hi, total, squares = self.acc
+        for i, v in enumerate(arrays):
+            missing = np.isnan(v)
+            w = np.where(missing, 0.0, v)
+            count[i] += len(v) - missing.sum(axis=0)
+            lo[i] = np.minimum(lo[i], np.where(missing, np.inf, v).min(axis=0))
+            hi[i] = np.maximum(hi[i], np.where(missing, -np.inf, v).max(axis=0))
+            total[i] += w.sum(axis=0)
+            squares[i] += (w * w).sum(axis=0)
+
+    def stats(
+        self, settings: RunSettings, channels: tuple[Channel, ...]
+    ) -> dict[str, dict[str, FieldStats]]:
+        """topic -> field -> :class:`FieldStats`, mapped as :func:`topic_columns` maps samples."""
+        if self.layout is None:
+            return {}
+        layout = self.layout
+        tables = [
+            dict(topic_columns(settings, channels, layout.like([a[None] for a in acc])))
+            for acc in self.acc
+        ]
+        out: dict[str, dict[str, FieldStats]] = {}
+        for topic, fields in tables[0].items():
+            out[topic] = {}
+            for name in fields:
+                n, lo, hi, total, squares = (float(t[topic][name][0]) for t in tables)
+                if n == 0:
+                    out[topic][name] = FieldStats(0, np.nan, np.nan, np.nan, np.nan)
+                else:
+                    out[topic][name] = FieldStats(
+                        int(n), lo, hi, total / n, float(np.sqrt(squares / n))
+                    )
+        return out

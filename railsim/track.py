@@ -159,7 +159,8 @@ def irregularity(
     internal_rate_hz : 1/h in Hz; must exceed twice the top of the band.
     delays_s : τ_i ≥ 0 per wheelset in s: wheelset i sees ``y_t(t − τ_i)``. Front: 0; rear of
         Model 2: ``2 l_B / v``.
-    rng : the run's generator; exactly one call, ``rng.standard_normal((2, M // 2 + 1))``.
+    rng : the run's generator; it draws ``2 (M // 2 + 1)`` standard normals, the numbers of
+        ``rng.standard_normal((2, M // 2 + 1))``.
 
     Returns
     -------
@@ -189,7 +190,36 @@ def irregularity(
     exact whether or not τ_i is a multiple of h. The held velocity is the finite difference of
     the displacement; its PSD is the target times ``sinc²(f h)`` (``1 − 1.4e-4`` at 27.7 Hz and
     3 kHz). The random numbers drawn depend only on M, so the standard and printed forms with
-    the same seed share their phases.
+    the same seed share their phases. The displacement is :func:`displacement`'s, the
+    velocity :func:`held_velocity` of it over the whole grid.
+    """
+    y = displacement(settings, speed_m_s, duration_s, internal_rate_hz, delays_s, rng)
+    velocity = held_velocity(y, internal_rate_hz, 0, y.shape[1] - 1)
+    return TrackIrregularity(
+        internal_rate_hz=internal_rate_hz, displacement_m=y, velocity_m_s=velocity
+    )
+
+
+#: Spectral lines drawn and scaled at a time by :func:`displacement` (bounds its temporaries).
+SPECTRUM_CHUNK = 1 << 18
+
+
+def displacement(
+    settings: TrackSettings,
+    speed_m_s: float,
+    duration_s: float,
+    internal_rate_hz: float,
+    delays_s: Sequence[float],
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """The displacement of :func:`irregularity`, (n_wheelsets, N + 1) in m, the same numbers.
+
+    Parameters, errors and the method as :func:`irregularity`, which is this and the held
+    velocity. What it holds is bounded for a long run: the spectrum is drawn and scaled
+    :data:`SPECTRUM_CHUNK` lines at a time (the same random numbers, drawn in the same order:
+    the real parts, then the imaginary ones) and each wheelset's delayed copy of it is
+    transformed on its own; only the spectrum, one inverse transform and the result are in
+    memory at once (about 4 + n_wheelsets times 8 bytes per internal step).
     """
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s must be a positive finite number, got {duration_s!r}")
@@ -215,18 +245,59 @@ def irregularity(
         math.ceil(MIN_PERIODS_OF_LONGEST_WAVELENGTH * internal_rate_hz / f_low),
     )
     M = sp_fft.next_fast_len(n_min, real=True)
-    f = sp_fft.rfftfreq(M, h)
-    # E|Y_k|² = S_y(f_k) M / (2 h); zero at DC and Nyquist, which lie outside the band
-    z = rng.standard_normal((2, f.size))
-    Y = np.sqrt(displacement_psd(settings, speed_m_s, f) * M / (4.0 * h)) * (z[0] + 1j * z[1])
-    # delay τ_i: Y_k e^{−i 2π f_k τ_i}
-    Y_i = Y[None, :] * np.exp(-2j * np.pi * f[None, :] * delays[:, None])
-    y = sp_fft.irfft(Y_i, n=M, axis=-1)[:, : n_steps + 1]
-    # velocity held over step j: (y[j+1] − y[j]) / h
-    velocity = np.diff(y, axis=-1) * internal_rate_hz
-    return TrackIrregularity(
-        internal_rate_hz=internal_rate_hz, displacement_m=y, velocity_m_s=velocity
-    )
+    n_f = M // 2 + 1
+    chunks = [(a, min(a + SPECTRUM_CHUNK, n_f)) for a in range(0, n_f, SPECTRUM_CHUNK)]
+    state = rng.bit_generator.state
+    y = np.empty((len(delays), n_steps + 1))
+    for i, tau in enumerate(delays):
+        # the same draws for every wheelset: the run's generator draws them once, the others
+        # a copy of it from where it stood
+        draw = rng if i == 0 else _generator_at(rng, state)
+        Y = np.empty(n_f, dtype=complex)
+        # z = a + i b with (a, b) = standard_normal((2, n_f)): the a first, then the b
+        for a, b in chunks:
+            Y.real[a:b] = draw.standard_normal(b - a)
+        for a, b in chunks:
+            f = _rfftfreq(M, h, a, b)
+            # E|Y_k|² = S_y(f_k) M / (2 h); zero at DC and Nyquist, which lie outside the band
+            amp = np.sqrt(displacement_psd(settings, speed_m_s, f) * M / (4.0 * h))
+            Y[a:b] = amp * (Y.real[a:b] + 1j * draw.standard_normal(b - a))
+            # delay τ_i: Y_k e^{−i 2π f_k τ_i}
+            Y[a:b] *= np.exp(-2j * np.pi * f * tau)
+        y[i] = sp_fft.irfft(Y, n=M)[: n_steps + 1]
+        del Y
+    return y
+
+
+def _generator_at(rng: np.random.Generator, state: dict) -> np.random.Generator:
+    """A generator of the same kind as ``rng`` standing at ``state``."""
+    bit_generator = type(rng.bit_generator)()
+    bit_generator.state = state
+    return np.random.Generator(bit_generator)
+
+
+def _rfftfreq(n: int, d: float, a: int, b: int) -> np.ndarray:
+    """``rfftfreq(n, d)[a:b]``, without the others: ``k / (n d)``."""
+    return np.arange(a, b) * (1.0 / (n * d))
+
+
+def held_velocity(
+    displacement_m: np.ndarray, internal_rate_hz: float, a: int, b: int
+) -> np.ndarray:
+    """The track velocity held over the internal steps ``a <= j < b``, ``(y[j+1] − y[j]) / h``.
+
+    Parameters
+    ----------
+    displacement_m : (n_wheelsets, N + 1) y_t in m (:func:`displacement`).
+    internal_rate_hz : 1/h in Hz.
+    a, b : steps, ``0 <= a <= b <= N``.
+
+    Returns
+    -------
+    (n_wheelsets, b − a) in m/s; pieces of the grid give the numbers of the whole.
+    """
+    y = displacement_m
+    return (y[:, a + 1 : b + 1] - y[:, a:b]) * internal_rate_hz
 
 
 def curve_profile(
