@@ -31,6 +31,7 @@ including the controllers' prediction of a missing reading (:mod:`railsim.contro
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
@@ -999,29 +1000,28 @@ class _Summary:
 
     def __init__(self) -> None:
         self.layout: Samples | None = None
-        self.acc: list[list[np.ndarray]] = []
 
     def add(self, block: Samples) -> None:
         arrays = block.arrays()
+        # one (K, n_columns) table of every array of the block, so a few calls do them all
+        v = np.hstack([a.reshape(len(a), math.prod(a.shape[1:])) for a in arrays])
         if self.layout is None:
             self.layout = block
-            shapes = [v.shape[1:] for v in arrays]
-            self.acc = [
-                [np.zeros(s, dtype=np.int64) for s in shapes],
-                [np.full(s, np.inf) for s in shapes],
-                [np.full(s, -np.inf) for s in shapes],
-                [np.zeros(s) for s in shapes],
-                [np.zeros(s) for s in shapes],
-            ]
-        count, lo, hi, total, squares = self.acc
-        for i, v in enumerate(arrays):
-            missing = np.isnan(v)
-            w = np.where(missing, 0.0, v)
-            count[i] += len(v) - missing.sum(axis=0)
-            lo[i] = np.minimum(lo[i], np.where(missing, np.inf, v).min(axis=0))
-            hi[i] = np.maximum(hi[i], np.where(missing, -np.inf, v).max(axis=0))
-            total[i] += w.sum(axis=0)
-            squares[i] += (w * w).sum(axis=0)
+            self.shapes = [a.shape[1:] for a in arrays]
+            self.count = np.zeros(v.shape[1], dtype=np.int64)
+            self.lo, self.hi = np.full(v.shape[1], np.inf), np.full(v.shape[1], -np.inf)
+            self.total, self.squares = np.zeros(v.shape[1]), np.zeros(v.shape[1])
+        missing = np.isnan(v)
+        # fmin and fmax skip NaN
+        self.lo = np.fmin(self.lo, np.fmin.reduce(v, axis=0))
+        self.hi = np.fmax(self.hi, np.fmax.reduce(v, axis=0))
+        if missing.any():
+            self.count += len(v) - missing.sum(axis=0)
+            v = np.where(missing, 0.0, v)
+        else:
+            self.count += len(v)
+        self.total += v.sum(axis=0)
+        self.squares += (v * v).sum(axis=0)
 
     def stats(
         self, settings: RunSettings, channels: tuple[Channel, ...]
@@ -1029,20 +1029,22 @@ class _Summary:
         """topic -> field -> :class:`FieldStats`, mapped as :func:`topic_columns` maps samples."""
         if self.layout is None:
             return {}
-        layout = self.layout
-        tables = [
-            dict(topic_columns(settings, channels, layout.like([a[None] for a in acc])))
-            for acc in self.acc
-        ]
+        edges = np.cumsum([0] + [math.prod(shape) for shape in self.shapes])
+        tables = []
+        for acc in (self.count, self.lo, self.hi, self.total, self.squares):
+            parts = [
+                acc[i:j].reshape((1, *shape))
+                for i, j, shape in zip(edges[:-1], edges[1:], self.shapes, strict=True)
+            ]
+            tables.append(dict(topic_columns(settings, channels, self.layout.like(parts))))
         out: dict[str, dict[str, FieldStats]] = {}
         for topic, fields in tables[0].items():
             out[topic] = {}
             for name in fields:
                 n, lo, hi, total, squares = (float(t[topic][name][0]) for t in tables)
-                if n == 0:
-                    out[topic][name] = FieldStats(0, np.nan, np.nan, np.nan, np.nan)
-                else:
-                    out[topic][name] = FieldStats(
-                        int(n), lo, hi, total / n, float(np.sqrt(squares / n))
-                    )
+                out[topic][name] = (
+                    FieldStats(int(n), lo, hi, total / n, math.sqrt(squares / n))
+                    if n
+                    else FieldStats(0, math.nan, math.nan, math.nan, math.nan)
+                )
         return out
