@@ -20,16 +20,25 @@ ESTIMATORS = ("lse", "lae", "lae-vff")
 WORKING_ESTIMATORS = ("structured-vff-fast", "ekf", "lae-vff")
 
 
+def record(duration_s: float, log: str) -> tuple[float, float]:
+    """(wall s, peak RSS MB) of ``railsim simulate`` recording ``duration_s`` of Model 2 with
+    the oracle LQR to ``log``, in a fresh process: the command line's recording path
+    (``record_1h_model2_peak_rss_mb`` for one hour). Alone:
+    ``python -c "from benchmarks.bench_end_to_end import record; print(record(3600, 'x.mcap'))"``.
+    """
+    return common.run_measured(
+        ["simulate", "--model", "2", "--duration", str(duration_s), "--controller", "oracle",
+         "--out", log, "--quiet", "--force"]
+    )  # fmt: skip
+
+
 def main(smoke: bool = False, skip_report: bool = False) -> tuple[str, dict[str, float | None]]:
     durations = (5.0, 10.0) if smoke else (600.0, 3600.0)
     rows, headline = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         for duration in durations:
             log = os.path.join(tmp, f"run_{duration:g}.mcap")
-            wall, rss = common.run_measured(
-                ["simulate", "--model", "2", "--duration", str(duration), "--controller",
-                 "oracle", "--out", log, "--quiet"]
-            )  # fmt: skip
+            wall, rss = record(duration, log)
             samples = duration * 300.0
             record_rss = rss
             rows.append(

@@ -9,8 +9,13 @@ each internal step. Over one sample this is, exactly,
 
     x_{k+1} = Φ_h^M x_k + Γ_u u_k + Σ_{j<M} Φ_h^{M−1−j} (B_w,h w_{kM+j} + B_d,h d_{kM+j}),
 
-and the exogenous sum is computed for a whole segment at once, so the per-sample loop is a
-matrix-vector product, the sensor read-out and the controller call.
+and the exogenous sum is computed for many samples of a segment at once (:data:`EXO_ROWS`), so
+the per-sample loop is a matrix-vector product, the sensor read-out and the controller call.
+
+The run goes block by block (``block_s``): the inputs of a block are formed, its samples run
+and handed to the sink, and, with ``keep="summary"``, only their statistics are kept, so a
+recording holds one block of samples at a time. Every number is the one a whole-run
+computation gives (``tests/test_streaming_record.py``).
 
 Everything random comes from one :class:`numpy.random.Generator` seeded with the run's seed:
 the track irregularity first, then the sensor noise, so the same settings give the same run.
