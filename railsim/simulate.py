@@ -173,47 +173,95 @@ class FieldStats:
     rms: float
 
 
-@dataclass
+NOT_KEPT = (
+    "this run kept only its summary (simulate(..., keep='summary'), what `railsim simulate` "
+    "and record_run(..., keep='summary') do): its samples are in the log it wrote "
+    "(railsim.recording.read_log); simulate with keep='all' to have them in memory"
+)
+
+
+class _Kept:
+    """An array of a run's samples; :class:`NotKeptError` on a run that kept only its summary
+    (the field's default)."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.private = "_" + name
+
+    def __get__(self, obj: object, objtype: type | None = None) -> np.ndarray | None:
+        if obj is None:
+            return None  # the dataclass default: not kept
+        value = getattr(obj, self.private)
+        if value is None:
+            raise NotKeptError(NOT_KEPT)
+        return value
+
+    def __set__(self, obj: object, value: object) -> None:
+        setattr(obj, self.private, value)
+
+
+@dataclass(repr=False)
 class RunResult:
     """A run: its summary always, its samples at fs if it kept them (``keep="all"``).
 
     Attributes
     ----------
     settings : the run.
-    channels : the controller's channels (the topics and fields of ``records``).
-    samples : every sample (:class:`Samples`), or None for a run that kept only its summary
-        (``keep="summary"``); then the array attributes below raise :class:`NotKeptError`.
-    stats : topic -> field -> :class:`FieldStats` of every topic of :func:`sample_topics`.
+    x : (N, n) true state at each sample.
+    z : (N, n_s) measured stabilisable state (what the controller saw).
+    u : (N, n_u) torque applied over [t_k, t_k + T).
+    truth : (N, n_ws, 3) true f11_N, f22_N, conicity of each wheelset.
+    track_velocity : (N, n_ws) mean track lateral velocity over the sample (m/s).
+    curve : (N, n_ws, 2) curvature (1/m) and cant (rad) at each wheelset.
+    u_command : (N, n_u) torque commanded by the controller (differs from ``u`` only under a
+        torque saturation, or where the command was not finite and the last torque was held).
+    records : controller channels, topic -> (N, n_fields).
     events : controller events, then the fault and actuator events, block by block.
     fault_samples : (n_faults,) samples each fault of ``settings.faults`` changed: dropped,
         spiked, held or biased readings, clipped torques.
     held_commands : (n_u,) samples at which a non-finite command was not applied.
+    channels : the controller's channels (the topics and fields of ``records``).
+    stats : topic -> field -> :class:`FieldStats` of every topic of :func:`sample_topics`.
 
-    The arrays (``x``, ``z``, ``u``, ``u_command``, ``truth``, ``track_velocity``, ``curve``,
-    ``records``) are those of :class:`Samples`; ``t_s`` and ``t_ns`` (sample times,
-    ``round(k·1e9/fs)`` ns) are there either way. ``u_command`` differs from ``u`` only under
-    a torque saturation, or where the command was not finite and the last torque was held.
+    A run that kept only its summary (``keep="summary"``) has no arrays: ``x`` to ``records``
+    raise :class:`NotKeptError`. ``t_s`` and ``t_ns`` (sample times, ``round(k·1e9/fs)`` ns)
+    are there either way.
     """
 
     settings: RunSettings
-    channels: tuple[Channel, ...] = ()
-    samples: Samples | None = None
-    stats: dict[str, dict[str, FieldStats]] = field(default_factory=dict)
+    x: np.ndarray = _Kept()
+    z: np.ndarray = _Kept()
+    u: np.ndarray = _Kept()
+    truth: np.ndarray = _Kept()
+    track_velocity: np.ndarray = _Kept()
+    curve: np.ndarray = _Kept()
+    u_command: np.ndarray = _Kept()
+    records: dict[str, np.ndarray] = _Kept()
     events: list[Event] = field(default_factory=list)
     fault_samples: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     held_commands: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    channels: tuple[Channel, ...] = ()
+    stats: dict[str, dict[str, FieldStats]] = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        s = self.settings
+        kept = "samples kept" if self.has_samples else "summary only"
+        return (
+            f"RunResult(model {s.model}, variation {s.variation}, {s.track} track, "
+            f"{s.n_samples} samples, {kept})"
+        )
 
     @property
-    def kept(self) -> Samples:
-        """The samples; :class:`NotKeptError` for a run that kept only its summary."""
-        if self.samples is None:
-            raise NotKeptError(
-                "this run kept only its summary (simulate(..., keep='summary'), what "
-                "`railsim simulate` and record_run(..., keep='summary') do): its samples are "
-                "in the log it wrote (railsim.recording.read_log); simulate with keep='all' "
-                "to have them in memory"
-            )
-        return self.samples
+    def has_samples(self) -> bool:
+        """Whether the run kept its samples (``keep="all"``)."""
+        return self._x is not None
+
+    @property
+    def samples(self) -> Samples:
+        """The arrays as :class:`Samples`; :class:`NotKeptError` for a summary-only run."""
+        return Samples(
+            self.x, self.z, self.u, self.u_command, self.truth, self.track_velocity,
+            self.curve, self.records,
+        )  # fmt: skip
 
     @property
     def t_s(self) -> np.ndarray:
@@ -222,38 +270,6 @@ class RunResult:
     @property
     def t_ns(self) -> np.ndarray:
         return sample_times_ns(self.settings)
-
-    @property
-    def x(self) -> np.ndarray:
-        return self.kept.x
-
-    @property
-    def z(self) -> np.ndarray:
-        return self.kept.z
-
-    @property
-    def u(self) -> np.ndarray:
-        return self.kept.u
-
-    @property
-    def u_command(self) -> np.ndarray:
-        return self.kept.u_command
-
-    @property
-    def truth(self) -> np.ndarray:
-        return self.kept.truth
-
-    @property
-    def track_velocity(self) -> np.ndarray:
-        return self.kept.track_velocity
-
-    @property
-    def curve(self) -> np.ndarray:
-        return self.kept.curve
-
-    @property
-    def records(self) -> dict[str, np.ndarray]:
-        return self.kept.records
 
     def wheelset_index(self, wheelset: str) -> int:
         return self.settings.wheelsets.index(wheelset)
@@ -297,7 +313,7 @@ class RunResult:
         t_ns = self.t_ns
         data = [
             TopicData(topic, t_ns, columns)
-            for topic, columns in topic_columns(self.settings, self.channels, self.kept)
+            for topic, columns in topic_columns(self.settings, self.channels, self.samples)
         ]
         return tidy_table(data, start_ns=int(t_ns[0]) if len(t_ns) else 0)
 
@@ -755,14 +771,15 @@ def _simulate(
         controller.predicted += int(n_predicted[0])
     fault_samples = plan.changed.copy()
     np.add.at(fault_samples, plan.saturation_fault, clipped)
+    arrays = {} if whole is None else vars(whole)
     return RunResult(
         settings=settings,
-        channels=channels,
-        samples=whole,
-        stats=summary.stats(settings, channels),
+        **arrays,
         events=events,
         fault_samples=fault_samples,
         held_commands=held,
+        channels=channels,
+        stats=summary.stats(settings, channels),
     )
 
 

@@ -111,7 +111,11 @@ def test_a_streamed_recording_is_the_recording_of_the_kept_run(tmp_path, case):
     s = record_run(settings, make_controller(name), streamed, controller_name=name, keep="summary")
     k = record_run(settings, make_controller(name), kept, controller_name=name, keep="all")
     assert streamed.read_bytes() == kept.read_bytes()
-    assert s.samples is None and [e.t_s for e in s.events] == [e.t_s for e in k.events]
+    assert (
+        not s.has_samples
+        and k.has_samples
+        and [e.t_s for e in s.events] == [e.t_s for e in k.events]
+    )
     np.testing.assert_array_equal(s.fault_samples, k.fault_samples)
     log = read_log(streamed)
     columns = dict(S.topic_columns(settings, k.channels, k.samples))
