@@ -225,7 +225,7 @@ def _check_run_options(args: argparse.Namespace) -> None:
     given = {text.split("=", 1)[0].strip() for text in args.param}
     internal = args.internal_rate if args.internal_rate is not None else 10.0 * args.fs
     size_params = {"duration_s", "sample_rate_hz", "internal_rate_hz", "model"}
-    too_big = memory_problem(args.model, args.duration, args.fs, internal)
+    too_big = memory_problem(args.model, args.duration, args.fs, internal, keep="summary")
     if too_big and not given & size_params:
         raise UsageError(f"--duration {args.duration:g} s at --fs {args.fs:g} Hz {too_big}")
 

@@ -255,12 +255,24 @@ class CurveSettings:
 RUN_BYTES_PER_STEP = {1: 55, 2: 210}
 RUN_BYTES_PER_SAMPLE = {1: 300, 2: 800}
 RUN_BYTES_FIXED = 16e6
+#: The same for a run that keeps only its summary (``simulate(..., keep="summary")``, what
+#: ``railsim simulate`` does): the track at the plant rate and the transients of its inverse
+#: FFT remain, nothing per sample. Peak RSS of ``railsim simulate --model 2`` (oracle, 300 Hz,
+#: plant at 3 kHz): 269 MB for 10 min, 502 MB for 1 h, 26 B per step above a fixed 222 MB
+#: (the interpreter and its imports, not counted here); Model 1 has one track line of two.
+#: Kept here with a quarter more.
+STREAMED_BYTES_PER_STEP = {1: 20, 2: 33}
 
 
 def run_memory_bytes(
-    model: int, duration_s: float, sample_rate_hz: float, internal_rate_hz: float
+    model: int,
+    duration_s: float,
+    sample_rate_hz: float,
+    internal_rate_hz: float,
+    keep: str = "all",
 ) -> float:
-    """Estimated peak memory of one simulated run, bytes (:data:`RUN_BYTES_PER_STEP`).
+    """Estimated peak memory of one simulated run, bytes (:data:`RUN_BYTES_PER_STEP`, or
+    :data:`STREAMED_BYTES_PER_STEP` for a run that keeps only its summary).
 
     ``N (M b_step + b_sample) + b_fixed`` with N = duration · fs samples and M = internal
     rate / fs plant steps per sample; a float, so that an absurd duration gives a number, not
@@ -268,6 +280,8 @@ def run_memory_bytes(
     """
     samples = duration_s * sample_rate_hz
     steps = internal_rate_hz / sample_rate_hz
+    if keep == "summary":
+        return samples * steps * STREAMED_BYTES_PER_STEP[model] + RUN_BYTES_FIXED
     per_sample = steps * RUN_BYTES_PER_STEP[model] + RUN_BYTES_PER_SAMPLE[model]
     return samples * per_sample + RUN_BYTES_FIXED
 
@@ -290,10 +304,15 @@ def format_bytes(n: float) -> str:
 
 
 def memory_problem(
-    model: int, duration_s: float, sample_rate_hz: float, internal_rate_hz: float
+    model: int,
+    duration_s: float,
+    sample_rate_hz: float,
+    internal_rate_hz: float,
+    keep: str = "all",
 ) -> str | None:
-    """``"needs 2.4 PB of memory (limit: ...)"`` when a run does not fit in memory, else None."""
-    need = run_memory_bytes(model, duration_s, sample_rate_hz, internal_rate_hz)
+    """``"needs 2.4 PB of memory (limit: ...)"`` when a run does not fit in memory, else None
+    (``keep`` as for :func:`railsim.simulate.simulate`)."""
+    need = run_memory_bytes(model, duration_s, sample_rate_hz, internal_rate_hz, keep)
     limit = memory_limit_bytes()
     if need <= limit:
         return None
@@ -382,8 +401,10 @@ class RunSettings:
             raise ValueError(
                 f"RunSettings.duration_s ({self.duration_s}) gives fewer than 2 samples"
             )
+        # the least a run of these settings needs (its summary); simulate(keep="all")
+        # checks what it keeps
         too_big = memory_problem(
-            self.model, self.duration_s, self.sample_rate_hz, self.internal_rate_hz
+            self.model, self.duration_s, self.sample_rate_hz, self.internal_rate_hz, "summary"
         )
         if too_big:
             raise ValueError(

@@ -63,7 +63,7 @@ from railsim.models import (
     LinearModel,
     build_model,
 )
-from railsim.params import ContactParams, RunSettings
+from railsim.params import ContactParams, RunSettings, memory_problem
 from railsim.topics import (
     BODY,
     BODY_STATES,
@@ -601,6 +601,13 @@ def simulate(
     """
     if keep not in KEEP:
         raise ValueError(f"keep must be one of {KEEP}, got {keep!r}")
+    s = settings
+    too_big = memory_problem(s.model, s.duration_s, s.sample_rate_hz, s.internal_rate_hz, keep)
+    if too_big:
+        raise ValueError(
+            f"a run of {s.duration_s:g} s at {s.sample_rate_hz:g} Hz that keeps its samples "
+            f"(keep='all') {too_big}; keep='summary' streams it to a sink instead"
+        )
     python = fast and settings.n_samples <= PYTHON_LOOP_MAX_SAMPLES and not _fixed_gain_loop.loaded
     with as_python(python):
         return _simulate(settings, controller, sink, progress, fast, keep)

@@ -234,13 +234,17 @@ def test_experiment_file_runs_must_fit(capsys, tmp_path, extra, needles):
     refused(capsys, argv, 2, str(path), *needles)
 
 
-def test_memory_estimate_bounds_the_arrays_and_the_measured_peak():
+@pytest.mark.parametrize("keep", ["all", "summary"])
+def test_memory_estimate_bounds_the_arrays_and_the_measured_peak(keep):
     from railsim.controllers import make_controller
     from railsim.params import RunSettings, run_memory_bytes
     from railsim.simulate import simulate
 
+    def estimate(duration: float) -> float:
+        return run_memory_bytes(2, duration, 300.0, 3000.0, keep)
+
     # lower bound: the held track velocity alone, one float64 per plant step and wheelset
-    assert run_memory_bytes(2, 100.0, 300.0, 3000.0) >= 100 * 3000 * 2 * 8
+    assert estimate(100.0) >= 100 * 3000 * 2 * 8
     # the heaviest run (Model 2, curved track, self-tuning) stays under its estimate, and so
     # does what ten more seconds add (the fixed parts cancel)
     peaks = {}
@@ -248,12 +252,25 @@ def test_memory_estimate_bounds_the_arrays_and_the_measured_peak():
         settings = RunSettings(model=2, track="curved", duration_s=duration)
         controller = make_controller("self-tuning", estimator="lae-vff")
         tracemalloc.start()
-        simulate(settings, controller)
+        simulate(settings, controller, keep=keep)
         peaks[duration] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        assert peaks[duration] <= run_memory_bytes(2, duration, 300.0, 3000.0)
-    added = run_memory_bytes(2, 20.0, 300.0, 3000.0) - run_memory_bytes(2, 10.0, 300.0, 3000.0)
-    assert peaks[20.0] - peaks[10.0] <= added
+        assert peaks[duration] <= estimate(duration)
+    assert peaks[20.0] - peaks[10.0] <= estimate(20.0) - estimate(10.0)
+
+
+def test_a_run_that_keeps_its_samples_must_fit_while_its_summary_may():
+    from railsim.controllers import make_controller
+    from railsim.params import RunSettings, memory_limit_bytes, run_memory_bytes
+    from railsim.simulate import simulate
+
+    # a duration whose samples do not fit in memory but whose summary does
+    per_s = run_memory_bytes(2, 1.0, 300.0, 3000.0) - run_memory_bytes(2, 0.0, 300.0, 3000.0)
+    duration = 1.2 * memory_limit_bytes() / per_s
+    assert run_memory_bytes(2, duration, 300.0, 3000.0, "summary") < memory_limit_bytes()
+    settings = RunSettings(model=2, duration_s=duration)  # accepted: it can be streamed
+    with pytest.raises(ValueError, match=r"keep='all'\) needs .* of memory"):
+        simulate(settings, make_controller("oracle"))
 
 
 # --- case 4: --map ---------------------------------------------------------------------------
