@@ -195,3 +195,79 @@ def test_the_bank_gives_the_same_estimates_and_identifiability_whichever_way(nam
     np.testing.assert_allclose(est[0], np.array(rows), rtol=1e-12, atol=0)
     np.testing.assert_allclose(ident[0], np.array(diag), rtol=1e-9)
     assert ident[0].shape == (n // 40, 2) and whole.samples == one.samples == n
+
+
+ALL_ESTIMATORS = (
+    "lse",
+    "lae",
+    "lae-vff",
+    "structured-lse",
+    "structured-lae",
+    "structured-vff",
+    "structured-vff-fast",
+    "structured-vff-adaptive",
+    "ekf",
+)
+
+
+@pytest.fixture
+def reference_of():
+    """``reference_of(name)``: ``name`` registered again with nothing but ``update`` (each
+    built-in's readable reference path), under a name of its own."""
+    names = []
+
+    def register(name: str) -> str:
+        ref = f"test-reference-{name}"
+        registry.register(ref, lambda **kw: OnlyUpdate(registry.create(name, **kw)))
+        names.append(ref)
+        return ref
+
+    yield register
+    for ref in names:
+        registry.unregister(ref)
+
+
+def _faults():
+    from railsim import faults as F
+
+    return (
+        F.Dropout("front.yaw_rate", 0.8, 0.9),
+        F.Spikes("front.lateral_displacement", rate_hz=4.0, size=0.01, start_s=1.0, end_s=2.0),
+        F.TorqueSaturation("front.torque", limit_N_m=15e3, start_s=0.5),
+    )
+
+
+@pytest.mark.parametrize("model", [1, 2])
+@pytest.mark.parametrize("name", ALL_ESTIMATORS)
+def test_compiled_equals_the_reference_in_the_closed_loop_and_in_replay(
+    name, model, reference_of, tmp_path
+):
+    """Each registered estimator's fastest path (compiled blocks) against its ``update``
+    (the reference), in the self-tuning loop and replaying the same log, with faults.
+
+    The paper's estimators give the same bits (the same arithmetic). The structured kernels
+    sum their FIR windows in index order where the reference uses BLAS, and the EKF kernel
+    computes its exponentials by its own Padé; the estimators amplify those last-bit
+    differences (docs/structured.md), most after a dropout or spikes: measured on these runs,
+    at most 1.5e−13 relative on Model 1 for all but structured-vff-adaptive (3.2e−11), and up
+    to 2.9e−10 on Model 2 (structured-vff), 7.7e−11 for the EKF. Hence 1e−9 here; the
+    kernels' own tests hold 1e−12 on fault-free runs."""
+    s = RunSettings(model=model, duration_s=2.5, seed=6, faults=_faults())
+    ref = reference_of(name)
+    fast = simulate(s, make_controller("self-tuning", estimator=name))
+    slow = simulate(s, make_controller("self-tuning", estimator=ref))
+    for ws in s.wheelsets:
+        a, b = fast.records[f"/{ws}/estimate"], slow.records[f"/{ws}/estimate"]
+        np.testing.assert_array_equal(a[:, 4], b[:, 4])
+        np.testing.assert_allclose(a[:, :4], b[:, :4], rtol=1e-9, atol=0)
+    # replay of one log
+    path = tmp_path / "run.mcap"
+    record_run(s, make_controller("oracle"), path, controller_name="oracle")
+    streams = read_streams(path)
+    tables = []
+    for n in (name, ref):
+        replayer = Replayer(ReplaySettings(estimators=(n,)), streams.wheelsets, 300.0)
+        tables.append(replayer.feed(streams)[0])
+    for column in ("f11_hat_N", "f22_hat_N", "conicity_hat"):
+        np.testing.assert_allclose(tables[0][column], tables[1][column], rtol=1e-9, atol=0)
+    np.testing.assert_array_equal(tables[0]["valid"], tables[1]["valid"])

@@ -71,6 +71,66 @@ def test_cells_sharing_runs_run_once():
     assert len(tasks) < sum(c.runs for c in exp.cells)
 
 
+SHARED = """
+[experiment]
+name = "shared"
+[defaults]
+model = 1
+track = "straight"
+fs_hz = 300
+duration_s = 8
+runs = 1
+variation = "A"
+[[cell]]
+table = "T"
+estimator = "lse"
+[[cell]]
+table = "T"
+estimator = "lae"
+eps_min_paper = 0.08
+eps_min_scale = "paper"
+[[cell]]
+table = "T"
+estimator = "structured-vff-fast"
+[[cell]]
+table = "T"
+estimator = "lse"
+fs_hz = 500
+"""
+
+
+def test_a_group_shares_runs_exactly_and_only_where_the_gains_agree(monkeypatch):
+    """Cells of one plant and seed share a simulation where the estimator's gains equal the
+    run's (the paper's estimators, whose estimates the guard never accepts here), not where
+    they differ (the structured estimator drives its own gain); every run's numbers are those
+    of the run simulated alone."""
+    from analysis import sweep
+
+    exp = loads_experiment(SHARED, "shared.toml")
+    groups = sweep.group_tasks(exp)
+    assert sorted(g.size for g in groups) == [1, 3]  # fs 500 Hz is another plant
+    simulated = []
+    original = sweep._simulated
+
+    def counted(cell, seed, keep_trace):
+        simulated.append(cell.estimator)
+        return original(cell, seed, keep_trace)
+
+    monkeypatch.setattr(sweep, "_simulated", counted)
+    grouped = {(o.run_key, o.seed): o for g in groups for o in sweep.run_group(g)}
+    assert sorted(simulated) == ["lse", "lse", "structured-vff-fast"]  # lae replayed lse's
+    monkeypatch.setattr(sweep, "_simulated", original)
+    for g in groups:
+        for task, traced in zip(g.runs, g.traced, strict=True):
+            alone = sweep.run_task(task, keep_trace=traced)
+            shared = grouped[(alone.run_key, alone.seed)]
+            assert shared.error is None and alone.error is None
+            assert_frame_equal(shared.metrics, alone.metrics)
+            assert_frame_equal(shared.settling, alone.settling)
+            assert_frame_equal(shared.trace, alone.trace)
+            assert shared.guard == alone.guard
+
+
 @pytest.mark.slow
 def test_report_writes_every_cell_of_tables_2_to_5_beside_the_paper(tmp_path):
     exp = with_runs(paper_experiment(), 1, duration_s=2.0)
