@@ -43,6 +43,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import scipy.linalg
+from threadpoolctl import threadpool_limits
 
 from railsim import faults, scenarios, track
 from railsim.controllers import (
@@ -609,7 +610,10 @@ def simulate(
             f"(keep='all') {too_big}; keep='summary' streams it to a sink instead"
         )
     python = fast and settings.n_samples <= PYTHON_LOOP_MAX_SAMPLES and not _fixed_gain_loop.loaded
-    with as_python(python):
+    # one BLAS thread: a threaded product splits its rows otherwise, and the last bits of the
+    # exogenous response would depend on the thread count (and a block's on where it starts);
+    # on these small matrices threads only cost time
+    with threadpool_limits(limits=1, user_api="blas"), as_python(python):
         return _simulate(settings, controller, sink, progress, fast, keep)
 
 

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 from scipy import fft as sp_fft
+from threadpoolctl import threadpool_limits
 
 from railsim import faults as F
 from railsim import simulate as S
@@ -62,11 +63,13 @@ def test_the_exogenous_response_in_pieces_has_the_bits_of_the_whole_segment(mode
     K = 3 * S.EXO_ROWS + 301  # an odd number of samples, as a segment may have
     n_exo = 1 if model == 1 else 6
     e = np.random.default_rng(1).standard_normal((K * 10, n_exo))
-    whole = S.exogenous_response(seg, e, 10)
-    pieces = [
-        S.exogenous_response(seg, e[c * 10 : min(c + S.EXO_ROWS, K) * 10], 10)
-        for c in range(0, K, S.EXO_ROWS)
-    ]
+    # with one BLAS thread, as simulate() runs (a threaded product splits its rows otherwise)
+    with threadpool_limits(limits=1, user_api="blas"):
+        whole = S.exogenous_response(seg, e, 10)
+        pieces = [
+            S.exogenous_response(seg, e[c * 10 : min(c + S.EXO_ROWS, K) * 10], 10)
+            for c in range(0, K, S.EXO_ROWS)
+        ]
     np.testing.assert_array_equal(np.vstack(pieces), whole)
 
 
