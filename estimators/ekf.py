@@ -743,8 +743,18 @@ class EkfEstimator:
 _FIELDS = {f.name for f in dataclasses.fields(EkfSettings)} - {"vehicle", "sample_rate_hz"}
 
 
-def ekf(*, vehicle: VehicleParams, sample_rate_hz: float, **overrides: Any) -> EkfEstimator:
-    """Registry factory: :class:`EkfEstimator` with :class:`EkfSettings` fields as overrides."""
+def ekf(
+    *,
+    vehicle: VehicleParams,
+    sample_rate_hz: float,
+    sensor_noise: SensorNoise | None = None,
+    **overrides: Any,
+) -> EkfEstimator:
+    """Registry factory: :class:`EkfEstimator` with :class:`EkfSettings` fields as overrides;
+    ``sensor_noise`` (the sensors' noise as the run or the log states it; default the
+    simulator's) sets the measurement covariance R."""
+    if sensor_noise is not None:
+        overrides["sensor_noise"] = sensor_noise
     unknown = set(overrides) - _FIELDS
     if unknown:
         raise ValueError(

@@ -42,7 +42,7 @@ from estimators.base import (
 from estimators.paper_lif import information_diagnostics_many
 from railsim.control import ACCEPTED, GainGuard, GuardOutcome, Refusal
 from railsim.models import BODY_OFFSET
-from railsim.params import VehicleParams
+from railsim.params import SensorNoise, VehicleParams
 
 #: Re-design rate when none is given. The paper's K(t) follows the estimates continuously but
 #: its rate is not stated; the estimates move by well under 1 % in 0.1 s (the fastest memory,
@@ -188,7 +188,9 @@ def _diagnostics_kind(est: Estimator) -> str:
 
 
 class EstimatorBank:
-    """One independent estimator per wheelset, all of the same registered variant."""
+    """One independent estimator per wheelset, all of the same registered variant, built with
+    the vehicle, the rate and the sensors' noise they are told about
+    (:func:`estimators.registry.create`)."""
 
     def __init__(
         self,
@@ -197,15 +199,17 @@ class EstimatorBank:
         vehicle: VehicleParams,
         sample_rate_hz: float,
         options: Mapping[str, Any] | None = None,
+        sensor_noise: SensorNoise | None = None,
     ) -> None:
         self.name = name
         self.wheelsets = tuple(wheelsets)
+        # the estimator's own settings win over what the run or the log says
+        told = dict(options or {})
+        told.setdefault("sensor_noise", sensor_noise)
         self.estimators: dict[str, Estimator] = {
             ws: registry.guarded(
                 name,
-                registry.create(
-                    name, vehicle=vehicle, sample_rate_hz=sample_rate_hz, **dict(options or {})
-                ),
+                registry.create(name, vehicle=vehicle, sample_rate_hz=sample_rate_hz, **told),
             )
             for ws in self.wheelsets
         }

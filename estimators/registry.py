@@ -69,7 +69,7 @@ from estimators.paper_lif import (
     LifEstimatorSettings,
     RegressionSettings,
 )
-from railsim.params import VehicleParams
+from railsim.params import SensorNoise, VehicleParams
 
 Factory = Callable[..., Estimator]
 
@@ -260,6 +260,18 @@ def _failure(name: str, exc: BaseException, during: str) -> EstimatorError:
     return EstimatorError(f"estimator {name!r}: {message}")
 
 
+def takes_sensor_noise(factory: Factory) -> bool:
+    """Whether ``factory`` declares a ``sensor_noise`` keyword (:func:`create`)."""
+    try:
+        parameter = inspect.signature(factory).parameters.get("sensor_noise")
+    except (TypeError, ValueError):
+        return False
+    return parameter is not None and parameter.kind in (
+        inspect.Parameter.KEYWORD_ONLY,
+        inspect.Parameter.POSITIONAL_OR_KEYWORD,
+    )
+
+
 def _check_factory(name: str, factory: Factory) -> None:
     """Refuse a callable that cannot be called as ``factory(*, vehicle, sample_rate_hz)``.
 
@@ -323,7 +335,12 @@ def _resolve(name: str) -> Factory:
 
 
 def create(
-    name: str, *, vehicle: VehicleParams, sample_rate_hz: float, **overrides: Any
+    name: str,
+    *,
+    vehicle: VehicleParams,
+    sample_rate_hz: float,
+    sensor_noise: SensorNoise | None = None,
+    **overrides: Any,
 ) -> Estimator:
     """Build the estimator called ``name`` for one wheelset.
 
@@ -333,6 +350,9 @@ def create(
         ``"package.module:factory"``.
     vehicle : known vehicle parameters.
     sample_rate_hz : fs of the samples the estimator will get.
+    sensor_noise : the noise of the sensors as the run or the log describes it; passed on
+        to a factory that declares a ``sensor_noise`` keyword (the ``ekf``); the others
+        never see it.
     **overrides : settings passed on to the factory.
 
     Raises
@@ -346,6 +366,8 @@ def create(
     """
     name = _check_name(name)
     factory = _resolve(name)
+    if sensor_noise is not None and takes_sensor_noise(factory):
+        overrides["sensor_noise"] = sensor_noise
     if is_builtin(name):
         estimator = factory(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **overrides)
     else:

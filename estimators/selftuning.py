@@ -102,6 +102,7 @@ class SelfTuningLqr(GuardedLqr):
             settings.vehicle,
             settings.sample_rate_hz,
             self.estimator_options,
+            sensor_noise=settings.noise,
         )
         self.scheduler = GainScheduler(
             self.guard, redesign_every(settings.sample_rate_hz, self.redesign_hz)

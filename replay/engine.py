@@ -30,7 +30,7 @@ from estimators.lanes import (
 )
 from railsim.control import GainGuard, LqrWeights, Refusal
 from railsim.models import BODY_OFFSET, WHEELSET_OFFSET
-from railsim.params import NOMINAL_CONTACT, VehicleParams
+from railsim.params import NOMINAL_CONTACT, SensorNoise, VehicleParams
 from railsim.topics import STATE_SIGNALS, TRUTH_SIGNALS
 from replay.reader import Streams
 
@@ -47,6 +47,9 @@ class ReplaySettings:
     estimator_options : per estimator name, settings passed to its factory.
     weights : LQR weights (default: the paper's for the model).
     method : LQR design method.
+    sensor_noise : the sensors' noise, as the log's configuration states it (None: not
+        stated; each estimator then assumes its own default); an estimator whose factory
+        declares ``sensor_noise`` is built with it (the ``ekf``'s measurement covariance).
     stuck_after : a state channel that repeats the same value this many samples in a row
         reaches the estimators as NaN, as in the self-tuning LQR
         (:class:`~estimators.lanes.StuckChannels`; None: off).
@@ -59,6 +62,7 @@ class ReplaySettings:
     weights: LqrWeights | None = None
     method: str = "continuous"
     stuck_after: int | None = DEFAULT_STUCK_AFTER
+    sensor_noise: SensorNoise | None = None
 
     def __post_init__(self) -> None:
         if not self.estimators:
@@ -194,7 +198,12 @@ class _Lane:
         model = 1 if len(wheelsets) == 1 else 2
         self.name = name
         self.bank = EstimatorBank(
-            name, wheelsets, settings.vehicle, fs, settings.estimator_options.get(name)
+            name,
+            wheelsets,
+            settings.vehicle,
+            fs,
+            settings.estimator_options.get(name),
+            sensor_noise=settings.sensor_noise,
         )
         self.guard = GainGuard(
             model=model,
@@ -400,9 +409,12 @@ def estimator_settings_from_log(config: Mapping[str, Any] | None) -> dict[str, A
     from railsim.run import settings_from_dict
 
     try:
-        out["vehicle"] = settings_from_dict(config["settings"]).vehicle
+        run = settings_from_dict(config["settings"])
     except (KeyError, TypeError, ValueError):
         return out
+    out["vehicle"] = run.vehicle
+    if "noise" in config["settings"]:
+        out["sensor_noise"] = run.noise
     controller = config.get("controller", {})
     if controller.get("name") == "self-tuning" and "redesign_hz" in controller:
         out["redesign_hz"] = float(controller["redesign_hz"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import json
 import os
@@ -158,6 +159,11 @@ def replay_log(
             record = {
                 "vehicle": flatten(chosen),
                 "vehicle_source": source,
+                "sensor_noise": (
+                    dataclasses.asdict(from_log["sensor_noise"])
+                    if "sensor_noise" in from_log
+                    else None
+                ),
                 "estimators": list(names),
                 "time_source": time_source,
                 "resample_hz": resample_hz,
