@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import functools
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -76,7 +77,9 @@ class LqrDesign:
     Attributes
     ----------
     K : (n_u, n_s) gain on the stabilisable states, u = −K x_s.
-    continuous_poles : eigenvalues of A − B K of the design plant (1/s).
+    A_closed : A − B K of the design plant (1/s); its eigenvalues are
+        :attr:`continuous_poles`, computed when asked for (the guard needs only the sampled
+        ones).
     sampled_poles : eigenvalues of Φ − Γ K with the torque held over T (dimensionless).
     method : ``"continuous"`` or ``"sampled"``.
     Phi, Gamma : the design plant sampled with the torque held over T,
@@ -86,12 +89,17 @@ class LqrDesign:
     """
 
     K: np.ndarray
-    continuous_poles: np.ndarray
+    A_closed: np.ndarray
     sampled_poles: np.ndarray
     method: str
     Phi: np.ndarray
     Gamma: np.ndarray
     newton_iterations: int = 0
+
+    @functools.cached_property
+    def continuous_poles(self) -> np.ndarray:
+        """Eigenvalues of A − B K of the design plant (1/s)."""
+        return np.linalg.eigvals(self.A_closed)
 
     @property
     def sampled_spectral_radius(self) -> float:
@@ -197,7 +205,7 @@ def design_lqr(
         K = np.linalg.solve(Rd + Gamma.T @ P @ Gamma, Gamma.T @ P @ Phi + Nd.T)
     return LqrDesign(
         K=K,
-        continuous_poles=np.linalg.eigvals(A - B @ K),
+        A_closed=A - B @ K,
         sampled_poles=np.linalg.eigvals(Phi - Gamma @ K),
         method=method,
         Phi=Phi,
