@@ -194,6 +194,27 @@ def _parse_faults(specs: Sequence[str]) -> tuple:
         raise UsageError(f"--fault: {exc}") from None
 
 
+PROBE_USAGE = (
+    "--probe takes KIND:AMPLITUDE, KIND prbs or multisine, AMPLITUDE in N m (e.g. prbs:2000)"
+)
+
+
+def _parse_probe(text: str | None):
+    """``--probe KIND:AMPLITUDE`` as :class:`~railsim.params.ProbeSettings` (None if not given)."""
+    from railsim.params import PROBE_KINDS, ProbeSettings
+
+    if text is None:
+        return None
+    kind, sep, raw = text.partition(":")
+    try:
+        amplitude = float(raw)
+    except ValueError:
+        amplitude = math.nan
+    if not sep or kind not in PROBE_KINDS or not math.isfinite(amplitude) or amplitude < 0:
+        raise UsageError(f"{PROBE_USAGE}, got {text!r}")
+    return ProbeSettings(kind=kind, amplitude_N_m=amplitude)
+
+
 def _range(text: str, flag: str) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in text.split(","))
@@ -249,6 +270,16 @@ def _check_band(settings, args: argparse.Namespace) -> None:
     )
 
 
+def _check_probe(settings) -> None:
+    """The probe's signal must exist at the run's rate (a multisine band needs a line)."""
+    from railsim.probe import probe_signal
+
+    try:
+        probe_signal(settings)
+    except ValueError as exc:
+        raise UsageError(f"--probe: {exc}") from None
+
+
 #: RunSettings fields and the simulate options that set them, to name them in its errors.
 _RUN_OPTIONS = {
     "duration_s": "--duration",
@@ -283,11 +314,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             sample_rate_hz=args.fs,
             internal_rate_hz=args.internal_rate if args.internal_rate else args.fs * 10,
             faults=fault_list,
+            probe=_parse_probe(args.probe),
         )
         if args.noise_free:
             settings = _dc_replace(settings, noise=SensorNoise.none())
         settings = _apply_params(settings, args.param)
         _check_band(settings, args)
+        _check_probe(settings)
         options: dict[str, object] = {}
         if args.controller == "nominal" and (args.nominal_f_wheel or args.nominal_conicity):
             from railsim.params import NOMINAL_CONTACT
@@ -821,6 +854,14 @@ def build_parser() -> argparse.ArgumentParser:
         "lateral_displacement|yaw_rate|yaw_angle, or torque|front.torque|rear.torque for "
         "saturation; e.g. dropout:front.yaw_rate:start=10,end=12. start defaults to 0; a "
         "dropout or stuck fault needs end, the others default to the end of the run",
+    )
+    p.add_argument(
+        "--probe",
+        default=None,
+        metavar="KIND:AMPLITUDE",
+        help="add a probing torque to the command before the actuator: prbs (±AMPLITUDE "
+        "N m, a maximal-length sequence) or multisine (peak AMPLITUDE N m, 0.5-25 Hz), e.g. "
+        "prbs:2000; its other settings with --param probe.clock_s=... (docs/scenarios.md)",
     )
     p.add_argument("--out", required=True, metavar="RUN.mcap")
     _add_force(p)

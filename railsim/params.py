@@ -246,6 +246,68 @@ class CurveSettings:
         return cls(radius_m=1500.0, cant_rad=math.radians(7.0))
 
 
+#: The kinds of probing signal (:mod:`railsim.probe`).
+PROBE_KINDS = ("prbs", "multisine")
+#: Register lengths of the maximal-length sequences :mod:`railsim.probe` has taps for.
+PRBS_BITS = range(2, 21)
+
+
+@dataclass(frozen=True)
+class ProbeSettings:
+    """A persistently exciting torque added to the controller's command (:mod:`railsim.probe`).
+
+    Attributes
+    ----------
+    kind : ``"prbs"`` (a maximal-length binary sequence, ±amplitude, held for a clock period)
+        or ``"multisine"`` (equal-amplitude sines over a band, Schroeder phases).
+    amplitude_N_m : A; the PRBS levels are ±A, the multisine peak is A. 0 adds nothing (the
+        run is the one without a probe) but records the channel.
+    clock_s : PRBS clock period, rounded to a whole number of samples (at least one). Default
+        1/60 s, 5 samples at 300 Hz: the spectrum is flat within 3 dB up to 0.44/clock = 26 Hz,
+        above the wheelset's kinematic (hunting) mode (5 to 17 Hz over the paper's ranges).
+    register_bits : n, PRBS register length; the sequence repeats after 2ⁿ − 1 clock periods
+        (1023 × 1/60 s = 17 s by default).
+    band_low_hz, band_high_hz : multisine band; default 0.5 Hz to 25 Hz, the body modes of
+        Model 2 (about 0.6 Hz), the lateral suspension mode (about 2 Hz) and the hunting mode.
+    period_s : multisine period, rounded to whole samples; its lines are the multiples of
+        1/period in the band (0.1 Hz apart by default).
+    seed_offset : picks another signal for the same run seed: each wheelset's signal is the
+        same period started at a point drawn from ``(seed, seed_offset)``.
+    """
+
+    kind: str
+    amplitude_N_m: float
+    clock_s: float = 1.0 / 60.0
+    register_bits: int = 10
+    band_low_hz: float = 0.5
+    band_high_hz: float = 25.0
+    period_s: float = 10.0
+    seed_offset: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in PROBE_KINDS:
+            raise ValueError(
+                f"ProbeSettings.kind must be one of {', '.join(PROBE_KINDS)}, got {self.kind!r}"
+            )
+        _non_negative(self, "amplitude_N_m")
+        require_positive(self, "clock_s", "band_low_hz", "band_high_hz", "period_s")
+        if self.band_low_hz >= self.band_high_hz:
+            raise ValueError(
+                f"ProbeSettings.band_low_hz ({self.band_low_hz}) must be below band_high_hz "
+                f"({self.band_high_hz})"
+            )
+        if not isinstance(self.register_bits, int) or self.register_bits not in PRBS_BITS:
+            raise ValueError(
+                f"ProbeSettings.register_bits must be an integer from {PRBS_BITS.start} to "
+                f"{PRBS_BITS.stop - 1}, got {self.register_bits!r}"
+            )
+        if not isinstance(self.seed_offset, int) or self.seed_offset < 0:
+            raise ValueError(
+                f"ProbeSettings.seed_offset must be a non-negative integer, got "
+                f"{self.seed_offset!r}"
+            )
+
+
 #: Bytes a run holds per plant step (internal rate) and per controller sample, by model, and
 #: a fixed part: the peak traced by :mod:`tracemalloc` over :func:`railsim.simulate.simulate`.
 #: Oracle controller, 60 s at 300 Hz, plant at 3, 6 and 12 kHz: Model 1 40 B per step + 212 B
@@ -351,6 +413,9 @@ class RunSettings:
     block_s : samples are handed to the sink in blocks of this length (the recorder writes one
         message per topic and block).
     faults : sensor and actuator faults injected into the run (:mod:`railsim.faults`).
+    probe : a probing torque added to the controller's command before the actuator
+        (:class:`ProbeSettings`, :mod:`railsim.probe`), or None. Its dict (a log's
+        ``config.json``) is taken too.
     """
 
     model: int = 1
@@ -367,8 +432,16 @@ class RunSettings:
     curve: CurveSettings = field(default_factory=CurveSettings)
     noise: SensorNoise = field(default_factory=SensorNoise)
     faults: tuple[Fault, ...] = ()
+    probe: ProbeSettings | None = None
 
     def __post_init__(self) -> None:
+        if isinstance(self.probe, dict):
+            # the settings read back from a log (railsim.run.settings_from_dict)
+            object.__setattr__(self, "probe", ProbeSettings(**self.probe))
+        if self.probe is not None and not isinstance(self.probe, ProbeSettings):
+            raise ValueError(
+                f"RunSettings.probe must be ProbeSettings or None, got {type(self.probe).__name__}"
+            )
         if self.model not in MODELS:
             raise ValueError(f"RunSettings.model must be 1 or 2, got {self.model!r}")
         if self.variation not in VARIATIONS:

@@ -25,13 +25,15 @@ Sensing and actuation
 ---------------------
 At sample k the controller sees ``z_k = x_k[stab] + n_k`` with the faults of
 :mod:`railsim.faults` applied (dropout, spikes and bias are folded into ``n``; a stuck
-channel repeats its previous value), and returns the command ``u_cmd,k``. The actuator holds
-the applied torque over the sample: a non-finite command (``u = −K z`` of a NaN reading) is
-not applied and the previous applied torque is held instead; then a torque saturation clips
-it to ``±limit``. The controller is given the applied torque of the previous sample, and a
-controller with an ``applied(t_s, u)`` method is told the applied torque of this sample right
-after the actuator. Both loops, the compiled one and the Python one, do exactly this,
-including the controllers' prediction of a missing reading (:mod:`railsim.controllers`).
+channel repeats its previous value), and returns its command; a run with a probe
+(:mod:`railsim.probe`) adds the probing torque ``p_k`` to it, and the sum is the command
+``u_cmd,k`` the actuator gets. The actuator holds the applied torque over the sample: a
+non-finite command (``u = −K z`` of a NaN reading) is not applied and the previous applied
+torque is held instead; then a torque saturation clips it to ``±limit``. The controller is
+given the applied torque of the previous sample, and a controller with an
+``applied(t_s, u)`` method is told the applied torque of this sample right after the
+actuator. Both loops, the compiled one and the Python one, do exactly this, including the
+controllers' prediction of a missing reading (:mod:`railsim.controllers`).
 """
 
 from __future__ import annotations
@@ -64,11 +66,13 @@ from railsim.models import (
     build_model,
 )
 from railsim.params import ContactParams, RunSettings, memory_problem
+from railsim.probe import probe_signal
 from railsim.topics import (
     BODY,
     BODY_STATES,
     BODY_TRUE_STATES,
     CURVE,
+    PROBE,
     STATES,
     TORQUE,
     TORQUE_COMMAND,
@@ -115,10 +119,11 @@ class Samples:
     x : (K, n) true state at each sample.
     z : (K, n_s) measured stabilisable state (what the controller saw).
     u : (K, n_u) torque applied over [t_k, t_k + T).
-    u_command : (K, n_u) torque commanded by the controller.
+    u_command : (K, n_u) torque commanded: the controller's, plus the probe.
     truth : (K, n_ws, 3) true f11_N, f22_N, conicity of each wheelset.
     track_velocity : (K, n_ws) mean track lateral velocity over the sample (m/s).
     curve : (K, n_ws, 2) curvature (1/m) and cant (rad) at each wheelset.
+    probe : (K, n_u) probing torque added to the controller's command (zero without a probe).
     records : controller channels, topic -> (K, n_fields).
     """
 
@@ -129,6 +134,7 @@ class Samples:
     truth: np.ndarray
     track_velocity: np.ndarray
     curve: np.ndarray
+    probe: np.ndarray
     records: dict[str, np.ndarray] = field(default_factory=dict)
 
     @classmethod
@@ -143,17 +149,18 @@ class Samples:
             truth=np.empty((k, n_ws, 3)),
             track_velocity=np.empty((k, n_ws)),
             curve=np.empty((k, n_ws, 2)),
+            probe=np.empty((k, n_u)),
             records={ch.topic: np.empty((k, len(ch.fields))) for ch in channels},
         )
 
     def arrays(self) -> list[np.ndarray]:
         """Every array, the records last in topic order (the order :meth:`like` takes)."""
         fixed = [self.x, self.z, self.u, self.u_command, self.truth, self.track_velocity]
-        return [*fixed, self.curve, *self.records.values()]
+        return [*fixed, self.curve, self.probe, *self.records.values()]
 
     def like(self, arrays: list[np.ndarray]) -> Samples:
         """Samples of the same layout holding ``arrays`` (in the order of :meth:`arrays`)."""
-        return Samples(*arrays[:7], records=dict(zip(self.records, arrays[7:], strict=True)))
+        return Samples(*arrays[:8], records=dict(zip(self.records, arrays[8:], strict=True)))
 
     def __getitem__(self, rows: slice) -> Samples:
         return self.like([a[rows] for a in self.arrays()])
@@ -212,8 +219,11 @@ class RunResult:
     truth : (N, n_ws, 3) true f11_N, f22_N, conicity of each wheelset.
     track_velocity : (N, n_ws) mean track lateral velocity over the sample (m/s).
     curve : (N, n_ws, 2) curvature (1/m) and cant (rad) at each wheelset.
-    u_command : (N, n_u) torque commanded by the controller (differs from ``u`` only under a
-        torque saturation, or where the command was not finite and the last torque was held).
+    u_command : (N, n_u) torque commanded: the controller's plus the probe, if any (differs
+        from ``u`` only under a torque saturation, or where the command was not finite and the
+        last torque was held).
+    probe : (N, n_u) probing torque added to the controller's command (``settings.probe``,
+        :mod:`railsim.probe`; zero without a probe).
     records : controller channels, topic -> (N, n_fields).
     events : controller events, then the fault and actuator events, block by block.
     fault_samples : (n_faults,) samples each fault of ``settings.faults`` changed: dropped,
@@ -235,6 +245,7 @@ class RunResult:
     track_velocity: np.ndarray = _Kept()
     curve: np.ndarray = _Kept()
     u_command: np.ndarray = _Kept()
+    probe: np.ndarray = _Kept()
     records: dict[str, np.ndarray] = _Kept()
     events: list[Event] = field(default_factory=list)
     fault_samples: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
@@ -260,7 +271,7 @@ class RunResult:
         """The arrays as :class:`Samples`; :class:`NotKeptError` for a summary-only run."""
         return Samples(
             self.x, self.z, self.u, self.u_command, self.truth, self.track_velocity,
-            self.curve, self.records,
+            self.curve, self.probe, self.records,
         )  # fmt: skip
 
     @property
@@ -323,15 +334,18 @@ def sample_topics(
 ) -> list[tuple[str, tuple[str, ...]]]:
     """Every sample topic of a run and its fields, in the order the recorder declares them.
 
-    Per wheelset: yaw rate, states, torque, the commanded torque (runs with faults), track,
-    truth, true states, the curve (curved track); then the body's (Model 2); then the
-    controller's ``channels``. ``docs/log-format.md`` lists them.
+    Per wheelset: yaw rate, states, torque, the commanded torque (runs with faults), the
+    probing torque (runs with a probe), track, truth, true states, the curve (curved track);
+    then the body's (Model 2); then the controller's ``channels``. ``docs/log-format.md``
+    lists them.
     """
     out = []
     for ws in settings.wheelsets:
         specs = [YAW_RATE, STATES, TORQUE]
         if settings.faults:
             specs.append(TORQUE_COMMAND)
+        if settings.probe is not None:
+            specs.append(PROBE)
         specs += [TRACK, TRUTH, TRUE_STATES]
         if settings.track == "curved":
             specs.append(CURVE)
@@ -372,6 +386,8 @@ def _plant_columns(settings: RunSettings, samples: Samples, topic: str) -> list[
             return [samples.u[:, i]]
         case TORQUE_COMMAND.name:
             return [samples.u_command[:, i]]
+        case PROBE.name:
+            return [samples.probe[:, i]]
         case TRACK.name:
             n, n_ws = X.shape[1], len(settings.wheelsets)
             return [X[:, n - n_ws + i], samples.track_velocity[:, i]]
@@ -659,6 +675,9 @@ def _simulate(
     x[n - n_ws :] = y_t[:, 0]  # wheelsets start centred on the track
     n_u = plant0.B_u.shape[1]
 
+    # the probing torque comes from a stream of its own, so it changes no other number
+    probe = probe_signal(settings)
+
     controller.start(settings)
     channels = tuple(controller.channels)
     block = max(1, round(settings.block_s * settings.sample_rate_hz))
@@ -685,6 +704,7 @@ def _simulate(
         blk = whole[a:b] if whole is not None else buffer[: b - a]
         X, Z, U, U_cmd, records = blk.x, blk.z, blk.u, blk.u_command, blk.records
         blk.track_velocity[:], blk.curve[:] = inputs.per_sample(a, b)
+        blk.probe[:] = probe.block(a, b) if probe is not None else 0.0
         if noise is not None:
             block_noise = noise[a:b]
         else:
@@ -727,6 +747,7 @@ def _simulate(
                     gain,
                     stab,
                     block_noise,
+                    blk.probe,
                     exo,
                     X,
                     Z,
@@ -752,6 +773,7 @@ def _simulate(
                     zk = x[stab] + block_noise[j - a]
                     _hold(zk, z_last, plan.holds, j)
                     command = np.asarray(controller.step(j * T, zk, u), dtype=float).reshape(n_u)
+                    command = command + blk.probe[j - a]
                     u = _actuate(command, u, plan.saturation, plan.limits, clipped, held, j)
                     if notify is not None:
                         notify(j * T, u.copy())
@@ -847,6 +869,7 @@ def _fixed_gain_loop(
     K,
     stab,
     noise,
+    probe,
     exo,
     X,
     Z,
@@ -861,8 +884,8 @@ def _fixed_gain_loop(
     k0,
     k1,
 ):  # pragma: no cover
-    """Samples ``k0 <= k < k1``: ``noise``, ``X``, ``Z``, ``U`` and ``U_cmd`` hold the samples
-    from ``base`` on, ``exo`` those from ``k0`` on."""
+    """Samples ``k0 <= k < k1``: ``noise``, ``probe``, ``X``, ``Z``, ``U`` and ``U_cmd`` hold
+    the samples from ``base`` on, ``exo`` those from ``k0`` on."""
     n_u, n_s = K.shape[0], stab.shape[0]
     x = x.copy()
     command = np.empty(n_u)
@@ -877,6 +900,9 @@ def _fixed_gain_loop(
         n_predicted[0] += fill_missing(zc, z_used, Phi_p, Gamma_p, u)
         z_used[:] = zc
         control_law(K, zc, command)
+        # the probing torque joins the command before the actuator, as in the Python loop
+        for r in range(n_u):
+            command[r] += probe[k - base, r]
         u = _actuate(command, u, saturation, limits, clipped, held, k)
         X[k - base] = x
         Z[k - base] = z

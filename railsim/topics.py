@@ -107,6 +107,9 @@ CURVE = TopicSpec("curve", ("curvature_1_m", "cant_rad"))
 ESTIMATE = TopicSpec("estimate", ESTIMATE_FIELDS)
 #: The wheelset topics the simulator writes, in the order it declares them.
 WHEELSET_TOPICS = (YAW_RATE, STATES, TORQUE, TORQUE_COMMAND, TRACK, TRUTH, TRUE_STATES, CURVE)
+#: The probing torque added to a wheelset's command before the actuator (runs with a probe,
+#: :mod:`railsim.probe`; ``docs/log-format.md`` lists it apart, under "Probing torque").
+PROBE = TopicSpec("probe", ("probe_torque_N_m",))
 
 # Topics of the vehicle body (Model 2, ``/body/<name>``): measured and noise-free states.
 BODY_STATES = TopicSpec("states", STATE_FIELDS)
