@@ -1,0 +1,418 @@
+"""Under which conditions the paper's estimators reach the paper's accuracy.
+
+In the paper's set-up (Model 1, LQR, random track, sensor noise) the estimators on (ψ̇, u)
+leave the truth: the track moment enters the yaw equation as the torque does
+(``docs/assumptions.md`` 4, ``docs/estimators.md`` section 9). This measurement takes the
+paper's three estimators with the paper's settings (Table 4 cells of
+``analysis/experiments/paper.toml``, thresholds mapped by :func:`analysis.sweep.estimator_options`)
+and replays each over closed-loop runs (oracle LQR: the loop is stable whatever the estimate
+and the estimator only observes) from the paper's set-up towards the easiest one: a probing
+torque (:mod:`railsim.probe`) of growing amplitude, no sensor noise, no track. It writes
+``conditions.md`` and ``conditions.csv``; run with
+``python -m analysis.paper_conditions [--out DIR] [--seeds N] [--duration S]``.
+
+Each estimator is fed the recorded yaw rate and the applied torque (probe included) of the
+front wheelset, sample by sample from its initial guess, as a self-tuning controller would
+feed it (``update_many``); the metrics are :func:`analysis.metrics.run_metrics` and
+:func:`analysis.metrics.cell_metrics` (Λ_j over every sample, E_m over the seeds, the
+steady-state error over the last quarter of each constant segment).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+import estimators
+from analysis.experiments import paper_experiment
+from analysis.metrics import TAIL_FRACTION, cell_metrics, run_metrics
+from analysis.paper import paper_values
+from analysis.sweep import estimator_options
+from railsim.controllers import make_controller
+from railsim.models import build_model
+from railsim.params import (
+    CONICITY_RANGE,
+    F_WHEEL_RANGE_N,
+    ContactParams,
+    ProbeSettings,
+    RunSettings,
+    SensorNoise,
+    TrackSettings,
+)
+from railsim.scenarios import segments
+from railsim.simulate import simulate
+
+#: Where the table goes by default.
+OUT_DIR = Path("docs/results/paper")
+#: The paper's three estimators, in the order of its Table 4.
+ESTIMATORS = ("lse", "lae", "lae-vff")
+VARIATIONS = ("A", "B")
+#: The probe of every probed condition but the multisine one.
+PROBE_KIND = "prbs"
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One set-up: the track, the sensor noise and the probe of the runs.
+
+    Attributes
+    ----------
+    key : short name.
+    track : the paper's random track (roughness 1e-8 m) or none (roughness 0).
+    noise : the default sensor noise or none.
+    probe_N_m : amplitude of the probing torque, or None for no probe.
+    kind : the probe's kind.
+    """
+
+    key: str
+    track: bool
+    noise: bool
+    probe_N_m: float | None
+    kind: str = PROBE_KIND
+
+    def describe(self) -> str:
+        parts = [
+            "track" if self.track else "no track",
+            "sensor noise" if self.noise else "noise-free",
+            f"{self.kind} ±{self.probe_N_m:g} N m" if self.probe_N_m else "no probe",
+        ]
+        return ", ".join(parts)
+
+    def settings(self, variation: str, seed: int, duration_s: float) -> RunSettings:
+        probe = None if self.probe_N_m is None else ProbeSettings(self.kind, self.probe_N_m)
+        return RunSettings(
+            model=1,
+            variation=variation,
+            duration_s=duration_s,
+            seed=seed,
+            track_settings=TrackSettings() if self.track else TrackSettings(roughness_m=0.0),
+            noise=SensorNoise() if self.noise else SensorNoise.none(),
+            probe=probe,
+        )
+
+
+#: From the paper's set-up to the easiest, in order.
+CONDITIONS = (
+    Condition("paper", track=True, noise=True, probe_N_m=None),
+    *(Condition(f"probe-{a:g}", True, True, a) for a in (500.0, 1000.0, 2000.0, 5000.0, 1e4)),
+    Condition("noise-free", track=True, noise=False, probe_N_m=None),
+    Condition("noise-free-probe-2000", track=True, noise=False, probe_N_m=2000.0),
+    Condition("no-track", track=False, noise=True, probe_N_m=None),
+    Condition("no-track-probe-2000", track=False, noise=True, probe_N_m=2000.0),
+    Condition("no-track-multisine-2000", False, True, 2000.0, kind="multisine"),
+    Condition("no-track-noise-free-probe-2000", track=False, noise=False, probe_N_m=2000.0),
+)
+
+
+def paper_settings() -> dict[str, dict]:
+    """Estimator -> registry settings of its Table 4 cell (Variation A; B has the same)."""
+    cells = [c for c in paper_experiment().cells if c.table == "Table 4" and c.variation == "A"]
+    return {c.estimator: estimator_options(c) for c in cells}
+
+
+def open_loop_growth_per_s() -> float:
+    """The largest real part of Model 1's open-loop eigenvalues over the corners of the
+    paper's parameter ranges, 1/s (positive: the hunting mode is unstable without control)."""
+    vehicle = RunSettings().vehicle
+    growth = -np.inf
+    for f, lam in itertools.product(F_WHEEL_RANGE_N, CONICITY_RANGE):
+        plant = build_model(1, vehicle, (ContactParams.wheel(f, lam),))
+        growth = max(growth, float(np.linalg.eigvals(plant.A).real.max()))
+    return growth
+
+
+def _estimates(result, name: str, options: dict) -> pl.DataFrame:
+    """The estimates of one estimator replayed over the front wheelset of a run."""
+    s = result.settings
+    est = estimators.create(name, vehicle=s.vehicle, sample_rate_hz=s.sample_rate_hz, **options)
+    out = est.update_many(result.measured("front")[:, 2], result.u[:, 0])
+    return pl.DataFrame(
+        {
+            "t_s": result.t_s,
+            "wheelset": "front",
+            "estimator": name,
+            "f11_hat_N": np.asarray(out.f11_hat_N, dtype=float),
+            "f22_hat_N": np.asarray(out.f22_hat_N, dtype=float),
+            "f_wheel_hat_N": np.asarray(out.f_wheel_hat_N, dtype=float),
+            "conicity_hat": np.asarray(out.conicity_hat, dtype=float),
+            "valid": np.asarray(out.valid, dtype=float),
+            "f11_N": result.truth[:, 0, 0],
+            "f22_N": result.truth[:, 0, 1],
+            "conicity": result.truth[:, 0, 2],
+        }
+    )
+
+
+def segment_errors(run: pl.DataFrame, duration_s: float) -> pl.DataFrame:
+    """Per estimator and constant segment of Variation A: the MAPE of f_wheel and λ over the
+    segment's settled tail (its last :data:`~analysis.metrics.TAIL_FRACTION`)."""
+    rows = []
+    for i, (a, b) in enumerate(segments("A", duration_s)):
+        tail = run.filter(pl.col("t_s") >= b - TAIL_FRACTION * (b - a), pl.col("t_s") < b)
+        f_true = (pl.col("f11_N") + pl.col("f22_N")) / 2
+        rows.append(
+            tail.group_by("estimator").agg(
+                ((pl.col("f_wheel_hat_N") - f_true).abs() / f_true).mean().mul(100).alias("f"),
+                ((pl.col("conicity_hat") - pl.col("conicity")).abs() / pl.col("conicity"))
+                .mean()
+                .mul(100)
+                .alias("conicity"),
+                pl.col("conicity").first().alias("true_conicity"),
+                f_true.first().alias("true_f_wheel_N"),
+                pl.lit(i + 1).alias("segment"),
+            )
+        )
+    return pl.concat(rows)
+
+
+def measure(seeds: int, duration_s: float) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
+    """(run metrics, run signals, segments): Λ_j and steady state per condition, variation,
+    seed, estimator and parameter; per run the rms of the applied torque, of the probe and of
+    the yaw rate, and each estimator's share of valid samples; and for the easiest condition,
+    Variation A, the settled error of each constant segment."""
+    options = paper_settings()
+    metrics, signals, per_segment = [], [], []
+    for cond, variation, seed in itertools.product(CONDITIONS, VARIATIONS, range(seeds)):
+        result = simulate(cond.settings(variation, seed, duration_s), make_controller("oracle"))
+        frames = [_estimates(result, name, options[name]) for name in ESTIMATORS]
+        run = pl.concat(frames).with_columns(
+            run_id=pl.lit(f"{cond.key}/{variation}/{seed}"),
+            seed=pl.lit(seed),
+            condition=pl.lit(cond.key),
+            variation=pl.lit(variation),
+            duration_s=pl.lit(duration_s),
+        )
+        metrics.append(run_metrics(run, keys=["condition", "variation"]))
+        if cond == CONDITIONS[-1] and variation == "A":
+            per_segment.append(segment_errors(run, duration_s).with_columns(seed=pl.lit(seed)))
+        valid = run.group_by("estimator").agg(pl.col("valid").mean().alias("valid_share"))
+        signals.append(
+            valid.with_columns(
+                condition=pl.lit(cond.key),
+                variation=pl.lit(variation),
+                seed=pl.lit(seed),
+                torque_rms_N_m=pl.lit(float(np.sqrt(np.mean(result.u[:, 0] ** 2)))),
+                probe_rms_N_m=pl.lit(float(np.sqrt(np.mean(result.probe[:, 0] ** 2)))),
+                yaw_rate_rms_rad_s=pl.lit(float(np.sqrt(np.mean(result.x[:, 2] ** 2)))),
+            )
+        )
+    return pl.concat(metrics), pl.concat(signals), pl.concat(per_segment)
+
+
+def table(run_metrics_df: pl.DataFrame, signals: pl.DataFrame) -> pl.DataFrame:
+    """One row per condition, variation, estimator and parameter: our E_m and steady state
+    beside the paper's Table 4, with the run signals averaged over the seeds."""
+    ours = cell_metrics(run_metrics_df, keys=["condition", "variation"])
+    paper = (
+        paper_values()
+        .filter(pl.col("table") == "Table 4")
+        .select(
+            "estimator",
+            "variation",
+            "parameter",
+            pl.col("e_m_pct").alias("paper_e_m_pct"),
+            pl.col("steady_state_pct").alias("paper_steady_state_pct"),
+        )
+    )
+    per_run = signals.group_by("condition", "variation", "estimator").agg(
+        pl.col("valid_share", "torque_rms_N_m", "probe_rms_N_m", "yaw_rate_rms_rad_s").mean()
+    )
+    order = pl.DataFrame(
+        {"condition": [c.key for c in CONDITIONS], "order": range(len(CONDITIONS))}
+    )
+    described = pl.DataFrame(
+        {"condition": [c.key for c in CONDITIONS], "set_up": [c.describe() for c in CONDITIONS]}
+    )
+    return (
+        ours.join(paper, on=["estimator", "variation", "parameter"], how="left")
+        .join(per_run, on=["condition", "variation", "estimator"], how="left")
+        .join(order, on="condition")
+        .join(described, on="condition")
+        .with_columns(
+            reaches_e_m=pl.col("e_m_pct") <= pl.col("paper_e_m_pct"),
+            reaches_steady_state=pl.col("paper_steady_state_pct").is_null()
+            | (pl.col("steady_state_pct") <= pl.col("paper_steady_state_pct")),
+        )
+        .with_columns(
+            pl.col("reaches_e_m").fill_null(False),
+            pl.col("reaches_steady_state").fill_null(False),
+        )
+        .sort("order", "estimator", "variation", "parameter")
+    )
+
+
+def first_reached(frame: pl.DataFrame) -> pl.DataFrame:
+    """Per estimator, the first condition (in :data:`CONDITIONS` order) where its E_m is at
+    most the paper's for f_wheel and λ in both variations, and the first where its
+    steady-state error also is (where the paper gives one)."""
+    per = frame.group_by("estimator", "condition", "order").agg(
+        pl.col("reaches_e_m").all().alias("e_m"),
+        (pl.col("reaches_e_m") & pl.col("reaches_steady_state")).all().alias("both"),
+    )
+    out = []
+    for name in ESTIMATORS:
+        rows = per.filter(pl.col("estimator") == name).sort("order")
+        first = {}
+        for column in ("e_m", "both"):
+            hit = rows.filter(pl.col(column))
+            first[column] = hit["condition"][0] if len(hit) else None
+        out.append({"estimator": name, "first_e_m": first["e_m"], "first_both": first["both"]})
+    return pl.DataFrame(out)
+
+
+def _num(v: float | None) -> str:
+    if v is None or not np.isfinite(v):
+        return "–"
+    return f"{v:.1f}" if abs(v) < 1000 else f"{v:.3g}"
+
+
+def markdown(
+    frame: pl.DataFrame,
+    first: pl.DataFrame,
+    per_segment: pl.DataFrame,
+    seeds: int,
+    duration_s: float,
+    growth: float,
+    options: dict,
+    elapsed_s: float,
+) -> str:
+    """The table as markdown, with how it was made."""
+    lines = [
+        "# The paper's estimators under easier conditions",
+        "",
+        "Written by `python -m analysis.paper_conditions` (do not edit; "
+        f"{seeds} seeds × {duration_s:g} s × {len(CONDITIONS)} conditions × Variations A and B, "
+        f"{elapsed_s:.0f} s on one core).",
+        "",
+        "Model 1 at 300 Hz, the oracle LQR (designed from the true parameters, so the loop is "
+        "stable whatever the estimate and the estimators only observe). Each of the paper's "
+        "estimators, with its Table 4 settings, is replayed over the front wheelset's recorded "
+        "yaw rate and applied torque (probe included):",
+        "",
+    ]
+    for name in ESTIMATORS:
+        settings = ", ".join(f"{k} = {v:g}" for k, v in options[name].items())
+        lines.append(f"- `{name}`: {settings}")
+    lines += [
+        "",
+        "E_m is the mean over the seeds of the MAPE of every sample (from the initial guess at "
+        "t = 0); the steady state is the MAPE over the last quarter of each constant segment "
+        "(docs/metrics.md). The paper's numbers are its Table 4 (steady state for Variation A "
+        "only). A PRBS probe is a maximal-length sequence, ±A, held for 1/60 s "
+        "(`railsim.probe`). `valid` is the share of samples the estimator marks usable; the "
+        "torque is the rms of the applied torque (probe included).",
+        "",
+        "There is no open-loop condition: without control the wheelset's hunting mode grows at "
+        f"up to {growth:.1f} /s over the paper's parameter ranges (largest real part of Model "
+        "1's eigenvalues at 83 m/s), so a run without a controller diverges within a second. "
+        "The closest to the paper's set-up with a probe and no track is the last condition, "
+        "the closed loop with no track, no noise and the probe.",
+        "",
+        "## First condition that reaches the paper's accuracy",
+        "",
+        "In the order of the table below; E_m: E_m of f_wheel and λ at most the paper's in both "
+        "variations; and steady state: the steady-state errors too.",
+        "",
+        "| estimator | E_m | E_m and steady state |",
+        "|---|---|---|",
+    ]
+    for row in first.iter_rows(named=True):
+        lines.append(
+            f"| `{row['estimator']}` | {row['first_e_m'] or 'none'} | "
+            f"{row['first_both'] or 'none'} |"
+        )
+    lines += ["", "## Conditions", ""]
+    lines += ["| # | condition | set-up |", "|---|---|---|"]
+    for i, cond in enumerate(CONDITIONS, 1):
+        lines.append(f"| {i} | `{cond.key}` | {cond.describe()} |")
+    lines += [
+        "",
+        "## E_m and steady-state error, ours / paper (%)",
+        "",
+        "| condition | estimator | var. | E_m f_wheel | E_m λ | steady f_wheel | steady λ "
+        "| valid | torque rms (N m) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    wide = frame.pivot(
+        on="parameter",
+        index=["order", "condition", "estimator", "variation", "valid_share", "torque_rms_N_m"],
+        values=["e_m_pct", "paper_e_m_pct", "steady_state_pct", "paper_steady_state_pct"],
+    ).sort("order", "estimator", "variation")
+    for r in wide.iter_rows(named=True):
+
+        def pair(metric: str, parameter: str, r: dict = r) -> str:
+            ours, paper = r[f"{metric}_{parameter}"], r[f"paper_{metric}_{parameter}"]
+            return f"{_num(ours)} / {_num(paper)}"
+
+        lines.append(
+            f"| `{r['condition']}` | `{r['estimator']}` | {r['variation']} "
+            f"| {pair('e_m_pct', 'f_wheel')} | {pair('e_m_pct', 'conicity')} "
+            f"| {pair('steady_state_pct', 'f_wheel')} | {pair('steady_state_pct', 'conicity')} "
+            f"| {r['valid_share']:.2f} | {r['torque_rms_N_m']:.0f} |"
+        )
+    easiest = CONDITIONS[-1]
+    lines += [
+        "",
+        f"## Per segment, `{easiest.key}`, Variation A",
+        "",
+        "The error over the settled tail (last quarter) of each constant segment, mean over the "
+        "seeds, %: whether an estimator converges on a segment, and whether it follows the "
+        "steps. With γ = μ^T and μ = 0.99 per second an estimator's memory is about 100 s, "
+        "longer than a 30 s segment.",
+        "",
+        "| estimator | segment | true f_wheel (MN) | true λ | f_wheel | λ |",
+        "|---|---|---|---|---|---|",
+    ]
+    seg = (
+        per_segment.group_by("estimator", "segment")
+        .agg(pl.col("f", "conicity", "true_f_wheel_N", "true_conicity").mean())
+        .sort("estimator", "segment")
+    )
+    for r in seg.iter_rows(named=True):
+        lines.append(
+            f"| `{r['estimator']}` | {r['segment']} | {r['true_f_wheel_N'] / 1e6:.1f} "
+            f"| {r['true_conicity']:.2f} | {_num(r['f'])} | {_num(r['conicity'])} |"
+        )
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m analysis.paper_conditions")
+    parser.add_argument("--out", type=Path, default=OUT_DIR, help="directory of the outputs")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per condition (0, 1, ...)")
+    parser.add_argument("--duration", type=float, default=120.0, metavar="SECONDS")
+    args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f"--seeds must be 1 or more, got {args.seeds}")
+    start = time.perf_counter()
+    metrics, signals, per_segment = measure(args.seeds, args.duration)
+    frame = table(metrics, signals)
+    first = first_reached(frame)
+    elapsed = time.perf_counter() - start
+    args.out.mkdir(parents=True, exist_ok=True)
+    frame.drop("order").write_csv(args.out / "conditions.csv")
+    text = markdown(
+        frame,
+        first,
+        per_segment,
+        args.seeds,
+        args.duration,
+        open_loop_growth_per_s(),
+        paper_settings(),
+        elapsed,
+    )
+    (args.out / "conditions.md").write_text(text)
+    print(f"wrote {args.out / 'conditions.md'} and conditions.csv in {elapsed:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
