@@ -128,21 +128,35 @@ def open_loop_growth_per_s() -> float:
     return growth
 
 
-def _estimates(result, name: str, options: dict) -> pl.DataFrame:
-    """The estimates of one estimator replayed over the front wheelset of a run."""
+#: The estimate fields, in the order of :class:`estimators.ContactEstimates`.
+ESTIMATE_COLUMNS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
+#: The conditions whose constant segments are tabulated one by one.
+SEGMENT_CONDITIONS = (
+    "paper",
+    "probe-10000",
+    "no-track-probe-2000",
+    "no-track-noise-free-probe-2000",
+)
+
+
+def _estimates(result, name: str, options: dict, restart_at: tuple[int, ...] = ()) -> pl.DataFrame:
+    """The estimates of one estimator replayed over the front wheelset of a run; started
+    afresh (from its initial guess) at each sample of ``restart_at`` too."""
     s = result.settings
-    est = estimators.create(name, vehicle=s.vehicle, sample_rate_hz=s.sample_rate_hz, **options)
-    out = est.update_many(result.measured("front")[:, 2], result.u[:, 0])
+    yaw_rate, torque = result.measured("front")[:, 2], result.u[:, 0]
+    edges = [0, *restart_at, s.n_samples]
+    parts = []
+    for a, b in itertools.pairwise(edges):
+        est = estimators.create(name, vehicle=s.vehicle, sample_rate_hz=s.sample_rate_hz, **options)
+        out = est.update_many(yaw_rate[a:b], torque[a:b])
+        parts.append(np.column_stack([np.asarray(v, dtype=float) for v in out]))
+    values = np.concatenate(parts)
     return pl.DataFrame(
         {
             "t_s": result.t_s,
             "wheelset": "front",
             "estimator": name,
-            "f11_hat_N": np.asarray(out.f11_hat_N, dtype=float),
-            "f22_hat_N": np.asarray(out.f22_hat_N, dtype=float),
-            "f_wheel_hat_N": np.asarray(out.f_wheel_hat_N, dtype=float),
-            "conicity_hat": np.asarray(out.conicity_hat, dtype=float),
-            "valid": np.asarray(out.valid, dtype=float),
+            **{c: values[:, j] for j, c in enumerate(ESTIMATE_COLUMNS)},
             "f11_N": result.truth[:, 0, 0],
             "f22_N": result.truth[:, 0, 1],
             "conicity": result.truth[:, 0, 2],
@@ -175,10 +189,14 @@ def segment_errors(run: pl.DataFrame, duration_s: float) -> pl.DataFrame:
 def measure(seeds: int, duration_s: float) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
     """(run metrics, run signals, segments): Λ_j and steady state per condition, variation,
     seed, estimator and parameter; per run the rms of the applied torque, of the probe and of
-    the yaw rate, and each estimator's share of valid samples; and for the easiest condition,
-    Variation A, the settled error of each constant segment."""
+    the yaw rate, and each estimator's share of valid samples; and for the
+    :data:`SEGMENT_CONDITIONS`, Variation A, the settled error of each constant segment, of the
+    run-long estimator and of one restarted at each segment's start."""
     options = paper_settings()
     metrics, signals, per_segment = [], [], []
+    starts = tuple(
+        round(a * RunSettings().sample_rate_hz) for a, _ in segments("A", duration_s)[1:]
+    )
     for cond, variation, seed in itertools.product(CONDITIONS, VARIATIONS, range(seeds)):
         result = simulate(cond.settings(variation, seed, duration_s), make_controller("oracle"))
         frames = [_estimates(result, name, options[name]) for name in ESTIMATORS]
@@ -190,8 +208,16 @@ def measure(seeds: int, duration_s: float) -> tuple[pl.DataFrame, pl.DataFrame, 
             duration_s=pl.lit(duration_s),
         )
         metrics.append(run_metrics(run, keys=["condition", "variation"]))
-        if cond == CONDITIONS[-1] and variation == "A":
-            per_segment.append(segment_errors(run, duration_s).with_columns(seed=pl.lit(seed)))
+        if cond.key in SEGMENT_CONDITIONS and variation == "A":
+            restarted = pl.concat(
+                [_estimates(result, name, options[name], starts) for name in ESTIMATORS]
+            )
+            for mode, frame in (("run", run), ("restarted", restarted)):
+                per_segment.append(
+                    segment_errors(frame, duration_s).with_columns(
+                        condition=pl.lit(cond.key), mode=pl.lit(mode), seed=pl.lit(seed)
+                    )
+                )
         valid = run.group_by("estimator").agg(pl.col("valid").mean().alias("valid_share"))
         signals.append(
             valid.with_columns(
@@ -284,6 +310,9 @@ def markdown(
     elapsed_s: float,
 ) -> str:
     """The table as markdown, with how it was made."""
+    order = pl.DataFrame(
+        {"condition": [c.key for c in CONDITIONS], "order": range(len(CONDITIONS))}
+    )
     lines = [
         "# The paper's estimators under easier conditions",
         "",
@@ -357,28 +386,38 @@ def markdown(
             f"| {pair('steady_state_pct', 'f_wheel')} | {pair('steady_state_pct', 'conicity')} "
             f"| {r['valid_share']:.2f} | {r['torque_rms_N_m']:.0f} |"
         )
-    easiest = CONDITIONS[-1]
     lines += [
         "",
-        f"## Per segment, `{easiest.key}`, Variation A",
+        "## Per segment, Variation A",
         "",
         "The error over the settled tail (last quarter) of each constant segment, mean over the "
-        "seeds, %: whether an estimator converges on a segment, and whether it follows the "
-        "steps. With γ = μ^T and μ = 0.99 per second an estimator's memory is about 100 s, "
-        "longer than a 30 s segment.",
+        "seeds, %, of the estimator run over the whole run (as above) and of the same "
+        "estimator restarted from its initial guess at each segment's start (told when the "
+        "truth steps): whether the excitation suffices on a segment, and whether the "
+        "estimator follows the steps. With γ = μ^T and μ = 0.99 per second an estimator "
+        "weighs the data of 30 s ago by 0.74.",
         "",
-        "| estimator | segment | true f_wheel (MN) | true λ | f_wheel | λ |",
-        "|---|---|---|---|---|---|",
+        "| condition | estimator | segment | true f_wheel (MN) | true λ | f_wheel | λ "
+        "| f_wheel, restarted | λ, restarted |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     seg = (
-        per_segment.group_by("estimator", "segment")
+        per_segment.group_by("condition", "mode", "estimator", "segment")
         .agg(pl.col("f", "conicity", "true_f_wheel_N", "true_conicity").mean())
-        .sort("estimator", "segment")
+        .pivot(
+            on="mode",
+            index=["condition", "estimator", "segment", "true_f_wheel_N", "true_conicity"],
+            values=["f", "conicity"],
+        )
+        .join(order, on="condition")
+        .sort("order", "estimator", "segment")
     )
     for r in seg.iter_rows(named=True):
         lines.append(
-            f"| `{r['estimator']}` | {r['segment']} | {r['true_f_wheel_N'] / 1e6:.1f} "
-            f"| {r['true_conicity']:.2f} | {_num(r['f'])} | {_num(r['conicity'])} |"
+            f"| `{r['condition']}` | `{r['estimator']}` | {r['segment']} "
+            f"| {r['true_f_wheel_N'] / 1e6:.1f} | {r['true_conicity']:.2f} "
+            f"| {_num(r['f_run'])} | {_num(r['conicity_run'])} "
+            f"| {_num(r['f_restarted'])} | {_num(r['conicity_restarted'])} |"
         )
     lines.append("")
     return "\n".join(lines)
