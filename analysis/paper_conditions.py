@@ -54,6 +54,9 @@ OUT_DIR = Path("docs/results/paper")
 #: The paper's three estimators, in the order of its Table 4.
 ESTIMATORS = ("lse", "lae", "lae-vff")
 VARIATIONS = ("A", "B")
+#: How an estimator meets the steps of Variation A: run over the whole run from its initial
+#: guess (as the paper), or restarted from it at each step (told when the truth changes).
+MODES = ("run", "restarted")
 #: The probe of every probed condition but the multisine one.
 PROBE_KIND = "prbs"
 
@@ -107,6 +110,7 @@ CONDITIONS = (
     Condition("no-track", track=False, noise=True, probe_N_m=None),
     Condition("no-track-probe-2000", track=False, noise=True, probe_N_m=2000.0),
     Condition("no-track-multisine-2000", False, True, 2000.0, kind="multisine"),
+    Condition("no-track-probe-10000", track=False, noise=True, probe_N_m=1e4),
     Condition("no-track-noise-free-probe-2000", track=False, noise=False, probe_N_m=2000.0),
 )
 
@@ -165,14 +169,14 @@ def _estimates(result, name: str, options: dict, restart_at: tuple[int, ...] = (
 
 
 def segment_errors(run: pl.DataFrame, duration_s: float) -> pl.DataFrame:
-    """Per estimator and constant segment of Variation A: the MAPE of f_wheel and λ over the
-    segment's settled tail (its last :data:`~analysis.metrics.TAIL_FRACTION`)."""
+    """Per estimator, mode and constant segment of Variation A: the MAPE of f_wheel and λ over
+    the segment's settled tail (its last :data:`~analysis.metrics.TAIL_FRACTION`)."""
     rows = []
     for i, (a, b) in enumerate(segments("A", duration_s)):
         tail = run.filter(pl.col("t_s") >= b - TAIL_FRACTION * (b - a), pl.col("t_s") < b)
         f_true = (pl.col("f11_N") + pl.col("f22_N")) / 2
         rows.append(
-            tail.group_by("estimator").agg(
+            tail.group_by("estimator", "mode").agg(
                 ((pl.col("f_wheel_hat_N") - f_true).abs() / f_true).mean().mul(100).alias("f"),
                 ((pl.col("conicity_hat") - pl.col("conicity")).abs() / pl.col("conicity"))
                 .mean()
@@ -199,26 +203,33 @@ def measure(seeds: int, duration_s: float) -> tuple[pl.DataFrame, pl.DataFrame, 
     )
     for cond, variation, seed in itertools.product(CONDITIONS, VARIATIONS, range(seeds)):
         result = simulate(cond.settings(variation, seed, duration_s), make_controller("oracle"))
-        frames = [_estimates(result, name, options[name]) for name in ESTIMATORS]
-        run = pl.concat(frames).with_columns(
-            run_id=pl.lit(f"{cond.key}/{variation}/{seed}"),
-            seed=pl.lit(seed),
-            condition=pl.lit(cond.key),
-            variation=pl.lit(variation),
-            duration_s=pl.lit(duration_s),
+        descriptors = {
+            "run_id": pl.lit(f"{cond.key}/{variation}/{seed}"),
+            "seed": pl.lit(seed),
+            "condition": pl.lit(cond.key),
+            "variation": pl.lit(variation),
+            "duration_s": pl.lit(duration_s),
+        }
+        run = pl.concat([_estimates(result, name, options[name]) for name in ESTIMATORS])
+        # Variation B has no step: restarted at none, the run-long estimator
+        restart_at = starts if variation == "A" else ()
+        restarted = pl.concat(
+            [_estimates(result, name, options[name], restart_at) for name in ESTIMATORS]
         )
-        metrics.append(run_metrics(run, keys=["condition", "variation"]))
+        both = pl.concat(
+            [
+                run.with_columns(mode=pl.lit("run"), **descriptors),
+                restarted.with_columns(mode=pl.lit("restarted"), **descriptors),
+            ]
+        )
+        metrics.append(run_metrics(both, keys=["condition", "variation", "mode"]))
         if cond.key in SEGMENT_CONDITIONS and variation == "A":
-            restarted = pl.concat(
-                [_estimates(result, name, options[name], starts) for name in ESTIMATORS]
-            )
-            for mode, frame in (("run", run), ("restarted", restarted)):
-                per_segment.append(
-                    segment_errors(frame, duration_s).with_columns(
-                        condition=pl.lit(cond.key), mode=pl.lit(mode), seed=pl.lit(seed)
-                    )
+            per_segment.append(
+                segment_errors(both, duration_s).with_columns(
+                    condition=pl.lit(cond.key), seed=pl.lit(seed)
                 )
-        valid = run.group_by("estimator").agg(pl.col("valid").mean().alias("valid_share"))
+            )
+        valid = both.group_by("estimator", "mode").agg(pl.col("valid").mean().alias("valid_share"))
         signals.append(
             valid.with_columns(
                 condition=pl.lit(cond.key),
@@ -235,7 +246,7 @@ def measure(seeds: int, duration_s: float) -> tuple[pl.DataFrame, pl.DataFrame, 
 def table(run_metrics_df: pl.DataFrame, signals: pl.DataFrame) -> pl.DataFrame:
     """One row per condition, variation, estimator and parameter: our E_m and steady state
     beside the paper's Table 4, with the run signals averaged over the seeds."""
-    ours = cell_metrics(run_metrics_df, keys=["condition", "variation"])
+    ours = cell_metrics(run_metrics_df, keys=["condition", "variation", "mode"])
     paper = (
         paper_values()
         .filter(pl.col("table") == "Table 4")
@@ -247,7 +258,7 @@ def table(run_metrics_df: pl.DataFrame, signals: pl.DataFrame) -> pl.DataFrame:
             pl.col("steady_state_pct").alias("paper_steady_state_pct"),
         )
     )
-    per_run = signals.group_by("condition", "variation", "estimator").agg(
+    per_run = signals.group_by("condition", "variation", "estimator", "mode").agg(
         pl.col("valid_share", "torque_rms_N_m", "probe_rms_N_m", "yaw_rate_rms_rad_s").mean()
     )
     order = pl.DataFrame(
@@ -258,7 +269,7 @@ def table(run_metrics_df: pl.DataFrame, signals: pl.DataFrame) -> pl.DataFrame:
     )
     return (
         ours.join(paper, on=["estimator", "variation", "parameter"], how="left")
-        .join(per_run, on=["condition", "variation", "estimator"], how="left")
+        .join(per_run, on=["condition", "variation", "estimator", "mode"], how="left")
         .join(order, on="condition")
         .join(described, on="condition")
         .with_columns(
@@ -270,26 +281,26 @@ def table(run_metrics_df: pl.DataFrame, signals: pl.DataFrame) -> pl.DataFrame:
             pl.col("reaches_e_m").fill_null(False),
             pl.col("reaches_steady_state").fill_null(False),
         )
-        .sort("order", "estimator", "variation", "parameter")
+        .sort("order", "estimator", "variation", "mode", "parameter")
     )
 
 
 def first_reached(frame: pl.DataFrame) -> pl.DataFrame:
-    """Per estimator, the first condition (in :data:`CONDITIONS` order) where its E_m is at
-    most the paper's for f_wheel and λ in both variations, and the first where its
-    steady-state error also is (where the paper gives one)."""
-    per = frame.group_by("estimator", "condition", "order").agg(
+    """Per estimator and mode, the first condition (in :data:`CONDITIONS` order) where its E_m
+    is at most the paper's for f_wheel and λ in both variations, and the first where its
+    steady-state error also is (where the paper gives one); None where there is none."""
+    per = frame.group_by("estimator", "mode", "condition", "order").agg(
         pl.col("reaches_e_m").all().alias("e_m"),
         (pl.col("reaches_e_m") & pl.col("reaches_steady_state")).all().alias("both"),
     )
     out = []
-    for name in ESTIMATORS:
-        rows = per.filter(pl.col("estimator") == name).sort("order")
-        first = {}
+    for name, mode in itertools.product(ESTIMATORS, MODES):
+        rows = per.filter(pl.col("estimator") == name, pl.col("mode") == mode).sort("order")
+        first = {"estimator": name, "mode": mode}
         for column in ("e_m", "both"):
             hit = rows.filter(pl.col(column))
-            first[column] = hit["condition"][0] if len(hit) else None
-        out.append({"estimator": name, "first_e_m": first["e_m"], "first_both": first["both"]})
+            first[f"first_{column}"] = hit["condition"][0] if len(hit) else None
+        out.append(first)
     return pl.DataFrame(out)
 
 
@@ -346,15 +357,19 @@ def markdown(
         "",
         "## First condition that reaches the paper's accuracy",
         "",
-        "In the order of the table below; E_m: E_m of f_wheel and λ at most the paper's in both "
-        "variations; and steady state: the steady-state errors too.",
+        "In the order of the conditions below. E_m: E_m of f_wheel and λ at most the paper's "
+        "in both variations; and steady state: the steady-state errors too (Variation A, the "
+        "only one the paper gives). `run`: the estimator over the whole run from its initial "
+        "guess, as in the paper; `restarted`: the same estimator restarted from its initial "
+        "guess at each step of Variation A (told when the truth changes; Variation B has no "
+        "step, so it is the run-long estimator there).",
         "",
-        "| estimator | E_m | E_m and steady state |",
-        "|---|---|---|",
+        "| estimator | mode | E_m | E_m and steady state |",
+        "|---|---|---|---|",
     ]
     for row in first.iter_rows(named=True):
         lines.append(
-            f"| `{row['estimator']}` | {row['first_e_m'] or 'none'} | "
+            f"| `{row['estimator']}` | {row['mode']} | {row['first_e_m'] or 'none'} | "
             f"{row['first_both'] or 'none'} |"
         )
     lines += ["", "## Conditions", ""]
@@ -363,28 +378,42 @@ def markdown(
         lines.append(f"| {i} | `{cond.key}` | {cond.describe()} |")
     lines += [
         "",
-        "## E_m and steady-state error, ours / paper (%)",
+        "## E_m and steady-state error (%)",
+        "",
+        "The run-long estimator (`run`) as ours / the paper's; the estimator restarted at each "
+        "step (`restarted`, Variation A) as ours. `valid` is the run-long estimator's.",
         "",
         "| condition | estimator | var. | E_m f_wheel | E_m λ | steady f_wheel | steady λ "
-        "| valid | torque rms (N m) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| restarted: E_m f_wheel | E_m λ | steady f_wheel | steady λ | valid "
+        "| torque rms (N m) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    wide = frame.pivot(
-        on="parameter",
-        index=["order", "condition", "estimator", "variation", "valid_share", "torque_rms_N_m"],
-        values=["e_m_pct", "paper_e_m_pct", "steady_state_pct", "paper_steady_state_pct"],
-    ).sort("order", "estimator", "variation")
-    for r in wide.iter_rows(named=True):
+    cells = {
+        (r["condition"], r["estimator"], r["variation"], r["mode"], r["parameter"]): r
+        for r in frame.iter_rows(named=True)
+    }
+    for cond, name, variation in itertools.product(CONDITIONS, ESTIMATORS, VARIATIONS):
 
-        def pair(metric: str, parameter: str, r: dict = r) -> str:
-            ours, paper = r[f"{metric}_{parameter}"], r[f"paper_{metric}_{parameter}"]
+        def cell(
+            metric: str, mode: str, parameter: str, run: tuple = (cond.key, name, variation)
+        ) -> float | None:
+            return cells[(*run, mode, parameter)][metric]
+
+        def pair(metric: str, parameter: str) -> str:
+            ours, paper = cell(metric, "run", parameter), cell(f"paper_{metric}", "run", parameter)
             return f"{_num(ours)} / {_num(paper)}"
 
+        restarted = " | ".join(
+            _num(cell(metric, "restarted", parameter))
+            for metric in ("e_m_pct", "steady_state_pct")
+            for parameter in ("f_wheel", "conicity")
+        )
         lines.append(
-            f"| `{r['condition']}` | `{r['estimator']}` | {r['variation']} "
+            f"| `{cond.key}` | `{name}` | {variation} "
             f"| {pair('e_m_pct', 'f_wheel')} | {pair('e_m_pct', 'conicity')} "
             f"| {pair('steady_state_pct', 'f_wheel')} | {pair('steady_state_pct', 'conicity')} "
-            f"| {r['valid_share']:.2f} | {r['torque_rms_N_m']:.0f} |"
+            f"| {restarted} | {cell('valid_share', 'run', 'f_wheel'):.2f} "
+            f"| {cell('torque_rms_N_m', 'run', 'f_wheel'):.0f} |"
         )
     lines += [
         "",
