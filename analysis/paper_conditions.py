@@ -285,21 +285,36 @@ def table(run_metrics_df: pl.DataFrame, signals: pl.DataFrame) -> pl.DataFrame:
     )
 
 
+#: The criteria of :func:`first_reached`: name -> (variations, with the steady state).
+CRITERIA = {
+    "A_e_m": (("A",), False),
+    "A_e_m_steady": (("A",), True),
+    "B_e_m": (("B",), False),
+    "both_e_m": (VARIATIONS, False),
+    "both_e_m_steady": (VARIATIONS, True),
+}
+
+
 def first_reached(frame: pl.DataFrame) -> pl.DataFrame:
-    """Per estimator and mode, the first condition (in :data:`CONDITIONS` order) where its E_m
-    is at most the paper's for f_wheel and λ in both variations, and the first where its
-    steady-state error also is (where the paper gives one); None where there is none."""
-    per = frame.group_by("estimator", "mode", "condition", "order").agg(
-        pl.col("reaches_e_m").all().alias("e_m"),
-        (pl.col("reaches_e_m") & pl.col("reaches_steady_state")).all().alias("both"),
-    )
+    """Per estimator and mode, the first condition (in :data:`CONDITIONS` order) that meets
+    each of :data:`CRITERIA`: E_m of f_wheel and λ at most the paper's in the variations
+    named, and, with the steady state, the steady-state errors too (where the paper gives
+    them); None where no condition does."""
+    hit = pl.col("reaches_e_m")
     out = []
     for name, mode in itertools.product(ESTIMATORS, MODES):
-        rows = per.filter(pl.col("estimator") == name, pl.col("mode") == mode).sort("order")
-        first = {"estimator": name, "mode": mode}
-        for column in ("e_m", "both"):
-            hit = rows.filter(pl.col(column))
-            first[f"first_{column}"] = hit["condition"][0] if len(hit) else None
+        rows = frame.filter(pl.col("estimator") == name, pl.col("mode") == mode)
+        first: dict[str, object] = {"estimator": name, "mode": mode}
+        for criterion, (variations, steady) in CRITERIA.items():
+            ok = hit & pl.col("reaches_steady_state") if steady else hit
+            met = (
+                rows.filter(pl.col("variation").is_in(variations))
+                .group_by("condition", "order")
+                .agg(ok.all().alias("met"))
+                .filter(pl.col("met"))
+                .sort("order")
+            )
+            first[criterion] = met["condition"][0] if len(met) else None
         out.append(first)
     return pl.DataFrame(out)
 
@@ -357,21 +372,21 @@ def markdown(
         "",
         "## First condition that reaches the paper's accuracy",
         "",
-        "In the order of the conditions below. E_m: E_m of f_wheel and λ at most the paper's "
-        "in both variations; and steady state: the steady-state errors too (Variation A, the "
-        "only one the paper gives). `run`: the estimator over the whole run from its initial "
+        "In the order of the conditions below. E_m: E_m of f_wheel and λ at most the paper's; "
+        "+ steady: the steady-state errors too (Variation A, the only one the paper gives); "
+        "A, B: in that variation; A and B: in both. `run`: the estimator over the whole run "
+        "from its initial "
         "guess, as in the paper; `restarted`: the same estimator restarted from its initial "
         "guess at each step of Variation A (told when the truth changes; Variation B has no "
         "step, so it is the run-long estimator there).",
         "",
-        "| estimator | mode | E_m | E_m and steady state |",
-        "|---|---|---|---|",
+        "| estimator | mode | A: E_m | A: E_m + steady | B: E_m | A and B: E_m "
+        "| A and B: E_m + steady |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in first.iter_rows(named=True):
-        lines.append(
-            f"| `{row['estimator']}` | {row['mode']} | {row['first_e_m'] or 'none'} | "
-            f"{row['first_both'] or 'none'} |"
-        )
+        found = " | ".join(f"`{row[c]}`" if row[c] else "none" for c in CRITERIA)
+        lines.append(f"| `{row['estimator']}` | {row['mode']} | {found} |")
     lines += ["", "## Conditions", ""]
     lines += ["| # | condition | set-up |", "|---|---|---|"]
     for i, cond in enumerate(CONDITIONS, 1):
