@@ -414,8 +414,7 @@ class RunSettings:
         message per topic and block).
     faults : sensor and actuator faults injected into the run (:mod:`railsim.faults`).
     probe : a probing torque added to the controller's command before the actuator
-        (:class:`ProbeSettings`, :mod:`railsim.probe`), or None. Its dict (a log's
-        ``config.json``) is taken too.
+        (:class:`ProbeSettings`, :mod:`railsim.probe`), or None.
     """
 
     model: int = 1
@@ -435,9 +434,6 @@ class RunSettings:
     probe: ProbeSettings | None = None
 
     def __post_init__(self) -> None:
-        if isinstance(self.probe, dict):
-            # the settings read back from a log (railsim.run.settings_from_dict)
-            object.__setattr__(self, "probe", ProbeSettings(**self.probe))
         if self.probe is not None and not isinstance(self.probe, ProbeSettings):
             raise ValueError(
                 f"RunSettings.probe must be ProbeSettings or None, got {type(self.probe).__name__}"

@@ -58,6 +58,7 @@ def settings_from_dict(d: dict[str, Any]) -> RunSettings:
                 "track_settings": params.TrackSettings,
                 "curve": params.CurveSettings,
                 "noise": params.SensorNoise,
+                "probe": params.ProbeSettings,
             }.get(f.name)
             kwargs[f.name] = build(sub, v) if sub is not None and isinstance(v, dict) else v
         return cls(**kwargs)
