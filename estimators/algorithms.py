@@ -74,8 +74,8 @@ jit.numba_imported()
 
 FORGETTING_PER = ("second", "sample")
 
-#: Kernel codes of the three algorithms.
-_LSE, _LAE, _LAE_VFF = 0, 1, 2
+#: Kernel codes of the three algorithms (``AlgorithmConstants.kind``).
+KIND_LSE, KIND_LAE, KIND_LAE_VFF = 0, 1, 2
 #: Entries of the kernels' ``counters`` array (the integer fields of :class:`AlgorithmState`).
 COUNT_SAMPLES, COUNT_UPDATES, COUNT_SKIPPED, COUNT_HELD, COUNT_RESETS, COUNT_CLAMPS = range(6)
 
@@ -88,6 +88,49 @@ class Event(IntEnum):
     HELD = 2  # LAE: |ε̃| < ε_min (or φ = 0), θ and P kept
     RESET = 3  # bad denominator or P lost positive definiteness: P reset, θ kept
     CLAMPED = 4  # θ and P updated, then trace(P) clamped
+
+
+# the Event codes as plain ints, constants of the compiled kernels
+_UPDATED, _SKIPPED, _HELD, _RESET, _CLAMPED = (int(e) for e in Event)
+
+
+class AlgorithmConstants(NamedTuple):
+    """What the settings of one algorithm imply for the Table 1 kernel (:func:`_args`).
+
+    Attributes
+    ----------
+    kind : ``KIND_LSE``, ``KIND_LAE`` or ``KIND_LAE_VFF``.
+    mu_slow : μ (LSE, LAE) or μ2 (LAE+VFF).
+    mu_fast : μ1 (LAE+VFF); μ for the others.
+    kappa : κ (LAE+VFF; 0 for the others).
+    eps_min : ε_min (LAE, LAE+VFF; 0 for LSE).
+    exponent : γ = μ^exponent: T for ``forgetting_per="second"``, 1 for ``"sample"``.
+    trace_max : ``covariance_trace_max``.
+    p_reset : ``covariance_reset``.
+    """
+
+    kind: int
+    mu_slow: float
+    mu_fast: float
+    kappa: float
+    eps_min: float
+    exponent: float
+    trace_max: float
+    p_reset: float
+
+
+class StepWork(NamedTuple):
+    """Scratch arrays of one Table 1 update (overwritten; :func:`step_work`)."""
+
+    g: np.ndarray  # (n,) P φ
+    new_theta: np.ndarray  # (n,)
+    new_P: np.ndarray  # (n, n)
+    L: np.ndarray  # (n, n) Cholesky factor of the positive-definiteness test
+
+
+def step_work(n: int) -> StepWork:
+    """Scratch arrays for ``n`` parameters."""
+    return StepWork(np.zeros(n), np.empty(n), np.empty((n, n)), np.zeros((n, n)))
 
 
 class AlgorithmState(NamedTuple):
@@ -228,7 +271,7 @@ class LseSettings(_CommonSettings):
         return self.gamma_of(self.forgetting)
 
     def _kernel(self) -> tuple[int, float, float, float, float]:
-        return _LSE, self.forgetting, self.forgetting, 0.0, 0.0
+        return KIND_LSE, self.forgetting, self.forgetting, 0.0, 0.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -257,7 +300,7 @@ class LaeSettings(_CommonSettings):
         return self.gamma_of(self.forgetting)
 
     def _kernel(self) -> tuple[int, float, float, float, float]:
-        return _LAE, self.forgetting, self.forgetting, 0.0, self.eps_min
+        return KIND_LAE, self.forgetting, self.forgetting, 0.0, self.eps_min
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -285,7 +328,7 @@ class LaeVffSettings(_CommonSettings):
         _unit_interval(self, "forgetting_slow")
 
     def _kernel(self) -> tuple[int, float, float, float, float]:
-        return _LAE_VFF, self.forgetting_slow, self.forgetting_fast, self.kappa, self.eps_min
+        return KIND_LAE_VFF, self.forgetting_slow, self.forgetting_fast, self.kappa, self.eps_min
 
 
 AlgorithmSettings = LseSettings | LaeSettings | LaeVffSettings
@@ -353,21 +396,12 @@ def _step_work(
     counters: np.ndarray,
     phi: np.ndarray,
     y: float,
-    kind: int,
-    mu_slow: float,
-    mu_fast: float,
-    kappa: float,
-    eps_min: float,
-    exponent: float,
-    trace_max: float,
-    p_reset: float,
-    g: np.ndarray,
-    new_theta: np.ndarray,
-    new_P: np.ndarray,
-    L: np.ndarray,
+    a: AlgorithmConstants,
+    w: StepWork,
 ) -> tuple[float, float, int]:
-    """:func:`_step` with its work arrays given (``g``, ``new_theta`` (n,), ``new_P``, ``L``
-    (n, n)): the compiled estimator loop allocates nothing per sample."""
+    """:func:`_step` with its work arrays ``w`` given: the compiled estimator loop allocates
+    nothing per sample."""
+    g, new_theta, new_P, L = w.g, w.new_theta, w.new_P, w.L
     n = theta.size
     counters[COUNT_SAMPLES] += 1
     # skip non-finite samples: they never reach θ or P
@@ -376,16 +410,16 @@ def _step_work(
         finite = finite and np.isfinite(phi[i])
     if not finite:
         counters[COUNT_SKIPPED] += 1
-        return np.nan, np.nan, 1
+        return np.nan, np.nan, _SKIPPED
     # Table 1: a-priori prediction error ε_k = y_k − φ_kᵀ θ_(k−1)
     eps = y
     for i in range(n):
         eps -= phi[i] * theta[i]
     # Table 1, LAE+VFF: decide μ (μ1 if |ε_k| > κ else μ2), γ_k = μ^T
-    mu = mu_slow
-    if kind == _LAE_VFF and abs(eps) > kappa:
-        mu = mu_fast
-    gamma = mu**exponent
+    mu = a.mu_slow
+    if a.kind == KIND_LAE_VFF and abs(eps) > a.kappa:
+        mu = a.mu_fast
+    gamma = mu**a.exponent
     # g = P_(k−1) φ_k and s = φ_kᵀ P_(k−1) φ_k
     for i in range(n):
         acc = 0.0
@@ -395,7 +429,7 @@ def _step_work(
     s = 0.0
     for i in range(n):
         s += phi[i] * g[i]
-    if kind == _LSE:
+    if a.kind == KIND_LSE:
         # Table 1, LSE: denominator γ + φᵀ P φ
         den = gamma + s
     else:
@@ -409,18 +443,18 @@ def _step_work(
         # Table 1, LAE: IV vector ξ_k = φ_k / |ε̃_k| if |ε̃_k| >= ε_min, else keep θ and P
         if not np.isfinite(eps_post):
             den = np.nan
-        elif abs(eps_post) < eps_min or (s == 0.0 and eps_post == 0.0):
+        elif abs(eps_post) < a.eps_min or (s == 0.0 and eps_post == 0.0):
             counters[COUNT_HELD] += 1
-            return eps, gamma, 2
+            return eps, gamma, _HELD
         else:
             # |ε̃| (γ + φᵀ P ξ) = γ |ε̃| + φᵀ P φ
             den = gamma * abs(eps_post) + s
     if not (den > 0.0) or not np.isfinite(den):
         for i in range(n):
             for j in range(n):
-                P[i, j] = p_reset if i == j else 0.0
+                P[i, j] = a.p_reset if i == j else 0.0
         counters[COUNT_RESETS] += 1
-        return eps, gamma, 3
+        return eps, gamma, _RESET
     # Table 1: generate the estimate θ_k = θ_(k−1) + P ξ ε / (γ + φᵀ P ξ)
     ratio = eps / den
     for i in range(n):
@@ -435,9 +469,9 @@ def _step_work(
     if not finite or not _is_spd_work(new_P, L):
         for i in range(n):
             for j in range(n):
-                P[i, j] = p_reset if i == j else 0.0
+                P[i, j] = a.p_reset if i == j else 0.0
         counters[COUNT_RESETS] += 1
-        return eps, gamma, 3
+        return eps, gamma, _RESET
     theta[:] = new_theta
     P[:, :] = new_P
     counters[COUNT_UPDATES] += 1
@@ -445,14 +479,14 @@ def _step_work(
     trace = 0.0
     for i in range(n):
         trace += P[i, i]
-    if trace > trace_max:
-        scale = trace_max / trace
+    if trace > a.trace_max:
+        scale = a.trace_max / trace
         for i in range(n):
             for j in range(n):
                 P[i, j] *= scale
         counters[COUNT_CLAMPS] += 1
-        return eps, gamma, 4
-    return eps, gamma, 0
+        return eps, gamma, _CLAMPED
+    return eps, gamma, _UPDATED
 
 
 @numba.njit(cache=True)
@@ -462,39 +496,12 @@ def _step(
     counters: np.ndarray,
     phi: np.ndarray,
     y: float,
-    kind: int,
-    mu_slow: float,
-    mu_fast: float,
-    kappa: float,
-    eps_min: float,
-    exponent: float,
-    trace_max: float,
-    p_reset: float,
+    a: AlgorithmConstants,
 ) -> tuple[float, float, int]:
-    """One update of θ, P (in place) and the counters; returns (ε, γ, event).
-
-    counters = [samples, updates, skipped, held, covariance_resets, covariance_clamps].
-    """
+    """One update of θ, P (in place) and the counters (``COUNT_*``); returns (ε, γ, event)."""
     n = theta.size
-    return _step_work(
-        theta,
-        P,
-        counters,
-        phi,
-        y,
-        kind,
-        mu_slow,
-        mu_fast,
-        kappa,
-        eps_min,
-        exponent,
-        trace_max,
-        p_reset,
-        np.zeros(n),
-        np.empty(n),
-        np.empty((n, n)),
-        np.zeros((n, n)),
-    )
+    w = StepWork(np.zeros(n), np.empty(n), np.empty((n, n)), np.zeros((n, n)))
+    return _step_work(theta, P, counters, phi, y, a, w)
 
 
 @numba.njit(cache=True)
@@ -504,39 +511,16 @@ def _run(
     counters: np.ndarray,
     Phi: np.ndarray,
     Y: np.ndarray,
-    kind: int,
-    mu_slow: float,
-    mu_fast: float,
-    kappa: float,
-    eps_min: float,
-    exponent: float,
-    trace_max: float,
-    p_reset: float,
-    theta_out: np.ndarray,
-    error_out: np.ndarray,
-    gamma_out: np.ndarray,
-    event_out: np.ndarray,
+    a: AlgorithmConstants,
+    out: RunOutput,
 ) -> None:
+    """:func:`_step` over the rows of ``Phi`` and ``Y``; one row of ``out`` per sample."""
     for k in range(Y.size):
-        eps, gamma, event = _step(
-            theta,
-            P,
-            counters,
-            Phi[k],
-            Y[k],
-            kind,
-            mu_slow,
-            mu_fast,
-            kappa,
-            eps_min,
-            exponent,
-            trace_max,
-            p_reset,
-        )
-        theta_out[k] = theta
-        error_out[k] = eps
-        gamma_out[k] = gamma
-        event_out[k] = event
+        eps, gamma, event = _step(theta, P, counters, Phi[k], Y[k], a)
+        out.theta[k] = theta
+        out.error[k] = eps
+        out.gamma[k] = gamma
+        out.event[k] = event
 
 
 def _unpack(state: AlgorithmState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -552,13 +536,14 @@ def _pack(theta: np.ndarray, P: np.ndarray, counters: np.ndarray) -> AlgorithmSt
     return AlgorithmState(theta, P, *(int(c) for c in counters))
 
 
-def _args(settings: AlgorithmSettings) -> tuple:
+def _args(settings: AlgorithmSettings) -> AlgorithmConstants:
+    """The kernel constants of ``settings`` (TypeError for another type)."""
     if not isinstance(settings, LseSettings | LaeSettings | LaeVffSettings):
         raise TypeError(
             f"settings must be LseSettings, LaeSettings or LaeVffSettings, got {settings!r}"
         )
     kind, mu_slow, mu_fast, kappa, eps_min = settings._kernel()
-    return (
+    return AlgorithmConstants(
         kind,
         float(mu_slow),
         float(mu_fast),
@@ -609,22 +594,9 @@ def update_scaled(
     exactly)."""
     theta, P, counters = _unpack(state)
     phi = _check_phi(phi, theta.size)
-    kind, mu_slow, mu_fast, kappa, eps_min, exponent, trace_max, p_reset = _args(settings)
-    eps, gamma, event = _step(
-        theta,
-        P,
-        counters,
-        phi,
-        float(y),
-        kind,
-        mu_slow,
-        mu_fast,
-        kappa * threshold_scale,
-        eps_min * threshold_scale,
-        exponent,
-        trace_max,
-        p_reset,
-    )
+    a = _args(settings)
+    a = a._replace(kappa=a.kappa * threshold_scale, eps_min=a.eps_min * threshold_scale)
+    eps, gamma, event = _step(theta, P, counters, phi, float(y), a)
     return _pack(theta, P, counters), StepOutput(float(eps), float(gamma), int(event))
 
 
@@ -668,9 +640,11 @@ def run(
     Y = np.ascontiguousarray(Y, dtype=float).reshape(-1)
     if Phi.shape != (Y.size, theta.size):
         raise ValueError(f"Phi must have shape ({Y.size}, {theta.size}), got {Phi.shape}")
-    theta_out = np.empty((Y.size, theta.size))
-    error_out = np.empty(Y.size)
-    gamma_out = np.empty(Y.size)
-    event_out = np.empty(Y.size, dtype=np.int8)
-    _run(theta, P, counters, Phi, Y, *_args(settings), theta_out, error_out, gamma_out, event_out)
-    return _pack(theta, P, counters), RunOutput(theta_out, error_out, gamma_out, event_out)
+    out = RunOutput(
+        theta=np.empty((Y.size, theta.size)),
+        error=np.empty(Y.size),
+        gamma=np.empty(Y.size),
+        event=np.empty(Y.size, dtype=np.int8),
+    )
+    _run(theta, P, counters, Phi, Y, _args(settings), out)
+    return _pack(theta, P, counters), out

@@ -63,7 +63,13 @@ from typing import Any
 
 import numpy as np
 
+from estimators import paper_lif_kernel as K
 from estimators.algorithms import (
+    COUNT_CLAMPS,
+    COUNT_HELD,
+    COUNT_RESETS,
+    COUNT_SKIPPED,
+    COUNT_UPDATES,
     AlgorithmState,
     LaeSettings,
     LaeVffSettings,
@@ -73,10 +79,10 @@ from estimators.algorithms import (
     _step_work,
     _unpack,
     initial_state,
+    step_work,
 )
 from estimators.base import ContactEstimate, ContactEstimates, WheelsetSample
 from estimators.lif import LifBank
-from estimators.paper_lif_kernel import lif_estimator_run
 from railsim.models import yaw_rate_transfer_coefficients
 from railsim.params import NOMINAL_CONTACT, ContactParams, VehicleParams
 
@@ -488,63 +494,55 @@ class LifEstimator:
         ready = self._samples > self._warmup and state.updates >= self._settings.min_updates
         return estimate._replace(valid=estimate.valid and ready)
 
-    def _kernel_args(self) -> tuple:
-        """The constant arguments of :func:`estimators.paper_lif_kernel.lif_estimator_run`."""
-        args = getattr(self, "_constant_args", None)
-        if args is None:
+    def _kernel_constants(self) -> K.Constants:
+        """The :class:`~estimators.paper_lif_kernel.Constants` of the settings (built once)."""
+        constants = getattr(self, "_constants", None)
+        if constants is None:
             s, reg = self._settings, self._settings.regression
             ws, vehicle = reg.vehicle.wheelset, reg.vehicle
             c = theta_scale(reg)
-            args = (
-                np.ascontiguousarray(self._yaw_bank.taps),
-                np.ascontiguousarray(self._torque_bank.taps),
-                c / reg.output_scale,
-                float(reg.output_scale),
-                _args(s.algorithm),
-                (
-                    float(ws.mass_kg),
-                    float(ws.yaw_inertia_kg_m2),
-                    float(ws.half_gauge_m),
-                    float(ws.rolling_radius_m),
-                    float(vehicle.speed_m_s),
-                    float(vehicle.suspension.lateral_damping_N_s_m),
+            constants = K.Constants(
+                yaw_taps=np.ascontiguousarray(self._yaw_bank.taps),
+                torque_taps=np.ascontiguousarray(self._torque_bank.taps),
+                phi_weight=c / reg.output_scale,
+                output_scale=float(reg.output_scale),
+                theta_scale=c,
+                algorithm=_args(s.algorithm),
+                vehicle=K.Vehicle(
+                    mass=float(ws.mass_kg),
+                    inertia=float(ws.yaw_inertia_kg_m2),
+                    half_gauge=float(ws.half_gauge_m),
+                    radius=float(ws.rolling_radius_m),
+                    speed=float(vehicle.speed_m_s),
+                    damping=float(vehicle.suspension.lateral_damping_N_s_m),
                 ),
-                c,
-                s.b_normalisation == "known",
+                warmup=self._warmup,
+                min_updates=s.min_updates,
+                known_b=s.b_normalisation == "known",
             )
-            self._constant_args = args
-        return args
+            self._constants = constants
+        return constants
 
     def _run(
         self, yaw: np.ndarray, torque: np.ndarray, snapshot_every: int = 0
     ) -> tuple[np.ndarray, np.ndarray]:
         """N samples through the compiled kernel: (N, 5) estimates after each, and the P
         snapshots (see :func:`~estimators.paper_lif_kernel.lif_estimator_run`)."""
-        yaw_taps, torque_taps, weight, s_y, algorithm, vehicle, c, known_b = self._kernel_args()
-        out = np.empty((yaw.size, 5))
+        out = np.empty((yaw.size, len(K.OUT_COLUMNS)))
         n_snap = 0
         if snapshot_every > 0:
             n_snap = (self._samples + yaw.size) // snapshot_every - self._samples // snapshot_every
         snapshots = np.empty((n_snap, *self._P.shape))
-        lif_estimator_run(
+        # the arrays the kernel updates in place (reset and set_state replace them)
+        state = K.KernelState(
+            self._yaw_line, self._torque_line, self._theta, self._P, self._counters
+        )
+        K.lif_estimator_run(
+            self._kernel_constants(),
+            state,
             yaw,
             torque,
-            self._yaw_line,
-            self._torque_line,
-            yaw_taps,
-            torque_taps,
-            weight,
-            s_y,
-            self._theta,
-            self._P,
-            self._counters,
-            algorithm,
             self._samples,
-            self._warmup,
-            self._settings.min_updates,
-            vehicle,
-            c,
-            known_b,
             out,
             snapshot_every,
             snapshots,
@@ -643,31 +641,30 @@ class LifEstimator:
         a caller record it now and decompose many at once later)."""
         return self._P.copy()
 
-    # counters: [samples, updates, skipped, held, covariance_resets, covariance_clamps]
     @property
     def updates(self) -> int:
         """Updates of θ and P."""
-        return int(self._counters[1])
+        return int(self._counters[COUNT_UPDATES])
 
     @property
     def skipped(self) -> int:
         """Regression samples skipped because they were not finite."""
-        return int(self._counters[2])
+        return int(self._counters[COUNT_SKIPPED])
 
     @property
     def held(self) -> int:
         """LAE samples with ``|ε̃| < ε_min`` (θ and P kept)."""
-        return int(self._counters[3])
+        return int(self._counters[COUNT_HELD])
 
     @property
     def covariance_resets(self) -> int:
         """Times P was reset (bad denominator or lost positive definiteness)."""
-        return int(self._counters[4])
+        return int(self._counters[COUNT_RESETS])
 
     @property
     def covariance_clamps(self) -> int:
         """Times trace(P) was clamped."""
-        return int(self._counters[5])
+        return int(self._counters[COUNT_CLAMPS])
 
     def get_state(self) -> dict[str, Any]:
         """A copy of the learned state (arrays and ints; e.g. for ``np.savez``).
@@ -730,18 +727,14 @@ class ReferenceLifEstimator(LifEstimator):
         self._samples += 1
         if self._samples > self._warmup:
             y, phi = regression_from_lif(yaw_out, torque_out, self._settings.regression)
-            n = self._theta.size
             _step_work.py_func(
                 self._theta,
                 self._P,
                 self._counters,
                 phi,
                 float(y),
-                *_args(self._settings.algorithm),
-                np.zeros(n),
-                np.empty(n),
-                np.empty((n, n)),
-                np.empty((n, n)),
+                _args(self._settings.algorithm),
+                step_work(self._theta.size),
             )
         self._estimate = self._map(self._algorithm)
         return self._estimate

@@ -28,7 +28,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-from estimators.algorithms import COUNT_RESETS, COUNT_UPDATES, _step_work
+from estimators.algorithms import (
+    COUNT_RESETS,
+    COUNT_UPDATES,
+    AlgorithmConstants,
+    StepWork,
+    _step_work,
+)
 from railsim.jit import kernel
 
 # --- input columns of a block (the raw channels, then the axle position)
@@ -206,12 +212,7 @@ def _update(
     n: int,
 ) -> float:
     """Table 1 update of one regression (``update_scaled``); returns the a-priori error."""
-    eps, _, _ = _step_work(
-        theta,
-        P,
-        counters,
-        w.phi[:n],
-        y,
+    a = AlgorithmConstants(
         int(alg[ALG_KIND]),
         alg[ALG_MU_SLOW],
         alg[ALG_MU_FAST],
@@ -220,11 +221,9 @@ def _update(
         alg[ALG_EXPONENT],
         alg[ALG_TRACE_MAX],
         alg[ALG_P_RESET],
-        w.g[:n],
-        w.new_theta[:n],
-        w.new_P[:n, :n],
-        w.chol[:n, :n],
     )
+    step = StepWork(w.g[:n], w.new_theta[:n], w.new_P[:n, :n], w.chol[:n, :n])
+    eps, _, _ = _step_work(theta, P, counters, w.phi[:n], y, a, step)
     return eps
 
 
