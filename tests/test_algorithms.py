@@ -290,3 +290,40 @@ def test_settings_are_frozen():
     s = al.LseSettings(sample_period_s=T)
     with pytest.raises(AttributeError):
         s.forgetting = 0.5
+
+
+def test_kernel_constants_are_the_settings_by_name():
+    vff = al.LaeVffSettings(
+        eps_min=0.1, kappa=0.3, forgetting_fast=0.7, forgetting_slow=0.98, sample_period_s=T,
+        covariance_trace_max=7.0, covariance_reset=2.0,
+    )  # fmt: skip
+    assert al._args(vff) == al.AlgorithmConstants(
+        kind=al.KIND_LAE_VFF, mu_slow=0.98, mu_fast=0.7, kappa=0.3, eps_min=0.1, exponent=T,
+        trace_max=7.0, p_reset=2.0,
+    )  # fmt: skip
+    lse = al.LseSettings(forgetting=0.9, forgetting_per="sample")
+    a = al._args(lse)
+    assert (a.kind, a.mu_slow, a.mu_fast, a.kappa, a.eps_min, a.exponent) == (
+        al.KIND_LSE, 0.9, 0.9, 0.0, 0.0, 1.0,
+    )  # fmt: skip
+    lae = al._args(al.LaeSettings(eps_min=0.2, sample_period_s=T))
+    assert (lae.kind, lae.eps_min) == (al.KIND_LAE, 0.2)
+    with pytest.raises(TypeError):
+        al._args(vff.__dict__)
+
+
+def test_counter_indices_are_the_state_fields():
+    state = al.AlgorithmState(np.zeros(2), np.eye(2), *range(11, 17))
+    _, _, counters = al._unpack(state)
+    named = {
+        "samples": al.COUNT_SAMPLES,
+        "updates": al.COUNT_UPDATES,
+        "skipped": al.COUNT_SKIPPED,
+        "held": al.COUNT_HELD,
+        "covariance_resets": al.COUNT_RESETS,
+        "covariance_clamps": al.COUNT_CLAMPS,
+    }
+    assert set(named) == set(al.AlgorithmState._fields[2:])
+    for name, index in named.items():
+        assert counters[index] == getattr(state, name), name
+    assert al._pack(*al._unpack(state))[2:] == state[2:]

@@ -86,6 +86,23 @@ def test_non_finite_samples_are_skipped_on_both_paths(runs):
     assert _norm_rel(got.f11_hat_N, want.f11_hat_N) < 1e-10
 
 
+def test_counters_are_read_by_name(runs):
+    """The counter properties of the compiled path name the counters of its state: with a
+    small trace bound and ε_min, every counter but the resets differs from the others."""
+    yaw, torque = runs[(1, "front")]
+    yaw = yaw.copy()
+    yaw[400:410] = np.nan
+    fast = _pair("lae-vff", eps_min=0.3, kappa=0.5, covariance_trace_max=4.0)[0]
+    fast.update_many(yaw, torque)
+    state = fast.get_state()
+    names = ("updates", "skipped", "held", "covariance_resets", "covariance_clamps")
+    got = {name: getattr(fast, name) for name in names}
+    assert got == {name: state[name] for name in names}
+    assert len({got[name] for name in names if name != "covariance_resets"}) == 4
+    assert min(got["updates"], got["skipped"], got["held"], got["covariance_clamps"]) > 0
+    assert state["samples"] == got["updates"] + got["skipped"] + got["held"]
+
+
 #: a short run with every fault kind the loops treat (dropout, spikes, saturation)
 CLOSED_LOOP_FAULTS = (
     "dropout:front.yaw_rate:start=0.8,end=0.9",

@@ -111,6 +111,37 @@ def test_kernel_gives_the_estimates_and_counters_of_the_reference(blocks, name, 
     assert compiled.missing_channels() == reference.missing_channels()
 
 
+def test_the_algorithm_rows_are_the_kernel_constants_of_the_settings():
+    """``Constants.yaw_algorithm`` is ``_args`` of the settings as an array: its ``ALG_*``
+    indices are the positions of the fields of ``AlgorithmConstants``."""
+    from estimators import structured_kernel as K
+    from estimators.algorithms import KIND_LAE_VFF, AlgorithmConstants
+    from estimators.structured import kernel_constants
+
+    indices = {
+        "kind": K.ALG_KIND,
+        "mu_slow": K.ALG_MU_SLOW,
+        "mu_fast": K.ALG_MU_FAST,
+        "kappa": K.ALG_KAPPA,
+        "eps_min": K.ALG_EPS_MIN,
+        "exponent": K.ALG_EXPONENT,
+        "trace_max": K.ALG_TRACE_MAX,
+        "p_reset": K.ALG_P_RESET,
+    }
+    assert set(indices) == set(AlgorithmConstants._fields) and K.N_ALG == len(indices)
+    est = estimators.create("structured-vff-fast", vehicle=VEHICLE, sample_rate_hz=FS)
+    vff = est.settings.yaw_algorithm
+    row = kernel_constants(est.settings).yaw_algorithm
+    assert row[K.ALG_MU_FAST] == vff.forgetting_fast
+    assert row[K.ALG_MU_SLOW] == vff.forgetting_slow
+    assert row[K.ALG_KAPPA] == vff.kappa and row[K.ALG_EPS_MIN] == vff.eps_min
+    assert row[K.ALG_KIND] == KIND_LAE_VFF and row[K.ALG_EXPONENT] == vff.sample_period_s
+    assert row[K.ALG_TRACE_MAX] == vff.covariance_trace_max
+    assert row[K.ALG_P_RESET] == vff.covariance_reset
+    for name, index in indices.items():
+        assert AlgorithmConstants._fields[index] == name
+
+
 def test_the_kernel_sees_a_changed_reference(blocks):
     """The comparison can fail: the reference with another setting differs from the kernel."""
     block = blocks[1]
