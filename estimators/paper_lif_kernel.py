@@ -124,7 +124,7 @@ def _map(theta: np.ndarray, c: Constants, out: np.ndarray) -> bool:
     out[OUT_F_WHEEL] = f_wheel
     out[OUT_CONICITY] = conicity
     ok = True
-    for i in range(OUT_VALID):
+    for i in (OUT_F11, OUT_F22, OUT_F_WHEEL, OUT_CONICITY):
         ok = ok and np.isfinite(out[i]) and out[i] > 0.0
     return ok
 
