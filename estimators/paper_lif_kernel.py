@@ -161,25 +161,28 @@ def lif_estimator_run(
     per_sample = AlgorithmConstants(
         a.kind, gamma_slow, gamma_fast, a.kappa, a.eps_min, 1.0, a.trace_max, a.p_reset
     )
-    yaw_out = np.empty(c.yaw_taps.shape[0])
-    torque_out = np.empty(c.torque_taps.shape[0])
+    # the arrays read from their tuples once: read at every sample, the loop took 10 % longer
+    yaw_line, torque_line, theta, P, counters = s
+    yaw_taps, torque_taps, phi_weight = c.yaw_taps, c.torque_taps, c.phi_weight
+    yaw_out = np.empty(yaw_taps.shape[0])
+    torque_out = np.empty(torque_taps.shape[0])
     phi = np.empty(8)
     w = StepWork(np.empty(8), np.empty(8), np.empty((8, 8)), np.empty((8, 8)))
     j_snap = 0
     for k in range(yaw_rate.size):
-        _push(s.yaw_line, yaw_rate[k], c.yaw_taps, yaw_out)
-        _push(s.torque_line, torque[k], c.torque_taps, torque_out)
+        _push(yaw_line, yaw_rate[k], yaw_taps, yaw_out)
+        _push(torque_line, torque[k], torque_taps, torque_out)
         sample = samples_before + k + 1
         if sample > c.warmup:
             # Eq. 10: φ = [−J_4 ψ̇ … −J_0 ψ̇, J_4 u, J_3 u, J_2 u] · c / s_y, y = J_5 ψ̇ / s_y
             for i in range(5):
-                phi[i] = -yaw_out[i + 1] * c.phi_weight[i]
+                phi[i] = -yaw_out[i + 1] * phi_weight[i]
             for i in range(3):
-                phi[5 + i] = torque_out[i + 1] * c.phi_weight[5 + i]
-            _step_work(s.theta, s.P, s.counters, phi, yaw_out[0] / c.output_scale, per_sample, w)
-        ok = _map(s.theta, c, out[k])
-        ready = sample > c.warmup and s.counters[COUNT_UPDATES] >= c.min_updates
+                phi[5 + i] = torque_out[i + 1] * phi_weight[5 + i]
+            _step_work(theta, P, counters, phi, yaw_out[0] / c.output_scale, per_sample, w)
+        ok = _map(theta, c, out[k])
+        ready = sample > c.warmup and counters[COUNT_UPDATES] >= c.min_updates
         out[k, OUT_VALID] = 1.0 if (ok and ready) else 0.0
         if snapshot_every > 0 and sample % snapshot_every == 0:
-            snapshots[j_snap] = s.P
+            snapshots[j_snap] = P
             j_snap += 1
