@@ -436,6 +436,17 @@ def information_diagnostics_many(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return cond, info
 
 
+def _estimate_of_row(row: np.ndarray) -> ContactEstimate:
+    """The estimate of one row of the compiled kernel's ``out`` (its ``OUT_*`` columns)."""
+    return ContactEstimate(
+        float(row[K.OUT_F11]),
+        float(row[K.OUT_F22]),
+        float(row[K.OUT_F_WHEEL]),
+        float(row[K.OUT_CONICITY]),
+        bool(row[K.OUT_VALID]),
+    )
+
+
 class LifEstimator:
     """A wheelset estimator: LIF delay lines (Eq. 7) + regression (Eq. 10) + Table 1 algorithm.
 
@@ -556,9 +567,7 @@ class LifEstimator:
             np.array([sample.yaw_rate_rad_s], dtype=float),
             np.array([sample.torque_N_m], dtype=float),
         )[0][0]
-        self._estimate = ContactEstimate(
-            float(out[0]), float(out[1]), float(out[2]), float(out[3]), bool(out[4])
-        )
+        self._estimate = _estimate_of_row(out)
         return self._estimate
 
     def update_many(self, yaw_rate_rad_s: np.ndarray, torque_N_m: np.ndarray) -> ContactEstimates:
@@ -600,11 +609,14 @@ class LifEstimator:
         out, snapshots = self._run(
             np.ascontiguousarray(yaw), np.ascontiguousarray(torque), int(snapshot_every)
         )
-        last = out[-1]
-        self._estimate = ContactEstimate(
-            float(last[0]), float(last[1]), float(last[2]), float(last[3]), bool(last[4])
+        self._estimate = _estimate_of_row(out[-1])
+        estimates = ContactEstimates(
+            out[:, K.OUT_F11],
+            out[:, K.OUT_F22],
+            out[:, K.OUT_F_WHEEL],
+            out[:, K.OUT_CONICITY],
+            out[:, K.OUT_VALID] > 0.5,
         )
-        estimates = ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] > 0.5)
         return estimates, snapshots
 
     @property

@@ -103,6 +103,15 @@ def test_counters_are_read_by_name(runs):
     assert state["samples"] == got["updates"] + got["skipped"] + got["held"]
 
 
+def test_output_columns_are_the_estimate_fields():
+    from estimators import paper_lif_kernel as K
+    from estimators.base import ContactEstimate
+
+    assert K.OUT_COLUMNS == ContactEstimate._fields
+    named = (K.OUT_F11, K.OUT_F22, K.OUT_F_WHEEL, K.OUT_CONICITY, K.OUT_VALID)
+    assert [K.OUT_COLUMNS[i] for i in named] == list(ContactEstimate._fields)
+
+
 #: a short run with every fault kind the loops treat (dropout, spikes, saturation)
 CLOSED_LOOP_FAULTS = (
     "dropout:front.yaw_rate:start=0.8,end=0.9",
