@@ -147,3 +147,70 @@ def control_markdown(run_metrics: pl.DataFrame) -> str:
         "smallest stability margin 1 − ρ of the true sampled loop under the gain in force "
         '(docs/metrics.md, "Control").\n\n' + markdown_table(stats)
     )
+
+
+#: The panels of :func:`control_figure`: column, axis label, scale.
+FIGURE_PANELS = (
+    ("lqr_cost_per_s", "LQR cost per s (Eq. 12)", 1.0),
+    ("rms_y_mm", "rms y − y_t (mm)", 1.0),
+    ("rms_psi_mrad", "rms ψ (mrad)", 1.0),
+    ("min_stability_margin", "smallest stability margin", 1.0),
+)
+
+
+def control_figure(run_metrics: pl.DataFrame, path) -> object | None:
+    """What each loop's control did, one bar per estimator (or controller) and condition:
+    the median over the runs of each column of :data:`FIGURE_PANELS`, the conditions (model,
+    track, variation) side by side; a dashed line at each condition's best loop. None when
+    the runs have no control columns."""
+    from analysis.figures import _pyplot
+
+    if run_metrics.is_empty() or any(c not in run_metrics.columns for c, _, _ in FIGURE_PANELS):
+        return None
+    lanes = "controller" if "controller" in run_metrics.columns else "estimator"
+    conditions = [k for k in ("model", "track", "variation") if k in run_metrics.columns]
+    runs = run_metrics.unique(subset=["cell", "run_id", "wheelset"], maintain_order=True)
+    stats = (
+        runs.filter(pl.col("wheelset") == runs["wheelset"][0])  # the vehicle's, once per run
+        .group_by([lanes, *conditions], maintain_order=True)
+        .agg(*(pl.col(c).median() for c, _, _ in FIGURE_PANELS))
+        .sort(conditions)
+    )
+    keys = stats.select(conditions).unique(maintain_order=True).rows()
+    names = stats[lanes].unique(maintain_order=True).to_list()
+    plt = _pyplot()
+    fig, axes = plt.subplots(
+        len(FIGURE_PANELS), 1, figsize=(max(8, 1.2 * len(keys) * len(names) / 3), 10),
+        sharex=True,
+        constrained_layout=True,
+    )  # fmt: skip
+    width = 0.8 / max(len(names), 1)
+    for ax, (column, label, scale) in zip(axes, FIGURE_PANELS, strict=True):
+        for j, name in enumerate(names):
+            rows = stats.filter(pl.col(lanes) == name)
+            by_key = {tuple(r[:-1]): r[-1] for r in rows.select([*conditions, column]).rows()}
+            xs = [i + j * width for i, k in enumerate(keys) if k in by_key]
+            ys = [by_key[k] * scale for k in keys if k in by_key]
+            ax.bar(xs, ys, width=width, label=str(name))
+        for i, k in enumerate(keys):
+            values = stats.filter(
+                pl.all_horizontal([pl.col(c) == v for c, v in zip(conditions, k, strict=True)])
+            )[column].drop_nulls()
+            if values.len():
+                best = values.max() if column == "min_stability_margin" else values.min()
+                ax.hlines(best * scale, i - 0.1, i + 0.9, colors="k", linestyles="dashed")
+        ax.set_ylabel(label)
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[-1].set_xticks([i + 0.4 - width / 2 for i in range(len(keys))])
+    labels = [
+        " ".join(f"m{v}" if c == "model" else str(v) for c, v in zip(conditions, k, strict=True))
+        for k in keys
+    ]
+    axes[-1].set_xticklabels(labels, rotation=30, ha="right")
+    axes[0].legend(fontsize=7, ncol=min(len(names), 5), loc="upper left")
+    fig.suptitle(
+        "The control: each loop's cost, tracking and margin (median over runs; dashed: the best)"
+    )
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

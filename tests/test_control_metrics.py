@@ -88,3 +88,34 @@ def test_a_sweep_reports_the_control_of_each_cell(tmp_path):
     assert runs["lqr_cost_per_s"].is_finite().all() and (runs["lqr_cost_per_s"] > 0).all()
     tables = (tmp_path / "r" / "tables.md").read_text()
     assert "## Control" in tables and "min margin" in tables
+
+
+def test_the_control_figure_draws_every_loop_of_every_condition(tmp_path):
+    """One bar per estimator and condition in each panel, at the medians of the table."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import polars as pl
+
+    from analysis.control_metrics import FIGURE_PANELS, control_figure
+
+    rows = []
+    for run, (estimator, model, value) in enumerate(
+        [("lse", 1, 1.0), ("lse", 1, 3.0), ("ekf", 1, 2.0), ("ekf", 2, 5.0)]
+    ):
+        rows.append(
+            {
+                "cell": f"{estimator}-{model}",
+                "run_id": f"{estimator}-{model}/{run}",
+                "wheelset": "front",
+                "estimator": estimator,
+                "model": model,
+                "track": "straight",
+                "variation": "A",
+                **{c: value for c, _, _ in FIGURE_PANELS},
+                "peak_torque_kN_m": value,
+            }
+        )
+    path = control_figure(pl.DataFrame(rows), tmp_path / "control.png")
+    assert path is not None and path.stat().st_size > 0
+    assert control_figure(pl.DataFrame({"cell": ["x"]}), tmp_path / "none.png") is None
