@@ -31,10 +31,40 @@ The schema (``docs/metrics.md`` has it with an example)::
     kappa_paper = 0.08           # optional, >= 0: the paper's absolute κ (lae-vff)
     eps_min_scale = "paper"      # with a *_paper threshold: the estimator maps it to its scaling
     overrides = { mu = 0.99 }    # free-form estimator settings, passed to the registry
+    controller = "self-tuning"   # "self-tuning" (default) | "oracle" | "nominal"
+    plant = { "vehicle.speed_m_s" = [50, 110] }        # the simulator's settings
+    estimator_vehicle = { "wheelset.mass_kg" = "+5%" } # what the estimator assumes
 
-*Sweeps*: ``variation``, ``fs_hz``, ``lf``, ``eps_min``, ``eps_min_paper`` and ``noise_scale``
-may be lists;
-a cell expands to their product (in that order). ``eps_min`` at cell level is the same as
+*The plant* (``plant``, a table; ``[cell.plant]`` after a ``[[cell]]`` reads the same): any
+field of :class:`railsim.params.RunSettings` under ``vehicle``, ``track_settings``, ``curve``
+and ``noise``, and ``parameter_update_s``, by its dotted path exactly as ``railsim simulate
+--param`` takes it (one parser, :func:`railsim.cli.set_param`): ``"vehicle.speed_m_s"``,
+``"track_settings.roughness_m"``, ``"track_settings.psd_form"``, ``"curve.radius_m"``,
+``"curve.cant_rad"``, ``"noise.yaw_rate_rad_s"``. Quoted dotted keys and nested tables
+(``vehicle.speed_m_s = 50`` inside ``[cell.plant]``) are the same key. A ``noise.*`` value is
+the channel's standard deviation, set after ``noise_scale`` has scaled the others. The
+settings' own validation checks each value; a ``curve.*`` key needs ``track = "curved"`` and
+a ``vehicle.body.*`` key model 2 (elsewhere they would change nothing), and a value equal to
+the default is dropped (the cell is the default cell).
+
+*The controller*: ``"self-tuning"``, the cell's estimator drives the LQR gain (the paper's
+closed loop); ``"oracle"`` or ``"nominal"`` (:func:`railsim.controllers.make_controller`),
+the run is made with that controller and the cell's estimator replays it in memory
+(:mod:`replay.engine`): the estimate is open-loop.
+
+*Model mismatch* (``estimator_vehicle``, a table): the vehicle parameters the estimator and
+the self-tuning controller's LQR design assume, by their path in
+:class:`railsim.params.VehicleParams` (``"wheelset.mass_kg"``, ``"suspension.
+lateral_stiffness_N_m"``, ``"speed_m_s"``: the ``vehicle.*`` keys of ``plant`` without the
+``vehicle.``); a value is absolute (a number) or relative to the plant's (``"+5%"``,
+``"-5%"``). Default: the plant's own vehicle. It changes nothing that is simulated. Model 1's
+estimators and LQR use ``wheelset.*``, ``suspension.*`` and ``speed_m_s``
+(:data:`ASSUMED_VEHICLE_KEYS`); a mismatch on another parameter is refused.
+
+*Sweeps*: ``variation``, ``fs_hz``, ``lf``, ``eps_min``, ``eps_min_paper``, ``noise_scale``
+and ``controller`` may be lists, and so may each value of ``plant`` and ``estimator_vehicle``;
+a cell expands to their product (in that order, then the plant's keys and the estimator's
+vehicle's keys in their sorted order). ``eps_min`` at cell level is the same as
 ``overrides.eps_min``. Known override keys are checked here: ``lf`` int >= 1, ``eps_min`` >= 0
 (lae, lae-vff), ``mu`` in (0, 1] (lse, lae), ``kappa`` >= 0, ``mu1``, ``mu2`` in (0, 1]
 (lae-vff); others pass through to the estimator registry. Any problem raises
@@ -56,7 +86,14 @@ from typing import Any
 
 import polars as pl
 
-from railsim.params import TrackSettings, VehicleParams, band_top_hz, memory_problem
+from railsim.params import (
+    RunSettings,
+    SensorNoise,
+    TrackSettings,
+    VehicleParams,
+    band_top_hz,
+    memory_problem,
+)
 
 #: the paper's estimators (Table 1), in the paper's order.
 PAPER_ESTIMATORS: tuple[str, ...] = ("lse", "lae", "lae-vff")
@@ -83,6 +120,7 @@ SWEEPABLE: tuple[str, ...] = (
     "eps_min",
     "eps_min_paper",
     "noise_scale",
+    "controller",
 )
 #: values of ``eps_min_scale``: ``"paper"`` = the estimator maps the paper's absolute
 #: thresholds (``eps_min_paper``, ``kappa_paper``) to its own signal scaling.
@@ -95,6 +133,7 @@ CELL_DEFAULTS: dict[str, Any] = {
     "duration_s": 120.0,
     "noise_scale": 1.0,
     "runs": 10,
+    "controller": "self-tuning",
 }
 #: override keys this module checks, and the estimators they apply to.
 KNOWN_OVERRIDES: dict[str, tuple[str, ...]] = {
@@ -115,6 +154,55 @@ _PAPER_THRESHOLDS: dict[str, tuple[str, ...]] = {
     "eps_min_paper": ("lae", "lae-vff"),
     "kappa_paper": ("lae-vff",),
 }
+#: values of ``controller``: the cell's estimator in the loop, or a fixed controller whose run
+#: the estimator replays.
+CONTROLLERS: tuple[str, ...] = ("self-tuning", "oracle", "nominal")
+#: the RunSettings fields a ``plant`` key may set, by the first part of its path.
+PLANT_ROOTS: tuple[str, ...] = (
+    "vehicle",
+    "track_settings",
+    "curve",
+    "noise",
+    "parameter_update_s",
+)
+#: RunSettings fields that are cell keys (or not physical), and what to use instead.
+_NOT_PLANT: dict[str, str] = {
+    "model": "the cell key 'model'",
+    "variation": "the cell key 'variation'",
+    "track": "the cell key 'track'",
+    "duration_s": "the cell key 'duration_s'",
+    "seed": "the cell key 'seeds'",
+    "sample_rate_hz": "the cell key 'fs_hz'",
+    "internal_rate_hz": "the cell key 'fs_hz' (the plant runs at 10 fs)",
+    "block_s": "nothing: it is how samples are handed to the recorder, not physics",
+    "faults": "nothing: faults are not an experiment key",
+}
+
+
+def _vehicle_keys(vehicle: VehicleParams, prefix: str = "") -> tuple[str, ...]:
+    """Every leaf of ``vehicle`` by its dotted path (``"wheelset.mass_kg"``)."""
+    import dataclasses
+
+    keys: list[str] = []
+    for f in dataclasses.fields(vehicle):
+        value = getattr(vehicle, f.name)
+        if dataclasses.is_dataclass(value):
+            keys += _vehicle_keys(value, f"{prefix}{f.name}.")
+        else:
+            keys.append(f"{prefix}{f.name}")
+    return tuple(keys)
+
+
+#: the paths of ``estimator_vehicle`` (those of VehicleParams).
+VEHICLE_KEYS: tuple[str, ...] = _vehicle_keys(VehicleParams())
+#: the vehicle parameters the estimators and the LQR design of each model use
+#: (:mod:`railsim.models`: Model 1 is one wheelset on its suspension; Model 2 adds the body,
+#: its semi-wheelbase and gravity); a mismatch elsewhere would change nothing.
+ASSUMED_VEHICLE_KEYS: dict[int, tuple[str, ...]] = {
+    1: tuple(k for k in VEHICLE_KEYS if k.split(".")[0] in ("wheelset", "suspension"))
+    + ("speed_m_s",),
+    2: VEHICLE_KEYS,
+}
 _CELL_KEYS = (
     "table",
     "name",
@@ -134,7 +222,12 @@ _CELL_KEYS = (
     "eps_min_scale",
     "noise_scale",
     "overrides",
+    "controller",
+    "plant",
+    "estimator_vehicle",
 )
+#: cell keys whose value is a table of dotted keys, merged key by key with the defaults'.
+_TABLE_KEYS = ("plant", "estimator_vehicle")
 _TOP_KEYS = ("experiment", "defaults", "cell")
 _EXPERIMENT_KEYS = ("name", "description")
 #: descriptor columns :func:`with_cell_descriptors` adds, with their types.
@@ -155,7 +248,15 @@ DESCRIPTOR_SCHEMA: dict[str, pl.DataType] = {
 
 
 #: The cell settings that change what is estimated but not what is simulated.
-ESTIMATOR_KEYS = ("estimator", "lf", "overrides", "eps_min_paper", "kappa_paper", "eps_min_scale")
+ESTIMATOR_KEYS = (
+    "estimator",
+    "lf",
+    "overrides",
+    "eps_min_paper",
+    "kappa_paper",
+    "eps_min_scale",
+    "estimator_vehicle",
+)
 #: The plant rate of a sweep's runs, as a multiple of fs (:func:`analysis.sweep.run_task`).
 INTERNAL_RATE_FACTOR = 10
 #: CPU seconds per simulated sample of one sweep run, by model and estimator family: measured
@@ -201,6 +302,13 @@ class Cell:
     redesign_hz : LQR re-design rate, Hz, or None for the runner's default.
     eps_min_paper, kappa_paper : the paper's absolute thresholds, or None.
     eps_min_scale : how the estimator reads them (``"paper"``), None without them.
+    noise_scale : sensor noise as a multiple of :class:`railsim.params.SensorNoise`.
+    controller : ``"self-tuning"`` (the estimator in the loop), ``"oracle"`` or ``"nominal"``
+        (the estimator replays that controller's run).
+    plant : RunSettings fields by dotted path, sorted ``(key, value)`` pairs (none equal to
+        the default).
+    estimator_vehicle : what the estimator assumes, sorted ``(key, value)`` pairs, a value a
+        number or a ``"+5%"`` string relative to the plant's.
     """
 
     table: str
@@ -219,6 +327,9 @@ class Cell:
     kappa_paper: float | None = None
     eps_min_scale: str | None = None
     noise_scale: float = 1.0
+    controller: str = "self-tuning"
+    plant: tuple[tuple[str, Any], ...] = ()
+    estimator_vehicle: tuple[tuple[str, Any], ...] = ()
     source: str = field(default="<memory>", compare=False)
 
     @property
@@ -243,6 +354,13 @@ class Cell:
             "eps_min_scale": self.eps_min_scale,
             # only where it differs from 1, so that the paper's run keys stay as they were
             **({} if self.noise_scale == 1.0 else {"noise_scale": self.noise_scale}),
+            **({} if self.controller == "self-tuning" else {"controller": self.controller}),
+            **({"plant": [list(kv) for kv in self.plant]} if self.plant else {}),
+            **(
+                {"estimator_vehicle": [list(kv) for kv in self.estimator_vehicle]}
+                if self.estimator_vehicle
+                else {}
+            ),
         }
 
     def _slug(self) -> str:
@@ -259,6 +377,8 @@ class Cell:
             parts.append(f"noise{self.noise_scale:g}")
         if self.eps_min_paper is not None:
             parts.append(f"eps{self.eps_min_paper:g}")
+        if self.controller != "self-tuning":
+            parts.append(self.controller)
         return "_".join(parts)
 
     @property
@@ -297,6 +417,56 @@ class Cell:
         ``forgetting_fast``, ``mu2`` -> ``forgetting_slow``). The ``*_paper`` thresholds are
         not in it: mapping them to the estimator's scaling is the runner's job."""
         return {REGISTRY_NAMES.get(k, k): v for k, v in self.estimator_options().items()}
+
+    def run_settings(self, seed: int) -> RunSettings:
+        """The :class:`railsim.params.RunSettings` of the cell's run with ``seed``: the plant
+        at ``10 fs``, the noise scaled, then the ``plant`` keys set as ``railsim simulate
+        --param`` sets them."""
+        from railsim.cli import set_param
+
+        settings = _base_settings(
+            self.model,
+            self.variation,
+            self.track,
+            self.duration_s,
+            self.fs_hz,
+            self.noise_scale,
+            seed,
+        )
+        for key, value in self.plant:
+            settings = set_param(settings, key, value)
+        return settings
+
+    def assumed_vehicle(self, plant: VehicleParams) -> VehicleParams:
+        """The vehicle the estimator (and the self-tuning LQR) assumes when the plant's is
+        ``plant``: ``estimator_vehicle`` applied to it."""
+        return assumed_vehicle(plant, self.estimator_vehicle)
+
+    def conditions(self) -> str:
+        """What the cell's run has that the default run has not, one ``key = value`` per
+        difference (``"vehicle.speed_m_s = 50"``, ``"controller = oracle"``), or
+        ``"defaults"``: a row label of the envelope figures."""
+        parts = [
+            f"{key} = {getattr(self, key)}"
+            for key in ("model", "track", "fs_hz", "noise_scale")
+            if getattr(self, key) != CELL_DEFAULTS[key]
+        ]
+        if self.controller != "self-tuning":
+            parts.append(f"controller = {self.controller}")
+        parts += [
+            f"{key} = {value:g}" if _is_number(value) else f"{key} = {value}"
+            for key, value in self.plant
+        ]
+        parts += [
+            f"assumed {key} = {value:g}" if _is_number(value) else f"assumed {key} {value}"
+            for key, value in self.estimator_vehicle
+        ]
+        return ", ".join(parts) or "defaults"
+
+    @property
+    def is_envelope(self) -> bool:
+        """Whether the cell sets the plant, the controller or the estimator's vehicle."""
+        return bool(self.plant or self.estimator_vehicle or self.controller != "self-tuning")
 
     def descriptors(self) -> dict[str, Any]:
         """The cell's descriptor columns (:data:`DESCRIPTOR_SCHEMA`) as a dict."""
@@ -428,6 +598,19 @@ def _build_cell(where: _Where, spec: Mapping[str, Any], estimators: Sequence[str
     if problem:
         raise where.error(*problem)
     noise_scale = _number(where, "noise_scale", spec["noise_scale"], low=0.0, low_open=False)
+    controller = _choice(where, "controller", spec["controller"], CONTROLLERS)
+    try:
+        base = _base_settings(model, variation, track, duration_s, fs_hz, noise_scale, 0)
+    except ValueError as exc:
+        raise where.error("duration_s", str(exc)) from None
+    plant, settings = _plant(where, spec["plant"], base)
+    if plant:
+        problem = run_problem(model, duration_s, fs_hz, settings.vehicle, settings.track_settings)
+        if problem:
+            raise where.error(*problem)
+    estimator_vehicle = _estimator_vehicle(
+        where, spec["estimator_vehicle"], settings.vehicle, model
+    )
 
     overrides = dict(spec["overrides"])
     for key, value in overrides.items():
@@ -502,14 +685,161 @@ def _build_cell(where: _Where, spec: Mapping[str, Any], estimators: Sequence[str
         kappa_paper=thresholds["kappa_paper"],
         eps_min_scale=scale,
         noise_scale=noise_scale,
+        controller=controller,
+        plant=plant,
+        estimator_vehicle=estimator_vehicle,
         source=where.source,
     )
 
 
-def run_problem(model: int, duration_s: float, fs_hz: float) -> tuple[str, str] | None:
+def _base_settings(
+    model: int,
+    variation: str,
+    track: str,
+    duration_s: float,
+    fs_hz: float,
+    noise_scale: float,
+    seed: int,
+) -> RunSettings:
+    """A cell's run settings before its ``plant`` keys: the plant at ``10 fs``, the noise
+    scaled."""
+    return RunSettings(
+        model=model,
+        variation=variation,
+        track=track,
+        duration_s=duration_s,
+        seed=seed,
+        sample_rate_hz=fs_hz,
+        internal_rate_hz=fs_hz * INTERNAL_RATE_FACTOR,
+        noise=SensorNoise.scaled(noise_scale),
+    )
+
+
+def _field(obj: Any, path: str) -> Any:
+    """The value at a dotted path of nested dataclasses."""
+    for name in path.split("."):
+        obj = getattr(obj, name)
+    return obj
+
+
+def _plant(
+    where: _Where, given: Mapping[str, Any], base: RunSettings
+) -> tuple[tuple[tuple[str, Any], ...], RunSettings]:
+    """The ``plant`` keys that change ``base`` (each value as its field holds it) and the
+    settings they give; each key and value checked by setting it as ``simulate --param``
+    does (:func:`railsim.cli.set_param`) and by the settings' own validation."""
+    from railsim.cli import ParamError, set_param
+
+    settings, kept = base, []
+    for key, value in sorted(given.items()):
+        name = f"plant.{key}"
+        root = key.split(".")[0]
+        if root in _NOT_PLANT:
+            raise where.error(name, f"is not a plant key: use {_NOT_PLANT[root]}")
+        if root not in PLANT_ROOTS:
+            raise where.error(
+                name,
+                "is not a physical key; valid: the fields under "
+                f"{', '.join(PLANT_ROOTS)} (as railsim simulate --param takes them)",
+            )
+        if root == "curve" and base.track != "curved":
+            raise where.error(name, f"needs track = 'curved' (the cell's is {base.track!r})")
+        if key.startswith("vehicle.body.") and base.model != 2:
+            raise where.error(name, "needs model = 2 (Model 1 has no body)")
+        if isinstance(value, Mapping | list):
+            raise where.error(name, f"must be a number or a string, got {value!r}")
+        try:
+            changed = set_param(settings, key, value)
+        except ParamError as exc:
+            raise where.error(name, str(exc).removeprefix(f"{key}: ")) from None
+        except ValueError as exc:
+            raise where.error(name, f"{value!r} is out of range: {exc}") from None
+        if changed != settings:
+            kept.append((key, _field(changed, key)))
+        settings = changed
+    return tuple(kept), settings
+
+
+def _relative(value: str) -> float | None:
+    """``"+5%"`` -> 5.0; None if ``value`` is not a signed or unsigned percentage."""
+    text = value.strip()
+    if not text.endswith("%"):
+        return None
+    try:
+        pct = float(text[:-1])
+    except ValueError:
+        return None
+    return pct if math.isfinite(pct) else None
+
+
+def assumed_vehicle(
+    plant: VehicleParams, estimator_vehicle: Iterable[tuple[str, Any]]
+) -> VehicleParams:
+    """``plant`` with the ``estimator_vehicle`` pairs applied: a number replaces the value,
+    ``"+5%"`` scales the plant's by 1.05 (:func:`replay.vehicle.build` sets them and the
+    parameters' dataclasses validate them)."""
+    from replay.vehicle import PREFIX, build
+
+    values: dict[str, float] = {}
+    for key, value in estimator_vehicle:
+        if isinstance(value, str):
+            pct = _relative(value)
+            if pct is None:
+                raise ValueError(f"{key}: {value!r} is not a number or a percentage")
+            values[f"{PREFIX}.{key}"] = _field(plant, key) * (1.0 + pct / 100.0)
+        else:
+            values[f"{PREFIX}.{key}"] = float(value)
+    return build(plant, values) if values else plant
+
+
+def _estimator_vehicle(
+    where: _Where, given: Mapping[str, Any], plant: VehicleParams, model: int
+) -> tuple[tuple[str, Any], ...]:
+    """The ``estimator_vehicle`` keys that differ from the plant's vehicle, checked: known,
+    used by the model's estimators, a number or a percentage, physical."""
+    kept = []
+    uses = ASSUMED_VEHICLE_KEYS[model]
+    for key, value in sorted(given.items()):
+        name = f"estimator_vehicle.{key}"
+        if key not in VEHICLE_KEYS:
+            raise where.error(name, f"is not a vehicle parameter; valid: {', '.join(VEHICLE_KEYS)}")
+        if key not in uses:
+            raise where.error(
+                name,
+                f"is not used by Model {model}'s estimators and LQR design (they use: "
+                f"{', '.join(uses)})",
+            )
+        if isinstance(value, str):
+            pct = _relative(value)
+            if pct is None:
+                raise where.error(
+                    name, f"must be a number or a change such as '+5%', got {value!r}"
+                )
+            value = f"{pct:+g}%"
+        elif _is_number(value) and math.isfinite(value):
+            value = float(value)
+        else:
+            raise where.error(name, f"must be a number or a change such as '+5%', got {value!r}")
+        try:
+            vehicle = assumed_vehicle(plant, ((key, value),))
+        except ValueError as exc:
+            raise where.error(name, f"{value!r} is out of range: {exc}") from None
+        if vehicle != plant:
+            kept.append((key, value))
+    return tuple(kept)
+
+
+def run_problem(
+    model: int,
+    duration_s: float,
+    fs_hz: float,
+    vehicle: VehicleParams | None = None,
+    track_settings: TrackSettings | None = None,
+) -> tuple[str, str] | None:
     """``(key, problem)`` when a sweep run of this length and rate cannot run, else None: the
-    plant rate (``10 fs``) must resolve the track band, and the run must fit in memory."""
-    top = band_top_hz(VehicleParams(), TrackSettings())
+    plant rate (``10 fs``) must resolve the track band (of the plant's speed and track, the
+    defaults if not given), and the run must fit in memory."""
+    top = band_top_hz(vehicle or VehicleParams(), track_settings or TrackSettings())
     if INTERNAL_RATE_FACTOR * fs_hz <= 2.0 * top:
         return (
             "fs_hz",
@@ -597,25 +927,56 @@ def expand(
                 spec[key] = table[key] if key in table else level_overrides[key]
         overrides.update({k: v for k, v in level_overrides.items() if k not in ("lf", "eps_min")})
     spec["overrides"] = overrides
+    for key in _TABLE_KEYS:
+        merged: dict[str, Any] = {}
+        for table in (defaults, entry):
+            level = table.get(key, {})
+            if not isinstance(level, Mapping):
+                raise where.error(key, f"must be a table, got {level!r}")
+            merged.update(_flattened(level))
+        spec[key] = merged
     spec["_runs_in_entry"] = "runs" in entry
 
-    swept: list[tuple[str, list[Any]]] = []
-    for key in SWEEPABLE:
-        value = spec.get(key)
+    # (table or None, key, values): a cell key, or a key of the plant / estimator_vehicle table
+    swept: list[tuple[str | None, str, list[Any]]] = []
+    candidates = [(None, key, spec.get(key)) for key in SWEEPABLE] + [
+        (table, key, value) for table in _TABLE_KEYS for key, value in sorted(spec[table].items())
+    ]
+    for table, key, value in candidates:
         if isinstance(value, list):
+            name = key if table is None else f"{table}.{key}"
             if not value:
-                raise where.error(key, "sweep list is empty")
+                raise where.error(name, "sweep list is empty")
             if len(set(map(repr, value))) != len(value):
-                raise where.error(key, f"sweep list has repeated values: {value!r}")
-            swept.append((key, value))
+                raise where.error(name, f"sweep list has repeated values: {value!r}")
+            swept.append((table, key, value))
     for key, value in spec.items():
         if key not in SWEEPABLE and key not in ("seeds", "overrides") and isinstance(value, list):
             raise where.error(key, f"cannot be a list (sweepable: {', '.join(SWEEPABLE)})")
     cells = []
-    for combo in itertools.product(*(values for _, values in swept)):
-        one = {**spec, **dict(zip((k for k, _ in swept), combo, strict=True))}
+    for combo in itertools.product(*(values for _, _, values in swept)):
+        one = {**spec, **{table: dict(spec[table]) for table in _TABLE_KEYS}}
+        for (table, key, _), value in zip(swept, combo, strict=True):
+            if table is None:
+                one[key] = value
+            else:
+                one[table][key] = value
         cells.append(_build_cell(where, one, estimators))
     return tuple(cells)
+
+
+def _flattened(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A table of dotted keys: ``{"vehicle": {"speed_m_s": 50}}`` (TOML's ``vehicle.speed_m_s
+    = 50``) and ``{"vehicle.speed_m_s": 50}`` (a quoted key) are both
+    ``{"vehicle.speed_m_s": 50}``."""
+    out: dict[str, Any] = {}
+    for name, value in table.items():
+        key = f"{prefix}{name}"
+        if isinstance(value, Mapping):
+            out.update(_flattened(value, key + "."))
+        else:
+            out[key] = value
+    return out
 
 
 def parse_experiment(

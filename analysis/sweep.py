@@ -1,7 +1,11 @@
 """Sweeps: every (cell, seed) of an experiment as one closed-loop self-tuning run.
 
 A run is the simulation of the cell's model, variation and track with the self-tuning LQR
-driven by the estimator under test (as in the paper), kept in memory; the worker returns only
+driven by the estimator under test (as in the paper), kept in memory; a cell with a fixed
+``controller`` (``"oracle"``, ``"nominal"``) is simulated with it, and its estimator replays
+the run (open loop: :func:`open_loop_task`). The estimator and the self-tuning LQR's design
+assume the cell's ``estimator_vehicle`` (:meth:`analysis.experiments.Cell.assumed_vehicle`);
+the plant is the cell's own. the worker returns only
 its metrics (and, for the cell's first seed, a thinned trace for the figures). Runs are
 independent and deterministic in (cell, seed), so the results are the same whatever the
 executor and the number of workers: a local process pool (default, every core) or a Dask
@@ -16,6 +20,7 @@ interrupt goes on with a note of how many runs were done.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import multiprocessing
 import os
 import signal
@@ -29,7 +34,7 @@ import numpy as np
 import polars as pl
 
 from analysis.control_metrics import control_metrics
-from analysis.experiments import INTERNAL_RATE_FACTOR, Cell, Experiment, with_cell_descriptors
+from analysis.experiments import Cell, Experiment, with_cell_descriptors
 from analysis.metrics import IDENTIFIABILITY_COLUMNS, run_metrics, settling_times
 
 #: The paper's ε_min = 0.08 (its Table 3 middle column, used in Table 4) was its calibrated
@@ -137,19 +142,21 @@ def identifiability_frame(values: np.ndarray, wheelsets) -> pl.DataFrame:
 
 
 def run_settings(cell: Cell, seed: int):
-    """The :class:`railsim.params.RunSettings` of a cell's run with ``seed``."""
-    from railsim.params import RunSettings, SensorNoise
+    """The :class:`railsim.params.RunSettings` of a cell's run with ``seed``
+    (:meth:`analysis.experiments.Cell.run_settings`)."""
+    return cell.run_settings(seed)
 
-    return RunSettings(
-        model=cell.model,
-        variation=cell.variation,
-        track=cell.track,
-        duration_s=cell.duration_s,
-        seed=seed,
-        sample_rate_hz=cell.fs_hz,
-        internal_rate_hz=cell.fs_hz * INTERNAL_RATE_FACTOR,
-        noise=SensorNoise.scaled(cell.noise_scale),
-    )
+
+def _assuming(base: type, vehicle):
+    """A subclass of the controller class ``base`` whose design (and estimators) assume
+    ``vehicle``: it starts on the run's settings with that vehicle, while the plant runs on
+    the run's own."""
+
+    class Assuming(base):
+        def start(self, settings) -> None:
+            super().start(dataclasses.replace(settings, vehicle=vehicle))
+
+    return Assuming
 
 
 def run_task(task: RunTask, keep_trace: bool = False) -> RunOutput:
@@ -163,10 +170,16 @@ def _simulated(cell: Cell, seed: int, keep_trace: bool) -> tuple[RunOutput, obje
     try:
         from estimators.lanes import DEFAULT_REDESIGN_HZ
         from estimators.selftuning import SelfTuningLqr
+        from railsim.controllers import make_controller
         from railsim.simulate import simulate
 
         settings = run_settings(cell, seed)
-        controller = SelfTuningLqr(
+        if cell.controller != "self-tuning":
+            result = simulate(settings, make_controller(cell.controller))
+            return open_loop_task(cell, seed, result, keep_trace), result
+        assumed = cell.assumed_vehicle(settings.vehicle)
+        kind = SelfTuningLqr if assumed == settings.vehicle else _assuming(SelfTuningLqr, assumed)
+        controller = kind(
             estimator=cell.estimator,
             redesign_hz=cell.redesign_hz or DEFAULT_REDESIGN_HZ,
             estimator_options=estimator_options(cell),
@@ -223,18 +236,38 @@ def replayed_task(cell: Cell, seed: int, result, keep_trace: bool = False) -> Ru
     estimates sample for sample, ``tests/test_replay.py``). The comparison is exact; the
     replay stops at the first window where the gains part (None).
     """
-    from estimators.lanes import DEFAULT_REDESIGN_HZ
     from railsim.topics import GAIN_TOPIC
-    from replay.engine import Replayer, ReplaySettings, streams_of_run, window_of
 
-    if result.settings != run_settings(cell, seed):
+    if cell.controller != "self-tuning" or result.settings != run_settings(cell, seed):
         return None
     recorded = result.records.get(GAIN_TOPIC)
     if recorded is None:
         return None
+    return _replayed(cell, seed, result, recorded, keep_trace)
+
+
+def open_loop_task(cell: Cell, seed: int, result, keep_trace: bool = False) -> RunOutput:
+    """``cell``'s run with ``seed`` from ``result``, the run made with the cell's fixed
+    controller (``"oracle"``, ``"nominal"``): the cell's estimator replays it in memory
+    (:func:`replay.engine.streams_of_run`, the parts the self-tuning controller runs), its
+    gains implied but never applied, so the estimate is open-loop."""
+    if result.settings != run_settings(cell, seed):
+        raise ValueError(f"the run is not one of cell {cell.key} with seed {seed}")
+    out = _replayed(cell, seed, result, None, keep_trace)
+    if out is None:  # only a comparison of gains stops a replay
+        raise AssertionError("unreachable: an open-loop replay compares no gains")
+    return out
+
+
+def _replayed(cell: Cell, seed: int, result, recorded, keep_trace: bool) -> RunOutput | None:
+    """The cell's estimator (assuming its ``estimator_vehicle``) over the run ``result``;
+    None at the first window where its gains part from ``recorded`` (None: not compared)."""
+    from estimators.lanes import DEFAULT_REDESIGN_HZ
+    from replay.engine import Replayer, ReplaySettings, streams_of_run, window_of
+
     settings = ReplaySettings(
         estimators=(cell.estimator,),
-        vehicle=result.settings.vehicle,
+        vehicle=cell.assumed_vehicle(result.settings.vehicle),
         redesign_hz=cell.redesign_hz or DEFAULT_REDESIGN_HZ,
         estimator_options={cell.estimator: estimator_options(cell)},
     )
@@ -252,9 +285,10 @@ def replayed_task(cell: Cell, seed: int, result, keep_trace: bool = False) -> Ru
         table, _ = replayer.feed(window_of(streams, a, b))
         for i, ws in enumerate(wheelsets):
             rows = table.filter(pl.col("wheelset") == ws)
-            gains = rows.select([f"k_{c}" for c in range(n_s)]).to_numpy()
-            if not np.array_equal(gains, recorded[a:b].reshape(b - a, n_u, n_s)[:, i]):
-                return None
+            if recorded is not None:
+                gains = rows.select([f"k_{c}" for c in range(n_s)]).to_numpy()
+                if not np.array_equal(gains, recorded[a:b].reshape(b - a, n_u, n_s)[:, i]):
+                    return None
             estimates[i, a:b] = rows.select(*ESTIMATE_COLUMNS).to_numpy()
             diagnostics[i, a:b] = rows.select(*IDENTIFIABILITY_SOURCE).to_numpy()
         a = b
@@ -284,15 +318,20 @@ class GroupTask:
 def run_group(group: GroupTask) -> list[RunOutput]:
     """Every run of ``group``, each simulated in its own closed loop only when no run already
     simulated in the group is its closed loop too (:func:`replayed_task`: the estimator's
-    replay of that run implies, at every sample, the gain that run had in force). The
-    numbers are those of :func:`run_task` for each run alone; never raises."""
+    replay of that run implies, at every sample, the gain that run had in force); the cells
+    with a fixed controller share its one run (:func:`open_loop_task`). The numbers are
+    those of :func:`run_task` for each run alone; never raises."""
     simulated: list[object] = []
     outputs = []
     for task, keep_trace in zip(group.runs, group.traced, strict=True):
         out = None
         for result in simulated:
             try:
-                out = replayed_task(task.cell, task.seed, result, keep_trace)
+                if task.cell.controller == "self-tuning":
+                    out = replayed_task(task.cell, task.seed, result, keep_trace)
+                elif result.settings == run_settings(task.cell, task.seed):
+                    # one plant key and seed: the same fixed controller's run
+                    out = open_loop_task(task.cell, task.seed, result, keep_trace)
             except Exception:  # noqa: BLE001 - then it runs in its own loop (and fails there)
                 out = None
             if out is not None:

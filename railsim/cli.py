@@ -129,58 +129,87 @@ def _parse_param(text: str) -> tuple[str, str]:
     return key.strip(), value.strip()
 
 
-def _apply_params(settings, overrides: Sequence[str]):
-    """``--param vehicle.wheelset.mass_kg=1300``: replace one dotted field of RunSettings."""
+class ParamError(ValueError):
+    """A dotted parameter path or value that cannot be set: the message starts with the key."""
+
+
+def set_param(settings, key: str, value: str | float):
+    """``settings`` (a :class:`railsim.params.RunSettings`) with the field at the dotted path
+    ``key`` (``"vehicle.wheelset.mass_kg"``, ``"track_settings.psd_form"``) replaced.
+
+    The one parser of parameter paths: ``simulate --param`` and the experiment files
+    (:mod:`analysis.experiments`) both set fields through it. ``value`` is text (the command
+    line) or a number or string (TOML), converted to the type of the field's current value;
+    the dataclasses' own validation runs on the replaced structures (a ``ValueError`` naming
+    the field).
+
+    Raises
+    ------
+    ParamError
+        Unknown field, a structure set whole, ``faults``, or a value of the wrong type.
+    """
     import dataclasses
 
+    def replace(obj, path):
+        names = {f.name: f for f in dataclasses.fields(obj)}
+        if path[0] not in names:
+            raise ParamError(
+                f"{key}: unknown field {path[0]!r} of {type(obj).__name__} "
+                f"(fields: {', '.join(names)})"
+            )
+        current = getattr(obj, path[0])
+        if len(path) > 1:
+            if not dataclasses.is_dataclass(current):
+                raise ParamError(f"{key}: {path[0]!r} has no sub-fields")
+            return dataclasses.replace(obj, **{path[0]: replace(current, path[1:])})
+        if dataclasses.is_dataclass(current):
+            fields = ", ".join(f"{key}.{f.name}" for f in dataclasses.fields(current))
+            raise ParamError(
+                f"{key}: a structure ({type(current).__name__}) is not set whole; "
+                f"set its fields: {fields}"
+            )
+        if path[0] == "faults":
+            raise ParamError(f"{key}: faults are given with --fault SPEC")
+        return dataclasses.replace(obj, **{path[0]: _param_value(key, value, current)})
+
+    return replace(settings, key.split("."))
+
+
+def _apply_params(settings, overrides: Sequence[str]):
+    """``--param vehicle.wheelset.mass_kg=1300``: replace one dotted field of RunSettings."""
     seen: set[str] = set()
     for text in overrides:
         key, raw = _parse_param(text)
-        path = key.split(".")
-
         if key in seen:
             raise UsageError(f"--param {key}: given twice")
         seen.add(key)
-
-        def replace(obj, path, raw=raw, key=key):
-            names = {f.name: f for f in dataclasses.fields(obj)}
-            if path[0] not in names:
-                raise UsageError(
-                    f"--param {key}: unknown field {path[0]!r} of {type(obj).__name__} "
-                    f"(fields: {', '.join(names)})"
-                )
-            current = getattr(obj, path[0])
-            if len(path) > 1:
-                if not dataclasses.is_dataclass(current):
-                    raise UsageError(f"--param {key}: {path[0]!r} has no sub-fields")
-                return dataclasses.replace(obj, **{path[0]: replace(current, path[1:])})
-            if dataclasses.is_dataclass(current):
-                fields = ", ".join(f"{key}.{f.name}" for f in dataclasses.fields(current))
-                raise UsageError(
-                    f"--param {key}: a structure ({type(current).__name__}) is not set whole; "
-                    f"set its fields: {fields}"
-                )
-            if path[0] == "faults":
-                raise UsageError(f"--param {key}: faults are given with --fault SPEC")
-            return dataclasses.replace(obj, **{path[0]: _param_value(key, raw, current)})
-
-        settings = replace(settings, path)
+        try:
+            settings = set_param(settings, key, raw)
+        except ParamError as exc:
+            raise UsageError(f"--param {exc}") from None
     return settings
 
 
-def _param_value(key: str, raw: str, current: object) -> object:
+def _param_value(key: str, raw: str | float, current: object) -> object:
     """``raw`` as the type of the field's current value: int, finite float or str."""
     if isinstance(current, bool) or not isinstance(current, int | float | str):
-        raise UsageError(f"--param {key}: cannot be set with --param")
+        raise ParamError(f"{key}: cannot be set with --param")
     if isinstance(current, str):
+        if not isinstance(raw, str):
+            raise ParamError(f"{key}: {raw!r} is not a string")
         return raw
+    what = "an integer" if isinstance(current, int) else "a number"
+    whole = not isinstance(raw, float) or raw.is_integer()
+    if isinstance(raw, bool) or not isinstance(raw, str | int | float):
+        raise ParamError(f"{key}: {raw!r} is not {what}")
+    if isinstance(current, int) and not whole:
+        raise ParamError(f"{key}: {raw!r} is not {what}")
     try:
         value = type(current)(raw)
-    except ValueError:
-        what = "an integer" if isinstance(current, int) else "a number"
-        raise UsageError(f"--param {key}: {raw!r} is not {what}") from None
+    except (ValueError, OverflowError):
+        raise ParamError(f"{key}: {raw!r} is not {what}") from None
     if isinstance(value, float) and not math.isfinite(value):
-        raise UsageError(f"--param {key}: {raw!r} is not a finite number")
+        raise ParamError(f"{key}: {raw!r} is not a finite number")
     return value
 
 
