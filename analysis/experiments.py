@@ -447,18 +447,16 @@ class Cell:
         difference (``"vehicle.speed_m_s = 50"``, ``"controller = oracle"``), or
         ``"defaults"``: a row label of the envelope figures."""
         parts = [
-            f"{key} = {getattr(self, key)}"
+            f"{key} = {_label(getattr(self, key))}"
             for key in ("model", "track", "fs_hz", "noise_scale")
             if getattr(self, key) != CELL_DEFAULTS[key]
         ]
         if self.controller != "self-tuning":
             parts.append(f"controller = {self.controller}")
+        parts += [f"{key} = {_label(value)}" for key, value in self.plant]
+        # an absolute value with "=", a relative one as its change: "wheelset.mass_kg +5%"
         parts += [
-            f"{key} = {value:g}" if _is_number(value) else f"{key} = {value}"
-            for key, value in self.plant
-        ]
-        parts += [
-            f"assumed {key} = {value:g}" if _is_number(value) else f"assumed {key} {value}"
+            f"assumed {key} {'= ' if _is_number(value) else ''}{_label(value)}"
             for key, value in self.estimator_vehicle
         ]
         return ", ".join(parts) or "defaults"
@@ -713,6 +711,11 @@ def _base_settings(
         internal_rate_hz=fs_hz * INTERNAL_RATE_FACTOR,
         noise=SensorNoise.scaled(noise_scale),
     )
+
+
+def _label(value: Any) -> str:
+    """A value as a label shows it: numbers in ``%g``."""
+    return f"{value:g}" if _is_number(value) else str(value)
 
 
 def _field(obj: Any, path: str) -> Any:

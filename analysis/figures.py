@@ -1,4 +1,5 @@
-"""Figures of a sweep: Figure 3 (profiles) and Figures 4–6 style estimates against truth."""
+"""Figures of a sweep: Figure 3 (profiles), Figures 4–6 style estimates against truth, the
+noise degradation and the operating-envelope heat maps."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ from pathlib import Path
 
 import polars as pl
 
+from analysis.experiments import Experiment
 from analysis.sweep import SweepResult, trace_arrays
 
 PARAMS = (
@@ -167,3 +169,83 @@ def degradation_figure(run_metrics: pl.DataFrame, out: Path) -> Path | None:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+#: the envelope figures' columns: (parameter, variation) and their heading.
+ENVELOPE_COLUMNS = (
+    ("f_wheel", "A", "$f_{wheel}$, A"),
+    ("f_wheel", "B", "$f_{wheel}$, B"),
+    ("conicity", "A", r"$\lambda$, A"),
+    ("conicity", "B", r"$\lambda$, B"),
+)
+
+
+def envelope_figures(run_metrics: pl.DataFrame, experiment: Experiment, out: Path) -> list[Path]:
+    """One heat map per estimator of the tables that have envelope cells
+    (:attr:`analysis.experiments.Cell.is_envelope`): a row per condition
+    of the estimator (:meth:`~analysis.experiments.Cell.conditions`, in the file's order), a
+    column per
+    parameter and variation, the colour and the number E_m (%, mean over the seeds and the
+    wheelsets; one logarithmic scale for all the estimators). ``envelope_<estimator>.png``;
+    none without envelope cells."""
+    tables = {c.table for c in experiment.cells if c.is_envelope}
+    if not tables or run_metrics.is_empty():
+        return []
+    cells = [c for c in experiment.cells if c.table in tables]
+    labels = pl.DataFrame(
+        {"cell": [c.key for c in cells], "condition": [c.conditions() for c in cells]}
+    )
+    stats = (
+        run_metrics.lazy()
+        .filter(pl.col("parameter").is_in(["f_wheel", "conicity"]))
+        .join(labels.lazy(), on="cell")
+        .group_by("estimator", "condition", "parameter", "variation")
+        .agg(pl.col("mape_pct").fill_nan(None).mean().alias("e_m_pct"))
+        .collect()
+    )
+    positive = stats.filter(pl.col("e_m_pct") > 0)["e_m_pct"]
+    if positive.is_empty():
+        return []
+    import matplotlib.colors as mcolors
+    import numpy as np
+
+    plt = _pyplot()
+    norm = mcolors.LogNorm(vmin=positive.min(), vmax=max(positive.max(), 1.001 * positive.min()))
+    written = []
+    for estimator in dict.fromkeys(c.estimator for c in cells):
+        rows = list(dict.fromkeys(c.conditions() for c in cells if c.estimator == estimator))
+        values = np.full((len(rows), len(ENVELOPE_COLUMNS)), np.nan)
+        for r in stats.filter(pl.col("estimator") == estimator).iter_rows(named=True):
+            column = [(p, v) for p, v, _ in ENVELOPE_COLUMNS].index(
+                (r["parameter"], r["variation"])
+            )
+            if r["e_m_pct"] is not None:
+                values[rows.index(r["condition"]), column] = r["e_m_pct"]
+        fig, ax = plt.subplots(figsize=(9.5, 1.6 + 0.3 * len(rows)), constrained_layout=True)
+        cmap = plt.get_cmap("viridis").copy()
+        cmap.set_bad("0.85")
+        image = ax.imshow(np.ma.masked_invalid(values), cmap=cmap, norm=norm, aspect="auto")
+        for i in range(len(rows)):
+            for j in range(len(ENVELOPE_COLUMNS)):
+                v = values[i, j]
+                text = "–" if not np.isfinite(v) else f"{v:.3g}"
+                dark = np.isfinite(v) and v > 0 and norm(v) < 0.6
+                ax.text(
+                    j,
+                    i,
+                    text,
+                    ha="center",
+                    va="center",
+                    fontsize=8,
+                    color="white" if dark else "black",
+                )
+        ax.set_xticks(range(len(ENVELOPE_COLUMNS)), [h for _, _, h in ENVELOPE_COLUMNS])
+        ax.xaxis.tick_top()
+        ax.set_yticks(range(len(rows)), rows, fontsize=8)
+        fig.colorbar(image, ax=ax, label="E_m (%)", shrink=0.8)
+        ax.set_title(f"{estimator}: E_m over the operating envelope (mean of the seeds)")
+        path = out / f"envelope_{estimator}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written

@@ -114,6 +114,7 @@ def write_outputs(
     from analysis.figures import (
         beyond_figures,
         degradation_figure,
+        envelope_figures,
         estimate_figures,
         profile_figure,
     )
@@ -121,9 +122,12 @@ def write_outputs(
     written.append(profile_figure(out / "figure3_profiles.png"))
     written += estimate_figures(sweep, out)
     written += beyond_figures(sweep, out)
-    noise = degradation_figure(runs, out)
+    # the noise levels of an envelope sit beside its other conditions: its heat maps show them
+    envelope_tables = [c.table for c in sweep.experiment.cells if c.is_envelope]
+    noise = degradation_figure(runs.filter(~pl.col("table").is_in(envelope_tables)), out)
     if noise is not None:
         written.append(noise)
+    written += envelope_figures(runs, sweep.experiment, out)
     return written
 
 
