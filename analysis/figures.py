@@ -182,9 +182,8 @@ ENVELOPE_COLUMNS = (
 
 def envelope_figures(run_metrics: pl.DataFrame, experiment: Experiment, out: Path) -> list[Path]:
     """One heat map per estimator of the tables that have envelope cells
-    (:attr:`analysis.experiments.Cell.is_envelope`): a row per condition
-    of the estimator (:meth:`~analysis.experiments.Cell.conditions`, in the file's order), a
-    column per
+    (:attr:`analysis.experiments.Cell.is_envelope`): a row per condition of the estimator
+    (:meth:`~analysis.experiments.Cell.conditions`, in the file's order), a column per
     parameter and variation, the colour and the number E_m (%, mean over the seeds and the
     wheelsets; one logarithmic scale for all the estimators). ``envelope_<estimator>.png``;
     none without envelope cells."""
