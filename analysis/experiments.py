@@ -742,8 +742,9 @@ def _plant(
         if root not in PLANT_ROOTS:
             raise where.error(
                 name,
-                "is not a physical key; valid: the fields under "
-                f"{', '.join(PLANT_ROOTS)} (as railsim simulate --param takes them)",
+                "is not a physical key; valid: "
+                + ", ".join(r if r == "parameter_update_s" else f"{r}.*" for r in PLANT_ROOTS)
+                + " (the paths railsim simulate --param takes)",
             )
         if root == "curve" and base.track != "curved":
             raise where.error(name, f"needs track = 'curved' (the cell's is {base.track!r})")
@@ -756,7 +757,8 @@ def _plant(
         except ParamError as exc:
             raise where.error(name, str(exc).removeprefix(f"{key}: ")) from None
         except ValueError as exc:
-            raise where.error(name, f"{value!r} is out of range: {exc}") from None
+            problem = "is out of range" if _is_number(value) else "is not valid"
+            raise where.error(name, f"{value!r} {problem}: {exc}") from None
         if changed != settings:
             kept.append((key, _field(changed, key)))
         settings = changed
@@ -826,7 +828,8 @@ def _estimator_vehicle(
         try:
             vehicle = assumed_vehicle(plant, ((key, value),))
         except ValueError as exc:
-            raise where.error(name, f"{value!r} is out of range: {exc}") from None
+            message = str(exc).removeprefix("vehicle: ")
+            raise where.error(name, f"{value!r} is out of range: {message}") from None
         if vehicle != plant:
             kept.append((key, value))
     return tuple(kept)

@@ -221,8 +221,7 @@ def envelope_figures(run_metrics: pl.DataFrame, experiment: Experiment, out: Pat
             if r["e_m_pct"] is not None:
                 values[rows.index(r["condition"]), column] = r["e_m_pct"]
         fig, ax = plt.subplots(figsize=(9.5, 1.6 + 0.3 * len(rows)), constrained_layout=True)
-        cmap = plt.get_cmap("viridis").copy()
-        cmap.set_bad("0.85")
+        cmap = plt.get_cmap("viridis").with_extremes(bad="0.85")  # grey: no runs
         image = ax.imshow(np.ma.masked_invalid(values), cmap=cmap, norm=norm, aspect="auto")
         for i in range(len(rows)):
             for j in range(len(ENVELOPE_COLUMNS)):
