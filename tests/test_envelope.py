@@ -173,3 +173,20 @@ def test_the_paper_keeps_its_run_keys():
     assert cells[0].key == "table-2_lse_m1_straight_A_fs100_lf3_57bd3318"
     assert cells[-1].key == "beyond-the-paper_ekf_m2_curved_B_fs300_ebfc2f19"
     assert cells[-1].plant_key == "81556abf"
+
+
+def test_mismatch_reaches_the_self_tuning_design_and_shared_runs_agree():
+    """In the self-tuning loop the assumed vehicle designs the gain, so the closed loop (and
+    its true states) moves; the run shared within a group gives the numbers of the run alone."""
+    from analysis.sweep import GroupTask, RunTask, run_group, run_task
+
+    plain, wrong = _cells(
+        'estimator_vehicle = { "suspension.lateral_stiffness_N_m" = [230000.0, "-5%"] }'
+    )
+    (_, run_plain), (_, run_wrong) = (_simulated(c, 100, keep_trace=False) for c in (plain, wrong))
+    assert run_plain.settings == run_wrong.settings
+    assert not np.array_equal(run_plain.x, run_wrong.x)
+    shared = run_group(GroupTask((RunTask(plain, 100), RunTask(wrong, 100)), (False, False)))
+    for out, cell in zip(shared, (plain, wrong), strict=True):
+        alone = run_task(RunTask(cell, 100))
+        assert out.metrics.equals(alone.metrics)
