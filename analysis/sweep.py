@@ -5,11 +5,11 @@ driven by the estimator under test (as in the paper), kept in memory; a cell wit
 ``controller`` (``"oracle"``, ``"nominal"``) is simulated with it, and its estimator replays
 the run (open loop: :func:`open_loop_task`). The estimator and the self-tuning LQR's design
 assume the cell's ``estimator_vehicle`` (:meth:`analysis.experiments.Cell.assumed_vehicle`);
-the plant is the cell's own. the worker returns only
-its metrics (and, for the cell's first seed, a thinned trace for the figures). Runs are
-independent and deterministic in (cell, seed), so the results are the same whatever the
-executor and the number of workers: a local process pool (default, every core) or a Dask
-distributed cluster (``scheduler="tcp://HOST:PORT"``, the ``railsim[cluster]`` extra).
+the plant is the cell's own. The worker returns only its metrics (and, for the cell's first
+seed, a thinned trace for the figures). Runs are independent and deterministic in (cell,
+seed), so the results are the same whatever the executor and the number of workers: a local
+process pool (default, every core) or a Dask distributed cluster
+(``scheduler="tcp://HOST:PORT"``, the ``railsim[cluster]`` extra).
 
 An interrupt (Ctrl-C, SIGTERM: a ``KeyboardInterrupt`` in the main thread) stops a sweep
 within a couple of seconds: the queued runs are cancelled, the pool's worker processes are
@@ -246,17 +246,15 @@ def replayed_task(cell: Cell, seed: int, result, keep_trace: bool = False) -> Ru
     return _replayed(cell, seed, result, recorded, keep_trace)
 
 
-def open_loop_task(cell: Cell, seed: int, result, keep_trace: bool = False) -> RunOutput:
+def open_loop_task(cell: Cell, seed: int, result, keep_trace: bool = False) -> RunOutput | None:
     """``cell``'s run with ``seed`` from ``result``, the run made with the cell's fixed
     controller (``"oracle"``, ``"nominal"``): the cell's estimator replays it in memory
     (:func:`replay.engine.streams_of_run`, the parts the self-tuning controller runs), its
-    gains implied but never applied, so the estimate is open-loop."""
+    gains implied but never applied, so the estimate is open-loop (never None: no gains are
+    compared)."""
     if result.settings != run_settings(cell, seed):
         raise ValueError(f"the run is not one of cell {cell.key} with seed {seed}")
-    out = _replayed(cell, seed, result, None, keep_trace)
-    if out is None:  # only a comparison of gains stops a replay
-        raise AssertionError("unreachable: an open-loop replay compares no gains")
-    return out
+    return _replayed(cell, seed, result, None, keep_trace)
 
 
 def _replayed(cell: Cell, seed: int, result, recorded, keep_trace: bool) -> RunOutput | None:
