@@ -180,28 +180,51 @@ ENVELOPE_COLUMNS = (
 )
 
 
-def envelope_figures(run_metrics: pl.DataFrame, experiment: Experiment, out: Path) -> list[Path]:
-    """One heat map per estimator of the tables that have envelope cells
-    (:attr:`analysis.experiments.Cell.is_envelope`): a row per condition of the estimator
-    (:meth:`~analysis.experiments.Cell.conditions`, in the file's order), a column per
-    parameter and variation, the colour and the number E_m (%, mean over the seeds and the
-    wheelsets; one logarithmic scale for all the estimators). ``envelope_<estimator>.png``;
-    none without envelope cells."""
+def envelope_stats(run_metrics: pl.DataFrame, experiment: Experiment) -> pl.DataFrame:
+    """E_m of the tables that have envelope cells (:attr:`analysis.experiments.Cell.
+    is_envelope`), what the heat maps draw: per estimator, condition
+    (:meth:`~analysis.experiments.Cell.conditions`), parameter (f_wheel, λ) and variation,
+    ``e_m_pct`` (the mean of Λ_j over the seeds and the wheelsets), ``e_m_min_pct``,
+    ``e_m_max_pct`` and ``runs``; ``order`` is the condition's place in the file. Empty
+    without envelope cells."""
     tables = {c.table for c in experiment.cells if c.is_envelope}
-    if not tables or run_metrics.is_empty():
-        return []
     cells = [c for c in experiment.cells if c.table in tables]
+    conditions = list(dict.fromkeys(c.conditions() for c in cells))
     labels = pl.DataFrame(
-        {"cell": [c.key for c in cells], "condition": [c.conditions() for c in cells]}
+        {
+            "cell": [c.key for c in cells],
+            "condition": [c.conditions() for c in cells],
+            "order": [conditions.index(c.conditions()) for c in cells],
+        },
+        schema={"cell": pl.String, "condition": pl.String, "order": pl.Int64},
     )
-    stats = (
+    if run_metrics.is_empty() or not cells:
+        return labels.clear()
+    lam = pl.col("mape_pct").fill_nan(None)
+    return (
         run_metrics.lazy()
         .filter(pl.col("parameter").is_in(["f_wheel", "conicity"]))
         .join(labels.lazy(), on="cell")
-        .group_by("estimator", "condition", "parameter", "variation")
-        .agg(pl.col("mape_pct").fill_nan(None).mean().alias("e_m_pct"))
+        .group_by("estimator", "order", "condition", "parameter", "variation")
+        .agg(
+            lam.mean().alias("e_m_pct"),
+            lam.min().alias("e_m_min_pct"),
+            lam.max().alias("e_m_max_pct"),
+            pl.col("run_id").n_unique().alias("runs"),
+        )
+        .sort("estimator", "order", "parameter", "variation")
         .collect()
     )
+
+
+def envelope_figures(run_metrics: pl.DataFrame, experiment: Experiment, out: Path) -> list[Path]:
+    """One heat map per estimator of :func:`envelope_stats`: a row per condition of the
+    estimator (in the file's order), a column per parameter and variation, the colour and the
+    number E_m (%; one logarithmic scale for all the estimators). ``envelope_<estimator>.png``;
+    none without envelope cells."""
+    stats = envelope_stats(run_metrics, experiment)
+    if stats.is_empty():
+        return []
     positive = stats.filter(pl.col("e_m_pct") > 0)["e_m_pct"]
     if positive.is_empty():
         return []
@@ -211,8 +234,11 @@ def envelope_figures(run_metrics: pl.DataFrame, experiment: Experiment, out: Pat
     plt = _pyplot()
     norm = mcolors.LogNorm(vmin=positive.min(), vmax=max(positive.max(), 1.001 * positive.min()))
     written = []
-    for estimator in dict.fromkeys(c.estimator for c in cells):
-        rows = list(dict.fromkeys(c.conditions() for c in cells if c.estimator == estimator))
+    for estimator in stats["estimator"].unique(maintain_order=True):
+        rows = stats.filter(pl.col("estimator") == estimator)["condition"].unique(
+            maintain_order=True
+        )
+        rows = rows.to_list()
         values = np.full((len(rows), len(ENVELOPE_COLUMNS)), np.nan)
         for r in stats.filter(pl.col("estimator") == estimator).iter_rows(named=True):
             column = [(p, v) for p, v, _ in ENVELOPE_COLUMNS].index(

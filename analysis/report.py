@@ -127,8 +127,42 @@ def write_outputs(
     noise = degradation_figure(runs.filter(~pl.col("table").is_in(envelope_tables)), out)
     if noise is not None:
         written.append(noise)
-    written += envelope_figures(runs, sweep.experiment, out)
+    envelope = envelope_figures(runs, sweep.experiment, out)
+    if envelope:
+        written += envelope + write_envelope_table(runs, sweep.experiment, out)
     return written
+
+
+def write_envelope_table(runs: pl.DataFrame, experiment: Experiment, out: Path) -> list[Path]:
+    """``envelope.csv`` (:func:`analysis.figures.envelope_stats`) and ``envelope.md``: per
+    estimator, a row per condition with E_m (%) of f_wheel and λ in Variations A and B."""
+    from analysis.figures import ENVELOPE_COLUMNS, envelope_stats
+
+    stats = envelope_stats(runs, experiment)
+    stats.drop("order").write_csv(out / "envelope.csv")
+    lines = [
+        f"# {experiment.name}: E_m over the operating envelope",
+        "",
+        "E_m in %: the mean of Λ_j over the seeds (and Model 2's wheelsets), min–max in "
+        "brackets. Definitions: docs/metrics.md.",
+    ]
+    wide = stats.with_columns(
+        pl.format(
+            "{} ({}–{})",
+            *(pl.col(c).round_sig_figs(3) for c in ("e_m_pct", "e_m_min_pct", "e_m_max_pct")),
+        ).alias("text"),
+        (pl.col("parameter") + " " + pl.col("variation")).alias("column"),
+    ).pivot("column", index=["estimator", "order", "condition"], values="text")
+    columns = [f"{p} {v}" for p, v, _ in ENVELOPE_COLUMNS]
+    for estimator in wide["estimator"].unique(maintain_order=True):
+        rows = wide.filter(pl.col("estimator") == estimator).sort("order")
+        lines += ["", f"## {estimator}", "", "| condition | " + " | ".join(columns) + " |"]
+        lines.append("|---" * (len(columns) + 1) + "|")
+        for r in rows.iter_rows(named=True):
+            cells = [r.get(c) or "—" for c in columns]
+            lines.append(f"| {r['condition']} | " + " | ".join(cells) + " |")
+    (out / "envelope.md").write_text("\n".join(lines) + "\n")
+    return [out / "envelope.csv", out / "envelope.md"]
 
 
 def write_tables(

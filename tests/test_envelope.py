@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import polars as pl
 import pytest
 
 from analysis.experiments import ExperimentError, loads_experiment
@@ -120,6 +121,12 @@ def test_envelope_runs_through_the_sweep_and_writes_its_heat_map(tmp_path):
     figure = tmp_path / "report" / "envelope_structured-vff-fast.png"
     assert figure in outcome["written"]
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the table beside it: E_m of each condition is the mean of its run's Λ (one seed)
+    table = pl.read_csv(tmp_path / "report" / "envelope.csv")
+    fast = runs.filter(pl.col("parameter") == "f_wheel").sort("cell")["mape_pct"].to_list()
+    drawn = table.filter(pl.col("parameter") == "f_wheel")
+    assert sorted(drawn["e_m_pct"].to_list()) == pytest.approx(sorted(fast), rel=1e-12)
+    assert set(drawn["condition"]) == {"vehicle.speed_m_s = 50", "defaults"}
 
 
 def test_no_heat_map_without_envelope_cells(tmp_path):
