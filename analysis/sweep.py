@@ -460,8 +460,16 @@ def run_sweep(
         settling=pl.concat(settling, how="diagonal_relaxed") if settling else pl.DataFrame(),
         traces=traces,
         failures=failures,
-        guard=pl.DataFrame(guards).fill_null(0) if guards else pl.DataFrame(),
+        guard=guard_frame(guards),
     )
+
+
+def guard_frame(guards: Sequence[dict[str, object]]) -> pl.DataFrame:
+    """One row per (cell, seed) of the guard's counts; a refusal that a run never met counts
+    0 there (the schema from every row: a late run may meet a refusal no earlier one did)."""
+    if not guards:
+        return pl.DataFrame()
+    return pl.DataFrame(guards, infer_schema_length=None).fill_null(0)
 
 
 def _descriptor_names(frame: pl.DataFrame) -> list[str]:

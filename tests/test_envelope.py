@@ -197,3 +197,15 @@ def test_mismatch_reaches_the_self_tuning_design_and_shared_runs_agree():
     for out, cell in zip(shared, (plain, wrong), strict=True):
         alone = run_task(RunTask(cell, 100))
         assert out.metrics.equals(alone.metrics)
+
+
+def test_guard_counts_of_a_refusal_first_met_late():
+    """A refusal first met after many runs (an envelope's far corner) gets its column, 0 in
+    the runs that never met it."""
+    from analysis.sweep import guard_frame
+
+    guards = [{"cell": "c", "seed": s, "accepted": 10} for s in range(300)]
+    guards.append({"cell": "c", "seed": 300, "accepted": 7, "implausible conicity": 2})
+    frame = guard_frame(guards)
+    assert frame.height == 301
+    assert frame["implausible conicity"].to_list() == [0] * 300 + [2]
