@@ -94,6 +94,8 @@ from railsim.params import (
     band_top_hz,
     memory_problem,
 )
+from replay.vehicle import PREFIX
+from replay.vehicle import VEHICLE_KEYS as REPLAY_VEHICLE_KEYS
 
 #: the paper's estimators (Table 1), in the paper's order.
 PAPER_ESTIMATORS: tuple[str, ...] = ("lse", "lae", "lae-vff")
@@ -179,22 +181,9 @@ _NOT_PLANT: dict[str, str] = {
 }
 
 
-def _vehicle_keys(vehicle: VehicleParams, prefix: str = "") -> tuple[str, ...]:
-    """Every leaf of ``vehicle`` by its dotted path (``"wheelset.mass_kg"``)."""
-    import dataclasses
-
-    keys: list[str] = []
-    for f in dataclasses.fields(vehicle):
-        value = getattr(vehicle, f.name)
-        if dataclasses.is_dataclass(value):
-            keys += _vehicle_keys(value, f"{prefix}{f.name}.")
-        else:
-            keys.append(f"{prefix}{f.name}")
-    return tuple(keys)
-
-
-#: the paths of ``estimator_vehicle`` (those of VehicleParams).
-VEHICLE_KEYS: tuple[str, ...] = _vehicle_keys(VehicleParams())
+#: the paths of ``estimator_vehicle``: those of VehicleParams, the replay's vehicle keys
+#: (``railsim simulate --param``'s ``vehicle.*``) without ``vehicle.``.
+VEHICLE_KEYS: tuple[str, ...] = tuple(k.removeprefix(f"{PREFIX}.") for k in REPLAY_VEHICLE_KEYS)
 #: the vehicle parameters the estimators and the LQR design of each model use
 #: (:mod:`railsim.models`: Model 1 is one wheelset on its suspension; Model 2 adds the body,
 #: its semi-wheelbase and gravity); a mismatch elsewhere would change nothing.
@@ -783,7 +772,7 @@ def assumed_vehicle(
     """``plant`` with the ``estimator_vehicle`` pairs applied: a number replaces the value,
     ``"+5%"`` scales the plant's by 1.05 (:func:`replay.vehicle.build` sets them and the
     parameters' dataclasses validate them)."""
-    from replay.vehicle import PREFIX, build
+    from replay.vehicle import build
 
     values: dict[str, float] = {}
     for key, value in estimator_vehicle:
