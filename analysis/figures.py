@@ -220,33 +220,32 @@ def envelope_stats(run_metrics: pl.DataFrame, experiment: Experiment) -> pl.Data
 def envelope_figures(run_metrics: pl.DataFrame, experiment: Experiment, out: Path) -> list[Path]:
     """One heat map per estimator of :func:`envelope_stats`: a row per condition of the
     estimator (in the file's order), a column per parameter and variation, the colour and the
-    number E_m (%; one logarithmic scale for all the estimators). ``envelope_<estimator>.png``;
-    none without envelope cells."""
+    number E_m (%; a logarithmic scale of the estimator's own range: the estimators' E_m differ
+    by orders of magnitude). ``envelope_<estimator>.png``; none without envelope cells."""
     stats = envelope_stats(run_metrics, experiment)
     if stats.is_empty():
-        return []
-    positive = stats.filter(pl.col("e_m_pct") > 0)["e_m_pct"]
-    if positive.is_empty():
         return []
     import matplotlib.colors as mcolors
     import numpy as np
 
     plt = _pyplot()
-    norm = mcolors.LogNorm(vmin=positive.min(), vmax=max(positive.max(), 1.001 * positive.min()))
     written = []
     for estimator in stats["estimator"].unique(maintain_order=True):
-        rows = stats.filter(pl.col("estimator") == estimator)["condition"].unique(
-            maintain_order=True
-        )
-        rows = rows.to_list()
+        own = stats.filter(pl.col("estimator") == estimator)
+        rows = own["condition"].unique(maintain_order=True).to_list()
+        positive = own.filter(pl.col("e_m_pct") > 0)["e_m_pct"]
+        if positive.is_empty():
+            continue
+        low, high = positive.min(), positive.max()
+        norm = mcolors.LogNorm(vmin=low, vmax=max(high, 1.001 * low))
         values = np.full((len(rows), len(ENVELOPE_COLUMNS)), np.nan)
-        for r in stats.filter(pl.col("estimator") == estimator).iter_rows(named=True):
+        for r in own.iter_rows(named=True):
             column = [(p, v) for p, v, _ in ENVELOPE_COLUMNS].index(
                 (r["parameter"], r["variation"])
             )
             if r["e_m_pct"] is not None:
                 values[rows.index(r["condition"]), column] = r["e_m_pct"]
-        fig, ax = plt.subplots(figsize=(9.5, 1.6 + 0.3 * len(rows)), constrained_layout=True)
+        fig, ax = plt.subplots(figsize=(11, 1.6 + 0.3 * len(rows)), constrained_layout=True)
         cmap = plt.get_cmap("viridis").with_extremes(bad="0.85")  # grey: no runs
         image = ax.imshow(np.ma.masked_invalid(values), cmap=cmap, norm=norm, aspect="auto")
         for i in range(len(rows)):
@@ -267,7 +266,7 @@ def envelope_figures(run_metrics: pl.DataFrame, experiment: Experiment, out: Pat
         ax.xaxis.tick_top()
         ax.set_yticks(range(len(rows)), rows, fontsize=8)
         fig.colorbar(image, ax=ax, label="E_m (%)", shrink=0.8)
-        ax.set_title(f"{estimator}: E_m over the operating envelope (mean of the seeds)")
+        ax.set_title(f"{estimator}: E_m (%) over the operating envelope, mean of the seeds")
         path = out / f"envelope_{estimator}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 import pytest
+from polars.testing import assert_frame_equal
 
 from analysis.experiments import ExperimentError, loads_experiment
 from analysis.sweep import _simulated, run_settings, run_sweep
@@ -196,7 +197,8 @@ def test_mismatch_reaches_the_self_tuning_design_and_shared_runs_agree():
     shared = run_group(GroupTask((RunTask(plain, 100), RunTask(wrong, 100)), (False, False)))
     for out, cell in zip(shared, (plain, wrong), strict=True):
         alone = run_task(RunTask(cell, 100))
-        assert out.metrics.equals(alone.metrics)
+        # to the last bits: polars' aggregations may sum in another order
+        assert_frame_equal(out.metrics, alone.metrics, check_exact=False, rel_tol=1e-12, abs_tol=0)
 
 
 def test_guard_counts_of_a_refusal_first_met_late():
