@@ -149,13 +149,15 @@ def control_markdown(run_metrics: pl.DataFrame) -> str:
     )
 
 
-#: The panels of :func:`control_figure`: column, axis label, scale.
+#: The panels of :func:`control_figure`: column, axis label, scale
+#: (a loop that went unstable is orders of magnitude off: the first three on a log scale)
 FIGURE_PANELS = (
     ("lqr_cost_per_s", "LQR cost per s (Eq. 12)", 1.0),
     ("rms_y_mm", "rms y − y_t (mm)", 1.0),
     ("rms_psi_mrad", "rms ψ (mrad)", 1.0),
     ("min_stability_margin", "smallest stability margin", 1.0),
 )
+_LOG_PANELS = ("lqr_cost_per_s", "rms_y_mm", "rms_psi_mrad")
 
 
 def control_figure(run_metrics: pl.DataFrame, path) -> object | None:
@@ -167,9 +169,15 @@ def control_figure(run_metrics: pl.DataFrame, path) -> object | None:
 
     if run_metrics.is_empty() or any(c not in run_metrics.columns for c, _, _ in FIGURE_PANELS):
         return None
-    lanes = "controller" if "controller" in run_metrics.columns else "estimator"
     conditions = [k for k in ("model", "track", "variation") if k in run_metrics.columns]
     runs = run_metrics.unique(subset=["cell", "run_id", "wheelset"], maintain_order=True)
+    # a loop: the estimator, and the controller where the runs have more than one
+    lanes = "loop"
+    if "controller" in runs.columns and runs["controller"].n_unique() > 1:
+        label = pl.concat_str([pl.col("controller"), pl.col("estimator")], separator=": ")
+    else:
+        label = pl.col("estimator")
+    runs = runs.with_columns(label.alias(lanes))
     stats = (
         runs.filter(pl.col("wheelset") == runs["wheelset"][0])  # the vehicle's, once per run
         .group_by([lanes, *conditions], maintain_order=True)
@@ -200,6 +208,8 @@ def control_figure(run_metrics: pl.DataFrame, path) -> object | None:
                 best = values.max() if column == "min_stability_margin" else values.min()
                 ax.hlines(best * scale, i - 0.1, i + 0.9, colors="k", linestyles="dashed")
         ax.set_ylabel(label)
+        if column in _LOG_PANELS:
+            ax.set_yscale("log")
         ax.grid(True, axis="y", alpha=0.3)
     axes[-1].set_xticks([i + 0.4 - width / 2 for i in range(len(keys))])
     labels = [

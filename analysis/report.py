@@ -9,7 +9,7 @@ from pathlib import Path
 
 import polars as pl
 
-from analysis.control_metrics import control_markdown
+from analysis.control_metrics import control_figure, control_markdown
 from analysis.experiments import Experiment
 from analysis.metrics import cell_metrics
 from analysis.paper import paper_values
@@ -127,6 +127,9 @@ def write_outputs(
     noise = degradation_figure(runs.filter(~pl.col("table").is_in(envelope_tables)), out)
     if noise is not None:
         written.append(noise)
+    control = control_figure(runs, out / "control.png")
+    if control is not None:
+        written.append(control)
     envelope = envelope_figures(runs, sweep.experiment, out)
     if envelope:
         written += envelope + write_envelope_table(runs, sweep.experiment, out)

@@ -268,6 +268,7 @@ def _replayed(cell: Cell, seed: int, result, recorded, keep_trace: bool) -> RunO
         vehicle=cell.assumed_vehicle(result.settings.vehicle),
         redesign_hz=cell.redesign_hz or DEFAULT_REDESIGN_HZ,
         estimator_options={cell.estimator: estimator_options(cell)},
+        sensor_noise=result.settings.noise,  # as the closed loop tells its estimators
     )
     streams = streams_of_run(result)
     wheelsets = streams.wheelsets
