@@ -147,6 +147,10 @@ class StuckChannels:
             return z
         # same[j] = z[j] == z[j − 1] (NaN never equals: a dropout ends a run)
         same = np.vstack((z[:1] == self.last, z[1:] == z[:-1]))
+        if not same.any():  # every reading differs from the one before: every run is 1
+            self.runs = np.ones_like(self.runs)
+            self.last = z[-1].copy()
+            return z
         j = np.arange(z.shape[0])[:, None]
         # run length: 1 + samples since the last change, or carried on from the last block
         changed_at = np.maximum.accumulate(np.where(same, -1, j), axis=0)
@@ -254,7 +258,13 @@ class EstimatorBank:
         """Feed a block of samples (measured ``z`` (N, n_s), applied ``u`` (N, n_u)) to each
         wheelset's estimator; the estimates after each sample, (N, 5) per wheelset as
         :data:`railsim.topics.ESTIMATE_FIELDS` (:meth:`update_blocks`)."""
-        blocks = [wheelset_block(t_s, z, o, u[:, i], axles[i]) for i, o in enumerate(offsets)]
+        blocks = [
+            wheelset_block(t_s, z, o, u[:, i], axles[i])
+            if self._way[ws] in (_SAMPLES, _UPDATE)
+            # an estimator that reads ψ̇ and u only: those two columns, without the checks
+            else WheelsetBlock(t_s, z[:, o + 2], u[:, i])
+            for ws, i, o in zip(self.wheelsets, range(len(offsets)), offsets, strict=True)
+        ]
         return tuple(self.update_blocks(blocks)[0])
 
     def update_blocks(

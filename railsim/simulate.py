@@ -701,6 +701,9 @@ def _simulate(
     n_predicted = np.zeros(1, dtype=np.int64)
     notify = controller.applied if isinstance(controller, AppliedTorqueObserver) else None
     block_gain = controller.block_gain if isinstance(controller, BlockGainController) else None
+    # the hooks looked up once (an isinstance on a protocol costs tens of µs)
+    has_fixed_gain = isinstance(controller, FixedGainController)
+    predicts = isinstance(controller, PredictingController)
     i_seg = -1
 
     for a in range(0, N, block):
@@ -725,7 +728,7 @@ def _simulate(
                 Phi, Gamma_u = seg.Phi, seg.Gamma_u
             k_end = min(b, s1)
             blk.truth[k - a : k_end - a] = values[i_seg]
-            gain = fixed_gain(controller) if fast else None
+            gain = controller.fixed_gain() if fast and has_fixed_gain else None
             blockwise = None
             if gain is None and fast and block_gain is not None:
                 # a controller whose gain changes only at its re-designs: compiled between them
@@ -737,7 +740,7 @@ def _simulate(
             if gain is not None:
                 # compiled path: u = −K z until the next parameter change (oracle, nominal)
                 # or the next re-design (self-tuning)
-                Phi_p, Gamma_p = predictor(controller)
+                Phi_p, Gamma_p = _predictor_of(controller) if predicts else _NO_PREDICTOR
                 x, u = _fixed_gain_loop(
                     x,
                     u,
@@ -830,7 +833,15 @@ def predictor(controller: Controller) -> tuple[np.ndarray, np.ndarray]:
     """(Φ, Γ) a fixed-gain controller predicts a missing reading with (``predictor()``);
     empty arrays (no prediction) for a controller without one."""
     if not isinstance(controller, PredictingController):
-        return np.zeros((0, 0)), np.zeros((0, 0))
+        return _NO_PREDICTOR
+    return _predictor_of(controller)
+
+
+#: What :func:`predictor` gives for a controller that predicts nothing.
+_NO_PREDICTOR = (np.zeros((0, 0)), np.zeros((0, 0)))
+
+
+def _predictor_of(controller: PredictingController) -> tuple[np.ndarray, np.ndarray]:
     Phi, Gamma = controller.predictor()
     return np.ascontiguousarray(Phi, dtype=float), np.ascontiguousarray(Gamma, dtype=float)
 
