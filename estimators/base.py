@@ -219,10 +219,13 @@ class BlockOutput(NamedTuple):
         counted from the first sample since :meth:`Estimator.reset`, is a multiple of
         ``snapshot_every``; M = 0 when ``snapshot_every`` is 0. NaN for an estimator without
         diagnostics.
+    standard_errors : (N, 3) standard errors of (f̂11 in N, f̂22 in N, λ̂) after each sample,
+        NaN where unknown; None for an estimator that gives none.
     """
 
     estimates: ContactEstimates
     identifiability: np.ndarray
+    standard_errors: np.ndarray | None = None
 
 
 @runtime_checkable

@@ -476,6 +476,32 @@ def contact_of(state: EkfState, settings: EkfSettings) -> ContactEstimate:
     return ContactEstimate(f11, f22, f_wheel, lam, valid)
 
 
+def standard_errors_of(state: EkfState) -> np.ndarray:
+    """(3,) delta-method standard errors of (f11 in N, f22 in N, λ) from P_θθ (NaN where
+    unknown).
+
+    Notes
+    -----
+    With θ = (θ_f11, θ_f22, θ_f11λ) and P_θθ their covariance (scaled)::
+
+        se(f11) = f_ref √P_00,   se(f22) = f_ref √P_11,   se(λ) = λ_ref √(gᵀ P_θθ g),
+        g = ∂(θ_f11λ / θ_f11)/∂θ = (−θ_f11λ / θ_f11², 0, 1 / θ_f11)
+
+    (f_ref, λ_ref those of the nominal contact, as :func:`contact_of`). The interval is the
+    filter's own: it is right if the model and its noise intensities are.
+    """
+    ref = NOMINAL_CONTACT
+    P = state.P[N_DYN:, N_DYN:]
+    with np.errstate(invalid="ignore"):
+        out = np.full(3, math.nan)
+        out[:2] = ref.f11_N * np.sqrt(np.diag(P)[:2])
+        t0, t2 = state.x[N_DYN], state.x[N_DYN + 2]
+        if t0:
+            g = np.array([-t2 / (t0 * t0), 0.0, 1.0 / t0])
+            out[2] = ref.conicity * np.sqrt(g @ P @ g)
+    return out
+
+
 def kernel_constants(settings: EkfSettings) -> K.Constants:
     """The :class:`~estimators.ekf_kernel.Constants` of ``settings`` (cached)."""
     return _kernel_constants(settings)
@@ -658,17 +684,22 @@ class EkfEstimator:
         m = (done + n) // every - done // every if every > 0 else 0
         snapshots = np.empty((m, N_PAR, N_PAR))
         out = np.empty((n, len(K.OUT_COLUMNS)))
-        K.ekf_run(self._constants, state, self._work, x, out, every, snapshots)
+        se = np.empty((n, len(K.SE_COLUMNS)))
+        K.ekf_run(self._constants, state, self._work, x, out, every, snapshots, se)
         if n:
             self._estimate = ContactEstimate(
                 *(float(v) for v in out[-1, :4]), valid=bool(out[-1, 4] > 0.5)
             )
         estimates = ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] > 0.5)
-        return BlockOutput(estimates, np.column_stack(information_diagnostics_many(snapshots)))
+        return BlockOutput(estimates, np.column_stack(information_diagnostics_many(snapshots)), se)
 
     @property
     def estimate(self) -> ContactEstimate:
         return self._estimate
+
+    def standard_errors(self) -> np.ndarray:
+        """(3,) standard errors of (f̂11 in N, f̂22 in N, λ̂) now (:func:`standard_errors_of`)."""
+        return standard_errors_of(self._state)
 
     @property
     def x(self) -> np.ndarray:

@@ -93,6 +93,8 @@ COUNT_FIELDS = (
 
 #: columns of the ``out`` array of :func:`ekf_run`
 OUT_COLUMNS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
+#: columns of the ``se`` array of :func:`ekf_run` (N, N, 1)
+SE_COLUMNS = ("f11_se_N", "f22_se_N", "conicity_se")
 
 #: [13/13] Padé coefficients of the exponential, b_0 … b_13 (Higham 2005, Table 2.3 of
 #: scipy's ``expm``)
@@ -793,6 +795,31 @@ def _estimate(c: Constants, s: KernelState, out: np.ndarray) -> None:
 
 
 @kernel
+def _sqrt_or_nan(v: float) -> float:
+    """√v, NaN for a negative (or NaN) v."""
+    return math.sqrt(v) if v >= 0 else math.nan
+
+
+@kernel
+def _standard_errors(c: Constants, s: KernelState, se: np.ndarray) -> None:
+    """Delta-method standard errors of (f11, f22, λ) from P_θθ into ``se`` (3,)
+    (``estimators.ekf.standard_errors_of``)."""
+    f_ref = c.coef[COEF_F_REF]
+    i0, i1, i2 = N_DYN, N_DYN + 1, N_DYN + 2  # θ_f11, θ_f22, θ_f11λ
+    se[0] = f_ref * _sqrt_or_nan(s.P[i0, i0])
+    se[1] = f_ref * _sqrt_or_nan(s.P[i1, i1])
+    t0, t2 = s.x[i0], s.x[i2]
+    if t0 == 0:
+        se[2] = math.nan
+        return
+    # λ = λ_ref θ_f11λ / θ_f11: g = ∂(θ_f11λ / θ_f11)/∂(θ_f11, θ_f11λ) = (−θ_f11λ/θ_f11², 1/θ_f11)
+    g0 = -t2 / (t0 * t0)
+    g2 = 1.0 / t0
+    var = g0 * g0 * s.P[i0, i0] + 2.0 * g0 * g2 * s.P[i0, i2] + g2 * g2 * s.P[i2, i2]
+    se[2] = c.coef[COEF_CONICITY_REF] * _sqrt_or_nan(var)
+
+
+@kernel
 def ekf_sample(c: Constants, s: KernelState, w: Work, inp: np.ndarray, out: np.ndarray) -> None:
     """One sample ``inp`` (N_INPUTS,) in place of ``ekf_step``; estimate into ``out`` (5,)."""
     cnt = s.counts
@@ -871,13 +898,16 @@ def ekf_run(
     out: np.ndarray,
     snapshot_every: int,
     snapshots: np.ndarray,
+    se: np.ndarray,
 ) -> None:
-    """A block (n, N_INPUTS) of samples; estimates into ``out`` (n, 5). When
+    """A block (n, N_INPUTS) of samples; estimates into ``out`` (n, 5), their standard errors
+    (:data:`SE_COLUMNS`) into ``se`` (n, 3). When
     ``snapshot_every`` > 0, P_θθ after every sample whose 1-based index (counted from the
     first sample ever) is a multiple of it goes to ``snapshots[j]``, j = 0, 1, … in order."""
     j_snap = 0
     for k in range(block.shape[0]):
         ekf_sample(c, s, w, block[k], out[k])
+        _standard_errors(c, s, se[k])
         if snapshot_every > 0 and s.counts[COUNT_SAMPLES] % snapshot_every == 0:
             snapshots[j_snap] = s.P[N_DYN:, N_DYN:]
             j_snap += 1
