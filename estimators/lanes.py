@@ -268,8 +268,11 @@ class EstimatorBank:
         return tuple(self.update_blocks(blocks)[0])
 
     def update_blocks(
-        self, blocks: Sequence[WheelsetBlock], snapshot_every: int = 0
-    ) -> tuple[np.ndarray, list[np.ndarray]]:
+        self,
+        blocks: Sequence[WheelsetBlock],
+        snapshot_every: int = 0,
+        standard_errors: bool = False,
+    ) -> tuple[np.ndarray, list[np.ndarray]] | tuple[np.ndarray, list[np.ndarray], np.ndarray]:
         """Feed each wheelset's estimator its block (all of one length N).
 
         Each estimator takes it the fastest way it declares: a
@@ -284,10 +287,14 @@ class EstimatorBank:
         :data:`railsim.topics.ESTIMATE_FIELDS`; per wheelset, (M, 2)
         ``(condition_number, min_information)`` after every sample whose 1-based index since
         the bank was built is a multiple of ``snapshot_every`` (M = 0 when it is 0), as
-        :meth:`diagnostics` then.
+        :meth:`diagnostics` then. With ``standard_errors``, a third value: (n_wheelsets, N, 3)
+        standard errors of (f̂11 in N, f̂22 in N, λ̂) after each sample
+        (:attr:`~estimators.base.BlockOutput.standard_errors`), NaN for an estimator that
+        gives none.
         """
         n = blocks[0].size
         out = np.empty((len(self.wheelsets), n, 5))
+        se = np.full((len(self.wheelsets), n, 3), np.nan)
         identifiability = []
         ends = (
             np.arange(snapshot_every - 1 - self.samples % snapshot_every, n, snapshot_every)
@@ -303,6 +310,8 @@ class EstimatorBank:
                 result = est.update_samples(block, snapshot_every=snapshot_every)
                 out[i] = np.column_stack(result.estimates)
                 identifiability.append(np.asarray(result.identifiability, dtype=float))
+                if result.standard_errors is not None:
+                    se[i] = result.standard_errors
                 continue
             if way is _SNAPSHOTS:
                 e, snaps = est.update_block(
@@ -321,6 +330,8 @@ class EstimatorBank:
                 a = b
             identifiability.append(np.array(values, dtype=float).reshape(-1, 2))
         self.samples += n
+        if standard_errors:
+            return out, identifiability, se
         return out, identifiability
 
     @staticmethod

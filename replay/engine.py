@@ -291,7 +291,9 @@ class Replayer:
         gains = np.empty((N, n_u, n_s))
         implied = np.empty((N, n_u))
         diag = np.empty((n_ws, N, 2))
-        est, identifiability = lane.bank.update_blocks(blocks, snapshot_every=lane.every)
+        est, identifiability, se = lane.bank.update_blocks(
+            blocks, snapshot_every=lane.every, standard_errors=True
+        )
         redesigns = lane.scheduler.redesign_positions(N)
         switches = [(0, lane.guard.K)]  # (first sample, gain in force from it)
         refusals: list[tuple[int, str]] = []
@@ -310,7 +312,8 @@ class Replayer:
             values = np.vstack((lane.held[i][None, :], identifiability[i]))
             diag[i] = values[which]
             lane.held[i] = values[-1]
-        return est, gains, implied, diag, refusals
+        # the standard errors ride along as columns 5–7 of the estimates (for _frames)
+        return np.concatenate((est, se), axis=2), gains, implied, diag, refusals
 
     def _frames(self, name, streams, est, gains, implied, diag) -> list[pl.DataFrame]:
         n_s = gains.shape[2]
@@ -327,6 +330,9 @@ class Replayer:
                 "f_wheel_hat_N": est[i, :, 2],
                 "conicity_hat": est[i, :, 3],
                 "valid": est[i, :, 4].astype(bool),
+                "f11_se_N": est[i, :, 5],
+                "f22_se_N": est[i, :, 6],
+                "conicity_se": est[i, :, 7],
             }
             if streams.has_truth:
                 cols["f11_N"] = streams.signals[f"{ws}.f11"]
