@@ -497,3 +497,101 @@ def cell_metrics(
         .sort(group, nulls_last=True)
         .collect()
     )
+
+
+def interval_coverage(
+    estimates: pl.LazyFrame | pl.DataFrame,
+    keys: Sequence[str] | None = None,
+    segments: pl.DataFrame | None = None,
+    *,
+    parameters: Sequence[str] = ("f11", "f22", "conicity"),
+    tail_fraction: float = TAIL_FRACTION,
+    z: float = 1.96,
+) -> pl.DataFrame:
+    """Share of the settled samples whose interval ``estimate ± z · se`` covers the truth.
+
+    Parameters
+    ----------
+    estimates : the estimates table (module docstring) with the standard errors
+        ``f11_se_N``, ``f22_se_N``, ``conicity_se`` of the parameters asked for (the replay's
+        columns; NaN where the estimator has none).
+    keys, segments, tail_fraction : as :func:`run_metrics`; the settled samples are those of
+        its steady-state error, the tail ``t ≥ end − tail_fraction · (end − start)`` of each
+        constant segment.
+    parameters : among ``f11``, ``f22``, ``conicity`` (f_wheel has no standard error).
+    z : half-width of the interval in standard errors (1.96: 95 % for a Gaussian error).
+
+    Returns
+    -------
+    pl.DataFrame
+        One row per ``keys..., [seed,] run_id, wheelset, estimator, parameter``, sorted by
+        them, with ``samples`` (settled samples with a finite estimate and standard error),
+        ``covered`` (of them, those whose interval covers the truth) and ``coverage``
+        (``covered / samples``; null when ``samples`` is 0).
+
+    Raises
+    ------
+    ValueError
+        If a column is absent, a parameter has no standard error, or ``tail_fraction`` or
+        ``z`` is bad.
+
+    Notes
+    -----
+    The samples of all segments' tails are pooled (a share of samples, not a mean over
+    segments). Consecutive samples are strongly correlated, so the share is that of the time
+    the interval covers the truth, not of independent trials.
+    """
+    se_columns = {"f11": "f11_se_N", "f22": "f22_se_N", "conicity": "conicity_se"}
+    unknown = [p for p in parameters if p not in se_columns]
+    if unknown or not parameters:
+        raise ValueError(
+            f"no standard error for the parameters {unknown!r} (or none given); "
+            f"valid: {', '.join(se_columns)}"
+        )
+    _check_fraction("tail_fraction", tail_fraction)
+    if not (isinstance(z, int | float) and math.isfinite(z) and z > 0):
+        raise ValueError(f"z must be a positive number, got {z!r}")
+    frame, columns = _prepared(estimates)
+    keys = default_keys(columns) if keys is None else list(keys)
+    ident = list(dict.fromkeys([*keys, *(["seed"] if "seed" in columns else []), *RUN_COLUMNS]))
+    group = [*ident, "parameter"]
+    keep = list(dict.fromkeys([*ident, *_segment_join_columns(segments)]))
+    parts = []
+    for p in parameters:
+        est, truth = PARAMETERS[p]
+        _check_columns(columns, [*keep, "t_s", est, truth, se_columns[p]], "the estimates table")
+        parts.append(
+            frame.select(
+                *keep,
+                pl.col("t_s").cast(pl.Float64),
+                pl.lit(p).alias("parameter"),
+                pl.col(est).cast(pl.Float64).fill_nan(None).alias("estimate"),
+                pl.col(truth).cast(pl.Float64).alias("truth"),
+                pl.col(se_columns[p]).cast(pl.Float64).fill_nan(None).alias("se"),
+            )
+        )
+    long = pl.concat(parts, how="vertical")
+    known = pl.col("estimate").is_not_null() & pl.col("se").is_not_null()
+    inside = (pl.col("estimate") - pl.col("truth")).abs() <= z * pl.col("se")
+    return (
+        _with_segments(long, columns, segments)
+        .filter(
+            pl.col("t_s")
+            >= pl.col("end_s")
+            - tail_fraction * (pl.col("end_s") - pl.col("start_s"))
+            - TIME_TOLERANCE_S
+        )
+        .group_by(group)
+        .agg(
+            known.sum().cast(pl.Int64).alias("samples"),
+            (known & inside).sum().cast(pl.Int64).alias("covered"),
+        )
+        .with_columns(
+            pl.when(pl.col("samples") > 0)
+            .then(pl.col("covered") / pl.col("samples"))
+            .otherwise(None)
+            .alias("coverage")
+        )
+        .sort(group, nulls_last=True)
+        .collect()
+    )
