@@ -1,0 +1,175 @@
+"""Standard errors of the estimates: the EKF's delta method (estimators/ekf.py, ekf_kernel.py),
+the replay's columns (replay/engine.py) and their coverage (analysis.metrics.interval_coverage).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import pytest
+
+import estimators
+from analysis import metrics
+from estimators.base import WheelsetBlock
+from estimators.ekf import N_DYN, contact_of, initial_ekf_state, standard_errors_of
+from railsim.controllers import OracleLqr
+from railsim.params import ProbeSettings, RunSettings, SensorNoise, VehicleParams
+from railsim.simulate import simulate
+from replay.engine import ReplaySettings, replay_streams, streams_of_run
+
+VEHICLE = VehicleParams()
+FS = 300.0
+RTOL = 1e-12
+
+
+def front_block(result) -> WheelsetBlock:
+    """The front wheelset's samples of a Model 1 run."""
+    z, i = result.measured("front"), result.wheelset_index("front")
+    return WheelsetBlock.of(
+        t_s=result.t_s,
+        lateral_velocity_m_s=z[:, 0],
+        lateral_displacement_m=z[:, 1],
+        yaw_rate_rad_s=z[:, 2],
+        yaw_angle_rad=z[:, 3],
+        torque_N_m=result.u[:, i],
+        axle_position_m=np.nan,
+    )
+
+
+def create_ekf(**overrides):
+    return estimators.create("ekf", vehicle=VEHICLE, sample_rate_hz=FS, **overrides)
+
+
+def test_kernel_standard_errors_are_the_reference_ones():
+    block = front_block(simulate(RunSettings(model=1, duration_s=1.0, seed=4), OracleLqr()))
+    compiled, reference = create_ekf(), create_ekf()
+    got = compiled.update_samples(block).standard_errors
+    want = []
+    for k in range(block.size):
+        reference.update(block.sample(k))
+        want.append(reference.standard_errors())
+    want = np.array(want)
+    assert got.shape == (block.size, 3) and np.all(np.isfinite(want))
+    np.testing.assert_allclose(got, want, rtol=RTOL, atol=0.0)
+    # the method on the compiled path's state gives its last row
+    np.testing.assert_allclose(compiled.standard_errors(), got[-1], rtol=RTOL, atol=0.0)
+
+
+def test_delta_method_is_the_numerical_gradient_of_the_mapping():
+    """se from the analytic g against a central-difference gradient of contact_of (f11, f22,
+    λ as functions of the state's θ), on a random positive definite P_θθ."""
+    settings = create_ekf().settings
+    state = initial_ekf_state(settings)
+    rng = np.random.default_rng(3)
+    x = state.x.copy()
+    x[N_DYN:] = (0.7, 1.3, 0.4)
+    a = rng.normal(size=(3, 3))
+    P = state.P.copy()
+    P[N_DYN:, N_DYN:] = 1e-3 * (a @ a.T + 0.1 * np.eye(3))
+    state = state._replace(x=x, P=P)
+    h = 1e-6
+    J = np.empty((3, 3))
+    for j in range(3):
+        step = np.zeros_like(x)
+        step[N_DYN + j] = h
+        hi = contact_of(state._replace(x=x + step), settings)
+        lo = contact_of(state._replace(x=x - step), settings)
+        J[:, j] = [(hi[i] - lo[i]) / (2 * h) for i in (0, 1, 3)]  # f11, f22, λ
+    want = np.sqrt(np.diag(J @ P[N_DYN:, N_DYN:] @ J.T))
+    np.testing.assert_allclose(standard_errors_of(state), want, rtol=1e-7)
+
+
+def test_standard_errors_shrink_with_the_run_length():
+    """Noise-free, probed run and a nearly constant parameter model (the random walk of θ at
+    1e-6 per √s): the information about f11 and f22 grows with the samples, so their standard
+    errors fall at every doubling of the length, by at least √4 · 0.75 over a fourfold length
+    (1/√T for information growing as T; measured 2.75 and 4.3, since the prior's share also
+    shrinks). λ̂'s standard error is left out: it scales with θ̂_f11λ / θ̂_f11², which moves with
+    the truth's steps. With the default random walk (5 % per √s) P_θθ settles at a floor
+    instead: no such fall."""
+    run = RunSettings(
+        model=1,
+        duration_s=40.0,
+        seed=7,
+        noise=SensorNoise.none(),
+        probe=ProbeSettings(kind="prbs", amplitude_N_m=2000.0),
+    )
+    streams = streams_of_run(simulate(run, OracleLqr()))
+    settings = ReplaySettings(
+        estimators=("ekf",), estimator_options={"ekf": {"parameter_walk": 1e-6}}
+    )
+    table = replay_streams(streams, settings).table
+    lengths = (5.0, 10.0, 20.0, 40.0)
+    index = [round(T * FS) - 1 for T in lengths]
+    se = table.select("f11_se_N", "f22_se_N").to_numpy()[index]
+    assert np.all(np.diff(se, axis=0) < 0), se
+    assert np.all(se[1] / se[3] > 0.75 * 2.0), se
+
+
+def test_replay_writes_the_standard_errors():
+    run = RunSettings(model=1, duration_s=1.0, seed=5)
+    streams = streams_of_run(simulate(run, OracleLqr()))
+    table = replay_streams(streams, ReplaySettings(estimators=("ekf", "lse"))).table
+    columns = ("f11_se_N", "f22_se_N", "conicity_se")
+    assert set(columns) <= set(table.columns)
+    ekf = table.filter(pl.col("estimator") == "ekf").select(columns).to_numpy()
+    lse = table.filter(pl.col("estimator") == "lse").select(columns).to_numpy()
+    assert np.all(np.isfinite(ekf)) and np.all(ekf > 0)
+    assert np.all(np.isnan(lse))  # no standard errors: NaN
+
+
+def _table(f_hat, se, f_true, lam_se=None) -> pl.DataFrame:
+    n = len(f_hat)
+    return pl.DataFrame(
+        {
+            "run_id": ["r0"] * n,
+            "t_s": [float(k) for k in range(n)],
+            "wheelset": ["front"] * n,
+            "estimator": ["ekf"] * n,
+            "f11_hat_N": f_hat,
+            "f22_hat_N": f_hat,
+            "conicity_hat": [0.2] * n,
+            "f11_N": f_true,
+            "f22_N": f_true,
+            "conicity": [0.2] * n,
+            "f11_se_N": se,
+            "f22_se_N": [float("nan")] * n,
+            "conicity_se": lam_se if lam_se is not None else [0.01] * n,
+        }
+    )
+
+
+def test_interval_coverage_by_hand():
+    # segments [0, 4) and [4, 8), tail fraction 0.5: samples t = 2, 3, 6, 7 are settled.
+    #   t=2: 11 ± 1.96·0.5 = [10.02, 11.98] ∌ 10: out; t=3: 11 ± 1.96·1 ∋ 10: in;
+    #   t=6: 5 ± 0 = 5 ∋ 5 (truth 5): in; t=7: se NaN: not counted.
+    # f11: 2 of 3 covered. f22: no standard error anywhere: 0 samples, coverage null.
+    f_hat = [0.0, 0.0, 11.0, 11.0, 0.0, 0.0, 5.0, 5.0]
+    se = [1.0, 1.0, 0.5, 1.0, 1.0, 1.0, 0.0, float("nan")]
+    f_true = [10.0] * 4 + [5.0] * 4
+    frame = _table(f_hat, se, f_true)
+    segments = pl.DataFrame(
+        {"run_id": ["r0", "r0"], "segment": [0, 1], "start_s": [0.0, 4.0], "end_s": [4.0, 8.0]}
+    )
+    got = metrics.interval_coverage(frame, keys=[], segments=segments, tail_fraction=0.5)
+    rows = {r["parameter"]: r for r in got.iter_rows(named=True)}
+    assert (rows["f11"]["samples"], rows["f11"]["covered"]) == (3, 2)
+    assert rows["f11"]["coverage"] == pytest.approx(2 / 3)
+    assert rows["f22"]["samples"] == 0 and rows["f22"]["coverage"] is None
+    assert rows["conicity"]["coverage"] == 1.0
+    # a wider z takes in t = 2 too
+    wide = metrics.interval_coverage(frame, keys=[], segments=segments, tail_fraction=0.5, z=2.5)
+    assert wide.filter(pl.col("parameter") == "f11")["covered"].item() == 3
+
+
+def test_interval_coverage_refuses_f_wheel():
+    frame = _table([1.0], [1.0], [1.0])
+    with pytest.raises(ValueError, match="f_wheel"):
+        metrics.interval_coverage(frame, keys=[], parameters=("f_wheel",))
+
+
+def test_block_output_default_keeps_old_callers():
+    from estimators.base import BlockOutput
+
+    out = BlockOutput(None, np.empty((0, 2)))
+    assert out.standard_errors is None
