@@ -594,6 +594,9 @@ class StructuredState(NamedTuple):
     change_runs : (2,) consecutive updates of the yaw and lateral regression with a large
         a-priori error (``change_reset_samples``).
     noise_floor : (2,) ε̂ of the yaw and lateral regression (``noise_floor_time_s``).
+    error_variance : (2,) σ̂², the running mean of the squared a-priori error ε² of the yaw
+        and lateral regression in their scaling (:func:`error_variance_step`), NaN before the
+        first finite ε.
     """
 
     lines: tuple[np.ndarray, ...]
@@ -605,6 +608,7 @@ class StructuredState(NamedTuple):
     last_valid: np.ndarray
     change_runs: np.ndarray
     noise_floor: np.ndarray
+    error_variance: np.ndarray
 
 
 def initial_structured_state(settings: StructuredEstimatorSettings) -> StructuredState:
@@ -622,7 +626,23 @@ def initial_structured_state(settings: StructuredEstimatorSettings) -> Structure
         last_valid=np.full(4, np.nan),
         change_runs=np.zeros(2, dtype=np.int64),
         noise_floor=np.array([DEFAULT_EPS_MIN_YAW, DEFAULT_EPS_MIN_LATERAL]),
+        error_variance=np.full(2, np.nan),
     )
+
+
+def error_variance_step(variance: float, error: float, n: int, gamma: float) -> float:
+    """σ̂² after the a-priori error ``error`` of the ``n``-th regression sample (1-based).
+
+    An exponential running mean of ε² with the regression's memory ``1/(1 − γ)`` samples
+    (γ its slow per-sample forgetting), a plain mean over the first samples:
+    ``σ̂² ← σ̂² + a (ε² − σ̂²)``, ``a = max(1 − γ, 1/n)``. A non-finite ε leaves it as it is.
+    """
+    if not math.isfinite(error):
+        return variance
+    if not math.isfinite(variance):
+        return error * error
+    a = max(1.0 - gamma, 1.0 / n)
+    return variance + a * (error * error - variance)
 
 
 def _reset_on_change(
@@ -662,7 +682,10 @@ def structured_step(
     samples = state.samples + 1
     yaw, lateral = state.yaw, state.lateral
     runs, floor = state.change_runs, state.noise_floor
+    variance = state.error_variance
     if samples > ops.warmup:
+        n_reg = samples - ops.warmup
+        variance = variance.copy()
         y_yaw, phi_yaw, y_lat, phi_lat = regressions_from_lif(outputs, reg)
         factor = settings.change_reset_factor
         adaptive = settings.noise_floor_time_s > 0
@@ -676,6 +699,9 @@ def structured_step(
         )
         if adaptive and math.isfinite(out.error):
             new_floor[0] += alpha * (min(abs(out.error), factor * floor[0]) - floor[0])
+        variance[0] = error_variance_step(
+            variance[0], out.error, n_reg, _slow_forgetting(settings.yaw_algorithm)
+        )
         run_lat = int(runs[1])
         if reg.uses_lateral:
             lateral, out = update_scaled(
@@ -686,6 +712,9 @@ def structured_step(
             )
             if adaptive and math.isfinite(out.error):
                 new_floor[1] += alpha * (min(abs(out.error), factor * floor[1]) - floor[1])
+            variance[1] = error_variance_step(
+                variance[1], out.error, n_reg, _slow_forgetting(settings.lateral_algorithm)
+            )
         runs = np.array([run_yaw, run_lat], dtype=np.int64)
         floor = new_floor
     new = StructuredState(
@@ -698,11 +727,58 @@ def structured_step(
         last_valid=state.last_valid,
         change_runs=runs,
         noise_floor=floor,
+        error_variance=variance,
     )
     estimate = estimate_of(new, settings)
     if estimate.valid:
         new = new._replace(last_valid=np.array(estimate[:4], dtype=float))
     return new, estimate
+
+
+def _slow_forgetting(settings) -> float:
+    """γ of a regression's slow forgetting, per sample."""
+    a = _args(settings)
+    return a.mu_slow**a.exponent
+
+
+def standard_errors_of(state: StructuredState, settings: StructuredEstimatorSettings) -> np.ndarray:
+    """(3,) standard errors of (f11 in N, f22 in N, λ) of the current θ̃ (NaN where unknown).
+
+    Notes
+    -----
+    Each regression's θ̃ is taken to have the covariance ``σ̂² P`` (the least-squares
+    covariance for a white equation error of variance σ̂², ``error_variance``, with the
+    recursive P and its forgetting), mapped through :func:`contact_from_theta` by the delta
+    method: with ``c`` the column scales, ``f11 = c_0 θ̃_0``, ``λ = c_1 θ̃_1 / (c_0 θ̃_0)``,
+    ``f22 = c'_0 θ̃'_0``::
+
+        se(f11) = c_0 √(σ̂² P_00),   se(f22) = c'_0 √(σ̂'² P'_00),
+        se(λ) = (c_1 / c_0) √(σ̂² gᵀ P g),   g = (−θ̃_1 / θ̃_0², 1 / θ̃_0)
+
+    (f22 = f11 when the lateral regression is not used). Only the LSE regressions have
+    them: the LAE's P is weighted by 1/|ε̃| and is not a least-squares covariance; NaN for
+    the LAE and LAE+VFF. What this leaves out: the errors-in-variables bias (noisy regressors,
+    ``docs/assumptions.md``) and a coloured equation error.
+    """
+    reg = settings.regression
+    ops = operators(reg)
+    out = np.full(3, math.nan)
+    yaw_lse = isinstance(settings.yaw_algorithm, LseSettings)
+    lat_lse = isinstance(settings.lateral_algorithm, LseSettings)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if yaw_lse:
+            c0, c1 = ops.yaw_columns[0], ops.yaw_columns[1]
+            v, P, t = state.error_variance[0], state.yaw.P, state.yaw.theta
+            out[0] = abs(c0) * np.sqrt(v * P[0, 0])
+            if t[0] != 0:
+                g = np.array([-t[1] / (t[0] * t[0]), 1.0 / t[0]])
+                out[2] = abs(c1 / c0) * np.sqrt(v * (g @ P[:2, :2] @ g))
+        if not reg.uses_lateral:
+            out[1] = out[0]
+        elif lat_lse:
+            v, P = state.error_variance[1], state.lateral.P
+            out[1] = abs(ops.lateral_columns[0]) * np.sqrt(v * P[0, 0])
+    return out
 
 
 def _plausible(estimate: ContactEstimate, settings: StructuredEstimatorSettings) -> bool:
@@ -841,6 +917,7 @@ def kernel_state_of(state: StructuredState) -> K.KernelState:
         np.array(state.last_valid, dtype=float),
         np.array(state.change_runs, dtype=np.int64),
         np.array(state.noise_floor, dtype=float),
+        np.array(state.error_variance, dtype=float),
     )  # fmt: skip
 
 
@@ -857,6 +934,7 @@ def structured_state_of(k: K.KernelState, settings: StructuredEstimatorSettings)
         last_valid=k.last_valid.copy(),
         change_runs=k.change_runs.copy(),
         noise_floor=k.noise_floor.copy(),
+        error_variance=k.error_variance.copy(),
     )
 
 
@@ -989,14 +1067,22 @@ class StructuredEstimator:
         snaps_yaw = np.empty((m, *state.P_yaw.shape))
         snaps_lat = np.empty((m, *state.P_lateral.shape))
         out = np.empty((n, 5))
-        K.structured_run(self._constants, state, self._work, x, out, every, snaps_yaw, snaps_lat)
+        se = np.empty((n, len(K.SE_COLUMNS)))
+        K.structured_run(
+            self._constants, state, self._work, x, out, every, snaps_yaw, snaps_lat, se
+        )
         if n:
             self._estimate = ContactEstimate(
                 *(float(v) for v in out[-1, :4]), valid=bool(out[-1, 4] > 0.5)
             )
         estimates = ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] > 0.5)
         uses_lateral = self._settings.regression.uses_lateral
-        return BlockOutput(estimates, identifiability_pair(snaps_yaw, snaps_lat, uses_lateral))
+        return BlockOutput(estimates, identifiability_pair(snaps_yaw, snaps_lat, uses_lateral), se)
+
+    def standard_errors(self) -> np.ndarray:
+        """(3,) standard errors of (f̂11 in N, f̂22 in N, λ̂) of the current θ̃
+        (:func:`standard_errors_of`)."""
+        return standard_errors_of(self._state, self._settings)
 
     @property
     def estimate(self) -> ContactEstimate:
@@ -1103,6 +1189,7 @@ class StructuredEstimator:
             "last_valid": s.last_valid.copy(),
             "change_runs": s.change_runs.copy(),
             "noise_floor": s.noise_floor.copy(),
+            "error_variance": s.error_variance.copy(),
         }
         return out
 
@@ -1142,6 +1229,7 @@ class StructuredEstimator:
             last_valid=arrays["last_valid"],
             change_runs=arrays["change_runs"],
             noise_floor=arrays["noise_floor"],
+            error_variance=arrays["error_variance"],
         )
         self._estimate = estimate_of(self._state, self._settings)
 

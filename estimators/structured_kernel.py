@@ -31,6 +31,7 @@ import numpy as np
 from estimators.algorithms import (
     COUNT_RESETS,
     COUNT_UPDATES,
+    KIND_LSE,
     AlgorithmConstants,
     StepWork,
     _step_work,
@@ -108,6 +109,8 @@ N_COUNTS = 2
 
 #: columns of the ``out`` array of :func:`structured_run`
 OUT_COLUMNS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
+#: columns of the ``se`` array of :func:`structured_run` (N, N, 1)
+SE_COLUMNS = ("f11_se_N", "f22_se_N", "conicity_se")
 
 
 class Constants(NamedTuple):
@@ -148,6 +151,7 @@ class KernelState(NamedTuple):
     last_valid : (4,) the last valid (f11, f22, f_wheel, λ).
     change_runs : (2,) consecutive large a-priori errors of each regression.
     noise_floor : (2,) ε̂ of each regression.
+    error_variance : (2,) σ̂² of each regression (running mean of ε²).
     """
 
     lines: np.ndarray
@@ -162,6 +166,7 @@ class KernelState(NamedTuple):
     last_valid: np.ndarray
     change_runs: np.ndarray
     noise_floor: np.ndarray
+    error_variance: np.ndarray
 
 
 class Work(NamedTuple):
@@ -246,6 +251,19 @@ def _reset_on_change(
 
 
 @kernel
+def _error_variance(alg: np.ndarray, variance: float, error: float, n: int) -> float:
+    """σ̂² after the a-priori error of the ``n``-th regression sample
+    (``estimators.structured.error_variance_step``)."""
+    if not math.isfinite(error):
+        return variance
+    if not math.isfinite(variance):
+        return error * error
+    gamma = alg[ALG_MU_SLOW] ** alg[ALG_EXPONENT]
+    a = max(1.0 - gamma, 1.0 / n)
+    return variance + a * (error * error - variance)
+
+
+@kernel
 def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     """Both scaled regressions from the LIF outputs and the Table 1 updates (structured_step)."""
     lif, t, k = w.lif, c.term, c.coef
@@ -272,6 +290,8 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     )
     if adaptive and math.isfinite(err):
         s.noise_floor[0] += alpha * (min(abs(err), factor * floor0) - floor0)
+    n_reg = s.counts[COUNT_SAMPLES_TAKEN] - c.flags[FLAG_WARMUP]
+    s.error_variance[0] = _error_variance(c.yaw_algorithm, s.error_variance[0], err, n_reg)
     if c.flags[FLAG_USES_LATERAL] == 0:
         return
     # lateral, differentiated: m J_2[ẏ] + C_l J_1[ẏ − w_B] + K_l J_0[ẏ − w_B], / s_lat
@@ -295,6 +315,7 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     )
     if adaptive and math.isfinite(err):
         s.noise_floor[1] += alpha * (min(abs(err), factor * floor1) - floor1)
+    s.error_variance[1] = _error_variance(c.lateral_algorithm, s.error_variance[1], err, n_reg)
 
 
 @kernel
@@ -341,6 +362,36 @@ def _estimate(c: Constants, s: KernelState, out: np.ndarray) -> None:
 
 
 @kernel
+def _sqrt_or_nan(v: float) -> float:
+    """√v, NaN for a negative (or NaN) v."""
+    return math.sqrt(v) if v >= 0 else math.nan
+
+
+@kernel
+def _standard_errors(c: Constants, s: KernelState, se: np.ndarray) -> None:
+    """Delta-method standard errors of (f11, f22, λ) from σ̂² P into ``se`` (3,)
+    (``estimators.structured.standard_errors_of``; NaN for an LAE regression)."""
+    k = c.coef
+    for i in range(3):
+        se[i] = math.nan
+    if c.yaw_algorithm[ALG_KIND] == KIND_LSE:
+        c0, c1 = k[COEF_YAW_COLUMN], k[COEF_YAW_COLUMN + 1]
+        v, P, t0, t1 = s.error_variance[0], s.P_yaw, s.theta_yaw[0], s.theta_yaw[1]
+        se[0] = abs(c0) * _sqrt_or_nan(v * P[0, 0])
+        if t0 != 0:
+            # λ = (c_1 θ_1) / (c_0 θ_0): g = (−θ_1/θ_0², 1/θ_0)
+            g0 = -t1 / (t0 * t0)
+            g1 = 1.0 / t0
+            q = g0 * (P[0, 0] * g0 + P[0, 1] * g1) + g1 * (P[1, 0] * g0 + P[1, 1] * g1)
+            se[2] = abs(c1 / c0) * _sqrt_or_nan(v * q)
+    if c.flags[FLAG_USES_LATERAL] == 0:
+        se[1] = se[0]
+    elif c.lateral_algorithm[ALG_KIND] == KIND_LSE:
+        v = s.error_variance[1]
+        se[1] = abs(k[COEF_LATERAL_COLUMN]) * _sqrt_or_nan(v * s.P_lateral[0, 0])
+
+
+@kernel
 def structured_sample(c: Constants, s: KernelState, w: Work, x: np.ndarray, out: np.ndarray):
     """One sample ``x`` (N_INPUTS,) in place of ``structured_step``; estimate into ``out`` (5,)."""
     axle = x[IN_AXLE]
@@ -368,13 +419,16 @@ def structured_run(
     snapshot_every: int,
     snapshots_yaw: np.ndarray,
     snapshots_lateral: np.ndarray,
+    se: np.ndarray,
 ) -> None:
-    """A block (N, N_INPUTS) of samples; estimates into ``out`` (N, 5). When
+    """A block (N, N_INPUTS) of samples; estimates into ``out`` (N, 5), their standard errors
+    (:data:`SE_COLUMNS`) into ``se`` (N, 3). When
     ``snapshot_every`` > 0, both P after every sample whose 1-based index (counted from the
     first sample ever) is a multiple of it go to ``snapshots_*[j]``, j = 0, 1, … in order."""
     j_snap = 0
     for k in range(block.shape[0]):
         structured_sample(c, s, w, block[k], out[k])
+        _standard_errors(c, s, se[k])
         if snapshot_every > 0 and s.counts[COUNT_SAMPLES_TAKEN] % snapshot_every == 0:
             snapshots_yaw[j_snap] = s.P_yaw
             snapshots_lateral[j_snap] = s.P_lateral
