@@ -1,5 +1,6 @@
-"""Standard errors of the estimates: the EKF's delta method (estimators/ekf.py, ekf_kernel.py),
-the replay's columns (replay/engine.py) and their coverage (analysis.metrics.interval_coverage).
+"""Standard errors of the estimates: the delta method of the EKF (estimators/ekf.py,
+ekf_kernel.py) and of the structured LSE (estimators/structured.py, structured_kernel.py), the
+replay's columns (replay/engine.py) and their coverage (analysis.metrics.interval_coverage).
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ import estimators
 from analysis import metrics
 from estimators.base import WheelsetBlock
 from estimators.ekf import N_DYN, contact_of, initial_ekf_state, standard_errors_of
+from estimators.structured import contact_from_theta, error_variance_step
+from estimators.structured import standard_errors_of as structured_standard_errors_of
 from railsim.controllers import OracleLqr
 from railsim.params import ProbeSettings, RunSettings, SensorNoise, VehicleParams
 from railsim.simulate import simulate
@@ -79,6 +82,95 @@ def test_delta_method_is_the_numerical_gradient_of_the_mapping():
     np.testing.assert_allclose(standard_errors_of(state), want, rtol=1e-7)
 
 
+def model2_front_block(duration_s: float = 1.0) -> WheelsetBlock:
+    """The front wheelset's samples of a Model 2 oracle run, with the body's channels."""
+    result = simulate(RunSettings(model=2, duration_s=duration_s, seed=4), OracleLqr())
+    z, i, body = result.measured("front"), result.wheelset_index("front"), result.measured("body")
+    return WheelsetBlock.of(
+        t_s=result.t_s,
+        lateral_velocity_m_s=z[:, 0],
+        lateral_displacement_m=z[:, 1],
+        yaw_rate_rad_s=z[:, 2],
+        yaw_angle_rad=z[:, 3],
+        torque_N_m=result.u[:, i],
+        body_lateral_velocity_m_s=body[:, 0],
+        body_yaw_rate_rad_s=body[:, 2],
+        axle_position_m=result.settings.vehicle.body.semi_wheelbase_m,
+    )
+
+
+def create_structured(name: str):
+    return estimators.create(name, vehicle=VEHICLE, sample_rate_hz=FS)
+
+
+def test_structured_kernel_standard_errors_are_the_reference_ones():
+    block = model2_front_block()
+    compiled, reference = create_structured("structured-lse"), create_structured("structured-lse")
+    got = compiled.update_samples(block).standard_errors
+    want = []
+    for k in range(block.size):
+        reference.update(block.sample(k))
+        want.append(reference.standard_errors())
+    want = np.array(want)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    assert np.isfinite(want[-1]).all() and np.isnan(want[0]).all()  # none before the warm-up
+    np.testing.assert_allclose(got, want, rtol=RTOL, atol=0.0)
+    np.testing.assert_allclose(
+        compiled.get_state()["error_variance"], reference.get_state()["error_variance"], rtol=RTOL
+    )
+
+
+def test_structured_lae_gives_no_standard_errors():
+    """The LAE's P is weighted by 1/|ε̃|: not a least-squares covariance, so NaN."""
+    out = create_structured("structured-lae").update_samples(model2_front_block(0.5))
+    assert np.isnan(out.standard_errors).all()
+
+
+def test_error_variance_is_a_plain_then_an_exponential_mean():
+    # γ = 0.5: a = max(0.5, 1/n): n = 1 -> ε², n = 2 -> mean of two, then weight 0.5
+    v = float("nan")
+    for n, e in enumerate((1.0, 3.0, 2.0), start=1):
+        v = error_variance_step(v, e, n, 0.5)
+        if n == 2:
+            assert v == pytest.approx((1.0 + 9.0) / 2)
+    assert v == pytest.approx(5.0 + 0.5 * (4.0 - 5.0))
+    assert error_variance_step(v, float("nan"), 4, 0.5) == v  # a skipped sample
+
+
+def test_structured_delta_method_is_the_numerical_gradient_of_the_mapping():
+    est = create_structured("structured-lse")
+    est.update_samples(model2_front_block(0.5))
+    state = est._state
+    reg = est.settings.regression
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(3, 3))
+    P_yaw = 1e-2 * (a @ a.T + 0.1 * np.eye(3))[: state.yaw.theta.size, : state.yaw.theta.size]
+    state = state._replace(yaw=state.yaw._replace(P=P_yaw), error_variance=np.array([2.0, 0.5]))
+
+    def mapped(theta_yaw, theta_lat):
+        c = contact_from_theta(theta_yaw, theta_lat, reg)
+        return np.array([c.f11_hat_N, c.f22_hat_N, c.conicity_hat])
+
+    ty, tl = state.yaw.theta, state.lateral.theta
+    J_yaw = np.empty((3, ty.size))
+    J_lat = np.empty((3, tl.size))
+    for J, theta, which in ((J_yaw, ty, 0), (J_lat, tl, 1)):
+        for j in range(theta.size):
+            h = 1e-6 * max(abs(theta[j]), 1.0)
+            step = np.zeros_like(theta)
+            step[j] = h
+            args_hi = (ty + step, tl) if which == 0 else (ty, tl + step)
+            args_lo = (ty - step, tl) if which == 0 else (ty, tl - step)
+            J[:, j] = (mapped(*args_hi) - mapped(*args_lo)) / (2 * h)
+    cov = (
+        state.error_variance[0] * J_yaw @ state.yaw.P @ J_yaw.T
+        + state.error_variance[1] * J_lat @ state.lateral.P @ J_lat.T
+    )
+    np.testing.assert_allclose(
+        structured_standard_errors_of(state, est.settings), np.sqrt(np.diag(cov)), rtol=1e-6
+    )
+
+
 def test_standard_errors_shrink_with_the_run_length():
     """Noise-free, probed run and a nearly constant parameter model (the random walk of θ at
     1e-6 per √s): the information about f11 and f22 grows with the samples, so their standard
@@ -109,12 +201,15 @@ def test_standard_errors_shrink_with_the_run_length():
 def test_replay_writes_the_standard_errors():
     run = RunSettings(model=1, duration_s=1.0, seed=5)
     streams = streams_of_run(simulate(run, OracleLqr()))
-    table = replay_streams(streams, ReplaySettings(estimators=("ekf", "lse"))).table
+    names = ("ekf", "structured-lse", "lse")
+    table = replay_streams(streams, ReplaySettings(estimators=names)).table
     columns = ("f11_se_N", "f22_se_N", "conicity_se")
     assert set(columns) <= set(table.columns)
     ekf = table.filter(pl.col("estimator") == "ekf").select(columns).to_numpy()
     lse = table.filter(pl.col("estimator") == "lse").select(columns).to_numpy()
     assert np.all(np.isfinite(ekf)) and np.all(ekf > 0)
+    structured = table.filter(pl.col("estimator") == "structured-lse").select(columns)
+    assert np.all(structured.to_numpy()[-1] > 0)
     assert np.all(np.isnan(lse))  # no standard errors: NaN
 
 
