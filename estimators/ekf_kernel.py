@@ -93,7 +93,7 @@ COUNT_FIELDS = (
 
 #: columns of the ``out`` array of :func:`ekf_run`
 OUT_COLUMNS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
-#: columns of the ``se`` array of :func:`ekf_run` (N, N, 1)
+#: columns of the ``se`` array of :func:`ekf_run` (in N, N and dimensionless)
 SE_COLUMNS = ("f11_se_N", "f22_se_N", "conicity_se")
 
 #: [13/13] Padé coefficients of the exponential, b_0 … b_13 (Higham 2005, Table 2.3 of

@@ -1172,7 +1172,8 @@ class StructuredEstimator:
     def get_state(self) -> dict[str, Any]:
         """A copy of the learned state: ``line_<name>`` delay lines, ``yaw_<field>`` and
         ``lateral_<field>`` (:class:`~estimators.algorithms.AlgorithmState` fields),
-        ``samples``, ``nan_runs``, ``body``, ``last_valid``."""
+        ``samples``, ``nan_runs``, ``body``, ``last_valid``, ``change_runs``, ``noise_floor``,
+        ``error_variance``."""
         s = self._state
         out: dict[str, Any] = {
             f"line_{n}": line.copy() for n, line in zip(LINES, s.lines, strict=True)
@@ -1194,7 +1195,9 @@ class StructuredEstimator:
         return out
 
     def set_state(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`get_state` result (keys and shapes are checked)."""
+        """Restore a :meth:`get_state` result (keys and shapes are checked; a state saved
+        without ``error_variance`` restarts it, NaN)."""
+        state = {"error_variance": np.full(2, np.nan)} | dict(state)
         current = self.get_state()
         missing = sorted(set(current) - set(state))
         if missing:

@@ -109,7 +109,7 @@ N_COUNTS = 2
 
 #: columns of the ``out`` array of :func:`structured_run`
 OUT_COLUMNS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
-#: columns of the ``se`` array of :func:`structured_run` (N, N, 1)
+#: columns of the ``se`` array of :func:`structured_run` (in N, N and dimensionless)
 SE_COLUMNS = ("f11_se_N", "f22_se_N", "conicity_se")
 
 
