@@ -758,7 +758,9 @@ def standard_errors_of(state: StructuredState, settings: StructuredEstimatorSett
     (f22 = f11 when the lateral regression is not used). Only the LSE regressions have
     them: the LAE's P is weighted by 1/|ε̃| and is not a least-squares covariance; NaN for
     the LAE and LAE+VFF. What this leaves out: the errors-in-variables bias (noisy regressors,
-    ``docs/assumptions.md``) and a coloured equation error.
+    ``docs/assumptions.md``) and a coloured equation error. With forgetting γ < 1 the
+    covariance of the exponentially weighted estimate of a constant θ is ``σ² P / (1 + γ)``
+    in the steady state, so ``σ̂² P`` errs wide, by up to √2 in the standard error.
     """
     reg = settings.regression
     ops = operators(reg)
