@@ -32,6 +32,7 @@ from collections.abc import Sequence
 import polars as pl
 
 from analysis.control_metrics import CONTROL_COLUMNS
+from estimators.base import STANDARD_ERROR_FIELDS
 from railsim.params import VARIATIONS
 from railsim.scenarios import segments as scenario_segments
 
@@ -298,6 +299,16 @@ def _check_fraction(name: str, value: float) -> None:
         raise ValueError(f"{name} must be in (0, 1], got {value!r}")
 
 
+def _in_settled_tail(tail_fraction: float) -> pl.Expr:
+    """A sample in its segment's settled tail, ``t ≥ end − tail_fraction · (end − start)``."""
+    return (
+        pl.col("t_s")
+        >= pl.col("end_s")
+        - tail_fraction * (pl.col("end_s") - pl.col("start_s"))
+        - TIME_TOLERANCE_S
+    )
+
+
 def run_metrics(
     estimates: pl.LazyFrame | pl.DataFrame,
     keys: Sequence[str] | None = None,
@@ -367,12 +378,7 @@ def run_metrics(
     )
     steady = (
         _with_segments(long, columns, segments)
-        .filter(
-            pl.col("t_s")
-            >= pl.col("end_s")
-            - tail_fraction * (pl.col("end_s") - pl.col("start_s"))
-            - TIME_TOLERANCE_S
-        )
+        .filter(_in_settled_tail(tail_fraction))
         .group_by([*group, "segment"])
         .agg(mape("estimate", "truth").alias("_segment_pct"))
         .group_by(group)
@@ -541,7 +547,7 @@ def interval_coverage(
     segments). Consecutive samples are strongly correlated, so the share is that of the time
     the interval covers the truth, not of independent trials.
     """
-    se_columns = {"f11": "f11_se_N", "f22": "f22_se_N", "conicity": "conicity_se"}
+    se_columns = dict(zip(("f11", "f22", "conicity"), STANDARD_ERROR_FIELDS, strict=True))
     unknown = [p for p in parameters if p not in se_columns]
     if unknown or not parameters:
         raise ValueError(
@@ -575,12 +581,7 @@ def interval_coverage(
     inside = (pl.col("estimate") - pl.col("truth")).abs() <= z * pl.col("se")
     return (
         _with_segments(long, columns, segments)
-        .filter(
-            pl.col("t_s")
-            >= pl.col("end_s")
-            - tail_fraction * (pl.col("end_s") - pl.col("start_s"))
-            - TIME_TOLERANCE_S
-        )
+        .filter(_in_settled_tail(tail_fraction))
         .group_by(group)
         .agg(
             known.sum().cast(pl.Int64).alias("samples"),

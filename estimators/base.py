@@ -71,6 +71,46 @@ class ContactEstimate(NamedTuple):
     valid: bool
 
 
+#: The standard errors an estimator may give (:attr:`BlockOutput.standard_errors`), in order:
+#: of f̂11 (N), f̂22 (N) and λ̂; also the replay table's column names.
+STANDARD_ERROR_FIELDS = ("f11_se_N", "f22_se_N", "conicity_se")
+
+
+class KernelBackedState:
+    """The learned state of an estimator with a compiled block path, kept in the reference's
+    form, the kernel's arrays, or both, each made from the other when asked for.
+
+    Subclasses give :meth:`_to_python` and :meth:`_to_kernel`; ``self._state`` is the
+    reference's form (setting it drops the kernel's), :meth:`_kernel_state` the kernel's
+    (which the next kernel call changes in place, so the reference's form is dropped).
+    """
+
+    _python: Any = None
+    _kernel: Any = None
+
+    def _to_python(self, kernel: Any) -> Any:
+        raise NotImplementedError
+
+    def _to_kernel(self, python: Any) -> Any:
+        raise NotImplementedError
+
+    @property
+    def _state(self) -> Any:
+        if self._python is None:
+            self._python = self._to_python(self._kernel)
+        return self._python
+
+    @_state.setter
+    def _state(self, state: Any) -> None:
+        self._python, self._kernel = state, None
+
+    def _kernel_state(self) -> Any:
+        if self._kernel is None:
+            self._kernel = self._to_kernel(self._python)
+        self._python = None
+        return self._kernel
+
+
 class ContactEstimates(NamedTuple):
     """Estimates for a block of samples (:meth:`BlockEstimator.update_many`), arrays of (N,):
     the fields of :class:`ContactEstimate` after each sample."""

@@ -54,9 +54,11 @@ import scipy.linalg
 
 from estimators import ekf_kernel as K
 from estimators.base import (
+    STANDARD_ERROR_FIELDS,
     BlockOutput,
     ContactEstimate,
     ContactEstimates,
+    KernelBackedState,
     WheelsetBlock,
     WheelsetSample,
 )
@@ -596,7 +598,7 @@ def block_inputs(block: WheelsetBlock) -> np.ndarray:
     return out
 
 
-class EkfEstimator:
+class EkfEstimator(KernelBackedState):
     """Joint state–parameter EKF of one wheelset (module notes); the Estimator protocol.
 
     Parameters
@@ -622,30 +624,14 @@ class EkfEstimator:
         self._model = _model(settings)
         self._constants: K.Constants | None = None  # built at the first block
         self._work: K.Work | None = None
-        # the state in one form or both: the reference's EkfState, the kernel's arrays
-        self._python: EkfState | None = None
-        self._kernel: K.KernelState | None = None
         self.reset()
 
-    @property
-    def _state(self) -> EkfState:
-        """The learned state as the reference keeps it (taken from the kernel's arrays after
-        a block)."""
-        if self._python is None:
-            self._python = ekf_state_of(self._kernel)
-        return self._python
+    # the state in one form or both (KernelBackedState): EkfState, the kernel's arrays
+    def _to_python(self, kernel: K.KernelState) -> EkfState:
+        return ekf_state_of(kernel)
 
-    @_state.setter
-    def _state(self, state: EkfState) -> None:
-        self._python, self._kernel = state, None
-
-    def _kernel_state(self) -> K.KernelState:
-        """The learned state as the kernel's arrays, which the next kernel call changes in
-        place (so the reference's form is dropped)."""
-        if self._kernel is None:
-            self._kernel = kernel_state_of(self._python)
-        self._python = None
-        return self._kernel
+    def _to_kernel(self, python: EkfState) -> K.KernelState:
+        return kernel_state_of(python)
 
     @property
     def settings(self) -> EkfSettings:
@@ -684,7 +670,7 @@ class EkfEstimator:
         m = (done + n) // every - done // every if every > 0 else 0
         snapshots = np.empty((m, N_PAR, N_PAR))
         out = np.empty((n, len(K.OUT_COLUMNS)))
-        se = np.empty((n, len(K.SE_COLUMNS)))
+        se = np.empty((n, len(STANDARD_ERROR_FIELDS)))
         K.ekf_run(self._constants, state, self._work, x, out, every, snapshots, se)
         if n:
             self._estimate = ContactEstimate(

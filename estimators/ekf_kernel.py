@@ -93,8 +93,8 @@ COUNT_FIELDS = (
 
 #: columns of the ``out`` array of :func:`ekf_run`
 OUT_COLUMNS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
-#: columns of the ``se`` array of :func:`ekf_run` (in N, N and dimensionless)
-SE_COLUMNS = ("f11_se_N", "f22_se_N", "conicity_se")
+#: columns of the ``se`` array of :func:`ekf_run`:
+#: :data:`estimators.base.STANDARD_ERROR_FIELDS` (in N, N and dimensionless)
 
 #: [13/13] Padé coefficients of the exponential, b_0 … b_13 (Higham 2005, Table 2.3 of
 #: scipy's ``expm``)
@@ -226,15 +226,8 @@ def work() -> Work:
 @kernel
 def _matmul(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
     """out = a @ b (``out`` distinct from both)."""
-    n, m, p = a.shape[0], a.shape[1], b.shape[1]
-    for i in range(n):
-        for j in range(p):
-            out[i, j] = 0.0
-        for k in range(m):
-            aik = a[i, k]
-            if aik != 0.0:
-                for j in range(p):
-                    out[i, j] += aik * b[k, j]
+    out[:, :] = 0.0
+    _matmul_add(a, b, out)
 
 
 @kernel
@@ -901,7 +894,7 @@ def ekf_run(
     se: np.ndarray,
 ) -> None:
     """A block (n, N_INPUTS) of samples; estimates into ``out`` (n, 5), their standard errors
-    (:data:`SE_COLUMNS`) into ``se`` (n, 3). When
+    (:data:`estimators.base.STANDARD_ERROR_FIELDS`) into ``se`` (n, 3). When
     ``snapshot_every`` > 0, P_θθ after every sample whose 1-based index (counted from the
     first sample ever) is a multiple of it goes to ``snapshots[j]``, j = 0, 1, … in order."""
     j_snap = 0

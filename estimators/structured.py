@@ -89,9 +89,11 @@ from estimators.algorithms import (
     update_scaled,
 )
 from estimators.base import (
+    STANDARD_ERROR_FIELDS,
     BlockOutput,
     ContactEstimate,
     ContactEstimates,
+    KernelBackedState,
     WheelsetBlock,
     WheelsetSample,
 )
@@ -975,7 +977,7 @@ def identifiability_pair(
     )
 
 
-class StructuredEstimator:
+class StructuredEstimator(KernelBackedState):
     """Yaw and lateral equations of one wheelset (module notes) on Table 1 algorithms.
 
     Parameters
@@ -1007,30 +1009,14 @@ class StructuredEstimator:
             )
         self._settings = settings
         self._constants: K.Constants | None = None  # built at the first block
-        # the state in one form or both: the reference's StructuredState, the kernel's arrays
-        self._python: StructuredState | None = None
-        self._kernel: K.KernelState | None = None
         self.reset()
 
-    @property
-    def _state(self) -> StructuredState:
-        """The learned state as the reference keeps it (taken from the kernel's arrays after
-        a block)."""
-        if self._python is None:
-            self._python = structured_state_of(self._kernel, self._settings)
-        return self._python
+    # the state in one form or both (KernelBackedState): StructuredState, the kernel's arrays
+    def _to_python(self, kernel: K.KernelState) -> StructuredState:
+        return structured_state_of(kernel, self._settings)
 
-    @_state.setter
-    def _state(self, state: StructuredState) -> None:
-        self._python, self._kernel = state, None
-
-    def _kernel_state(self) -> K.KernelState:
-        """The learned state as the kernel's arrays, which the next kernel call changes in
-        place (so the reference's form is dropped)."""
-        if self._kernel is None:
-            self._kernel = kernel_state_of(self._python)
-        self._python = None
-        return self._kernel
+    def _to_kernel(self, python: StructuredState) -> K.KernelState:
+        return kernel_state_of(python)
 
     @property
     def settings(self) -> StructuredEstimatorSettings:
@@ -1069,7 +1055,7 @@ class StructuredEstimator:
         snaps_yaw = np.empty((m, *state.P_yaw.shape))
         snaps_lat = np.empty((m, *state.P_lateral.shape))
         out = np.empty((n, 5))
-        se = np.empty((n, len(K.SE_COLUMNS)))
+        se = np.empty((n, len(STANDARD_ERROR_FIELDS)))
         K.structured_run(
             self._constants, state, self._work, x, out, every, snaps_yaw, snaps_lat, se
         )

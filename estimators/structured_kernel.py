@@ -109,8 +109,8 @@ N_COUNTS = 2
 
 #: columns of the ``out`` array of :func:`structured_run`
 OUT_COLUMNS = ("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat", "valid")
-#: columns of the ``se`` array of :func:`structured_run` (in N, N and dimensionless)
-SE_COLUMNS = ("f11_se_N", "f22_se_N", "conicity_se")
+#: columns of the ``se`` array of :func:`structured_run`:
+#: :data:`estimators.base.STANDARD_ERROR_FIELDS` (in N, N and dimensionless)
 
 
 class Constants(NamedTuple):
@@ -422,7 +422,7 @@ def structured_run(
     se: np.ndarray,
 ) -> None:
     """A block (N, N_INPUTS) of samples; estimates into ``out`` (N, 5), their standard errors
-    (:data:`SE_COLUMNS`) into ``se`` (N, 3). When
+    (:data:`estimators.base.STANDARD_ERROR_FIELDS`) into ``se`` (N, 3). When
     ``snapshot_every`` > 0, both P after every sample whose 1-based index (counted from the
     first sample ever) is a multiple of it go to ``snapshots_*[j]``, j = 0, 1, … in order."""
     j_snap = 0

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from estimators.base import ChannelCheckedEstimator, WheelsetBlock
+from estimators.base import STANDARD_ERROR_FIELDS, ChannelCheckedEstimator, WheelsetBlock
 from estimators.lanes import (
     DEFAULT_REDESIGN_HZ,
     DEFAULT_STUCK_AFTER,
@@ -330,9 +330,7 @@ class Replayer:
                 "f_wheel_hat_N": est[i, :, 2],
                 "conicity_hat": est[i, :, 3],
                 "valid": est[i, :, 4].astype(bool),
-                "f11_se_N": est[i, :, 5],
-                "f22_se_N": est[i, :, 6],
-                "conicity_se": est[i, :, 7],
+                **{name: est[i, :, 5 + j] for j, name in enumerate(STANDARD_ERROR_FIELDS)},
             }
             if streams.has_truth:
                 cols["f11_N"] = streams.signals[f"{ws}.f11"]
