@@ -106,6 +106,8 @@ STRUCTURED_ESTIMATORS: tuple[str, ...] = (
     "structured-vff",
     "structured-vff-fast",
     "structured-vff-adaptive",
+    "structured-vff-noise",
+    "structured-vff-bc",
 )
 #: registry names accepted by default (a user's file may pass the registry's names).
 KNOWN_ESTIMATORS: tuple[str, ...] = (*PAPER_ESTIMATORS, *STRUCTURED_ESTIMATORS, "ekf")

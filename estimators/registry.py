@@ -471,6 +471,8 @@ register("structured-lae", "estimators.structured:structured_lae")
 register("structured-vff", "estimators.structured:structured_vff")
 register("structured-vff-fast", "estimators.structured:structured_vff_fast")
 register("structured-vff-adaptive", "estimators.structured:structured_vff_adaptive")
+register("structured-vff-noise", "estimators.structured:structured_vff_noise")
+register("structured-vff-bc", "estimators.structured:structured_vff_bc")
 register("ekf", "estimators.ekf:ekf")
 #: The estimators of this module, trusted (neither wrapped nor checked).
 _BUILTIN: dict[str, Factory | str] = dict(_registry)

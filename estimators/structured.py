@@ -79,9 +79,11 @@ import numpy as np
 from estimators import structured_kernel as K
 from estimators.algorithms import (
     AlgorithmState,
+    Event,
     LaeSettings,
     LaeVffSettings,
     LseSettings,
+    StepOutput,
     _args,
     _pack,
     _unpack,
@@ -99,7 +101,7 @@ from estimators.base import (
 )
 from estimators.lif import LifBank, lif_taps, lif_taps_zoh
 from estimators.paper_lif import information_diagnostics, information_diagnostics_many
-from railsim.params import NOMINAL_CONTACT, ContactParams, VehicleParams
+from railsim.params import NOMINAL_CONTACT, ContactParams, SensorNoise, VehicleParams
 from railsim.validate import require_positive
 
 AlgorithmSettings = LseSettings | LaeSettings | LaeVffSettings
@@ -368,6 +370,133 @@ def regressions_from_lif(
     return y_yaw, phi_yaw, y_lat, phi_lat
 
 
+class RegressorNoise(NamedTuple):
+    """Second moments of the sensor noise in the scaled regressions of one sample.
+
+    With white sensor noise ``n`` (standard deviations of a
+    :class:`~railsim.params.SensorNoise`) each LIF output is ``J[x + n] = J[x] + Σ_i h_i n_(k−i)``
+    with the taps ``h`` of its row, so the noise parts of the regressor φ̃ and of the dependent
+    ỹ of one sample have the covariance ``Σ`` (``phi``), the cross-covariance ``s``
+    (``cross``) and the variance ``y`` from dot products of taps: ``σ² h_a · h_b`` for two
+    terms reading one sensor. The torque is the controller's own command and carries no
+    sensor noise; what the feedback of noisy states puts into it is left out (measured in
+    ``docs/structured.md``, "Noise bias").
+
+    Attributes
+    ----------
+    yaw_phi, yaw_cross, yaw_y : (n_yaw, n_yaw), (n_yaw,), scalar: the yaw regression.
+    lateral_phi, lateral_cross, lateral_y : the lateral regression (zeros when it is not used).
+    """
+
+    yaw_phi: np.ndarray
+    yaw_cross: np.ndarray
+    yaw_y: float
+    lateral_phi: np.ndarray
+    lateral_cross: np.ndarray
+    lateral_y: float
+
+
+@functools.lru_cache(maxsize=32)
+def regressor_noise(
+    settings: StructuredRegressionSettings, noise: SensorNoise, body: bool = False
+) -> RegressorNoise:
+    """The :class:`RegressorNoise` of ``settings`` for the sensor noise ``noise``.
+
+    ``body``: a Model 2 wheelset, whose lateral equation also reads the body's lateral
+    velocity and yaw rate (at the axle position of ``settings.vehicle``'s front wheelset:
+    ``+l_B``; the rear's ``−l_B`` gives the same variance), assumed measured with the
+    wheelset's noise levels.
+    """
+    ops = operators(settings)
+    veh = settings.vehicle
+    ws, v = veh.wheelset, veh.speed_m_s
+    l, r0 = ws.half_gauge_m, ws.rolling_radius_m
+    m, inertia = ws.mass_kg, ws.yaw_inertia_kg_m2
+    k_l, c_l = veh.suspension.lateral_stiffness_N_m, veh.suspension.lateral_damping_N_s_m
+    length = max(b.length for b in ops.banks)
+
+    def taps(line: str, row: str) -> np.ndarray:
+        i = LINES.index(line)
+        h = ops.banks[i].taps[ops.rows[i].index(row)]
+        return np.concatenate((h, np.zeros(length - h.size)))
+
+    # yaw: φ̃ = [(−2l²/v) J[ψ], (−2l/r0) J[y − y_t], 1] · columns / s_yaw,
+    # ỹ = (I J[ψ̇ or ψ] − J[u]) / s_yaw
+    wy = ops.yaw_columns / ops.yaw_scale
+    h_psi = -(2.0 * l**2 / v) * taps("yaw_angle", "J1y") * wy[0]
+    h_y = -(2.0 * l / r0) * taps("lateral_displacement", "J0y") * wy[1]
+    yaw_phi = np.zeros((settings.n_yaw, settings.n_yaw))
+    yaw_phi[0, 0] = noise.yaw_angle_rad**2 * (h_psi @ h_psi)
+    yaw_phi[1, 1] = noise.lateral_displacement_m**2 * (h_y @ h_y)
+    yaw_cross = np.zeros(settings.n_yaw)
+    if settings.yaw_order == 1:
+        g_rate = inertia * taps("yaw_rate", "J1y") / ops.yaw_scale
+        yaw_y = noise.yaw_rate_rad_s**2 * (g_rate @ g_rate)
+    else:  # I J_2[ψ] reads the yaw angle, as the f11 column does
+        g_psi = inertia * taps("yaw_angle", "J2y") / ops.yaw_scale
+        yaw_y = noise.yaw_angle_rad**2 * (g_psi @ g_psi)
+        yaw_cross[0] = noise.yaw_angle_rad**2 * (h_psi @ g_psi)
+    lateral_phi = np.zeros((settings.n_lateral, settings.n_lateral))
+    lateral_cross = np.zeros(settings.n_lateral)
+    lateral_y = 0.0
+    if settings.uses_lateral:
+        # φ̃_0 = (2 J[ψ] − (2/v) J_1[ẏ]) · c/s_lat; ỹ = (m J_2 + C_l J_1 + K_l J_0)[ẏ − w_B]/s_lat
+        w0 = ops.lateral_columns[0] / ops.lateral_scale
+        b_psi = 2.0 * taps("yaw_angle", "J1l") * w0
+        b_v = -(2.0 / v) * taps("lateral_velocity", "J1l") * w0
+        lat = (
+            m * taps("lateral_velocity", "J2l")
+            + c_l * taps("lateral_velocity", "J1l")
+            + k_l * taps("lateral_velocity", "J0l")
+        ) / ops.lateral_scale
+        lateral_phi[0, 0] = noise.yaw_angle_rad**2 * (b_psi @ b_psi)
+        lateral_phi[0, 0] += noise.lateral_velocity_m_s**2 * (b_v @ b_v)
+        lateral_cross[0] = noise.lateral_velocity_m_s**2 * (b_v @ lat)
+        lateral_y = noise.lateral_velocity_m_s**2 * (lat @ lat)
+        if body:
+            g_body = (c_l * taps("body", "J1l") + k_l * taps("body", "J0l")) / ops.lateral_scale
+            x_a = veh.body.semi_wheelbase_m
+            body_var = noise.lateral_velocity_m_s**2 + (x_a * noise.yaw_rate_rad_s) ** 2
+            lateral_y += body_var * (g_body @ g_body)
+    return RegressorNoise(
+        yaw_phi, yaw_cross, float(yaw_y), lateral_phi, lateral_cross, float(lateral_y)
+    )
+
+
+def noise_error(settings: StructuredRegressionSettings, noise: SensorNoise) -> np.ndarray:
+    """(yaw, lateral) mean |ε| that the sensor noise alone gives each regression at the
+    reference contact on straight track: ``√(2/π) σ_ε`` of a Gaussian ε with
+    ``σ_ε² = σ_y² − 2 θ̃ᵀ s + θ̃ᵀ Σ_φ θ̃`` (:func:`regressor_noise`, Model 1).
+
+    For the default sensor noise this is 0.0264 kN m and 0.0246 kN, against the ε̄ of
+    0.027 and 0.024 calibrated on simulations (:data:`DEFAULT_EPS_MIN_YAW`,
+    :data:`DEFAULT_EPS_MIN_LATERAL`): the calibrated thresholds are the sensor noise's.
+    """
+    n = regressor_noise(settings, noise)
+    yaw, lateral = theta_from_contact(settings.reference_contact, settings)
+    var_yaw = n.yaw_y - 2.0 * yaw @ n.yaw_cross + yaw @ n.yaw_phi @ yaw
+    var_lat = n.lateral_y - 2.0 * lateral @ n.lateral_cross + lateral @ n.lateral_phi @ lateral
+    return np.sqrt(2.0 / math.pi * np.array([var_yaw, var_lat]))
+
+
+def noise_error_scale(
+    settings: StructuredRegressionSettings, noise: SensorNoise
+) -> tuple[float, float]:
+    """(yaw, lateral) :func:`noise_error` of ``noise`` over that of the default sensor noise:
+    the factor by which thresholds calibrated for the default noise carry over to ``noise``,
+    at least :data:`MIN_THRESHOLD_SCALE` (1 for the lateral regression when it is not used)."""
+    told, default = noise_error(settings, noise), noise_error(settings, SensorNoise())
+    ratio = np.maximum(told / default, MIN_THRESHOLD_SCALE)
+    return (float(ratio[0]), float(ratio[1]) if settings.uses_lateral else 1.0)
+
+
+#: :func:`noise_error_scale` never scales the thresholds below this: noise-free data still
+#: have the equation error of the discretisation, measured on the oracle loop (Model 1,
+#: Variation A, seed 0, first segment) at a mean |ε| of 3.5e−5 kN m and 1.4e−4 kN, 0.13 %
+#: and 0.6 % of the calibrated ε̄ (``docs/structured.md``, "Noise bias").
+MIN_THRESHOLD_SCALE = 0.01
+
+
 def line_inputs(sample: WheelsetSample) -> tuple[float, ...]:
     """The value each LIF line takes from one sample (:data:`LINES` order).
 
@@ -524,6 +653,17 @@ class StructuredEstimatorSettings:
         ``min(|ε|, change_reset_factor · ε̂)`` with this time constant (the clip keeps a step
         in the parameters from raising it), starting at the calibrated mean |ε|, and every
         threshold is scaled by ε̂ / (calibrated mean |ε|). ``structured-vff-adaptive`` uses 5 s.
+    sensor_noise : the noise of the sensors (default the simulator's), for
+        ``bias_compensation``.
+    bias_compensation : False (default): the estimate is θ of the recursion. True: θ
+        corrected for the errors-in-variables bias of the noisy regressors (bias-compensated
+        least squares, :func:`compensated_theta`): the recursion's weighted normal equations
+        ``P⁻¹ θ = Σ w φ y`` hold ``W Σ_φ`` of noise in ``P⁻¹`` and ``W s`` in the right-hand
+        side (``W = Σ w``, the weights of the recursion, ``bias_weight`` of the state; Σ_φ,
+        s of :func:`regressor_noise` for ``sensor_noise``), which are taken out.
+    threshold_scale : (yaw, lateral) factors of the fixed thresholds (ε_min, κ and the
+        reset threshold) of each regression; (1, 1) by default. ``structured-vff-bc`` sets
+        them to :func:`noise_error_scale` of ``sensor_noise``.
     """
 
     regression: StructuredRegressionSettings = field(default_factory=StructuredRegressionSettings)
@@ -538,9 +678,29 @@ class StructuredEstimatorSettings:
     change_reset_samples: int = 0
     change_reset_factor: float = 6.0
     noise_floor_time_s: float = 0.0
+    sensor_noise: SensorNoise = field(default_factory=SensorNoise)
+    bias_compensation: bool = False
+    threshold_scale: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         name = type(self).__name__
+        if not isinstance(self.sensor_noise, SensorNoise):
+            raise ValueError(f"{name}.sensor_noise must be SensorNoise, got {self.sensor_noise!r}")
+        scales = self.threshold_scale
+        if not (
+            isinstance(scales, tuple)
+            and len(scales) == 2
+            and all(isinstance(x, int | float) and math.isfinite(x) and x > 0 for x in scales)
+        ):
+            raise ValueError(f"{name}.threshold_scale must be two positive numbers, got {scales!r}")
+        if self.noise_floor_time_s > 0 and scales != (1.0, 1.0):
+            raise ValueError(
+                f"{name}.threshold_scale needs fixed thresholds (noise_floor_time_s = 0)"
+            )
+        if not isinstance(self.bias_compensation, bool):
+            raise ValueError(
+                f"{name}.bias_compensation must be True or False, got {self.bias_compensation!r}"
+            )
         for attr in ("plausible_f_N", "plausible_conicity"):
             lo, hi = getattr(self, attr)
             if not (0 <= lo < hi):
@@ -599,6 +759,8 @@ class StructuredState(NamedTuple):
     error_variance : (2,) σ̂², the running mean of the squared a-priori error ε² of the yaw
         and lateral regression in their scaling (:func:`error_variance_step`), NaN before the
         first finite ε.
+    bias_weight : (2,) W of the yaw and lateral regression, the forgetting-weighted sum of the
+        recursion's sample weights (:func:`bias_weight_step`; 0 after a reset of P).
     """
 
     lines: tuple[np.ndarray, ...]
@@ -611,6 +773,7 @@ class StructuredState(NamedTuple):
     change_runs: np.ndarray
     noise_floor: np.ndarray
     error_variance: np.ndarray
+    bias_weight: np.ndarray
 
 
 def initial_structured_state(settings: StructuredEstimatorSettings) -> StructuredState:
@@ -629,7 +792,67 @@ def initial_structured_state(settings: StructuredEstimatorSettings) -> Structure
         change_runs=np.zeros(2, dtype=np.int64),
         noise_floor=np.array([DEFAULT_EPS_MIN_YAW, DEFAULT_EPS_MIN_LATERAL]),
         error_variance=np.full(2, np.nan),
+        bias_weight=np.zeros(2),
     )
+
+
+def bias_weight_step(
+    weight: float,
+    P_before: np.ndarray,
+    phi: np.ndarray,
+    step: StepOutput,
+    settings: AlgorithmSettings,
+) -> float:
+    """W after one Table 1 update of a regression whose P was ``P_before``.
+
+    Every algorithm of Table 1 is a recursive *weighted* least squares:
+    ``P_k⁻¹ = γ_k P_(k−1)⁻¹ + w_k φ_k φ_kᵀ`` with ``w_k = 1`` (LSE) or ``1/|ε̃_k|`` (LAE,
+    LAE+VFF; ``den = γ|ε̃| + φᵀPφ`` in :mod:`estimators.algorithms`). W follows the same
+    weights, ``W_k = γ_k W_(k−1) + w_k``, so that ``W Σ_φ`` is the noise the data put into
+    ``P⁻¹``. A skipped or held sample leaves it; a reset of P (to ``p0 I``: no data) sets it
+    to 0; a clamp of trace(P) to ``t_max`` multiplies ``P⁻¹``, and W with it, by
+    ``trace(P_unclamped) / t_max``.
+    """
+    event = step.event
+    if event in (Event.SKIPPED, Event.HELD):
+        return weight
+    if event == Event.RESET:
+        return 0.0
+    gamma, eps = step.gamma, step.error
+    g = P_before @ phi
+    s = float(phi @ g)
+    if isinstance(settings, LseSettings):
+        w, den = 1.0, gamma + s
+    else:
+        sgn = 1.0 if eps > 0 else (-1.0 if eps < 0 else 0.0)
+        post = abs(eps - s / gamma * sgn)  # > 0: a smaller |ε̃| is held
+        w, den = 1.0 / post, gamma * post + s
+    weight = gamma * weight + w
+    if event == Event.CLAMPED:
+        unclamped = (float(np.trace(P_before)) - float(g @ g) / den) / gamma
+        weight *= unclamped / settings.covariance_trace_max
+    return weight
+
+
+#: :func:`compensated_theta`: the largest share of the information the noise may hold.
+MAX_NOISE_SHARE = 0.5
+
+
+def compensated_theta(
+    theta: np.ndarray, P: np.ndarray, weight: float, noise_phi: np.ndarray, cross: np.ndarray
+) -> np.ndarray:
+    """θ of the bias-compensated normal equations ``(P⁻¹ − W Σ_φ) θ = P⁻¹ θ̂ − W s``:
+    ``θ = (I − W P Σ_φ)⁻¹ (θ̂ − W P s)``.
+
+    When the noise is more than :data:`MAX_NOISE_SHARE` of the information in some
+    direction (``trace(W P Σ_φ)`` bounds the eigenvalues of the product of the two positive
+    semi-definite matrices), the correction would amplify the noise more than it removes
+    bias, and ``theta`` is returned unchanged.
+    """
+    A = weight * (P @ noise_phi)
+    if not (np.trace(A) <= MAX_NOISE_SHARE):
+        return theta
+    return np.linalg.solve(np.eye(theta.size) - A, theta - weight * (P @ cross))
 
 
 def error_variance_step(variance: float, error: float, n: int, gamma: float) -> float:
@@ -684,21 +907,25 @@ def structured_step(
     samples = state.samples + 1
     yaw, lateral = state.yaw, state.lateral
     runs, floor = state.change_runs, state.noise_floor
-    variance = state.error_variance
+    variance, weight = state.error_variance, state.bias_weight
     if samples > ops.warmup:
         n_reg = samples - ops.warmup
-        variance = variance.copy()
+        variance, weight = variance.copy(), weight.copy()
         y_yaw, phi_yaw, y_lat, phi_lat = regressions_from_lif(outputs, reg)
         factor = settings.change_reset_factor
         adaptive = settings.noise_floor_time_s > 0
         alpha = reg.sample_period_s / settings.noise_floor_time_s if adaptive else 0.0
         calibrated = (DEFAULT_EPS_MIN_YAW, DEFAULT_EPS_MIN_LATERAL)
-        scale = floor / np.array(calibrated) if adaptive else np.ones(2)
+        scale = floor / np.array(calibrated) if adaptive else np.array(settings.threshold_scale)
         new_floor = floor.copy()
+        before = yaw
         yaw, out = update_scaled(yaw, phi_yaw, float(y_yaw), settings.yaw_algorithm, scale[0])
+        weight[0] = bias_weight_step(weight[0], before.P, phi_yaw, out, settings.yaw_algorithm)
         yaw, run_yaw = _reset_on_change(
             yaw, out.error, int(runs[0]), factor * calibrated[0] * scale[0], settings
         )
+        if yaw.covariance_resets != before.covariance_resets:
+            weight[0] = 0.0
         if adaptive and math.isfinite(out.error):
             new_floor[0] += alpha * (min(abs(out.error), factor * floor[0]) - floor[0])
         variance[0] = error_variance_step(
@@ -706,12 +933,18 @@ def structured_step(
         )
         run_lat = int(runs[1])
         if reg.uses_lateral:
+            before = lateral
             lateral, out = update_scaled(
                 lateral, phi_lat, float(y_lat), settings.lateral_algorithm, scale[1]
+            )
+            weight[1] = bias_weight_step(
+                weight[1], before.P, phi_lat, out, settings.lateral_algorithm
             )
             lateral, run_lat = _reset_on_change(
                 lateral, out.error, run_lat, factor * calibrated[1] * scale[1], settings
             )
+            if lateral.covariance_resets != before.covariance_resets:
+                weight[1] = 0.0
             if adaptive and math.isfinite(out.error):
                 new_floor[1] += alpha * (min(abs(out.error), factor * floor[1]) - floor[1])
             variance[1] = error_variance_step(
@@ -730,6 +963,7 @@ def structured_step(
         change_runs=runs,
         noise_floor=floor,
         error_variance=variance,
+        bias_weight=weight,
     )
     estimate = estimate_of(new, settings)
     if estimate.valid:
@@ -791,6 +1025,24 @@ def _plausible(estimate: ContactEstimate, settings: StructuredEstimatorSettings)
     return f_ok and c_lo <= estimate.conicity_hat <= c_hi
 
 
+def estimated_theta(
+    state: StructuredState, settings: StructuredEstimatorSettings
+) -> tuple[np.ndarray, np.ndarray]:
+    """(θ̃_yaw, θ̃_lat) the estimate is made of: the recursion's, or with
+    ``bias_compensation`` their :func:`compensated_theta`."""
+    yaw, lateral = state.yaw.theta, state.lateral.theta
+    if not settings.bias_compensation:
+        return yaw, lateral
+    noise = regressor_noise(settings.regression, settings.sensor_noise, bool(state.body))
+    W = state.bias_weight
+    yaw = compensated_theta(yaw, state.yaw.P, float(W[0]), noise.yaw_phi, noise.yaw_cross)
+    if settings.regression.uses_lateral:
+        lateral = compensated_theta(
+            lateral, state.lateral.P, float(W[1]), noise.lateral_phi, noise.lateral_cross
+        )
+    return yaw, lateral
+
+
 def estimate_of(state: StructuredState, settings: StructuredEstimatorSettings) -> ContactEstimate:
     """The contact estimate a state implies.
 
@@ -799,7 +1051,7 @@ def estimate_of(state: StructuredState, settings: StructuredEstimatorSettings) -
     last valid numbers when ``hold_implausible`` (see :class:`StructuredEstimatorSettings`).
     """
     reg = settings.regression
-    estimate = contact_from_theta(state.yaw.theta, state.lateral.theta, reg)
+    estimate = contact_from_theta(*estimated_theta(state, settings), reg)
     ready = state.samples > operators(reg).warmup and state.yaw.updates >= settings.min_updates
     if reg.uses_lateral:
         ready = ready and state.lateral.updates >= settings.min_updates
@@ -892,6 +1144,24 @@ def _kernel_constants(settings: StructuredEstimatorSettings) -> K.Constants:
     flags[K.FLAG_N_LATERAL] = n_lat
     flags[K.FLAG_CHANGE_RESET_SAMPLES] = settings.change_reset_samples
     flags[K.FLAG_HOLD_IMPLAUSIBLE] = int(settings.hold_implausible)
+    flags[K.FLAG_BIAS_COMPENSATION] = int(settings.bias_compensation)
+    coef[K.COEF_THRESHOLD_SCALE_YAW], coef[K.COEF_THRESHOLD_SCALE_LATERAL] = (
+        settings.threshold_scale
+    )
+    coef[K.COEF_MAX_NOISE_SHARE] = MAX_NOISE_SHARE
+    for body in (False, True):  # the kernel reads the structure Σ_φ and s have
+        noise = regressor_noise(reg, settings.sensor_noise, body)
+        yaw_phi, yaw_cross = noise.yaw_phi, noise.yaw_cross
+        assert np.count_nonzero(yaw_phi - np.diag(np.diag(yaw_phi))) == 0
+        assert np.count_nonzero(yaw_phi[2:, 2:]) == 0 and np.count_nonzero(yaw_cross[1:]) == 0
+        assert np.count_nonzero(noise.lateral_phi[1:, :]) == 0
+        assert np.count_nonzero(noise.lateral_phi[:, 1:]) == 0
+        assert np.count_nonzero(noise.lateral_cross[1:]) == 0
+    coef[K.COEF_NOISE_YAW_0] = yaw_phi[0, 0]
+    coef[K.COEF_NOISE_YAW_1] = yaw_phi[1, 1]
+    coef[K.COEF_CROSS_YAW] = yaw_cross[0]
+    coef[K.COEF_NOISE_LATERAL] = noise.lateral_phi[0, 0]
+    coef[K.COEF_CROSS_LATERAL] = noise.lateral_cross[0]
     constants = K.Constants(
         taps=np.array(taps),
         row_line=np.array(row_line, dtype=np.int64),
@@ -922,6 +1192,7 @@ def kernel_state_of(state: StructuredState) -> K.KernelState:
         np.array(state.change_runs, dtype=np.int64),
         np.array(state.noise_floor, dtype=float),
         np.array(state.error_variance, dtype=float),
+        np.array(state.bias_weight, dtype=float),
     )  # fmt: skip
 
 
@@ -939,6 +1210,7 @@ def structured_state_of(k: K.KernelState, settings: StructuredEstimatorSettings)
         change_runs=k.change_runs.copy(),
         noise_floor=k.noise_floor.copy(),
         error_variance=k.error_variance.copy(),
+        bias_weight=k.bias_weight.copy(),
     )
 
 
@@ -1179,13 +1451,14 @@ class StructuredEstimator(KernelBackedState):
             "change_runs": s.change_runs.copy(),
             "noise_floor": s.noise_floor.copy(),
             "error_variance": s.error_variance.copy(),
+            "bias_weight": s.bias_weight.copy(),
         }
         return out
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`get_state` result (keys and shapes are checked; a state saved
-        without ``error_variance`` restarts it, NaN)."""
-        state = {"error_variance": np.full(2, np.nan)} | dict(state)
+        without ``error_variance`` restarts it, NaN, and without ``bias_weight`` too, 0)."""
+        state = {"error_variance": np.full(2, np.nan), "bias_weight": np.zeros(2)} | dict(state)
         current = self.get_state()
         missing = sorted(set(current) - set(state))
         if missing:
@@ -1221,6 +1494,7 @@ class StructuredEstimator(KernelBackedState):
             change_runs=arrays["change_runs"],
             noise_floor=arrays["noise_floor"],
             error_variance=arrays["error_variance"],
+            bias_weight=arrays["bias_weight"],
         )
         self._estimate = estimate_of(self._state, self._settings)
 
@@ -1242,6 +1516,9 @@ _ESTIMATOR_FIELDS = {
     "change_reset_samples",
     "change_reset_factor",
     "noise_floor_time_s",
+    "sensor_noise",
+    "bias_compensation",
+    "threshold_scale",
 }
 _THRESHOLDS = ("eps_min_yaw", "kappa_yaw", "eps_min_lateral", "kappa_lateral")
 #: trace(P) bound of the registry's settings: ten times trace(P0), as for the LIF estimators.
@@ -1368,5 +1645,42 @@ def structured_vff_adaptive(*, vehicle: VehicleParams, sample_rate_hz: float, **
     (``noise_floor_time_s`` = :data:`ADAPTIVE_NOISE_FLOOR_S`) instead of the fixed calibration
     for the default sensor noise."""
     settings = {"noise_floor_time_s": ADAPTIVE_NOISE_FLOOR_S}
+    settings.update(overrides)
+    return structured_vff_fast(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **settings)
+
+
+def structured_vff_bc(
+    *,
+    vehicle: VehicleParams,
+    sample_rate_hz: float,
+    sensor_noise: SensorNoise | None = None,
+    **overrides: Any,
+):
+    """``structured-vff-noise`` with its estimates corrected for the errors-in-variables bias
+    of the noisy regressors (``bias_compensation``) for the same told noise."""
+    settings: dict[str, Any] = {"bias_compensation": True}
+    settings.update(overrides)
+    return structured_vff_noise(
+        vehicle=vehicle, sample_rate_hz=sample_rate_hz, sensor_noise=sensor_noise, **settings
+    )
+
+
+def structured_vff_noise(
+    *,
+    vehicle: VehicleParams,
+    sample_rate_hz: float,
+    sensor_noise: SensorNoise | None = None,
+    **overrides: Any,
+):
+    """``structured-vff-fast`` whose thresholds are scaled from the default sensor noise to
+    the noise the run or the log states (``sensor_noise``, default the simulator's):
+    ``threshold_scale`` = :func:`noise_error_scale`."""
+    noise = SensorNoise() if sensor_noise is None else sensor_noise
+    reg_kw = {k: v for k, v in overrides.items() if k in _REGRESSION_FIELDS}
+    reg = StructuredRegressionSettings(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **reg_kw)
+    settings: dict[str, Any] = {
+        "sensor_noise": noise,
+        "threshold_scale": noise_error_scale(reg, noise),
+    }
     settings.update(overrides)
     return structured_vff_fast(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **settings)

@@ -29,6 +29,10 @@ from typing import NamedTuple
 import numpy as np
 
 from estimators.algorithms import (
+    _CLAMPED,
+    _HELD,
+    _RESET,
+    _SKIPPED,
     COUNT_RESETS,
     COUNT_UPDATES,
     KIND_LSE,
@@ -85,7 +89,14 @@ COEF_FLOOR_ALPHA = 23  # T / noise_floor_time_s (0: fixed thresholds)
 COEF_CALIBRATED_YAW = 24  # calibrated mean |ε| of the yaw regression
 COEF_CALIBRATED_LATERAL = 25
 COEF_F_LOW, COEF_F_HIGH, COEF_CONICITY_LOW, COEF_CONICITY_HIGH = 26, 27, 28, 29
-N_COEF = 30
+# the noise moments of the bias compensation (estimators.structured.regressor_noise): Σ_φ is
+# diagonal in the yaw regression (ψ and y − y_t are different sensors; the intercept has no
+# noise) and has only its f22 entry in the lateral one; s has only its first entry
+COEF_NOISE_YAW_0, COEF_NOISE_YAW_1, COEF_CROSS_YAW = 30, 31, 32
+COEF_NOISE_LATERAL, COEF_CROSS_LATERAL = 33, 34
+COEF_MAX_NOISE_SHARE = 35  # estimators.structured.MAX_NOISE_SHARE
+COEF_THRESHOLD_SCALE_YAW, COEF_THRESHOLD_SCALE_LATERAL = 36, 37  # fixed threshold factors
+N_COEF = 38
 
 # --- Table 1 settings of one regression (Constants.yaw_algorithm / lateral_algorithm)
 ALG_KIND, ALG_MU_SLOW, ALG_MU_FAST, ALG_KAPPA, ALG_EPS_MIN = 0, 1, 2, 3, 4
@@ -100,7 +111,8 @@ FLAG_N_YAW = 3
 FLAG_N_LATERAL = 4
 FLAG_CHANGE_RESET_SAMPLES = 5
 FLAG_HOLD_IMPLAUSIBLE = 6
-N_FLAGS = 7
+FLAG_BIAS_COMPENSATION = 7
+N_FLAGS = 8
 
 # --- KernelState.counts
 COUNT_SAMPLES_TAKEN = 0  # samples through the delay lines
@@ -152,6 +164,7 @@ class KernelState(NamedTuple):
     change_runs : (2,) consecutive large a-priori errors of each regression.
     noise_floor : (2,) ε̂ of each regression.
     error_variance : (2,) σ̂² of each regression (running mean of ε²).
+    bias_weight : (2,) W of each regression (the bias compensation's weight sum).
     """
 
     lines: np.ndarray
@@ -167,6 +180,7 @@ class KernelState(NamedTuple):
     change_runs: np.ndarray
     noise_floor: np.ndarray
     error_variance: np.ndarray
+    bias_weight: np.ndarray
 
 
 class Work(NamedTuple):
@@ -179,13 +193,15 @@ class Work(NamedTuple):
     new_theta: np.ndarray  # (3,)
     new_P: np.ndarray  # (3, 3)
     chol: np.ndarray  # (3, 3)
+    theta_yaw: np.ndarray  # (3,) the θ̃ the estimate is made of
+    theta_lateral: np.ndarray  # (2,)
 
 
 def work(n_rows: int) -> Work:
     """Scratch arrays for ``n_rows`` LIF rows."""
     return Work(
         np.empty(n_rows), np.empty(N_LINES), np.empty(3), np.empty(3), np.empty(3),
-        np.empty((3, 3)), np.empty((3, 3)),
+        np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(2),
     )  # fmt: skip
 
 
@@ -215,8 +231,10 @@ def _update(
     threshold_scale: float,
     w: Work,
     n: int,
-) -> float:
-    """Table 1 update of one regression (``update_scaled``); returns the a-priori error."""
+    weight: float,
+) -> tuple[float, float]:
+    """Table 1 update of one regression (``update_scaled``); returns the a-priori error and
+    the bias compensation's W after it (``weight`` before)."""
     a = AlgorithmConstants(
         int(alg[ALG_KIND]),
         alg[ALG_MU_SLOW],
@@ -228,8 +246,52 @@ def _update(
         alg[ALG_P_RESET],
     )
     step = StepWork(w.g[:n], w.new_theta[:n], w.new_P[:n, :n], w.chol[:n, :n])
-    eps, _, _ = _step_work(theta, P, counters, w.phi[:n], y, a, step)
-    return eps
+    trace_before = 0.0
+    for i in range(n):
+        trace_before += P[i, i]
+    eps, gamma, event = _step_work(theta, P, counters, w.phi[:n], y, a, step)
+    weight = _bias_weight(alg, weight, event, eps, gamma, w, n, trace_before)
+    return eps, weight
+
+
+@kernel
+def _bias_weight(
+    alg: np.ndarray,
+    weight: float,
+    event: int,
+    eps: float,
+    gamma: float,
+    w: Work,
+    n: int,
+    trace_before: float,
+) -> float:
+    """W after one update (``estimators.structured.bias_weight_step``); ``w.g`` holds
+    ``P_before φ`` (the update computes it first and does not change it)."""
+    if event == _SKIPPED or event == _HELD:
+        return weight
+    if event == _RESET:
+        return 0.0
+    s = 0.0
+    gg = 0.0
+    for i in range(n):
+        s += w.phi[i] * w.g[i]
+        gg += w.g[i] * w.g[i]
+    if int(alg[ALG_KIND]) == KIND_LSE:
+        sample_weight = 1.0
+        den = gamma + s
+    else:
+        sgn = 0.0
+        if eps > 0.0:
+            sgn = 1.0
+        elif eps < 0.0:
+            sgn = -1.0
+        post = abs(eps - s / gamma * sgn)
+        sample_weight = 1.0 / post
+        den = gamma * post + s
+    weight = gamma * weight + sample_weight
+    if event == _CLAMPED:
+        weight *= (trace_before - gg / den) / gamma / alg[ALG_TRACE_MAX]
+    return weight
 
 
 @kernel
@@ -282,12 +344,18 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     alpha = k[COEF_FLOOR_ALPHA]
     adaptive = alpha > 0.0
     cal_yaw, cal_lat = k[COEF_CALIBRATED_YAW], k[COEF_CALIBRATED_LATERAL]
-    scale0 = floor0 / cal_yaw if adaptive else 1.0
-    scale1 = floor1 / cal_lat if adaptive else 1.0
-    err = _update(c.yaw_algorithm, s.theta_yaw, s.P_yaw, s.counters_yaw, y_yaw, scale0, w, n_yaw)
+    scale0 = floor0 / cal_yaw if adaptive else k[COEF_THRESHOLD_SCALE_YAW]
+    scale1 = floor1 / cal_lat if adaptive else k[COEF_THRESHOLD_SCALE_LATERAL]
+    err, s.bias_weight[0] = _update(
+        c.yaw_algorithm, s.theta_yaw, s.P_yaw, s.counters_yaw, y_yaw, scale0, w, n_yaw,
+        s.bias_weight[0],
+    )  # fmt: skip
+    resets = s.counters_yaw[COUNT_RESETS]
     s.change_runs[0] = _reset_on_change(
         c, s.P_yaw, s.counters_yaw, err, s.change_runs[0], factor * cal_yaw * scale0
     )
+    if s.counters_yaw[COUNT_RESETS] != resets:
+        s.bias_weight[0] = 0.0
     if adaptive and math.isfinite(err):
         s.noise_floor[0] += alpha * (min(abs(err), factor * floor0) - floor0)
     n_reg = s.counts[COUNT_SAMPLES_TAKEN] - c.flags[FLAG_WARMUP]
@@ -306,27 +374,106 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     )
     for i in range(n_lat):
         w.phi[i] = cols_lat[i] * k[COEF_LATERAL_WEIGHT + i]
-    err = _update(
+    err, s.bias_weight[1] = _update(
         c.lateral_algorithm, s.theta_lateral, s.P_lateral, s.counters_lateral, y_lat, scale1, w,
-        n_lat,
+        n_lat, s.bias_weight[1],
     )  # fmt: skip
+    resets = s.counters_lateral[COUNT_RESETS]
     s.change_runs[1] = _reset_on_change(
         c, s.P_lateral, s.counters_lateral, err, s.change_runs[1], factor * cal_lat * scale1
     )
+    if s.counters_lateral[COUNT_RESETS] != resets:
+        s.bias_weight[1] = 0.0
     if adaptive and math.isfinite(err):
         s.noise_floor[1] += alpha * (min(abs(err), factor * floor1) - floor1)
     s.error_variance[1] = _error_variance(c.lateral_algorithm, s.error_variance[1], err, n_reg)
 
 
 @kernel
-def _estimate(c: Constants, s: KernelState, out: np.ndarray) -> None:
+def _compensated(
+    theta: np.ndarray,
+    P: np.ndarray,
+    weight: float,
+    noise0: float,
+    noise1: float,
+    cross0: float,
+    max_share: float,
+    M: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """``estimators.structured.compensated_theta`` for Σ_φ = diag(noise0, noise1, 0, …) and
+    s = (cross0, 0, …), into ``out`` (n,); ``M`` (≥ n, ≥ n) is scratch. Gaussian
+    elimination with partial pivoting."""
+    n = theta.size
+    for i in range(n):
+        out[i] = theta[i]
+    trace = weight * (P[0, 0] * noise0 + (P[1, 1] * noise1 if n > 1 else 0.0))
+    if not (trace <= max_share):
+        return
+    for i in range(n):
+        for j in range(n):
+            sigma = noise0 if j == 0 else (noise1 if j == 1 else 0.0)
+            M[i, j] = (1.0 if i == j else 0.0) - weight * P[i, j] * sigma
+        out[i] = theta[i] - weight * P[i, 0] * cross0
+    for col in range(n):
+        pivot = col
+        for r in range(col + 1, n):
+            if abs(M[r, col]) > abs(M[pivot, col]):
+                pivot = r
+        if pivot != col:
+            for j in range(n):
+                M[col, j], M[pivot, j] = M[pivot, j], M[col, j]
+            out[col], out[pivot] = out[pivot], out[col]
+        for r in range(col + 1, n):
+            f = M[r, col] / M[col, col]
+            for j in range(col, n):
+                M[r, j] -= f * M[col, j]
+            out[r] -= f * out[col]
+    for i in range(n - 1, -1, -1):
+        acc = out[i]
+        for j in range(i + 1, n):
+            acc -= M[i, j] * out[j]
+        out[i] = acc / M[i, i]
+
+
+@kernel
+def _estimated_theta(c: Constants, s: KernelState, w: Work) -> None:
+    """θ̃ the estimate is made of into ``w.theta_yaw``, ``w.theta_lateral``
+    (``estimators.structured.estimated_theta``)."""
+    k = c.coef
+    n_yaw, n_lat = c.flags[FLAG_N_YAW], c.flags[FLAG_N_LATERAL]
+    if c.flags[FLAG_BIAS_COMPENSATION] == 0:
+        for i in range(n_yaw):
+            w.theta_yaw[i] = s.theta_yaw[i]
+        for i in range(n_lat):
+            w.theta_lateral[i] = s.theta_lateral[i]
+        return
+    share = k[COEF_MAX_NOISE_SHARE]
+    _compensated(
+        s.theta_yaw, s.P_yaw, s.bias_weight[0], k[COEF_NOISE_YAW_0], k[COEF_NOISE_YAW_1],
+        k[COEF_CROSS_YAW], share, w.new_P, w.theta_yaw,
+    )  # fmt: skip
+    if c.flags[FLAG_USES_LATERAL] == 0:
+        for i in range(n_lat):
+            w.theta_lateral[i] = s.theta_lateral[i]
+        return
+    _compensated(
+        s.theta_lateral, s.P_lateral, s.bias_weight[1], k[COEF_NOISE_LATERAL], 0.0,
+        k[COEF_CROSS_LATERAL], share, w.new_P, w.theta_lateral,
+    )  # fmt: skip
+
+
+@kernel
+def _estimate(c: Constants, s: KernelState, w: Work, out: np.ndarray) -> None:
     """The mapping θ̃ → (f11, f22, f_wheel, λ) and ``valid`` into ``out`` (:func:`estimate_of`);
     a valid estimate becomes ``last_valid``."""
     k = c.coef
-    f11 = s.theta_yaw[0] * k[COEF_YAW_COLUMN]
-    conicity = s.theta_yaw[1] * k[COEF_YAW_COLUMN + 1] / f11 if f11 != 0 else math.nan
+    _estimated_theta(c, s, w)
+    theta_yaw, theta_lateral = w.theta_yaw, w.theta_lateral
+    f11 = theta_yaw[0] * k[COEF_YAW_COLUMN]
+    conicity = theta_yaw[1] * k[COEF_YAW_COLUMN + 1] / f11 if f11 != 0 else math.nan
     uses_lateral = c.flags[FLAG_USES_LATERAL] != 0
-    f22 = s.theta_lateral[0] * k[COEF_LATERAL_COLUMN] if uses_lateral else f11
+    f22 = theta_lateral[0] * k[COEF_LATERAL_COLUMN] if uses_lateral else f11
     f_wheel = 0.5 * (f11 + f22)
     physical = True
     for x in (f11, f22, f_wheel, conicity):
@@ -406,7 +553,7 @@ def structured_sample(c: Constants, s: KernelState, w: Work, x: np.ndarray, out:
     if s.counts[COUNT_SAMPLES_TAKEN] > c.flags[FLAG_WARMUP]:
         _regressions(c, s, w)
     s.counts[COUNT_BODY] = 0 if body else 1
-    _estimate(c, s, out)
+    _estimate(c, s, w, out)
 
 
 @kernel

@@ -206,6 +206,8 @@ ALL_ESTIMATORS = (
     "structured-vff",
     "structured-vff-fast",
     "structured-vff-adaptive",
+    "structured-vff-noise",
+    "structured-vff-bc",
     "ekf",
 )
 

@@ -133,6 +133,7 @@ CLOSED_LOOP_FAULTS = (
         "structured-vff",
         "structured-vff-fast",
         "structured-vff-adaptive",
+        "structured-vff-bc",
         "ekf",
     ],
 )

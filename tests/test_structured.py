@@ -28,6 +28,8 @@ NAMES = (
     "structured-vff",
     "structured-vff-fast",
     "structured-vff-adaptive",
+    "structured-vff-noise",
+    "structured-vff-bc",
     "ekf",
 )
 

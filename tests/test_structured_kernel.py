@@ -26,6 +26,8 @@ NAMES = (
     "structured-vff",
     "structured-vff-fast",
     "structured-vff-adaptive",
+    "structured-vff-noise",
+    "structured-vff-bc",
 )
 #: the dropout: samples [start, stop) of these channels made NaN
 DROPOUT = (1500, 1560)
