@@ -52,6 +52,11 @@ SLICE_WALL_S = 0.1
 GRPC_FLUSH_TIMEOUT_S = 120.0
 
 ESTIMATE_COLUMNS = ("t_ns", "wheelset", "estimator", *ESTIMATE_FIELDS[:4], "gain_norm")
+#: The optional standard-error columns of the estimates (``estimators.base.STANDARD_ERROR_FIELDS``,
+#: which this module does not import): f̂11, f̂22 in N and λ̂.
+STANDARD_ERROR_COLUMNS = ("f11_se_N", "f22_se_N", "conicity_se")
+#: Half-width of the interval band in standard errors: 95 % for a Gaussian error.
+BAND_Z = 1.96
 TRUTH_COLUMNS = ("t_ns", "wheelset", *TRUTH_FIELDS)
 #: Sensor channel -> plot title.
 SENSOR_SIGNALS = {
@@ -84,24 +89,31 @@ PALETTE = (
 )
 TRUTH_WIDTH = 3.0
 LINE_WIDTH = 1.5
+BAND_WIDTH = 1.0
+#: Opacity of a band line: the estimator's colour, see-through, so the estimate stays on top.
+BAND_ALPHA = 110
 
 
 @dataclass(frozen=True)
 class Parameter:
-    """One estimated contact parameter: its entity name, columns and plot title."""
+    """One estimated contact parameter: its entity name, columns and plot title, and the
+    column of its standard error (``None``: it has none)."""
 
     key: str
     estimate: str
     truth: str
     title: str
+    se: str | None = None
 
 
 PARAMETERS = (
     Parameter("f_wheel", "f_wheel_hat_N", "f_wheel_N", "f_wheel [N]"),
-    Parameter("conicity", "conicity_hat", "conicity", "conicity λ [-]"),
-    Parameter("f11", "f11_hat_N", "f11_N", "f11 [N]"),
-    Parameter("f22", "f22_hat_N", "f22_N", "f22 [N]"),
+    Parameter("conicity", "conicity_hat", "conicity", "conicity λ [-]", STANDARD_ERROR_COLUMNS[2]),
+    Parameter("f11", "f11_hat_N", "f11_N", "f11 [N]", STANDARD_ERROR_COLUMNS[0]),
+    Parameter("f22", "f22_hat_N", "f22_N", "f22 [N]", STANDARD_ERROR_COLUMNS[1]),
 )
+#: The two band lines of a parameter with a standard error: (child entity, sign of z·se).
+BAND_SIDES = (("lower", -1.0), ("upper", 1.0))
 
 
 @dataclass(frozen=True)
@@ -114,8 +126,10 @@ class RerunSources:
     t0_ns : the log's first timestamp, int ns; ``sim_time = t_ns - t0_ns``.
     estimates : tidy table, one row per (t_ns, wheelset, estimator): ``t_ns`` (int64 ns),
         ``wheelset``, ``estimator`` (str), ``f11_hat_N``, ``f22_hat_N``, ``f_wheel_hat_N`` (N),
-        ``conicity_hat`` (-), ``gain_norm`` (-); optional ``implied_torque_N_m`` (N m) and
-        ``valid`` (bool: the estimator vouches for the estimate; an invalid one is not drawn).
+        ``conicity_hat`` (-), ``gain_norm`` (-); optional ``implied_torque_N_m`` (N m),
+        ``valid`` (bool: the estimator vouches for the estimate; an invalid one is not drawn)
+        and the standard errors ``f11_se_N``, ``f22_se_N`` (N), ``conicity_se`` (-), drawn as
+        the 95 % band ``estimate ± 1.96 se`` (NaN: no band point).
     truth : ``t_ns``, ``wheelset``, ``f11_N``, ``f22_N``, ``conicity``, optional ``f_wheel_N``;
         ``None`` for a field log without truth.
     sensors : ``t_ns``, ``wheelset`` and any of ``yaw_rate_rad_s``, ``lateral_displacement_m``,
@@ -180,7 +194,8 @@ class Series:
     t_ns: np.ndarray
     values: np.ndarray
     name: str
-    color: tuple[int, int, int]
+    #: RGB, or RGBA for a see-through band line
+    color: tuple[int, ...]
     width: float
     #: times (int ns, absolute, sorted) of a ``Clear`` that breaks the line: an estimate's
     #: first invalid sample after valid ones
@@ -693,7 +708,8 @@ def _parameter_series(
     last_valid: dict[tuple[str, ...], bool],
 ) -> list[Series]:
     """``/params/<parameter>/<wheelset>/<estimator>`` (the valid estimates only, when the
-    estimates say which are), ``…/truth`` and ``/params/valid/<wheelset>/<estimator>``.
+    estimates say which are), its band lines ``…/<estimator>/{lower,upper}`` where the
+    estimates have standard errors, ``…/truth`` and ``/params/valid/<wheelset>/<estimator>``.
     ``last_valid`` holds, per (wheelset, estimator), whether the last estimate of the window
     before was valid; it is updated."""
     out = []
@@ -703,10 +719,24 @@ def _parameter_series(
         before = last_valid.get(key, False)
         if valid is not None and valid.size:
             last_valid[key] = bool(valid[-1])
+        group = _with_bands(group)
+        color = colors[estimator]
+        band_color = (*color, BAND_ALPHA)
         for p in PARAMETERS:
             path = _path("params", p.key, wheelset, estimator)
-            color = colors[estimator]
             out += _series(path, group, p.estimate, estimator, color, LINE_WIDTH, valid, before)
+            if _band_column(p, "lower") in group.frame.columns:
+                for side, _ in BAND_SIDES:
+                    out += _series(
+                        _path("params", p.key, wheelset, estimator, side),
+                        group,
+                        _band_column(p, side),
+                        f"{estimator} 95 % {side}",
+                        band_color,
+                        BAND_WIDTH,
+                        valid,
+                        before,
+                    )
         if valid is not None:
             path = _path("params", VALID, wheelset, estimator)
             out += _series(path, group, VALID, estimator, colors[estimator], LINE_WIDTH)
@@ -716,6 +746,29 @@ def _parameter_series(
                 path = _path("params", p.key, wheelset, "truth")
                 out += _series(path, group, p.truth, "truth", TRUTH_COLOR, TRUTH_WIDTH)
     return out
+
+
+def _band_column(p: Parameter, side: str) -> str:
+    return f"{p.key}_{side}"
+
+
+def _with_bands(group: Group) -> Group:
+    """The group with ``<parameter>_{lower,upper}`` = estimate ∓/± ``BAND_Z`` · se for each
+    parameter whose standard error it has (NaN where either is NaN: no point). A group whose
+    standard errors are all NaN or null (an estimator without them) gets no band columns."""
+    bands = []
+    for p in PARAMETERS:
+        if p.se is None or p.se not in group.frame.columns:
+            continue
+        se = pl.col(p.se).cast(pl.Float64).fill_null(float("nan"))
+        if not group.frame.select(se.is_not_nan().any()).item():
+            continue
+        estimate = pl.col(p.estimate).cast(pl.Float64)
+        bands += [
+            (estimate + sign * BAND_Z * se).alias(_band_column(p, side))
+            for side, sign in BAND_SIDES
+        ]
+    return Group(group.t_ns, group.frame.with_columns(bands)) if bands else group
 
 
 def _sensor_series(sensors: Groups, wheelsets: Sequence[str]) -> list[Series]:

@@ -303,6 +303,14 @@ def _truth_frame(table: pl.DataFrame) -> pl.DataFrame | None:
     )
 
 
+def _rerun_estimates(table: pl.DataFrame) -> pl.DataFrame:
+    """The estimates' columns the Rerun sink draws, standard errors included (their bands)."""
+    from replay.rerun_sink import ESTIMATE_COLUMNS, STANDARD_ERROR_COLUMNS
+
+    errors = [c for c in STANDARD_ERROR_COLUMNS if c in table.columns]
+    return table.select(*ESTIMATE_COLUMNS, "implied_torque_N_m", "valid", *errors)
+
+
 def _rerun_writer(log: OpenLog, first: Streams, estimators: Sequence[str], outputs: Outputs):
     from replay.rerun_sink import SENSOR_SIGNALS, RecordingWriter
 
@@ -324,13 +332,11 @@ def _rerun_writer(log: OpenLog, first: Streams, estimators: Sequence[str], outpu
 
 def _send_window(rerun, window: Streams | None, table: pl.DataFrame | None, events) -> None:
     """One window to the Rerun writer (None, None: only the closing events)."""
-    from replay.rerun_sink import ESTIMATE_COLUMNS
-
     if window is None:
         rerun.send(None, None, None, events)
         return
     rerun.send(
-        table.select(*ESTIMATE_COLUMNS, "implied_torque_N_m", "valid"),
+        _rerun_estimates(table),
         _truth_frame(table),
         sensors_frame(window),
         events,
@@ -339,11 +345,11 @@ def _send_window(rerun, window: Streams | None, table: pl.DataFrame | None, even
 
 def write_rerun(log: OpenLog, result: ReplayResult, outputs: Outputs) -> None:
     """The replay as a Rerun recording (``replay.rerun_sink`` is the only Rerun adapter)."""
-    from replay.rerun_sink import ESTIMATE_COLUMNS, RerunSources, write_recording
+    from replay.rerun_sink import RerunSources, write_recording
 
     table = result.table
     truth = _truth_frame(table)
-    estimates = table.select(*ESTIMATE_COLUMNS, "implied_torque_N_m", "valid")
+    estimates = _rerun_estimates(table)
     recorded = log.events()
     sources = RerunSources(
         run_name=os.path.splitext(os.path.basename(log.path))[0],

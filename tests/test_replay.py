@@ -196,6 +196,37 @@ def test_rrd_written_by_replay_verifies_and_holds_the_entities(tmp_path, self_tu
         assert rows[f"/params/f_wheel/{ws}/lae-vff"] == mine["valid"].sum()
 
 
+def test_replay_rrd_draws_the_interval_bands_of_an_estimator_with_standard_errors(
+    tmp_path, self_tuning_log
+):
+    """structured-lse gives standard errors: its f11 band is estimate ± 1.96 se of the
+    estimates file, on the valid samples; lae-vff gives none, so it has no band."""
+    from rerun.chunk import RrdReader
+
+    path, _ = self_tuning_log
+    rrd, out = tmp_path / "run.rrd", tmp_path / "e.parquet"
+    args = ["--estimator", "structured-lse", "--estimator", "lae-vff"]
+    proc = run_cli("replay", str(path), *args, "--rrd", str(rrd), "--out", str(out), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    got: dict[str, list] = {}
+    for chunk in RrdReader(rrd).stream():
+        batch = chunk.to_record_batch()
+        if chunk.is_static or "Scalars:scalars" not in batch.schema.names:
+            continue
+        values = [v[0] for v in batch.column("Scalars:scalars").to_pylist()]
+        got.setdefault(chunk.entity_path, []).extend(values)
+    assert not [e for e in got if "/lae-vff/" in e]
+    table = pl.read_parquet(out).filter(
+        pl.col("estimator") == "structured-lse",
+        pl.col("wheelset") == "front",
+        pl.col("valid"),
+        pl.col("f11_se_N").is_not_nan(),
+    )
+    assert table.height > 0
+    upper = (table["f11_hat_N"] + 1.96 * table["f11_se_N"]).to_numpy()
+    np.testing.assert_allclose(got["/params/f11/front/structured-lse/upper"], upper, rtol=1e-15)
+
+
 @pytest.mark.parametrize(
     "args,code,needle",
     [

@@ -577,3 +577,77 @@ def test_invalid_estimates_are_not_drawn_and_break_the_line(tmp_path):
     # a window that starts invalid after a valid one still breaks the line
     windowed = _write_windows(tmp_path / "windows.rrd", sources, (120, 200))
     assert _clears(windowed) == clears
+
+
+# --- interval bands ---------------------------------------------------------------------------
+
+
+def _with_standard_errors(sources: RerunSources) -> RerunSources:
+    """``sources`` whose LAE estimates have standard errors (the first 30 NaN), LAE+VFF's all
+    NaN (an estimator without them), and LSE none at all."""
+    k = ((sources.estimates["t_ns"] - T0_NS) // DT_NS).to_numpy()
+    rng = np.random.default_rng(2)
+    lae = (sources.estimates["estimator"] == "LAE").to_numpy()
+    se = {
+        c: np.where(lae & (k >= 30), scale * (1.0 + rng.random(len(k))), np.nan)
+        for c, scale in zip(rerun_sink.STANDARD_ERROR_COLUMNS, (1e5, 2e5, 0.01), strict=True)
+    }
+    return dataclasses.replace(sources, estimates=sources.estimates.with_columns(**se))
+
+
+def _scalars_of(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    """An entity's (sim_time in ns, value) in time order."""
+    t, v = [], []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path != entity or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" not in batch.schema.names:
+            continue  # a chunk of clears
+        t += batch.column("sim_time").cast("int64").to_pylist()
+        v += [x[0] for x in batch.column("Scalars:scalars").to_pylist()]
+    order = np.argsort(t, kind="stable")
+    return np.asarray(t)[order], np.asarray(v)[order]
+
+
+def test_standard_error_columns_are_the_estimators_names():
+    from estimators.base import STANDARD_ERROR_FIELDS
+
+    assert rerun_sink.STANDARD_ERROR_COLUMNS == STANDARD_ERROR_FIELDS
+
+
+@pytest.mark.parametrize("cuts", [(), (20, 151)])
+def test_bands_are_the_estimate_plus_minus_1_96_se(tmp_path, cuts):
+    sources = _with_standard_errors(_sources())
+    path = _write_windows(tmp_path / "bands.rrd", sources, cuts)
+    rows, static = _rows(path)
+    columns = {"f11": ("f11_hat_N", "f11_se_N"), "f22": ("f22_hat_N", "f22_se_N")}
+    columns["conicity"] = ("conicity_hat", "conicity_se")
+    for w in WHEELSETS:
+        want = sources.estimates.filter(pl.col("wheelset") == w, pl.col("estimator") == "LAE")
+        want = want.sort("t_ns")
+        for p, (estimate, se) in columns.items():
+            has_se = want.filter(pl.col(se).is_not_nan())
+            lo_ns = has_se["t_ns"].to_numpy() - T0_NS
+            for side, sign in (("lower", -1.0), ("upper", 1.0)):
+                t, values = _scalars_of(path, _ep("params", p, w, "LAE", side))
+                expected = has_se[estimate].to_numpy() + sign * 1.96 * has_se[se].to_numpy()
+                np.testing.assert_array_equal(t, lo_ns)  # on the estimate's timeline
+                np.testing.assert_allclose(values, expected, rtol=1e-15)
+                style = static[_ep("params", p, w, "LAE", side)]
+                assert _column(style, "SeriesLines:names") == [[f"LAE 95 % {side}"]]
+            assert rows[_ep("params", p, w, "LAE")] == N  # the estimate itself unchanged
+    # no band for f_wheel, nor for an estimator whose standard errors are NaN or absent
+    bands = {e for e in [*rows, *static] if e.endswith(("/lower", "/upper"))}
+    assert len(bands) == len(WHEELSETS) * len(columns) * 2
+    assert all("/LAE/" in e and "/f_wheel/" not in e for e in bands)
+
+
+def test_bands_leave_out_invalid_estimates(tmp_path):
+    sources, valid = _with_validity(_with_standard_errors(_sources()))
+    path = _write(tmp_path, sources)
+    entity = _ep("params", "f11", "front", "LAE", "upper")
+    t, _ = _scalars_of(path, entity)
+    shown = valid & (np.arange(N) >= 30)
+    np.testing.assert_array_equal(t, DT_NS * np.flatnonzero(shown))
+    assert sorted(_clears(path)[entity]) == [DT_NS * k for k in (120, 290)]
