@@ -15,6 +15,8 @@ from analysis.metrics import cell_metrics
 from analysis.paper import paper_values
 from analysis.sweep import SweepResult, run_sweep, unique_tasks
 from analysis.tables import (
+    coverage_frame,
+    coverage_markdown,
     identifiability_markdown,
     side_by_side,
     summary_csv_frame,
@@ -103,6 +105,9 @@ def write_outputs(
     if not sweep.guard.is_empty():
         sweep.guard.write_csv(out / "guard.csv")
         written.append(out / "guard.csv")
+    if not sweep.coverage.is_empty():
+        sweep.coverage.write_parquet(out / "coverage_runs.parquet")
+        written.append(out / "coverage_runs.parquet")
     written += write_tables(
         runs,
         out,
@@ -110,6 +115,7 @@ def write_outputs(
         elapsed_s=elapsed_s,
         failures=sweep.failures,
         compare_paper=compare_paper,
+        coverage=sweep.coverage,
     )
     from analysis.figures import (
         beyond_figures,
@@ -176,9 +182,12 @@ def write_tables(
     elapsed_s: float,
     failures: list[tuple[str, int, str]] = (),
     compare_paper: bool = True,
+    coverage: pl.DataFrame | None = None,
 ) -> list[Path]:
     """``summary.csv`` and ``tables.md`` from the per-run metrics (``run_metrics.parquet`` of
-    a finished sweep can be rendered again with this)."""
+    a finished sweep can be rendered again with this); given the per-run interval
+    ``coverage`` (:attr:`analysis.sweep.SweepResult.coverage`, ``coverage_runs.parquet``),
+    ``coverage.csv`` (:func:`analysis.tables.coverage_frame`) and a calibration section."""
     cells = cell_metrics(runs)
     # the paper's rows of the tables this sweep has cells in (all of them for `report paper`)
     tables = runs.get_column("table").unique().to_list()
@@ -201,11 +210,18 @@ def write_tables(
         )
     identifiability = identifiability_markdown(runs)
     control = control_markdown(runs)
+    written = [out / "summary.csv", out / "tables.md"]
+    calibration = ""
+    if coverage is not None and not coverage.is_empty():
+        coverage_frame(coverage).write_csv(out / "coverage.csv")
+        written.append(out / "coverage.csv")
+        calibration = coverage_markdown(coverage)
     (out / "tables.md").write_text(
         "\n".join(header)
         + "\n"
         + tables_markdown(both)
         + (f"\n{identifiability}\n" if identifiability else "")
         + (f"\n{control}\n" if control else "")
+        + (f"\n{calibration}\n" if calibration else "")
     )
-    return [out / "summary.csv", out / "tables.md"]
+    return written

@@ -35,7 +35,8 @@ import polars as pl
 
 from analysis.control_metrics import control_metrics
 from analysis.experiments import Cell, Experiment, with_cell_descriptors
-from analysis.metrics import IDENTIFIABILITY_COLUMNS, run_metrics, settling_times
+from analysis.metrics import IDENTIFIABILITY_COLUMNS, interval_coverage, run_metrics, settling_times
+from estimators.base import STANDARD_ERROR_FIELDS
 
 #: The paper's ε_min = 0.08 (its Table 3 middle column, used in Table 4) was its calibrated
 #: mean a-priori error; ours, at fs = 300 Hz and l_f = 3, is the registry's DEFAULT_EPS_MIN.
@@ -64,7 +65,8 @@ class RunTask:
 
 @dataclass
 class RunOutput:
-    """What one run gives back: its metrics, settling times and maybe a thinned trace."""
+    """What one run gives back: its metrics, settling times, interval coverage
+    (:func:`analysis.metrics.interval_coverage`) and maybe a thinned trace."""
 
     run_key: str
     seed: int
@@ -73,6 +75,7 @@ class RunOutput:
     trace: pl.DataFrame | None = None
     error: str | None = None
     guard: dict[str, int] = field(default_factory=dict)
+    coverage: pl.DataFrame | None = None
 
 
 def estimator_options(cell: Cell) -> dict:
@@ -88,12 +91,24 @@ def estimator_options(cell: Cell) -> dict:
     return options
 
 
-def estimates_frame(result, estimator: str, estimates: np.ndarray | None = None) -> pl.DataFrame:
+def estimates_frame(
+    result,
+    estimator: str,
+    estimates: np.ndarray | None = None,
+    standard_errors: np.ndarray | None = None,
+) -> pl.DataFrame:
     """The tidy estimates table of one in-memory run (all wheelsets): the estimates its
-    controller recorded, or ``estimates`` (wheelsets, N, ≥ 4) in their place."""
+    controller recorded, or ``estimates`` (wheelsets, N, ≥ 4) in their place; with
+    ``standard_errors`` (wheelsets, N, 3), their columns
+    :data:`~estimators.base.STANDARD_ERROR_FIELDS` too."""
     frames = []
     for i, ws in enumerate(result.settings.wheelsets):
         est = result.records[f"/{ws}/estimate"] if estimates is None else estimates[i]
+        errors = (
+            {}
+            if standard_errors is None
+            else {c: standard_errors[i, :, j] for j, c in enumerate(STANDARD_ERROR_FIELDS)}
+        )
         frames.append(
             pl.DataFrame(
                 {
@@ -107,6 +122,7 @@ def estimates_frame(result, estimator: str, estimates: np.ndarray | None = None)
                     "f11_N": result.truth[:, i, 0],
                     "f22_N": result.truth[:, i, 1],
                     "conicity": result.truth[:, i, 2],
+                    **errors,
                 }
             )
         )
@@ -159,6 +175,39 @@ def _assuming(base: type, vehicle):
     return Assuming
 
 
+def _keeping_standard_errors(base: type):
+    """A subclass of the self-tuning controller class ``base`` that keeps its estimators'
+    standard errors after every sample (``standard_errors``: (wheelsets, N, 3), NaN for an
+    estimator without them), which its recorded estimate channels do not hold.
+
+    Every sample reaches the estimators through exactly one :meth:`applied` (sample by
+    sample) or :meth:`observe_block` (the compiled loop's blocks), in time order; the bank
+    holds the standard errors of its last call."""
+
+    class KeepingStandardErrors(base):
+        def start(self, settings) -> None:
+            super().start(settings)
+            self._error_blocks: list[np.ndarray] = []
+
+        def applied(self, t_s: float, u_applied: np.ndarray) -> None:
+            super().applied(t_s, u_applied)
+            self._error_blocks.append(self.bank.standard_errors)
+
+        def observe_block(self, t_s, z, u_applied):
+            rows = super().observe_block(t_s, z, u_applied)
+            self._error_blocks.append(self.bank.standard_errors)
+            return rows
+
+        @property
+        def standard_errors(self) -> np.ndarray:
+            if not self._error_blocks:
+                return np.full((len(self.bank.wheelsets), 0, 3), np.nan)
+            self._error_blocks = [np.concatenate(self._error_blocks, axis=1)]
+            return self._error_blocks[0]
+
+    return KeepingStandardErrors
+
+
 def run_task(task: RunTask, keep_trace: bool = False) -> RunOutput:
     """Simulate one (cell, seed) and measure it; never raises (the error is returned)."""
     return _simulated(task.cell, task.seed, keep_trace)[0]
@@ -179,28 +228,37 @@ def _simulated(cell: Cell, seed: int, keep_trace: bool) -> tuple[RunOutput, obje
             return open_loop_task(cell, seed, result, keep_trace), result
         assumed = cell.assumed_vehicle(settings.vehicle)
         kind = SelfTuningLqr if assumed == settings.vehicle else _assuming(SelfTuningLqr, assumed)
-        controller = kind(
+        controller = _keeping_standard_errors(kind)(
             estimator=cell.estimator,
             redesign_hz=cell.redesign_hz or DEFAULT_REDESIGN_HZ,
             estimator_options=estimator_options(cell),
         )
         result = simulate(settings, controller)
         estimates = np.stack([result.records[f"/{ws}/estimate"] for ws in settings.wheelsets])
+        errors = controller.standard_errors
+        if errors.shape[1] != estimates.shape[1]:
+            raise RuntimeError(
+                f"the controller kept {errors.shape[1]} samples' standard errors for "
+                f"{estimates.shape[1]} estimates"
+            )
         identifiability = np.array([d for _, d in controller.identifiability], dtype=float)
         guard = dict(controller.guard.refusals)
         guard["accepted"] = controller.guard.accepted
         guard["not_ready"] = controller.scheduler.not_ready
-        out = _measured(cell, seed, result, estimates, identifiability, guard, keep_trace)
+        out = _measured(cell, seed, result, estimates, identifiability, guard, keep_trace, errors)
         return out, result
     except Exception:  # noqa: BLE001 - a failed run is reported, the sweep goes on
         return RunOutput(cell.run_key, seed, error=traceback.format_exc(limit=3).strip()), None
 
 
-def _measured(cell, seed, result, estimates, identifiability, guard, keep_trace) -> RunOutput:
+def _measured(
+    cell, seed, result, estimates, identifiability, guard, keep_trace, standard_errors
+) -> RunOutput:
     """The metrics of one run of ``cell``: ``estimates`` (wheelsets, N, 5) after each sample,
-    ``identifiability`` (re-designs, wheelsets, 2), the guard's counts."""
+    ``identifiability`` (re-designs, wheelsets, 2), the guard's counts, the standard errors
+    (wheelsets, N, 3) after each sample (NaN for an estimator without them)."""
     wheelsets = result.settings.wheelsets
-    frame = estimates_frame(result, cell.estimator, estimates).with_columns(
+    frame = estimates_frame(result, cell.estimator, estimates, standard_errors).with_columns(
         pl.lit(f"{cell.run_key}/{seed}").alias("run_id"), pl.lit(seed).alias("seed")
     )
     frame = with_cell_descriptors(frame, cell)
@@ -210,8 +268,9 @@ def _measured(cell, seed, result, estimates, identifiability, guard, keep_trace)
         .join(control_metrics(result), on="wheelset", how="left")
     )
     settling = settling_times(frame)
+    coverage = interval_coverage(frame)
     trace = frame.gather_every(TRACE_EVERY) if keep_trace else None
-    return RunOutput(cell.run_key, seed, metrics, settling, trace, guard=guard)
+    return RunOutput(cell.run_key, seed, metrics, settling, trace, guard=guard, coverage=coverage)
 
 
 #: The estimates table's columns of an estimate, in the order of ``ESTIMATE_FIELDS``.
@@ -277,6 +336,7 @@ def _replayed(cell: Cell, seed: int, result, recorded, keep_trace: bool) -> RunO
     n_u, n_s = lane.guard.K.shape
     N = len(streams.t_ns)
     estimates = np.empty((len(wheelsets), N, 5))
+    errors = np.empty((len(wheelsets), N, len(STANDARD_ERROR_FIELDS)))
     diagnostics = np.empty((len(wheelsets), N, 2))
     a, window = 0, SHARE_WINDOW_SAMPLES
     while a < N:
@@ -289,6 +349,7 @@ def _replayed(cell: Cell, seed: int, result, recorded, keep_trace: bool) -> RunO
                 if not np.array_equal(gains, recorded[a:b].reshape(b - a, n_u, n_s)[:, i]):
                     return None
             estimates[i, a:b] = rows.select(*ESTIMATE_COLUMNS).to_numpy()
+            errors[i, a:b] = rows.select(*STANDARD_ERROR_FIELDS).to_numpy()
             diagnostics[i, a:b] = rows.select(*IDENTIFIABILITY_SOURCE).to_numpy()
         a = b
     # the identifiability at each re-design sample, as the controller keeps it
@@ -297,7 +358,7 @@ def _replayed(cell: Cell, seed: int, result, recorded, keep_trace: bool) -> RunO
     guard = dict(lane.guard.refusals)
     guard["accepted"] = lane.guard.accepted
     guard["not_ready"] = lane.scheduler.not_ready
-    return _measured(cell, seed, result, estimates, identifiability, guard, keep_trace)
+    return _measured(cell, seed, result, estimates, identifiability, guard, keep_trace, errors)
 
 
 @dataclass(frozen=True)
@@ -357,7 +418,12 @@ def group_tasks(experiment: Experiment) -> list[GroupTask]:
 
 @dataclass
 class SweepResult:
-    """Per-run metrics of every cell (cells sharing runs share rows), and what failed."""
+    """Per-run metrics of every cell (cells sharing runs share rows), and what failed.
+
+    ``coverage``: per run, wheelset and parameter (f11, f22, λ) the settled samples with a
+    standard error, those whose 95 % interval covers the truth, and their share
+    (:func:`analysis.metrics.interval_coverage`; null for an estimator without standard
+    errors)."""
 
     experiment: Experiment
     run_metrics: pl.DataFrame
@@ -365,6 +431,7 @@ class SweepResult:
     traces: dict[str, pl.DataFrame]
     failures: list[tuple[str, int, str]]
     guard: pl.DataFrame
+    coverage: pl.DataFrame = field(default_factory=pl.DataFrame)
 
 
 def unique_tasks(experiment: Experiment) -> list[RunTask]:
@@ -436,7 +503,7 @@ def run_sweep(
             failures.append((out.run_key, out.seed, out.error))
         else:
             by_key.setdefault(out.run_key, []).append(out)
-    metrics, settling, guards = [], [], []
+    metrics, settling, coverage, guards = [], [], [], []
     traces: dict[str, pl.DataFrame] = {}
     for cell in experiment.cells:
         outs = sorted(by_key.get(cell.run_key, []), key=lambda o: o.seed)
@@ -447,6 +514,9 @@ def run_sweep(
             )
             settling.append(
                 with_cell_descriptors(o.settling.drop(_descriptor_names(o.settling)), cell)
+            )
+            coverage.append(
+                with_cell_descriptors(o.coverage.drop(_descriptor_names(o.coverage)), cell)
             )
             guards.append(
                 {"cell": cell.key, "seed": o.seed, **{k: int(v) for k, v in o.guard.items()}}
@@ -462,6 +532,7 @@ def run_sweep(
         traces=traces,
         failures=failures,
         guard=guard_frame(guards),
+        coverage=pl.concat(coverage, how="diagonal_relaxed") if coverage else pl.DataFrame(),
     )
 
 

@@ -387,3 +387,102 @@ def tables_markdown(side_by_side_df: pl.DataFrame) -> str:
         for t in tables
     ]
     return "\n\n".join(sections) + "\n"
+
+
+#: columns of :func:`coverage_frame` that name a cell's row, in order (whichever are present).
+COVERAGE_KEYS: tuple[str, ...] = ("table", "cell", "estimator", "model", "variation", "track")
+#: the interval coverage the 95 % intervals should reach, %: below, the standard errors are
+#: too small (over-confident); above, too large (docs/metrics.md, "Calibration").
+COVERAGE_TARGET_PCT = (90.0, 98.0)
+_COVERAGE_LABELS = {"f11": "f11", "f22": "f22", "conicity": "λ"}
+
+
+def coverage_frame(coverage_df: pl.DataFrame) -> pl.DataFrame:
+    """Per cell, estimator and parameter, the interval coverage of its runs pooled.
+
+    Parameters
+    ----------
+    coverage_df : :attr:`analysis.sweep.SweepResult.coverage`: one row per run, wheelset and
+        parameter with ``samples``, ``covered``, ``coverage``.
+
+    Returns
+    -------
+    pl.DataFrame
+        :data:`COVERAGE_KEYS` (those present), ``parameter``, ``runs``, ``samples`` and
+        ``covered`` (summed over runs and wheelsets), ``coverage_pct`` (``100 · covered /
+        samples``: the share of every settled sample of the cell) and ``run_min_pct``,
+        ``run_max_pct`` (the range of the runs' and wheelsets' own coverages); the three
+        shares null for an estimator without standard errors (no sample), never 0.
+    """
+    if coverage_df.is_empty():
+        return pl.DataFrame()
+    keys = [k for k in COVERAGE_KEYS if k in coverage_df.columns]
+    group = [*keys, "parameter"]
+    samples = pl.col("samples").sum()
+    return (
+        coverage_df.lazy()
+        .group_by(group, maintain_order=True)
+        .agg(
+            pl.col("run_id").n_unique().cast(pl.Int64).alias("runs"),
+            samples.cast(pl.Int64).alias("samples"),
+            pl.col("covered").sum().cast(pl.Int64).alias("covered"),
+            pl.when(samples > 0)
+            .then(100.0 * pl.col("covered").sum() / samples)
+            .otherwise(None)
+            .alias("coverage_pct"),
+            (100.0 * pl.col("coverage").min()).alias("run_min_pct"),
+            (100.0 * pl.col("coverage").max()).alias("run_max_pct"),
+        )
+        .collect()
+    )
+
+
+def coverage_markdown(coverage_df: pl.DataFrame) -> str:
+    """The calibration section: per cell and estimator, the interval coverage (%) of f11, f22
+    and λ (:func:`coverage_frame`, the runs' range in brackets when there are several), "—"
+    for an estimator without standard errors; empty when no estimator of the sweep has any."""
+    cells = coverage_frame(coverage_df)
+    if cells.is_empty() or cells["coverage_pct"].is_null().all():
+        return ""
+    keys = [k for k in COVERAGE_KEYS if k in cells.columns and k != "cell"]
+    ranged = pl.format(
+        "{} ({}–{})",
+        *(_fixed(pl.col(c), 1) for c in ("coverage_pct", "run_min_pct", "run_max_pct")),
+    )
+    text = (
+        pl.when(pl.col("coverage_pct").is_null())
+        .then(pl.lit("—"))
+        .when(pl.col("runs") * pl.col("wheelsets") > 1)
+        .then(ranged)
+        .otherwise(_fixed(pl.col("coverage_pct"), 1))
+    )
+    wheelsets = coverage_df.group_by("cell", "parameter").agg(
+        pl.col("wheelset").n_unique().alias("wheelsets")
+    )
+    wide = (
+        cells.join(wheelsets, on=["cell", "parameter"], how="left")
+        .with_columns(
+            text.alias("text"), pl.col("parameter").replace(_COVERAGE_LABELS).alias("column")
+        )
+        .pivot("column", index=["cell", *keys, "runs"], values="text")
+    )
+    columns = [c for c in _COVERAGE_LABELS.values() if c in wide.columns]
+    shown = wide.select(
+        *(pl.col(k).cast(pl.String).fill_null("—") for k in ["cell", *keys]),
+        pl.col("runs").cast(pl.String),
+        *(pl.col(c).fill_null("—").alias(f"{c} %") for c in columns),
+    )
+    lo, hi = COVERAGE_TARGET_PCT
+    return "\n".join(
+        [
+            "## Calibration: interval coverage",
+            "",
+            "Share (%) of the settled samples (the tail of each constant segment, as for the "
+            "steady-state error) whose 95 % interval estimate ± 1.96 se covers the truth, "
+            f"pooled over the runs and wheelsets (their range in brackets); target {lo:g}–"
+            f"{hi:g} %. Below, the standard errors are too small; above, too large. — : the "
+            "estimator gives no standard errors. Definitions: docs/metrics.md.",
+            "",
+            markdown_table(shown),
+        ]
+    )

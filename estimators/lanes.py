@@ -225,6 +225,11 @@ class EstimatorBank:
         }
         #: samples fed since the bank was built
         self.samples = 0
+        #: (n_wheelsets, N, 3) standard errors of (f̂11 in N, f̂22 in N, λ̂) after each sample of
+        #: the last :meth:`update` (N = 1), :meth:`update_block` or :meth:`update_blocks`; NaN
+        #: for an estimator that gives none (a driver that keeps them keeps them: the bank
+        #: holds one call's worth)
+        self.standard_errors = np.full((len(self.wheelsets), 0, 3), np.nan)
 
     def update(self, samples: Sequence[WheelsetSample]) -> tuple[ContactEstimate, ...]:
         """Feed one sample to each wheelset's estimator, in wheelset order.
@@ -233,14 +238,18 @@ class EstimatorBank:
         sample by sample and block by block give the same bits (its compiled path; its own
         ``update`` is the reference, equal to rounding)."""
         out = []
-        for ws, sample in zip(self.wheelsets, samples, strict=True):
+        se = np.full((len(self.wheelsets), 1, 3), np.nan)
+        for i, (ws, sample) in enumerate(zip(self.wheelsets, samples, strict=True)):
             est = self.estimators[ws]
             if self._way[ws] is _SAMPLES:
-                est.update_samples(WheelsetBlock.of_sample(sample))
+                result = est.update_samples(WheelsetBlock.of_sample(sample))
+                if result.standard_errors is not None:
+                    se[i] = result.standard_errors
                 out.append(est.estimate)
             else:
                 out.append(est.update(sample))
         self.samples += 1
+        self.standard_errors = se
         return tuple(out)
 
     @property
@@ -330,6 +339,7 @@ class EstimatorBank:
                 a = b
             identifiability.append(np.array(values, dtype=float).reshape(-1, 2))
         self.samples += n
+        self.standard_errors = se
         if standard_errors:
             return out, identifiability, se
         return out, identifiability

@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import numpy as np
 import polars as pl
 import pytest
 from polars.testing import assert_frame_equal
@@ -238,3 +239,96 @@ def test_demo_writes_every_output_and_the_structured_estimator_tracks(tmp_path):
     )
     error = ((late["f_wheel_hat_N"] - late["f11_N"]).abs() / late["f11_N"]).mean()
     assert error < 0.05  # measured 2.8 % (1 s of data, 1 s after the start of the segment)
+
+
+CALIBRATION = """
+[experiment]
+name = "calibration"
+[defaults]
+model = 1
+track = "straight"
+fs_hz = 300
+duration_s = 4
+seeds = [100]
+variation = "B"
+[[cell]]
+table = "Calibration"
+estimator = "ekf"
+[[cell]]
+table = "Calibration"
+estimator = "structured-lse"
+controller = "oracle"
+[[cell]]
+table = "Calibration"
+estimator = "lae-vff"
+"""
+
+
+def _replayed_coverage(cell, seed: int) -> pl.DataFrame:
+    """The cell's run simulated afresh, replayed into its estimator (``replay.engine``, not
+    the sweep's loop) and measured with ``interval_coverage``; the closed-loop estimates are
+    checked to be the replay's."""
+    from analysis.experiments import with_cell_descriptors
+    from analysis.metrics import interval_coverage
+    from analysis.sweep import estimator_options
+    from estimators.selftuning import SelfTuningLqr
+    from railsim.controllers import make_controller
+    from railsim.simulate import simulate
+    from replay.engine import Replayer, ReplaySettings, streams_of_run
+
+    settings = cell.run_settings(seed)
+    options = estimator_options(cell)
+    if cell.controller == "self-tuning":
+        controller = SelfTuningLqr(estimator=cell.estimator, estimator_options=options)
+    else:
+        controller = make_controller(cell.controller)
+    result = simulate(settings, controller)
+    streams = streams_of_run(result)
+    replay = ReplaySettings(
+        estimators=(cell.estimator,),
+        vehicle=settings.vehicle,
+        estimator_options={cell.estimator: options},
+        sensor_noise=settings.noise,
+    )
+    table, _ = Replayer(replay, streams.wheelsets, streams.sample_rate_hz).feed(streams)
+    if cell.controller == "self-tuning":
+        recorded = result.records["/front/estimate"][:, :4]
+        replayed = table.select("f11_hat_N", "f22_hat_N", "f_wheel_hat_N", "conicity_hat")
+        np.testing.assert_array_equal(replayed.to_numpy(), recorded)
+    frame = with_cell_descriptors(table, cell).with_columns(
+        pl.lit(f"{cell.run_key}/{seed}").alias("run_id"), pl.lit(seed).alias("seed")
+    )
+    return interval_coverage(frame)
+
+
+def test_report_measures_the_interval_coverage_of_each_cell(tmp_path):
+    from analysis.tables import coverage_frame
+
+    exp = loads_experiment(CALIBRATION, "calibration.toml")
+    out = write_report(exp, tmp_path / "report", workers=1, compare_paper=False)
+    assert not out["failures"]
+    table = pl.read_csv(tmp_path / "report" / "coverage.csv")
+    assert table.height == 3 * 3  # cells × (f11, f22, λ)
+    assert_frame_equal(table, coverage_frame(out["sweep"].coverage), check_dtypes=False)
+    for cell in exp.cells:
+        want = _replayed_coverage(cell, 100)
+        got = table.filter(pl.col("cell") == cell.key).sort("parameter")
+        np.testing.assert_array_equal(got["samples"], want["samples"])
+        np.testing.assert_array_equal(got["covered"], want["covered"])
+        if cell.estimator == "lae-vff":  # no standard errors: no share, not 0 %
+            assert (got["samples"] == 0).all() and got["coverage_pct"].is_null().all()
+        else:
+            assert (got["samples"] > 0).all()
+            np.testing.assert_allclose(got["coverage_pct"], 100 * want["coverage"], rtol=1e-12)
+    text = (tmp_path / "report" / "tables.md").read_text()
+    section = text[text.index("## Calibration: interval coverage") :]
+    rows = {
+        cells[2]: cells[-3:]  # estimator: f11, f22, λ
+        for line in section.splitlines()
+        if line.startswith("| calibration_")
+        for cells in [[c.strip() for c in line.strip("|").split("|")]]
+    }
+    assert rows["lae-vff"] == ["—", "—", "—"]
+    ekf = table.filter(pl.col("estimator") == "ekf").sort("parameter")  # conicity, f11, f22
+    shown = [f"{v:.1f}" for v in ekf["coverage_pct"]]
+    assert rows["ekf"] == [shown[1], shown[2], shown[0]]
