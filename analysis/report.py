@@ -138,13 +138,22 @@ def write_outputs(
         written.append(control)
     envelope = envelope_figures(runs, sweep.experiment, out)
     if envelope:
-        written += envelope + write_envelope_table(runs, sweep.experiment, out)
+        written += envelope + write_envelope_table(
+            runs, sweep.experiment, out, coverage=sweep.coverage
+        )
     return written
 
 
-def write_envelope_table(runs: pl.DataFrame, experiment: Experiment, out: Path) -> list[Path]:
+def write_envelope_table(
+    runs: pl.DataFrame,
+    experiment: Experiment,
+    out: Path,
+    coverage: pl.DataFrame | None = None,
+) -> list[Path]:
     """``envelope.csv`` (:func:`analysis.figures.envelope_stats`) and ``envelope.md``: per
-    estimator, a row per condition with E_m (%) of f_wheel and λ in Variations A and B."""
+    estimator, a row per condition with E_m (%) of f_wheel and λ in Variations A and B; then,
+    given the per-run interval ``coverage``, the calibration section of the envelope's cells
+    (:func:`analysis.tables.coverage_markdown`)."""
     from analysis.figures import ENVELOPE_COLUMNS, envelope_stats
 
     stats = envelope_stats(runs, experiment)
@@ -170,6 +179,11 @@ def write_envelope_table(runs: pl.DataFrame, experiment: Experiment, out: Path) 
         for r in rows.iter_rows(named=True):
             cells = [r.get(c) or "—" for c in columns]
             lines.append(f"| {r['condition']} | " + " | ".join(cells) + " |")
+    if coverage is not None and not coverage.is_empty():
+        tables = [c.table for c in experiment.cells if c.is_envelope]
+        calibration = coverage_markdown(coverage.filter(pl.col("table").is_in(tables)))
+        if calibration:
+            lines += ["", calibration]
     (out / "envelope.md").write_text("\n".join(lines) + "\n")
     return [out / "envelope.csv", out / "envelope.md"]
 
