@@ -197,6 +197,31 @@ def test_the_bank_gives_the_same_estimates_and_identifiability_whichever_way(nam
     assert ident[0].shape == (n // 40, 2) and whole.samples == one.samples == n
 
 
+@pytest.mark.parametrize("name", ["ekf", "structured-lse", "lae-vff"])
+def test_the_bank_keeps_the_standard_errors_of_its_last_call_whichever_way(name):
+    """``standard_errors`` after ``update`` (one sample) and after ``update_block`` (a block)
+    are those ``update_blocks`` returns for the same samples (NaN for an estimator without
+    them): what a driver that keeps them, call by call, puts together."""
+    s = RunSettings(model=1, duration_s=1.0, seed=4)
+    r = simulate(s, make_controller("nominal"))
+    vehicle, fs = s.vehicle, s.sample_rate_hz
+    blocks = [wheelset_block(r.t_s, r.z, 0, r.u[:, 0], np.nan)]
+    _, _, want = EstimatorBank(name, ("front",), vehicle, fs).update_blocks(
+        blocks, standard_errors=True
+    )
+    bank = EstimatorBank(name, ("front",), vehicle, fs)
+    assert bank.standard_errors.shape == (1, 0, 3)
+    kept = []
+    for k in range(50):
+        bank.update([blocks[0].sample(k)])
+        kept.append(bank.standard_errors)
+    bank.update_block(r.t_s[50:], r.z[50:], r.u[50:], [0], [np.nan])
+    kept.append(bank.standard_errors)
+    got = np.concatenate(kept, axis=1)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
+    assert np.isfinite(want).any() == (name != "lae-vff")
+
+
 ALL_ESTIMATORS = (
     "lse",
     "lae",
