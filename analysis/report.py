@@ -15,6 +15,8 @@ from analysis.metrics import cell_metrics
 from analysis.paper import paper_values
 from analysis.sweep import SweepResult, run_sweep, unique_tasks
 from analysis.tables import (
+    coverage_frame,
+    coverage_markdown,
     identifiability_markdown,
     side_by_side,
     summary_csv_frame,
@@ -103,6 +105,9 @@ def write_outputs(
     if not sweep.guard.is_empty():
         sweep.guard.write_csv(out / "guard.csv")
         written.append(out / "guard.csv")
+    if not sweep.coverage.is_empty():
+        sweep.coverage.write_parquet(out / "coverage_runs.parquet")
+        written.append(out / "coverage_runs.parquet")
     written += write_tables(
         runs,
         out,
@@ -110,6 +115,7 @@ def write_outputs(
         elapsed_s=elapsed_s,
         failures=sweep.failures,
         compare_paper=compare_paper,
+        coverage=sweep.coverage,
     )
     from analysis.figures import (
         beyond_figures,
@@ -132,13 +138,22 @@ def write_outputs(
         written.append(control)
     envelope = envelope_figures(runs, sweep.experiment, out)
     if envelope:
-        written += envelope + write_envelope_table(runs, sweep.experiment, out)
+        written += envelope + write_envelope_table(
+            runs, sweep.experiment, out, coverage=sweep.coverage
+        )
     return written
 
 
-def write_envelope_table(runs: pl.DataFrame, experiment: Experiment, out: Path) -> list[Path]:
+def write_envelope_table(
+    runs: pl.DataFrame,
+    experiment: Experiment,
+    out: Path,
+    coverage: pl.DataFrame | None = None,
+) -> list[Path]:
     """``envelope.csv`` (:func:`analysis.figures.envelope_stats`) and ``envelope.md``: per
-    estimator, a row per condition with E_m (%) of f_wheel and λ in Variations A and B."""
+    estimator, a row per condition with E_m (%) of f_wheel and λ in Variations A and B; then,
+    given the per-run interval ``coverage``, the calibration section of the envelope's cells
+    (:func:`analysis.tables.coverage_markdown`)."""
     from analysis.figures import ENVELOPE_COLUMNS, envelope_stats
 
     stats = envelope_stats(runs, experiment)
@@ -164,6 +179,11 @@ def write_envelope_table(runs: pl.DataFrame, experiment: Experiment, out: Path) 
         for r in rows.iter_rows(named=True):
             cells = [r.get(c) or "—" for c in columns]
             lines.append(f"| {r['condition']} | " + " | ".join(cells) + " |")
+    if coverage is not None and not coverage.is_empty():
+        tables = [c.table for c in experiment.cells if c.is_envelope]
+        calibration = coverage_markdown(coverage.filter(pl.col("table").is_in(tables)))
+        if calibration:
+            lines += ["", calibration]
     (out / "envelope.md").write_text("\n".join(lines) + "\n")
     return [out / "envelope.csv", out / "envelope.md"]
 
@@ -176,9 +196,12 @@ def write_tables(
     elapsed_s: float,
     failures: list[tuple[str, int, str]] = (),
     compare_paper: bool = True,
+    coverage: pl.DataFrame | None = None,
 ) -> list[Path]:
     """``summary.csv`` and ``tables.md`` from the per-run metrics (``run_metrics.parquet`` of
-    a finished sweep can be rendered again with this)."""
+    a finished sweep can be rendered again with this); given the per-run interval
+    ``coverage`` (:attr:`analysis.sweep.SweepResult.coverage`, ``coverage_runs.parquet``),
+    ``coverage.csv`` (:func:`analysis.tables.coverage_frame`) and a calibration section."""
     cells = cell_metrics(runs)
     # the paper's rows of the tables this sweep has cells in (all of them for `report paper`)
     tables = runs.get_column("table").unique().to_list()
@@ -201,11 +224,18 @@ def write_tables(
         )
     identifiability = identifiability_markdown(runs)
     control = control_markdown(runs)
+    written = [out / "summary.csv", out / "tables.md"]
+    calibration = ""
+    if coverage is not None and not coverage.is_empty():
+        coverage_frame(coverage).write_csv(out / "coverage.csv")
+        written.append(out / "coverage.csv")
+        calibration = coverage_markdown(coverage)
     (out / "tables.md").write_text(
         "\n".join(header)
         + "\n"
         + tables_markdown(both)
         + (f"\n{identifiability}\n" if identifiability else "")
         + (f"\n{control}\n" if control else "")
+        + (f"\n{calibration}\n" if calibration else "")
     )
-    return [out / "summary.csv", out / "tables.md"]
+    return written
