@@ -176,6 +176,10 @@ class StructuredRegressionSettings:
     moment_scale_N_m : M_ref, unit of the yaw equation error (1 kN m).
     force_scale_N : F_ref, unit of the lateral equation error at ``reference_frequency_hz``.
     reference_frequency_hz : f_ref of the lateral scale, ω_ref = 2π f_ref (10 Hz).
+    estimate_mass : False (default): the wheelset mass m is the vehicle's. True: m is a
+        third unknown of the lateral regression (its term ``m J_2[ẏ]`` moves to the
+        regressor, θ_lat = [f22, c1, m]), so that f22 does not take up an error in the
+        assumed mass; the vehicle's m is its initial value and scale.
     """
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
@@ -190,6 +194,7 @@ class StructuredRegressionSettings:
     moment_scale_N_m: float = 1.0e3
     force_scale_N: float = 1.0e3
     reference_frequency_hz: float = 10.0
+    estimate_mass: bool = False
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -204,6 +209,10 @@ class StructuredRegressionSettings:
         _integer(name, "spline_order", self.spline_order, 0)
         _integer(name, "yaw_order", self.yaw_order, 1)
         _integer(name, "lateral_order", self.lateral_order, 2)
+        if not isinstance(self.estimate_mass, bool):
+            raise ValueError(
+                f"{name}.estimate_mass must be True or False, got {self.estimate_mass!r}"
+            )
         if not isinstance(self.intercept, bool):
             raise ValueError(f"{name}.intercept must be True or False, got {self.intercept!r}")
         if self.f22_source not in F22_SOURCES:
@@ -234,7 +243,7 @@ class StructuredRegressionSettings:
     @property
     def n_lateral(self) -> int:
         """Parameters of the lateral regression."""
-        return 2 if self.intercept else 1
+        return 1 + int(self.intercept) + int(self.estimate_mass)
 
 
 class Operators(NamedTuple):
@@ -303,7 +312,11 @@ def operators(settings: StructuredRegressionSettings) -> Operators:
     c = settings.reference_contact
     omega_ref = 2.0 * math.pi * settings.reference_frequency_hz
     yaw_columns = np.array([c.f11_N, c.f11_N * c.conicity, settings.moment_scale_N_m])
-    lateral_columns = np.array([c.f11_N, settings.force_scale_N * omega_ref])
+    lateral_columns = np.array(
+        [c.f11_N]
+        + ([settings.force_scale_N * omega_ref] if settings.intercept else [])
+        + ([settings.vehicle.wheelset.mass_kg] if settings.estimate_mass else [])
+    )
     return Operators(
         banks=tuple(banks),
         rows=tuple(rows),
@@ -312,7 +325,7 @@ def operators(settings: StructuredRegressionSettings) -> Operators:
         yaw_scale=settings.moment_scale_N_m * one_yaw,
         lateral_scale=settings.force_scale_N * omega_ref * one_lateral,
         yaw_columns=yaw_columns[: settings.n_yaw],
-        lateral_columns=lateral_columns[: settings.n_lateral],
+        lateral_columns=lateral_columns,
         warmup=max(b.length for b in banks) - 1,
     )
 
@@ -357,15 +370,17 @@ def regressions_from_lif(
         nan = np.full(shape, np.nan)
         return y_yaw, phi_yaw, nan, np.full(shape + (settings.n_lateral,), np.nan)
     # lateral, differentiated: m J_2[ẏ] + C_l J_1[ẏ] + K_l J_0[ẏ] − C_l J_1[w_B] − K_l J_0[w_B]
+    # (with estimate_mass the m J_2[ẏ] term is the regressor −J_2[ẏ] × m)
     y_lat = (
-        m * r("lateral_velocity", "J2l")
+        (0.0 if settings.estimate_mass else m) * r("lateral_velocity", "J2l")
         + c_l * (r("lateral_velocity", "J1l") - r("body", "J1l"))
         + k_l * (r("lateral_velocity", "J0l") - r("body", "J0l"))
     ) / ops.lateral_scale
-    lat_cols = [
-        2.0 * r("yaw_angle", "J1l") - (2.0 / v) * r("lateral_velocity", "J1l"),  # × f22
-        np.full(shape, ops.one_lateral),  # × c1
-    ][: settings.n_lateral]
+    lat_cols = [2.0 * r("yaw_angle", "J1l") - (2.0 / v) * r("lateral_velocity", "J1l")]  # × f22
+    if settings.intercept:
+        lat_cols.append(np.full(shape, ops.one_lateral))  # × c1
+    if settings.estimate_mass:
+        lat_cols.append(-r("lateral_velocity", "J2l"))  # × m
     phi_lat = np.stack(lat_cols, axis=-1) * (ops.lateral_columns / ops.lateral_scale)
     return y_yaw, phi_yaw, y_lat, phi_lat
 
@@ -414,53 +429,76 @@ def regressor_noise(
     m, inertia = ws.mass_kg, ws.yaw_inertia_kg_m2
     k_l, c_l = veh.suspension.lateral_stiffness_N_m, veh.suspension.lateral_damping_N_s_m
     length = max(b.length for b in ops.banks)
+    sigma = {
+        "yaw_rate": noise.yaw_rate_rad_s,
+        "yaw_angle": noise.yaw_angle_rad,
+        "lateral_displacement": noise.lateral_displacement_m,
+        "lateral_velocity": noise.lateral_velocity_m_s,
+        # w_B = ẏ_B + x_a ψ̇_B, the body's sensors with the wheelset's noise levels
+        "body": math.hypot(
+            noise.lateral_velocity_m_s, veh.body.semi_wheelbase_m * noise.yaw_rate_rad_s
+        )
+        if body
+        else 0.0,
+    }
 
     def taps(line: str, row: str) -> np.ndarray:
         i = LINES.index(line)
         h = ops.banks[i].taps[ops.rows[i].index(row)]
         return np.concatenate((h, np.zeros(length - h.size)))
 
-    # yaw: φ̃ = [(−2l²/v) J[ψ], (−2l/r0) J[y − y_t], 1] · columns / s_yaw,
-    # ỹ = (I J[ψ̇ or ψ] − J[u]) / s_yaw
+    Term = dict[str, np.ndarray]  # the taps each noisy line contributes to one term
+
+    def moment(a: Term, b: Term) -> float:
+        return float(sum(sigma[x] ** 2 * (a[x] @ b[x]) for x in a.keys() & b.keys()))
+
+    def moments(y: Term, phi: list[Term]) -> tuple[np.ndarray, np.ndarray, float]:
+        n = len(phi)
+        cov = np.array([[moment(phi[i], phi[j]) for j in range(n)] for i in range(n)])
+        cross = np.array([moment(p, y) for p in phi])
+        return cov.reshape(n, n), cross, moment(y, y)
+
+    # yaw (regressions_from_lif): ỹ = (I J[ψ̇ or ψ] − J[u]) / s_yaw (the torque is exact),
+    # φ̃ = [(−2l²/v) J[ψ], (−2l/r0) J[y − y_t], 1] · yaw_columns / s_yaw
     wy = ops.yaw_columns / ops.yaw_scale
-    h_psi = -(2.0 * l**2 / v) * taps("yaw_angle", "J1y") * wy[0]
-    h_y = -(2.0 * l / r0) * taps("lateral_displacement", "J0y") * wy[1]
-    yaw_phi = np.zeros((settings.n_yaw, settings.n_yaw))
-    yaw_phi[0, 0] = noise.yaw_angle_rad**2 * (h_psi @ h_psi)
-    yaw_phi[1, 1] = noise.lateral_displacement_m**2 * (h_y @ h_y)
-    yaw_cross = np.zeros(settings.n_yaw)
     if settings.yaw_order == 1:
-        g_rate = inertia * taps("yaw_rate", "J1y") / ops.yaw_scale
-        yaw_y = noise.yaw_rate_rad_s**2 * (g_rate @ g_rate)
-    else:  # I J_2[ψ] reads the yaw angle, as the f11 column does
-        g_psi = inertia * taps("yaw_angle", "J2y") / ops.yaw_scale
-        yaw_y = noise.yaw_angle_rad**2 * (g_psi @ g_psi)
-        yaw_cross[0] = noise.yaw_angle_rad**2 * (h_psi @ g_psi)
-    lateral_phi = np.zeros((settings.n_lateral, settings.n_lateral))
-    lateral_cross = np.zeros(settings.n_lateral)
-    lateral_y = 0.0
+        y_yaw = {"yaw_rate": inertia * taps("yaw_rate", "J1y") / ops.yaw_scale}
+    else:
+        y_yaw = {"yaw_angle": inertia * taps("yaw_angle", "J2y") / ops.yaw_scale}
+    phi_yaw = [
+        {"yaw_angle": -(2.0 * l**2 / v) * taps("yaw_angle", "J1y") * wy[0]},
+        {"lateral_displacement": -(2.0 * l / r0) * taps("lateral_displacement", "J0y") * wy[1]},
+        {},
+    ][: settings.n_yaw]
+    yaw_phi, yaw_cross, yaw_y = moments(y_yaw, phi_yaw)
+    n_lat = settings.n_lateral
+    lateral_phi, lateral_cross, lateral_y = np.zeros((n_lat, n_lat)), np.zeros(n_lat), 0.0
     if settings.uses_lateral:
-        # φ̃_0 = (2 J[ψ] − (2/v) J_1[ẏ]) · c/s_lat; ỹ = (m J_2 + C_l J_1 + K_l J_0)[ẏ − w_B]/s_lat
-        w0 = ops.lateral_columns[0] / ops.lateral_scale
-        b_psi = 2.0 * taps("yaw_angle", "J1l") * w0
-        b_v = -(2.0 / v) * taps("lateral_velocity", "J1l") * w0
-        lat = (
-            m * taps("lateral_velocity", "J2l")
-            + c_l * taps("lateral_velocity", "J1l")
-            + k_l * taps("lateral_velocity", "J0l")
-        ) / ops.lateral_scale
-        lateral_phi[0, 0] = noise.yaw_angle_rad**2 * (b_psi @ b_psi)
-        lateral_phi[0, 0] += noise.lateral_velocity_m_s**2 * (b_v @ b_v)
-        lateral_cross[0] = noise.lateral_velocity_m_s**2 * (b_v @ lat)
-        lateral_y = noise.lateral_velocity_m_s**2 * (lat @ lat)
-        if body:
-            g_body = (c_l * taps("body", "J1l") + k_l * taps("body", "J0l")) / ops.lateral_scale
-            x_a = veh.body.semi_wheelbase_m
-            body_var = noise.lateral_velocity_m_s**2 + (x_a * noise.yaw_rate_rad_s) ** 2
-            lateral_y += body_var * (g_body @ g_body)
-    return RegressorNoise(
-        yaw_phi, yaw_cross, float(yaw_y), lateral_phi, lateral_cross, float(lateral_y)
-    )
+        # ỹ = (m J_2 + C_l J_1 + K_l J_0)[ẏ] − (C_l J_1 + K_l J_0)[w_B], / s_lat (no m J_2
+        # with estimate_mass); φ̃ = [2 J[ψ] − (2/v) J_1[ẏ], 1, −J_2[ẏ]] · lateral_columns / s_lat
+        wl = ops.lateral_columns / ops.lateral_scale
+        mass = 0.0 if settings.estimate_mass else m
+        y_lat = {
+            "lateral_velocity": (
+                mass * taps("lateral_velocity", "J2l")
+                + c_l * taps("lateral_velocity", "J1l")
+                + k_l * taps("lateral_velocity", "J0l")
+            )
+            / ops.lateral_scale,
+            "body": -(c_l * taps("body", "J1l") + k_l * taps("body", "J0l")) / ops.lateral_scale,
+        }
+        columns = [
+            {
+                "yaw_angle": 2.0 * taps("yaw_angle", "J1l") * wl[0],
+                "lateral_velocity": -(2.0 / v) * taps("lateral_velocity", "J1l") * wl[0],
+            }
+        ]
+        if settings.intercept:
+            columns.append({})
+        if settings.estimate_mass:
+            columns.append({"lateral_velocity": -taps("lateral_velocity", "J2l") * wl[-1]})
+        lateral_phi, lateral_cross, lateral_y = moments(y_lat, columns)
+    return RegressorNoise(yaw_phi, yaw_cross, yaw_y, lateral_phi, lateral_cross, lateral_y)
 
 
 def noise_error(settings: StructuredRegressionSettings, noise: SensorNoise) -> np.ndarray:
@@ -596,8 +634,10 @@ def theta_from_contact(
     """Scaled (θ̃_yaw, θ̃_lat) of a contact on straight track (intercepts 0)."""
     ops = operators(settings)
     yaw = np.array([contact.f11_N, contact.f11_N * contact.conicity, 0.0])[: settings.n_yaw]
-    lateral = np.array([contact.f22_N, 0.0])[: settings.n_lateral]
-    return yaw / ops.yaw_columns, lateral / ops.lateral_columns
+    lateral = [contact.f22_N] + ([0.0] if settings.intercept else [])
+    if settings.estimate_mass:
+        lateral.append(settings.vehicle.wheelset.mass_kg)
+    return yaw / ops.yaw_columns, np.array(lateral) / ops.lateral_columns
 
 
 def contact_from_theta(
@@ -761,6 +801,11 @@ class StructuredState(NamedTuple):
         first finite ε.
     bias_weight : (2,) W of the yaw and lateral regression, the forgetting-weighted sum of the
         recursion's sample weights (:func:`bias_weight_step`; 0 after a reset of P).
+    score_cov : (2, 3, 3) Ω of each regression (zero-padded to 3): the forgetting-weighted
+        covariance of the scores ``w φ ε`` the recursion has summed, with their correlation
+        over the LIF window (:func:`score_step`; 0 after a reset of P).
+    score_lags : (2, L, 3) the last L scores of each regression, most recent first,
+        discounted by the forgetting since (:func:`score_step`).
     """
 
     lines: tuple[np.ndarray, ...]
@@ -774,6 +819,8 @@ class StructuredState(NamedTuple):
     noise_floor: np.ndarray
     error_variance: np.ndarray
     bias_weight: np.ndarray
+    score_cov: np.ndarray
+    score_lags: np.ndarray
 
 
 def initial_structured_state(settings: StructuredEstimatorSettings) -> StructuredState:
@@ -793,7 +840,59 @@ def initial_structured_state(settings: StructuredEstimatorSettings) -> Structure
         noise_floor=np.array([DEFAULT_EPS_MIN_YAW, DEFAULT_EPS_MIN_LATERAL]),
         error_variance=np.full(2, np.nan),
         bias_weight=np.zeros(2),
+        score_cov=np.zeros((2, 3, 3)),
+        score_lags=np.zeros((2, score_lag_count(settings.regression), 3)),
     )
+
+
+def score_lag_count(settings: StructuredRegressionSettings) -> int:
+    """L, the lags over which the equation errors of one regression are correlated: every
+    term is a FIR filter of at most ``warmup + 1`` taps of white sensor noise, so two errors
+    more than ``warmup`` samples apart share none of it."""
+    return operators(settings).warmup
+
+
+def sample_weight(P_before: np.ndarray, phi: np.ndarray, step: StepOutput, settings) -> float:
+    """w_k of an updating sample (:func:`bias_weight_step`): 1 (LSE) or 1/|ε̃_k| (LAE)."""
+    if isinstance(settings, LseSettings):
+        return 1.0
+    s = float(phi @ P_before @ phi)
+    eps = step.error
+    sgn = 1.0 if eps > 0 else (-1.0 if eps < 0 else 0.0)
+    return 1.0 / abs(eps - s / step.gamma * sgn)
+
+
+def score_step(
+    cov: np.ndarray,
+    lags: np.ndarray,
+    P_before: np.ndarray,
+    phi: np.ndarray,
+    step: StepOutput,
+    settings: AlgorithmSettings,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ω and the lag buffer (n, n), (L, n) after one update of a regression.
+
+    The recursion's estimate is ``θ̂_k = θ + P_k (Γ_k P_0⁻¹ (θ_0 − θ) + S_k)`` with the
+    discounted sum of scores ``S_k = γ_k S_(k−1) + w_k φ_k e_k`` (e the equation error at the
+    true θ, estimated by the a-priori ε). The errors are correlated over L lags (a FIR filter
+    of white noise), so ``Ω_k = γ_k² Ω_(k−1) + g_k g_kᵀ + Σ_(l=1..L) (g_k d_lᵀ + d_l g_kᵀ)``
+    with ``g_k = w_k φ_k ε_k`` and ``d_l`` the score l updates back, discounted by the
+    forgetting since (the truncated, unweighted long-run covariance: the correlation is
+    exactly zero beyond L). ``P Ω P`` is then the sandwich covariance of θ̂. A skipped or held
+    sample changes nothing, a reset of P clears both.
+    """
+    event = step.event
+    if event in (Event.SKIPPED, Event.HELD):
+        return cov, lags
+    if event == Event.RESET:
+        return np.zeros_like(cov), np.zeros_like(lags)
+    gamma = step.gamma
+    g = sample_weight(P_before, phi, step, settings) * step.error * phi
+    lags = gamma * lags
+    cross = g[:, None] * lags.sum(axis=0)[None, :]
+    cov = gamma**2 * cov + np.outer(g, g) + cross + cross.T
+    lags = np.concatenate((g[None, :], lags[:-1]))
+    return cov, lags
 
 
 def bias_weight_step(
@@ -908,9 +1007,11 @@ def structured_step(
     yaw, lateral = state.yaw, state.lateral
     runs, floor = state.change_runs, state.noise_floor
     variance, weight = state.error_variance, state.bias_weight
+    score_cov, score_lags = state.score_cov, state.score_lags
     if samples > ops.warmup:
         n_reg = samples - ops.warmup
         variance, weight = variance.copy(), weight.copy()
+        score_cov, score_lags = score_cov.copy(), score_lags.copy()
         y_yaw, phi_yaw, y_lat, phi_lat = regressions_from_lif(outputs, reg)
         factor = settings.change_reset_factor
         adaptive = settings.noise_floor_time_s > 0
@@ -921,11 +1022,17 @@ def structured_step(
         before = yaw
         yaw, out = update_scaled(yaw, phi_yaw, float(y_yaw), settings.yaw_algorithm, scale[0])
         weight[0] = bias_weight_step(weight[0], before.P, phi_yaw, out, settings.yaw_algorithm)
+        n = reg.n_yaw
+        score_cov[0, :n, :n], score_lags[0, :, :n] = score_step(
+            score_cov[0, :n, :n], score_lags[0, :, :n], before.P, phi_yaw, out,
+            settings.yaw_algorithm,
+        )  # fmt: skip
         yaw, run_yaw = _reset_on_change(
             yaw, out.error, int(runs[0]), factor * calibrated[0] * scale[0], settings
         )
         if yaw.covariance_resets != before.covariance_resets:
             weight[0] = 0.0
+            score_cov[0], score_lags[0] = 0.0, 0.0
         if adaptive and math.isfinite(out.error):
             new_floor[0] += alpha * (min(abs(out.error), factor * floor[0]) - floor[0])
         variance[0] = error_variance_step(
@@ -940,11 +1047,17 @@ def structured_step(
             weight[1] = bias_weight_step(
                 weight[1], before.P, phi_lat, out, settings.lateral_algorithm
             )
+            n = reg.n_lateral
+            score_cov[1, :n, :n], score_lags[1, :, :n] = score_step(
+                score_cov[1, :n, :n], score_lags[1, :, :n], before.P, phi_lat, out,
+                settings.lateral_algorithm,
+            )  # fmt: skip
             lateral, run_lat = _reset_on_change(
                 lateral, out.error, run_lat, factor * calibrated[1] * scale[1], settings
             )
             if lateral.covariance_resets != before.covariance_resets:
                 weight[1] = 0.0
+                score_cov[1], score_lags[1] = 0.0, 0.0
             if adaptive and math.isfinite(out.error):
                 new_floor[1] += alpha * (min(abs(out.error), factor * floor[1]) - floor[1])
             variance[1] = error_variance_step(
@@ -964,6 +1077,8 @@ def structured_step(
         noise_floor=floor,
         error_variance=variance,
         bias_weight=weight,
+        score_cov=score_cov,
+        score_lags=score_lags,
     )
     estimate = estimate_of(new, settings)
     if estimate.valid:
@@ -977,46 +1092,70 @@ def _slow_forgetting(settings) -> float:
     return a.mu_slow**a.exponent
 
 
+def theta_covariances(
+    state: StructuredState, settings: StructuredEstimatorSettings
+) -> tuple[np.ndarray, np.ndarray]:
+    """The sandwich covariances ``P Ω P`` of (θ̃_yaw, θ̃_lat) (:func:`score_step`), of the
+    compensated θ̃ with ``bias_compensation`` (``M⁻¹ P Ω P M⁻ᵀ``, M = I − W P Σ_φ, where the
+    compensation is applied)."""
+    reg = settings.regression
+    out = []
+    noise = regressor_noise(reg, settings.sensor_noise) if settings.bias_compensation else None
+    for i, (alg, n) in enumerate(((state.yaw, reg.n_yaw), (state.lateral, reg.n_lateral))):
+        P = alg.P
+        C = P @ state.score_cov[i, :n, :n] @ P
+        if noise is not None:
+            sigma = noise.yaw_phi if i == 0 else noise.lateral_phi
+            A = state.bias_weight[i] * (P @ sigma)
+            if np.trace(A) <= MAX_NOISE_SHARE:
+                M_inv = np.linalg.inv(np.eye(n) - A)
+                C = M_inv @ C @ M_inv.T
+        out.append(C)
+    return out[0], out[1]
+
+
 def standard_errors_of(state: StructuredState, settings: StructuredEstimatorSettings) -> np.ndarray:
-    """(3,) standard errors of (f11 in N, f22 in N, λ) of the current θ̃ (NaN where unknown).
+    """(3,) standard errors of (f11 in N, f22 in N, λ) of the current estimate (NaN before
+    the warm-up).
 
     Notes
     -----
-    Each regression's θ̃ is taken to have the covariance ``σ̂² P`` (the least-squares
-    covariance for a white equation error of variance σ̂², ``error_variance``, with the
-    recursive P and its forgetting), mapped through :func:`contact_from_theta` by the delta
-    method: with ``c`` the column scales, ``f11 = c_0 θ̃_0``, ``λ = c_1 θ̃_1 / (c_0 θ̃_0)``,
-    ``f22 = c'_0 θ̃'_0``::
+    θ̃ of each regression has the sandwich covariance C of :func:`theta_covariances`
+    (the recursion's weights, forgetting and the correlation of the equation errors over the
+    LIF window included; any algorithm of Table 1), mapped through
+    :func:`contact_from_theta` by the delta method: with ``c`` the column scales,
+    ``f11 = c_0 θ̃_0``, ``λ = c_1 θ̃_1 / (c_0 θ̃_0)``, ``f22 = c'_0 θ̃'_0``::
 
-        se(f11) = c_0 √(σ̂² P_00),   se(f22) = c'_0 √(σ̂'² P'_00),
-        se(λ) = (c_1 / c_0) √(σ̂² gᵀ P g),   g = (−θ̃_1 / θ̃_0², 1 / θ̃_0)
+        se(f11) = c_0 √C_00,   se(f22) = c'_0 √C'_00,
+        se(λ) = (c_1 / c_0) √(gᵀ C g),   g = (−θ̃_1 / θ̃_0², 1 / θ̃_0)
 
-    (f22 = f11 when the lateral regression is not used). Only the LSE regressions have
-    them: the LAE's P is weighted by 1/|ε̃| and is not a least-squares covariance; NaN for
-    the LAE and LAE+VFF. What this leaves out: the errors-in-variables bias (noisy regressors,
-    ``docs/assumptions.md``) and a coloured equation error. With forgetting γ < 1 the
-    covariance of the exponentially weighted estimate of a constant θ is ``σ² P / (1 + γ)``
-    in the steady state, so ``σ̂² P`` errs wide, by up to √2 in the standard error.
+    at the θ̃ the estimate is made of (f22 = f11 when the lateral regression is not used).
+    What this leaves out: a bias (the feedback of the sensor noise through the controller,
+    a wrong vehicle parameter; ``docs/structured.md``), and the equation error is taken at
+    the a-priori ε.
     """
     reg = settings.regression
     ops = operators(reg)
     out = np.full(3, math.nan)
-    yaw_lse = isinstance(settings.yaw_algorithm, LseSettings)
-    lat_lse = isinstance(settings.lateral_algorithm, LseSettings)
+    if state.samples <= ops.warmup:
+        return out
+    C_yaw, C_lat = theta_covariances(state, settings)
+    t, _ = estimated_theta(state, settings)
     with np.errstate(invalid="ignore", divide="ignore"):
-        if yaw_lse:
-            c0, c1 = ops.yaw_columns[0], ops.yaw_columns[1]
-            v, P, t = state.error_variance[0], state.yaw.P, state.yaw.theta
-            out[0] = abs(c0) * np.sqrt(v * P[0, 0])
-            if t[0] != 0:
-                g = np.array([-t[1] / (t[0] * t[0]), 1.0 / t[0]])
-                out[2] = abs(c1 / c0) * np.sqrt(v * (g @ P[:2, :2] @ g))
+        c0, c1 = ops.yaw_columns[0], ops.yaw_columns[1]
+        out[0] = abs(c0) * _sqrt_or_nan(C_yaw[0, 0])
+        if t[0] != 0:
+            g = np.array([-t[1] / (t[0] * t[0]), 1.0 / t[0]])
+            out[2] = abs(c1 / c0) * _sqrt_or_nan(g @ C_yaw[:2, :2] @ g)
         if not reg.uses_lateral:
             out[1] = out[0]
-        elif lat_lse:
-            v, P = state.error_variance[1], state.lateral.P
-            out[1] = abs(ops.lateral_columns[0]) * np.sqrt(v * P[0, 0])
+        else:
+            out[1] = abs(ops.lateral_columns[0]) * _sqrt_or_nan(C_lat[0, 0])
     return out
+
+
+def _sqrt_or_nan(v: float) -> float:
+    return math.sqrt(v) if v >= 0 else math.nan
 
 
 def _plausible(estimate: ContactEstimate, settings: StructuredEstimatorSettings) -> bool:
@@ -1115,7 +1254,7 @@ def _kernel_constants(settings: StructuredEstimatorSettings) -> K.Constants:
     coef[K.COEF_YAW_RATE_TERM] = -(2.0 * l**2 / v)
     coef[K.COEF_DISPLACEMENT_TERM] = -(2.0 * l / r0)
     coef[K.COEF_ONE_YAW] = ops.one_yaw
-    coef[K.COEF_MASS] = ws.mass_kg
+    coef[K.COEF_MASS] = 0.0 if reg.estimate_mass else ws.mass_kg
     coef[K.COEF_DAMPING] = veh.suspension.lateral_damping_N_s_m
     coef[K.COEF_STIFFNESS] = veh.suspension.lateral_stiffness_N_m
     coef[K.COEF_LATERAL_SCALE] = ops.lateral_scale
@@ -1149,19 +1288,10 @@ def _kernel_constants(settings: StructuredEstimatorSettings) -> K.Constants:
         settings.threshold_scale
     )
     coef[K.COEF_MAX_NOISE_SHARE] = MAX_NOISE_SHARE
-    for body in (False, True):  # the kernel reads the structure Σ_φ and s have
-        noise = regressor_noise(reg, settings.sensor_noise, body)
-        yaw_phi, yaw_cross = noise.yaw_phi, noise.yaw_cross
-        assert np.count_nonzero(yaw_phi - np.diag(np.diag(yaw_phi))) == 0
-        assert np.count_nonzero(yaw_phi[2:, 2:]) == 0 and np.count_nonzero(yaw_cross[1:]) == 0
-        assert np.count_nonzero(noise.lateral_phi[1:, :]) == 0
-        assert np.count_nonzero(noise.lateral_phi[:, 1:]) == 0
-        assert np.count_nonzero(noise.lateral_cross[1:]) == 0
-    coef[K.COEF_NOISE_YAW_0] = yaw_phi[0, 0]
-    coef[K.COEF_NOISE_YAW_1] = yaw_phi[1, 1]
-    coef[K.COEF_CROSS_YAW] = yaw_cross[0]
-    coef[K.COEF_NOISE_LATERAL] = noise.lateral_phi[0, 0]
-    coef[K.COEF_CROSS_LATERAL] = noise.lateral_cross[0]
+    flags[K.FLAG_LATERAL_MASS_COLUMN] = n_lat - 1 if reg.estimate_mass else -1
+    flags[K.FLAG_LATERAL_INTERCEPT] = int(reg.intercept)
+    # the body's sensors enter the lateral ỹ only, not Σ_φ or s: one set for both models
+    noise = regressor_noise(reg, settings.sensor_noise)
     constants = K.Constants(
         taps=np.array(taps),
         row_line=np.array(row_line, dtype=np.int64),
@@ -1171,10 +1301,20 @@ def _kernel_constants(settings: StructuredEstimatorSettings) -> K.Constants:
         yaw_algorithm=np.array(_args(settings.yaw_algorithm), dtype=float),
         lateral_algorithm=np.array(_args(settings.lateral_algorithm), dtype=float),
         flags=flags,
+        noise_yaw=_padded(noise.yaw_phi, (3, 3)),
+        cross_yaw=_padded(noise.yaw_cross, (3,)),
+        noise_lateral=_padded(noise.lateral_phi, (3, 3)),
+        cross_lateral=_padded(noise.lateral_cross, (3,)),
     )
     for array in constants:
         array.setflags(write=False)
     return constants
+
+
+def _padded(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    out = np.zeros(shape)
+    out[tuple(slice(0, n) for n in a.shape)] = a
+    return out
 
 
 def kernel_state_of(state: StructuredState) -> K.KernelState:
@@ -1193,6 +1333,8 @@ def kernel_state_of(state: StructuredState) -> K.KernelState:
         np.array(state.noise_floor, dtype=float),
         np.array(state.error_variance, dtype=float),
         np.array(state.bias_weight, dtype=float),
+        np.array(state.score_cov, dtype=float),
+        np.array(state.score_lags, dtype=float),
     )  # fmt: skip
 
 
@@ -1211,6 +1353,8 @@ def structured_state_of(k: K.KernelState, settings: StructuredEstimatorSettings)
         noise_floor=k.noise_floor.copy(),
         error_variance=k.error_variance.copy(),
         bias_weight=k.bias_weight.copy(),
+        score_cov=k.score_cov.copy(),
+        score_lags=k.score_lags.copy(),
     )
 
 
@@ -1355,7 +1499,8 @@ class StructuredEstimator(KernelBackedState):
 
     @property
     def theta_lateral(self) -> np.ndarray:
-        """Physical [f22, c1 (N/s)] (c1 only with the intercept)."""
+        """Physical [f22, c1 (N/s), m (kg)] (c1 only with the intercept, m only with
+        ``estimate_mass``)."""
         return self._state.lateral.theta * operators(self._settings.regression).lateral_columns
 
     @property
@@ -1452,13 +1597,22 @@ class StructuredEstimator(KernelBackedState):
             "noise_floor": s.noise_floor.copy(),
             "error_variance": s.error_variance.copy(),
             "bias_weight": s.bias_weight.copy(),
+            "score_cov": s.score_cov.copy(),
+            "score_lags": s.score_lags.copy(),
         }
         return out
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`get_state` result (keys and shapes are checked; a state saved
-        without ``error_variance`` restarts it, NaN, and without ``bias_weight`` too, 0)."""
-        state = {"error_variance": np.full(2, np.nan), "bias_weight": np.zeros(2)} | dict(state)
+        without ``error_variance``, ``bias_weight``, ``score_cov`` or ``score_lags`` restarts
+        them)."""
+        lags = score_lag_count(self._settings.regression)
+        state = {
+            "error_variance": np.full(2, np.nan),
+            "bias_weight": np.zeros(2),
+            "score_cov": np.zeros((2, 3, 3)),
+            "score_lags": np.zeros((2, lags, 3)),
+        } | dict(state)
         current = self.get_state()
         missing = sorted(set(current) - set(state))
         if missing:
@@ -1495,6 +1649,8 @@ class StructuredEstimator(KernelBackedState):
             noise_floor=arrays["noise_floor"],
             error_variance=arrays["error_variance"],
             bias_weight=arrays["bias_weight"],
+            score_cov=arrays["score_cov"],
+            score_lags=arrays["score_lags"],
         )
         self._estimate = estimate_of(self._state, self._settings)
 

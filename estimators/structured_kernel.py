@@ -33,6 +33,7 @@ from estimators.algorithms import (
     _HELD,
     _RESET,
     _SKIPPED,
+    _UPDATED,
     COUNT_RESETS,
     COUNT_UPDATES,
     KIND_LSE,
@@ -80,23 +81,18 @@ COEF_LATERAL_SCALE = 8  # s_lat
 COEF_VELOCITY_TERM = 9  # 2/v
 COEF_ONE_LATERAL = 10  # ΣJ_0[1], lateral order
 COEF_YAW_WEIGHT = 11  # 3 entries: yaw_columns / s_yaw
-COEF_LATERAL_WEIGHT = 14  # 2 entries: lateral_columns / s_lat
-COEF_YAW_COLUMN = 16  # 3 entries: θ scales of the yaw regression
-COEF_LATERAL_COLUMN = 19  # 2 entries: θ scales of the lateral regression
-COEF_P0 = 21  # p0
-COEF_RESET_FACTOR = 22  # change_reset_factor
-COEF_FLOOR_ALPHA = 23  # T / noise_floor_time_s (0: fixed thresholds)
-COEF_CALIBRATED_YAW = 24  # calibrated mean |ε| of the yaw regression
-COEF_CALIBRATED_LATERAL = 25
-COEF_F_LOW, COEF_F_HIGH, COEF_CONICITY_LOW, COEF_CONICITY_HIGH = 26, 27, 28, 29
-# the noise moments of the bias compensation (estimators.structured.regressor_noise): Σ_φ is
-# diagonal in the yaw regression (ψ and y − y_t are different sensors; the intercept has no
-# noise) and has only its f22 entry in the lateral one; s has only its first entry
-COEF_NOISE_YAW_0, COEF_NOISE_YAW_1, COEF_CROSS_YAW = 30, 31, 32
-COEF_NOISE_LATERAL, COEF_CROSS_LATERAL = 33, 34
-COEF_MAX_NOISE_SHARE = 35  # estimators.structured.MAX_NOISE_SHARE
-COEF_THRESHOLD_SCALE_YAW, COEF_THRESHOLD_SCALE_LATERAL = 36, 37  # fixed threshold factors
-N_COEF = 38
+COEF_LATERAL_WEIGHT = 14  # 3 entries: lateral_columns / s_lat
+COEF_YAW_COLUMN = 17  # 3 entries: θ scales of the yaw regression
+COEF_LATERAL_COLUMN = 20  # 3 entries: θ scales of the lateral regression
+COEF_P0 = 23  # p0
+COEF_RESET_FACTOR = 24  # change_reset_factor
+COEF_FLOOR_ALPHA = 25  # T / noise_floor_time_s (0: fixed thresholds)
+COEF_CALIBRATED_YAW = 26  # calibrated mean |ε| of the yaw regression
+COEF_CALIBRATED_LATERAL = 27
+COEF_F_LOW, COEF_F_HIGH, COEF_CONICITY_LOW, COEF_CONICITY_HIGH = 28, 29, 30, 31
+COEF_MAX_NOISE_SHARE = 32  # estimators.structured.MAX_NOISE_SHARE
+COEF_THRESHOLD_SCALE_YAW, COEF_THRESHOLD_SCALE_LATERAL = 33, 34  # fixed threshold factors
+N_COEF = 35
 
 # --- Table 1 settings of one regression (Constants.yaw_algorithm / lateral_algorithm)
 ALG_KIND, ALG_MU_SLOW, ALG_MU_FAST, ALG_KAPPA, ALG_EPS_MIN = 0, 1, 2, 3, 4
@@ -112,7 +108,9 @@ FLAG_N_LATERAL = 4
 FLAG_CHANGE_RESET_SAMPLES = 5
 FLAG_HOLD_IMPLAUSIBLE = 6
 FLAG_BIAS_COMPENSATION = 7
-N_FLAGS = 8
+FLAG_LATERAL_INTERCEPT = 8  # 1: θ_lat holds c1 after f22
+FLAG_LATERAL_MASS_COLUMN = 9  # the θ_lat index of m (estimate_mass), −1 without
+N_FLAGS = 10
 
 # --- KernelState.counts
 COUNT_SAMPLES_TAKEN = 0  # samples through the delay lines
@@ -137,6 +135,9 @@ class Constants(NamedTuple):
     coef : (N_COEF,) the ``COEF_*`` numbers.
     yaw_algorithm, lateral_algorithm : (N_ALG,) the ``ALG_*`` numbers of each regression.
     flags : (N_FLAGS,) the ``FLAG_*`` integers.
+    noise_yaw, cross_yaw : (3, 3), (3,) Σ_φ and s of the yaw regression
+        (``estimators.structured.regressor_noise``, zero-padded), for the bias compensation.
+    noise_lateral, cross_lateral : the same for the lateral regression.
     """
 
     taps: np.ndarray
@@ -147,6 +148,10 @@ class Constants(NamedTuple):
     yaw_algorithm: np.ndarray
     lateral_algorithm: np.ndarray
     flags: np.ndarray
+    noise_yaw: np.ndarray
+    cross_yaw: np.ndarray
+    noise_lateral: np.ndarray
+    cross_lateral: np.ndarray
 
 
 class KernelState(NamedTuple):
@@ -165,6 +170,8 @@ class KernelState(NamedTuple):
     noise_floor : (2,) ε̂ of each regression.
     error_variance : (2,) σ̂² of each regression (running mean of ε²).
     bias_weight : (2,) W of each regression (the bias compensation's weight sum).
+    score_cov : (2, 3, 3) Ω of each regression (the standard errors' score covariance).
+    score_lags : (2, L, 3) the last L discounted scores of each regression.
     """
 
     lines: np.ndarray
@@ -181,6 +188,8 @@ class KernelState(NamedTuple):
     noise_floor: np.ndarray
     error_variance: np.ndarray
     bias_weight: np.ndarray
+    score_cov: np.ndarray
+    score_lags: np.ndarray
 
 
 class Work(NamedTuple):
@@ -194,14 +203,14 @@ class Work(NamedTuple):
     new_P: np.ndarray  # (3, 3)
     chol: np.ndarray  # (3, 3)
     theta_yaw: np.ndarray  # (3,) the θ̃ the estimate is made of
-    theta_lateral: np.ndarray  # (2,)
+    theta_lateral: np.ndarray  # (3,)
 
 
 def work(n_rows: int) -> Work:
     """Scratch arrays for ``n_rows`` LIF rows."""
     return Work(
         np.empty(n_rows), np.empty(N_LINES), np.empty(3), np.empty(3), np.empty(3),
-        np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(2),
+        np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3),
     )  # fmt: skip
 
 
@@ -232,9 +241,12 @@ def _update(
     w: Work,
     n: int,
     weight: float,
+    score_cov: np.ndarray,
+    score_lags: np.ndarray,
 ) -> tuple[float, float]:
     """Table 1 update of one regression (``update_scaled``); returns the a-priori error and
-    the bias compensation's W after it (``weight`` before)."""
+    the bias compensation's W after it (``weight`` before); updates Ω and the score lags
+    (``estimators.structured.score_step``) in place."""
     a = AlgorithmConstants(
         int(alg[ALG_KIND]),
         alg[ALG_MU_SLOW],
@@ -250,8 +262,41 @@ def _update(
     for i in range(n):
         trace_before += P[i, i]
     eps, gamma, event = _step_work(theta, P, counters, w.phi[:n], y, a, step)
-    weight = _bias_weight(alg, weight, event, eps, gamma, w, n, trace_before)
+    weight, sample_weight = _bias_weight(alg, weight, event, eps, gamma, w, n, trace_before)
+    if event == _RESET:
+        score_cov[:, :] = 0.0
+        score_lags[:, :] = 0.0
+    elif event == _UPDATED or event == _CLAMPED:
+        _score_step(score_cov, score_lags, w, n, sample_weight * eps, gamma)
     return eps, weight
+
+
+@kernel
+def _score_step(
+    cov: np.ndarray, lags: np.ndarray, w: Work, n: int, scale: float, gamma: float
+) -> None:
+    """Ω ← γ² Ω + g gᵀ + Σ_l (g d_lᵀ + d_l gᵀ), g = ``scale`` φ, after the lags were
+    discounted by γ; then g enters the lags (``estimators.structured.score_step``)."""
+    g = w.g  # P_before φ is no longer needed: the weight is taken
+    for i in range(n):
+        g[i] = scale * w.phi[i]
+    L = lags.shape[0]
+    for i in range(n):
+        acc = 0.0
+        for q in range(L):
+            lags[q, i] *= gamma
+            acc += lags[q, i]
+        w.new_theta[i] = acc  # Σ_l d_l
+    for i in range(n):
+        for j in range(n):
+            cov[i, j] = gamma * gamma * cov[i, j] + g[i] * g[j] + g[i] * w.new_theta[j]
+            cov[i, j] += w.new_theta[i] * g[j]
+    for q in range(L - 1, 0, -1):
+        for i in range(n):
+            lags[q, i] = lags[q - 1, i]
+    if L > 0:
+        for i in range(n):
+            lags[0, i] = g[i]
 
 
 @kernel
@@ -264,13 +309,14 @@ def _bias_weight(
     w: Work,
     n: int,
     trace_before: float,
-) -> float:
-    """W after one update (``estimators.structured.bias_weight_step``); ``w.g`` holds
-    ``P_before φ`` (the update computes it first and does not change it)."""
+) -> tuple[float, float]:
+    """W after one update (``estimators.structured.bias_weight_step``) and the sample's weight
+    w_k (0 when it did not update); ``w.g`` holds ``P_before φ`` (the update computes it
+    first and does not change it)."""
     if event == _SKIPPED or event == _HELD:
-        return weight
+        return weight, 0.0
     if event == _RESET:
-        return 0.0
+        return 0.0, 0.0
     s = 0.0
     gg = 0.0
     for i in range(n):
@@ -291,7 +337,7 @@ def _bias_weight(
     weight = gamma * weight + sample_weight
     if event == _CLAMPED:
         weight *= (trace_before - gg / den) / gamma / alg[ALG_TRACE_MAX]
-    return weight
+    return weight, sample_weight
 
 
 @kernel
@@ -348,7 +394,7 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     scale1 = floor1 / cal_lat if adaptive else k[COEF_THRESHOLD_SCALE_LATERAL]
     err, s.bias_weight[0] = _update(
         c.yaw_algorithm, s.theta_yaw, s.P_yaw, s.counters_yaw, y_yaw, scale0, w, n_yaw,
-        s.bias_weight[0],
+        s.bias_weight[0], s.score_cov[0], s.score_lags[0],
     )  # fmt: skip
     resets = s.counters_yaw[COUNT_RESETS]
     s.change_runs[0] = _reset_on_change(
@@ -356,6 +402,8 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     )
     if s.counters_yaw[COUNT_RESETS] != resets:
         s.bias_weight[0] = 0.0
+        s.score_cov[0] = 0.0
+        s.score_lags[0] = 0.0
     if adaptive and math.isfinite(err):
         s.noise_floor[0] += alpha * (min(abs(err), factor * floor0) - floor0)
     n_reg = s.counts[COUNT_SAMPLES_TAKEN] - c.flags[FLAG_WARMUP]
@@ -368,15 +416,18 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
         + k[COEF_DAMPING] * (lif[t[TERM_VELOCITY_1]] - lif[t[TERM_BODY_1]])
         + k[COEF_STIFFNESS] * (lif[t[TERM_VELOCITY_0]] - lif[t[TERM_BODY_0]])
     ) / k[COEF_LATERAL_SCALE]
-    cols_lat = (
-        2.0 * lif[t[TERM_YAW_ANGLE_L]] - k[COEF_VELOCITY_TERM] * lif[t[TERM_VELOCITY_1]],  # × f22
-        k[COEF_ONE_LATERAL],  # × c1
-    )
+    # × f22
+    w.phi[0] = 2.0 * lif[t[TERM_YAW_ANGLE_L]] - k[COEF_VELOCITY_TERM] * lif[t[TERM_VELOCITY_1]]
+    if c.flags[FLAG_LATERAL_INTERCEPT] != 0:
+        w.phi[1] = k[COEF_ONE_LATERAL]  # × c1
+    mass = c.flags[FLAG_LATERAL_MASS_COLUMN]
+    if mass >= 0:
+        w.phi[mass] = -lif[t[TERM_VELOCITY_2]]  # × m (estimate_mass; COEF_MASS is then 0)
     for i in range(n_lat):
-        w.phi[i] = cols_lat[i] * k[COEF_LATERAL_WEIGHT + i]
+        w.phi[i] *= k[COEF_LATERAL_WEIGHT + i]
     err, s.bias_weight[1] = _update(
         c.lateral_algorithm, s.theta_lateral, s.P_lateral, s.counters_lateral, y_lat, scale1, w,
-        n_lat, s.bias_weight[1],
+        n_lat, s.bias_weight[1], s.score_cov[1], s.score_lags[1],
     )  # fmt: skip
     resets = s.counters_lateral[COUNT_RESETS]
     s.change_runs[1] = _reset_on_change(
@@ -384,6 +435,8 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     )
     if s.counters_lateral[COUNT_RESETS] != resets:
         s.bias_weight[1] = 0.0
+        s.score_cov[1] = 0.0
+        s.score_lags[1] = 0.0
     if adaptive and math.isfinite(err):
         s.noise_floor[1] += alpha * (min(abs(err), factor * floor1) - floor1)
     s.error_variance[1] = _error_variance(c.lateral_algorithm, s.error_variance[1], err, n_reg)
@@ -394,27 +447,34 @@ def _compensated(
     theta: np.ndarray,
     P: np.ndarray,
     weight: float,
-    noise0: float,
-    noise1: float,
-    cross0: float,
+    noise: np.ndarray,
+    cross: np.ndarray,
     max_share: float,
     M: np.ndarray,
     out: np.ndarray,
 ) -> None:
-    """``estimators.structured.compensated_theta`` for Σ_φ = diag(noise0, noise1, 0, …) and
-    s = (cross0, 0, …), into ``out`` (n,); ``M`` (≥ n, ≥ n) is scratch. Gaussian
-    elimination with partial pivoting."""
+    """``estimators.structured.compensated_theta`` into ``out`` (n,) (``noise``, ``cross``
+    zero-padded beyond n); ``M`` (≥ n, ≥ n) is scratch. Gaussian elimination with partial
+    pivoting."""
     n = theta.size
     for i in range(n):
         out[i] = theta[i]
-    trace = weight * (P[0, 0] * noise0 + (P[1, 1] * noise1 if n > 1 else 0.0))
+    trace = 0.0
+    for i in range(n):
+        for j in range(n):
+            trace += P[i, j] * noise[j, i]
+    trace *= weight
     if not (trace <= max_share):
         return
     for i in range(n):
+        acc = theta[i]
         for j in range(n):
-            sigma = noise0 if j == 0 else (noise1 if j == 1 else 0.0)
-            M[i, j] = (1.0 if i == j else 0.0) - weight * P[i, j] * sigma
-        out[i] = theta[i] - weight * P[i, 0] * cross0
+            a = 0.0
+            for q in range(n):
+                a += P[i, q] * noise[q, j]
+            M[i, j] = (1.0 if i == j else 0.0) - weight * a
+            acc -= weight * P[i, j] * cross[j]
+        out[i] = acc
     for col in range(n):
         pivot = col
         for r in range(col + 1, n):
@@ -440,27 +500,25 @@ def _compensated(
 def _estimated_theta(c: Constants, s: KernelState, w: Work) -> None:
     """θ̃ the estimate is made of into ``w.theta_yaw``, ``w.theta_lateral``
     (``estimators.structured.estimated_theta``)."""
-    k = c.coef
     n_yaw, n_lat = c.flags[FLAG_N_YAW], c.flags[FLAG_N_LATERAL]
-    if c.flags[FLAG_BIAS_COMPENSATION] == 0:
+    compensate = c.flags[FLAG_BIAS_COMPENSATION] != 0
+    share = c.coef[COEF_MAX_NOISE_SHARE]
+    if compensate:
+        _compensated(
+            s.theta_yaw, s.P_yaw, s.bias_weight[0], c.noise_yaw, c.cross_yaw, share, w.new_P,
+            w.theta_yaw,
+        )  # fmt: skip
+    else:
         for i in range(n_yaw):
             w.theta_yaw[i] = s.theta_yaw[i]
+    if compensate and c.flags[FLAG_USES_LATERAL] != 0:
+        _compensated(
+            s.theta_lateral, s.P_lateral, s.bias_weight[1], c.noise_lateral, c.cross_lateral,
+            share, w.new_P, w.theta_lateral,
+        )  # fmt: skip
+    else:
         for i in range(n_lat):
             w.theta_lateral[i] = s.theta_lateral[i]
-        return
-    share = k[COEF_MAX_NOISE_SHARE]
-    _compensated(
-        s.theta_yaw, s.P_yaw, s.bias_weight[0], k[COEF_NOISE_YAW_0], k[COEF_NOISE_YAW_1],
-        k[COEF_CROSS_YAW], share, w.new_P, w.theta_yaw,
-    )  # fmt: skip
-    if c.flags[FLAG_USES_LATERAL] == 0:
-        for i in range(n_lat):
-            w.theta_lateral[i] = s.theta_lateral[i]
-        return
-    _compensated(
-        s.theta_lateral, s.P_lateral, s.bias_weight[1], k[COEF_NOISE_LATERAL], 0.0,
-        k[COEF_CROSS_LATERAL], share, w.new_P, w.theta_lateral,
-    )  # fmt: skip
 
 
 @kernel
@@ -515,27 +573,103 @@ def _sqrt_or_nan(v: float) -> float:
 
 
 @kernel
-def _standard_errors(c: Constants, s: KernelState, se: np.ndarray) -> None:
-    """Delta-method standard errors of (f11, f22, λ) from σ̂² P into ``se`` (3,)
-    (``estimators.structured.standard_errors_of``; NaN for an LAE regression)."""
+def _sandwich(
+    P: np.ndarray,
+    cov: np.ndarray,
+    weight: float,
+    noise: np.ndarray,
+    compensate: bool,
+    max_share: float,
+    n: int,
+    w: Work,
+) -> None:
+    """C = P Ω P into ``w.chol[:n, :n]``, and with the compensation applied ``M⁻¹ C M⁻ᵀ``
+    (``estimators.structured.theta_covariances``); ``w.new_P`` is scratch."""
+    T, C = w.new_P, w.chol
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for q in range(n):
+                acc += P[i, q] * cov[q, j]
+            T[i, j] = acc
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for q in range(n):
+                acc += T[i, q] * P[q, j]
+            C[i, j] = acc
+    if not compensate:
+        return
+    trace = 0.0
+    for i in range(n):
+        for j in range(n):
+            trace += P[i, j] * noise[j, i]
+    if not (weight * trace <= max_share):
+        return
+    # M = I − W P Σ into T; C ← M⁻¹ C M⁻ᵀ by two solves (Gauss–Jordan on [M | C], then on
+    # [M | (M⁻¹C)ᵀ])
+    for _pass in range(2):
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for q in range(n):
+                    acc += P[i, q] * noise[q, j]
+                T[i, j] = (1.0 if i == j else 0.0) - weight * acc
+        for col in range(n):
+            pivot = col
+            for r in range(col + 1, n):
+                if abs(T[r, col]) > abs(T[pivot, col]):
+                    pivot = r
+            for j in range(n):
+                T[col, j], T[pivot, j] = T[pivot, j], T[col, j]
+                C[col, j], C[pivot, j] = C[pivot, j], C[col, j]
+            d = T[col, col]
+            for j in range(n):
+                T[col, j] /= d
+                C[col, j] /= d
+            for r in range(n):
+                if r != col:
+                    f = T[r, col]
+                    for j in range(n):
+                        T[r, j] -= f * T[col, j]
+                        C[r, j] -= f * C[col, j]
+        for i in range(n):  # transpose C in place
+            for j in range(i + 1, n):
+                C[i, j], C[j, i] = C[j, i], C[i, j]
+
+
+@kernel
+def _standard_errors(c: Constants, s: KernelState, w: Work, se: np.ndarray) -> None:
+    """Delta-method standard errors of (f11, f22, λ) from the sandwich covariances into
+    ``se`` (3,) (``estimators.structured.standard_errors_of``); NaN before the warm-up."""
     k = c.coef
     for i in range(3):
         se[i] = math.nan
-    if c.yaw_algorithm[ALG_KIND] == KIND_LSE:
-        c0, c1 = k[COEF_YAW_COLUMN], k[COEF_YAW_COLUMN + 1]
-        v, P, t0, t1 = s.error_variance[0], s.P_yaw, s.theta_yaw[0], s.theta_yaw[1]
-        se[0] = abs(c0) * _sqrt_or_nan(v * P[0, 0])
-        if t0 != 0:
-            # λ = (c_1 θ_1) / (c_0 θ_0): g = (−θ_1/θ_0², 1/θ_0)
-            g0 = -t1 / (t0 * t0)
-            g1 = 1.0 / t0
-            q = g0 * (P[0, 0] * g0 + P[0, 1] * g1) + g1 * (P[1, 0] * g0 + P[1, 1] * g1)
-            se[2] = abs(c1 / c0) * _sqrt_or_nan(v * q)
+    if s.counts[COUNT_SAMPLES_TAKEN] <= c.flags[FLAG_WARMUP]:
+        return
+    n_yaw, n_lat = c.flags[FLAG_N_YAW], c.flags[FLAG_N_LATERAL]
+    compensate = c.flags[FLAG_BIAS_COMPENSATION] != 0
+    share = k[COEF_MAX_NOISE_SHARE]
+    _estimated_theta(c, s, w)
+    _sandwich(s.P_yaw, s.score_cov[0], s.bias_weight[0], c.noise_yaw, compensate, share, n_yaw, w)
+    C = w.chol
+    c0, c1 = k[COEF_YAW_COLUMN], k[COEF_YAW_COLUMN + 1]
+    t0, t1 = w.theta_yaw[0], w.theta_yaw[1]
+    se[0] = abs(c0) * _sqrt_or_nan(C[0, 0])
+    if t0 != 0:
+        # λ = (c_1 θ_1) / (c_0 θ_0): g = (−θ_1/θ_0², 1/θ_0)
+        g0 = -t1 / (t0 * t0)
+        g1 = 1.0 / t0
+        q = g0 * (C[0, 0] * g0 + C[0, 1] * g1) + g1 * (C[1, 0] * g0 + C[1, 1] * g1)
+        se[2] = abs(c1 / c0) * _sqrt_or_nan(q)
     if c.flags[FLAG_USES_LATERAL] == 0:
         se[1] = se[0]
-    elif c.lateral_algorithm[ALG_KIND] == KIND_LSE:
-        v = s.error_variance[1]
-        se[1] = abs(k[COEF_LATERAL_COLUMN]) * _sqrt_or_nan(v * s.P_lateral[0, 0])
+        return
+    _sandwich(
+        s.P_lateral, s.score_cov[1], s.bias_weight[1], c.noise_lateral, compensate, share,
+        n_lat, w,
+    )  # fmt: skip
+    se[1] = abs(k[COEF_LATERAL_COLUMN]) * _sqrt_or_nan(w.chol[0, 0])
 
 
 @kernel
@@ -575,7 +709,7 @@ def structured_run(
     j_snap = 0
     for k in range(block.shape[0]):
         structured_sample(c, s, w, block[k], out[k])
-        _standard_errors(c, s, se[k])
+        _standard_errors(c, s, w, se[k])
         if snapshot_every > 0 and s.counts[COUNT_SAMPLES_TAKEN] % snapshot_every == 0:
             snapshots_yaw[j_snap] = s.P_yaw
             snapshots_lateral[j_snap] = s.P_lateral

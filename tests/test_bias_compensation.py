@@ -80,13 +80,17 @@ CHANNEL_NOISE = {
 
 
 @pytest.mark.parametrize(
-    ("yaw_order", "body"), [(1, False), (2, False), (1, True)], ids=["default", "yaw2", "body"]
+    ("yaw_order", "body", "mass"),
+    [(1, False, False), (2, False, False), (1, True, False), (1, True, True)],
+    ids=["default", "yaw2", "body", "mass"],
 )
-def test_regressor_noise_is_the_sum_of_impulse_responses(yaw_order, body):
+def test_regressor_noise_is_the_sum_of_impulse_responses(yaw_order, body, mass):
     """Exactly: white noise of variance σ² on one channel gives the moments ``σ² Σ_k a_k b_k``
     of the responses a, b of two terms to a unit impulse on it — computed here through the
     batch regressions, a second formulation of the taps ``regressor_noise`` reads."""
-    reg = S.StructuredRegressionSettings(vehicle=VEHICLE, sample_rate_hz=FS, yaw_order=yaw_order)
+    reg = S.StructuredRegressionSettings(
+        vehicle=VEHICLE, sample_rate_hz=FS, yaw_order=yaw_order, estimate_mass=mass
+    )
     noise = SensorNoise(3e-4, 2e-5, 5e-4, 4e-5)
     n = 200
     zero = {name: np.zeros(n) for name in CHANNEL_NOISE} | {"torque_N_m": np.zeros(n)}
@@ -95,9 +99,9 @@ def test_regressor_noise_is_the_sum_of_impulse_responses(yaw_order, body):
     else:
         for name in ("body_lateral_velocity_m_s", "body_yaw_rate_rad_s"):
             del zero[name]
-    got = {k: 0.0 for k in ("yp", "yc", "yy", "lp", "lc", "ly")}
-    got["yp"] = np.zeros((reg.n_yaw, reg.n_yaw))
-    got["yc"] = np.zeros(reg.n_yaw)
+    got = {k: 0.0 for k in ("yy", "ly")}
+    got["yp"], got["yc"] = np.zeros((reg.n_yaw, reg.n_yaw)), np.zeros(reg.n_yaw)
+    got["lp"], got["lc"] = np.zeros((reg.n_lateral, reg.n_lateral)), np.zeros(reg.n_lateral)
     for channel, level in CHANNEL_NOISE.items():
         if channel not in zero:
             continue
@@ -111,15 +115,22 @@ def test_regressor_noise_is_the_sum_of_impulse_responses(yaw_order, body):
         got["yp"] += var * phi_yaw.T @ phi_yaw
         got["yc"] += var * phi_yaw.T @ y_yaw
         got["yy"] += var * y_yaw @ y_yaw
-        got["lp"] += var * phi_lat[:, 0] @ phi_lat[:, 0]
-        got["lc"] += var * phi_lat[:, 0] @ y_lat
+        phi_lat = phi_lat.copy()
+        phi_lat[:, 1] = 0.0  # the intercept
+        got["lp"] += var * phi_lat.T @ phi_lat
+        got["lc"] += var * phi_lat.T @ y_lat
         got["ly"] += var * y_lat @ y_lat
     want = S.regressor_noise(reg, noise, body)
     np.testing.assert_allclose(got["yp"], want.yaw_phi, rtol=1e-10, atol=1e-300)
     np.testing.assert_allclose(got["yc"], want.yaw_cross, rtol=1e-10, atol=1e-20)
     np.testing.assert_allclose(got["yy"], want.yaw_y, rtol=1e-10)
-    np.testing.assert_allclose(got["lp"], want.lateral_phi[0, 0], rtol=1e-10)
-    np.testing.assert_allclose(got["lc"], want.lateral_cross[0], rtol=1e-10)
+    # (entries at the rounding level of the largest are compared on its scale)
+    np.testing.assert_allclose(
+        got["lp"], want.lateral_phi, rtol=1e-10, atol=1e-12 * np.abs(want.lateral_phi).max()
+    )
+    np.testing.assert_allclose(
+        got["lc"], want.lateral_cross, rtol=1e-10, atol=1e-12 * np.abs(want.lateral_cross).max()
+    )
     np.testing.assert_allclose(got["ly"], want.lateral_y, rtol=1e-10)
     assert want.lateral_cross[0] != 0  # ẏ is in both sides of the lateral regression
 

@@ -250,6 +250,10 @@ def test_streams_to_a_grpc_server(tmp_path):
             except OSError:
                 time.sleep(0.05)
         write_recording(_sources(), connect=f"rerun+http://127.0.0.1:{port}/proxy", strict=True)
+        # the flush confirms what the client sent, not what the server has stored: its
+        # ingest runs on its own, and under load the last entities were seen missing when
+        # it was interrupted at once
+        time.sleep(2.0)
     finally:
         os.killpg(server.pid, signal.SIGINT)  # the server writes out what it holds and exits
         server.wait(timeout=30)

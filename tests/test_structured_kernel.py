@@ -113,6 +113,21 @@ def test_kernel_gives_the_estimates_and_counters_of_the_reference(blocks, name, 
     assert compiled.missing_channels() == reference.missing_channels()
 
 
+@pytest.mark.parametrize("model", [1, 2])
+def test_kernel_with_the_mass_estimated_gives_the_reference(blocks, model):
+    """``estimate_mass`` (a third lateral unknown) with the bias compensation: the kernel's
+    estimates and θ are the reference's."""
+    block = blocks[model]
+    kw = {"vehicle": VEHICLE, "sample_rate_hz": FS, "estimate_mass": True}
+    reference = estimators.create("structured-vff-bc", **kw)
+    want = np.array([tuple(reference.update(block.sample(k))) for k in range(block.size)], float)
+    compiled = estimators.create("structured-vff-bc", **kw)
+    got = np.column_stack(compiled.update_samples(block).estimates).astype(float)
+    assert want[-1, 4] and reference.theta_lateral.size == 3
+    assert_same_estimates(got, want)
+    np.testing.assert_allclose(compiled.theta_lateral, reference.theta_lateral, rtol=1e-10)
+
+
 def test_the_algorithm_rows_are_the_kernel_constants_of_the_settings():
     """``Constants.yaw_algorithm`` is ``_args`` of the settings as an array: its ``ALG_*``
     indices are the positions of the fields of ``AlgorithmConstants``."""

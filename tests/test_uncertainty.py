@@ -103,9 +103,13 @@ def create_structured(name: str):
     return estimators.create(name, vehicle=VEHICLE, sample_rate_hz=FS)
 
 
-def test_structured_kernel_standard_errors_are_the_reference_ones():
+@pytest.mark.parametrize(
+    "name",
+    ["structured-lse", "structured-lae", "structured-vff-fast", "structured-vff-bc"],
+)
+def test_structured_kernel_standard_errors_are_the_reference_ones(name):
     block = model2_front_block()
-    compiled, reference = create_structured("structured-lse"), create_structured("structured-lse")
+    compiled, reference = create_structured(name), create_structured(name)
     got = compiled.update_samples(block).standard_errors
     want = []
     for k in range(block.size):
@@ -114,16 +118,50 @@ def test_structured_kernel_standard_errors_are_the_reference_ones():
     want = np.array(want)
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
     assert np.isfinite(want[-1]).all() and np.isnan(want[0]).all()  # none before the warm-up
-    np.testing.assert_allclose(got, want, rtol=RTOL, atol=0.0)
-    np.testing.assert_allclose(
-        compiled.get_state()["error_variance"], reference.get_state()["error_variance"], rtol=RTOL
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=0.0)
+    for key in ("score_cov", "bias_weight"):
+        np.testing.assert_allclose(
+            compiled.get_state()[key], reference.get_state()[key], rtol=1e-10, atol=1e-300
+        )
+
+
+@pytest.mark.parametrize("kind", ["lse", "lae-vff"])
+def test_score_covariance_is_the_double_sum_of_discounted_scores(kind):
+    """Ω of the recursion (``score_step``) against its definition: with the discount
+    ``D_(k,i) = Π_(i<j<=k) γ_j`` and the scores ``g_i = w_i φ_i ε_i``,
+    ``Ω_k = Σ_(|i−j| <= L) D_(k,i) D_(k,j) g_i g_jᵀ`` over the updating samples."""
+    from estimators.algorithms import Event, LaeVffSettings, LseSettings, initial_state, update
+    from estimators.structured import sample_weight, score_step
+
+    settings = (
+        LseSettings(forgetting=0.9, sample_period_s=0.1)
+        if kind == "lse"
+        else LaeVffSettings(sample_period_s=0.1, eps_min=0.2, kappa=1.0)
     )
-
-
-def test_structured_lae_gives_no_standard_errors():
-    """The LAE's P is weighted by 1/|ε̃|: not a least-squares covariance, so NaN."""
-    out = create_structured("structured-lae").update_samples(model2_front_block(0.5))
-    assert np.isnan(out.standard_errors).all()
+    rng = np.random.default_rng(2)
+    L, n = 4, 2
+    state = initial_state(np.zeros(n), 1.0)
+    cov, lags = np.zeros((n, n)), np.zeros((L, n))
+    scores, gammas = [], []
+    for _ in range(60):
+        phi = rng.standard_normal(n)
+        before = state
+        state, out = update(state, phi, float(phi @ [1.0, -1.0] + rng.normal()), settings)
+        cov, lags = score_step(cov, lags, before.P, phi, out, settings)
+        if out.event in (Event.UPDATED, Event.CLAMPED):
+            scores.append(sample_weight(before.P, phi, out, settings) * out.error * phi)
+            gammas.append(out.gamma)
+    assert state.covariance_resets == 0
+    if kind != "lse":
+        assert state.held > 0
+    m = len(scores)
+    discount = [np.prod(gammas[i + 1 :]) for i in range(m)]
+    want = np.zeros((n, n))
+    for i in range(m):
+        for j in range(m):
+            if abs(i - j) <= L:
+                want += discount[i] * discount[j] * np.outer(scores[i], scores[j])
+    np.testing.assert_allclose(cov, want, rtol=1e-10)
 
 
 def test_error_variance_is_a_plain_then_an_exponential_mean():
@@ -145,7 +183,10 @@ def test_structured_delta_method_is_the_numerical_gradient_of_the_mapping():
     rng = np.random.default_rng(5)
     a = rng.normal(size=(3, 3))
     P_yaw = 1e-2 * (a @ a.T + 0.1 * np.eye(3))[: state.yaw.theta.size, : state.yaw.theta.size]
-    state = state._replace(yaw=state.yaw._replace(P=P_yaw), error_variance=np.array([2.0, 0.5]))
+    omega = np.zeros((2, 3, 3))
+    omega[0] = 2.0 * np.eye(3)
+    omega[1] = 0.5 * np.eye(3)
+    state = state._replace(yaw=state.yaw._replace(P=P_yaw), score_cov=omega)
 
     def mapped(theta_yaw, theta_lat):
         c = contact_from_theta(theta_yaw, theta_lat, reg)
@@ -162,10 +203,10 @@ def test_structured_delta_method_is_the_numerical_gradient_of_the_mapping():
             args_hi = (ty + step, tl) if which == 0 else (ty, tl + step)
             args_lo = (ty - step, tl) if which == 0 else (ty, tl - step)
             J[:, j] = (mapped(*args_hi) - mapped(*args_lo)) / (2 * h)
-    cov = (
-        state.error_variance[0] * J_yaw @ state.yaw.P @ J_yaw.T
-        + state.error_variance[1] * J_lat @ state.lateral.P @ J_lat.T
-    )
+    n_yaw, n_lat = ty.size, tl.size
+    C_yaw = state.yaw.P @ omega[0, :n_yaw, :n_yaw] @ state.yaw.P
+    C_lat = state.lateral.P @ omega[1, :n_lat, :n_lat] @ state.lateral.P
+    cov = J_yaw @ C_yaw @ J_yaw.T + J_lat @ C_lat @ J_lat.T
     np.testing.assert_allclose(
         structured_standard_errors_of(state, est.settings), np.sqrt(np.diag(cov)), rtol=1e-6
     )
