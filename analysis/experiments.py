@@ -108,7 +108,12 @@ STRUCTURED_ESTIMATORS: tuple[str, ...] = (
     "structured-vff-adaptive",
 )
 #: registry names accepted by default (a user's file may pass the registry's names).
-KNOWN_ESTIMATORS: tuple[str, ...] = (*PAPER_ESTIMATORS, *STRUCTURED_ESTIMATORS, "ekf")
+KNOWN_ESTIMATORS: tuple[str, ...] = (
+    *PAPER_ESTIMATORS,
+    *STRUCTURED_ESTIMATORS,
+    "ekf",
+    "ekf-random-walk",
+)
 #: estimators that take the LIF window ``lf``; the paper's default it to 3 (section 3.0),
 #: the others to their own default when the cell gives none.
 LIF_ESTIMATORS: tuple[str, ...] = (*PAPER_ESTIMATORS, *STRUCTURED_ESTIMATORS)

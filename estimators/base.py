@@ -34,6 +34,9 @@ class WheelsetSample(NamedTuple):
     body_lateral_displacement_m : y_B − (y_tF + y_tR)/2 of the body, if measured (NaN otherwise).
     body_yaw_rate_rad_s : ψ̇_B of the body, if measured (NaN otherwise).
     body_yaw_angle_rad : ψ_B of the body, if measured (NaN otherwise).
+    curvature_1_m : 1/R of the track at this wheelset, if known (from the track's geometry;
+        NaN otherwise: an estimator that uses it then takes straight track).
+    cant_rad : θc of the track at this wheelset, if known (NaN otherwise).
     axle_position_m : x_a, how far this wheelset's axle is ahead of the body centre: +l_B for
         the front and −l_B for the rear wheelset of Model 2; NaN for a wheelset on springs to
         ground (Model 1). The body's lateral velocity at the axle is ``ẏ_B + x_a ψ̇_B``.
@@ -49,6 +52,8 @@ class WheelsetSample(NamedTuple):
     body_lateral_displacement_m: float = math.nan
     body_yaw_rate_rad_s: float = math.nan
     body_yaw_angle_rad: float = math.nan
+    curvature_1_m: float = math.nan
+    cant_rad: float = math.nan
     axle_position_m: float = math.nan
 
 
@@ -194,6 +199,8 @@ class WheelsetBlock(NamedTuple):
     body_lateral_displacement_m: np.ndarray | None = None
     body_yaw_rate_rad_s: np.ndarray | None = None
     body_yaw_angle_rad: np.ndarray | None = None
+    curvature_1_m: np.ndarray | None = None
+    cant_rad: np.ndarray | None = None
     axle_position_m: float = math.nan
 
     @classmethod

@@ -81,9 +81,19 @@ STATE_NAMES = (
     "theta_f11_conicity",
 )
 #: Measured channels, in the order of z (replay names).
-MEASURED = ("lateral_velocity", "lateral_displacement", "yaw_rate", "yaw_angle")
+MEASURED = (
+    "lateral_velocity",
+    "lateral_displacement",
+    "yaw_rate",
+    "yaw_angle",
+    "suspension_force",
+)
+N_MEAS = len(MEASURED)
 N_DYN, N_PAR = 8, 3
 N = N_DYN + N_PAR
+#: Held inputs of the prediction: [u, w_B, κ, θ_c, x_a κ]; the first two must be finite to
+#: predict (the curve's are 0 when unknown).
+N_INPUTS = 5
 #: Internal scale of each state (units of the physical state per unit of the scaled one).
 STATE_SCALE = np.array([1e-2, 1e-3, 1e-2, 1e-3, 1e3, 1e3, 1e3, 1e3, 1.0, 1.0, 1.0])
 #: A channel non-finite for this many consecutive samples is reported missing.
@@ -127,6 +137,27 @@ class EkfSettings:
     gate_release_samples : a channel rejected this many samples in a row is taken again (its
         level has changed — a bias step, a released stuck sensor, a parameter step — rather
         than spiked), counted in ``gate_releases`` (default 3: a spike is one sample).
+    curve_input : take the track's curvature κ and cant θ_c of each sample
+        (:class:`~estimators.base.WheelsetSample` ``curvature_1_m``, ``cant_rad``; NaN:
+        straight level track) as known inputs of the prediction, with the curving terms of
+        Eq. 2 in closed form: ``(m v² + 2 f22 x_a) κ − m g θ_c`` on the lateral force and
+        ``2 f11 l² κ`` on the yaw moment (default True). False: the curve is left to the
+        random walks of F, M and their rates (the ``"ekf-random-walk"`` variant).
+    suspension_channel : measure F too (default True): the spring force written with the
+        measured displacements, ``z_F = K_l (b − (y − y_t))`` with the body's displacement
+        at the axle ``b = (y_B − ȳ_t) + x_a ψ_B`` (0 in Model 1), is F up to the unmeasured
+        ``K_l (y_t − ȳ_t)`` (``K_l y_t`` in Model 1: the track under the wheelset against
+        the track under the body). That error is zero-mean, of standard deviation
+        ``K_l track_difference_std_m`` and correlation time ``track_correlation_s``; it is
+        taken as white with the variance ``2 σ² τ / T`` per sample (the same power at low
+        frequency), so the channel pins the offset of the integrated F over seconds and
+        leaves its fast part to the velocities. False: F's offset is known only through the
+        dynamics (the ``"ekf-random-walk"`` variant).
+    track_difference_std_m : standard deviation σ of ``y_t − ȳ_t``, m (default: that of
+        y_t itself, ``√(A v (λ_max − λ_min)/v)`` for A = 1e-8 m, v = 83 m/s and wavelengths
+        3–150 m, 1.2 mm: an upper bound of the difference).
+    track_correlation_s : its correlation time τ, s (default 0.3 s, ``1/(2π f)`` at the
+        band's lower edge v/150 m).
     """
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
@@ -145,6 +176,10 @@ class EkfSettings:
     innovation_gate: float = 6.0
     gate_release_samples: int = 3
     gate_memory_samples: int = 100
+    curve_input: bool = True
+    suspension_channel: bool = True
+    track_difference_std_m: float = math.sqrt(1.0e-8 * 83.0 * (150.0 / 83.0 - 3.0 / 83.0))
+    track_correlation_s: float = 0.3
 
     def __post_init__(self) -> None:
         for name in (
@@ -157,8 +192,15 @@ class EkfSettings:
             "parameter_walk",
             "acceleration_noise",
             "initial_parameter_std",
+            "track_difference_std_m",
+            "track_correlation_s",
         ):
             require_positive(self, name)
+        for name in ("curve_input", "suspension_channel"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(
+                    f"EkfSettings.{name} must be True or False, got {getattr(self, name)!r}"
+                )
         if not isinstance(self.sensor_noise, SensorNoise):
             raise ValueError(
                 f"EkfSettings.sensor_noise must be SensorNoise, got {self.sensor_noise!r}"
@@ -218,10 +260,11 @@ class EkfState(NamedTuple):
 class _Model(NamedTuple):
     A0: np.ndarray  # θ-independent part of A (scaled)
     dA: tuple[np.ndarray, ...]  # building blocks: A = A0 + Σ coefficient_j(θ) · dA_j
-    B: np.ndarray  # (6, 2) scaled, inputs [u, w_B]
+    B: np.ndarray  # (8, 5) scaled, inputs [u, w_B, κ, θ_c, x_a κ] at the initial θ = 0
+    dB: tuple[np.ndarray, ...]  # ∂B/∂θ, in the order of dA
     Qc: np.ndarray  # (6, 6) continuous process noise intensity of ξ (scaled)
     q_theta: float  # discrete random-walk variance of each scaled θ per sample
-    R: np.ndarray  # (4,) measurement variances (scaled)
+    R: np.ndarray  # (5,) measurement variances (scaled)
 
 
 def _model(settings: EkfSettings) -> _Model:
@@ -248,10 +291,21 @@ def _model(settings: EkfSettings) -> _Model:
     A_f11[2, 2] = -2.0 * f_ref * l**2 / (v * inertia)
     A_f11lam = np.zeros((N_DYN, N_DYN))
     A_f11lam[2, 1] = -2.0 * f_ref * lam_ref * l / (r0 * inertia)
-    B = np.zeros((N_DYN, 2))
+    # inputs v = [u, w_B, κ, θ_c, x_a κ]: B = B0 + θ_f11 B_f11 + θ_f22 B_f22 (Eq. 2a-2d)
+    B = np.zeros((N_DYN, N_INPUTS))
     B[2, 0] = 1.0 / inertia
     B[0, 1] = c_l / m
     B[4, 1] = k_l
+    if settings.curve_input:
+        g = veh.gravity_m_s2
+        B[0, 2] = v**2  # centrifugal: m v²/R
+        B[0, 3] = -g  # cant: −m g θ_c
+    B_f22 = np.zeros((N_DYN, N_INPUTS))
+    B_f11 = np.zeros((N_DYN, N_INPUTS))
+    B_f11lam = np.zeros((N_DYN, N_INPUTS))
+    if settings.curve_input:
+        B_f22[0, 4] = 2.0 * f_ref / m  # creep force of the curving yaw: 2 f22 x_a / R
+        B_f11[2, 2] = 2.0 * f_ref * l**2 / inertia  # curving moment 2 f11 l²/R
 
     def scaled(a: np.ndarray) -> np.ndarray:
         return a * (D[None, :] / D[:, None])
@@ -270,10 +324,15 @@ def _model(settings: EkfSettings) -> _Model:
     )
     # a floor keeps S invertible for noise-free data: 1e-3 of the state scale
     R = np.maximum(sigma / D[:4], 1e-3) ** 2
+    # the suspension channel: K_l (y_t − ȳ_t), white of the same low-frequency power
+    sigma_f = k_l * settings.track_difference_std_m
+    r_force = 2.0 * sigma_f**2 * settings.track_correlation_s / T / D[4] ** 2
+    R = np.append(R, r_force)
     return _Model(
         A0=scaled(A0),
         dA=(scaled(A_f22), scaled(A_f11), scaled(A_f11lam)),
         B=B / D[:, None],
+        dB=(B_f22 / D[:, None], B_f11 / D[:, None], B_f11lam / D[:, None]),
         Qc=np.diag(q),
         q_theta=settings.parameter_walk**2 * T,
         R=R,
@@ -286,18 +345,22 @@ def _transition(
     """Exact ZOH step of the linear part, its Jacobian (6, 9) w.r.t. [ξ, θ] and the discrete
     process noise (6, 6) of ξ."""
     A_f22, A_f11, A_f11lam = model.dA
-    # A is linear in θ: A = A0 + θ_f11 A_f11 + θ_f22 A_f22 + θ_f11λ A_f11λ
+    B_f22, B_f11, B_f11lam = model.dB
+    # A and B are linear in θ: A = A0 + θ_f11 A_f11 + θ_f22 A_f22 + θ_f11λ A_f11λ, B likewise
     partials = (A_f11, A_f22, A_f11lam)
+    input_partials = (B_f11, B_f22, B_f11lam)
     A = model.A0 + sum(t * A_i for t, A_i in zip(theta, partials, strict=True))
+    B = model.B + sum(t * B_i for t, B_i in zip(theta, input_partials, strict=True))
     n, n_v = N_DYN, model.B.shape[1]
     size = n * (1 + N_PAR) + n_v
     M = np.zeros((size, size))
     M[:n, :n] = A
-    M[:n, size - n_v :] = model.B
-    for i, A_i in enumerate(partials):
+    M[:n, size - n_v :] = B
+    for i, (A_i, B_i) in enumerate(zip(partials, input_partials, strict=True)):
         r = n * (1 + i)
         M[r : r + n, :n] = A_i
         M[r : r + n, r : r + n] = A
+        M[r : r + n, size - n_v :] = B_i
     E = scipy.linalg.expm(M * T)
     w = np.concatenate((xi, np.zeros(n * N_PAR), v))
     out = E @ w
@@ -343,7 +406,9 @@ def initial_ekf_state(settings: EkfSettings) -> EkfState:
     )
 
 
-def _inputs(sample: WheelsetSample) -> tuple[np.ndarray, np.ndarray]:
+def _inputs(
+    sample: WheelsetSample, k_l: float, suspension_channel: bool
+) -> tuple[np.ndarray, np.ndarray]:
     z = np.array(
         [
             sample.lateral_velocity_m_s,
@@ -353,11 +418,21 @@ def _inputs(sample: WheelsetSample) -> tuple[np.ndarray, np.ndarray]:
         ],
         dtype=float,
     )
-    if math.isnan(sample.axle_position_m):
-        w_b = 0.0
+    x_a = sample.axle_position_m
+    if math.isnan(x_a):
+        w_b = b = 0.0
     else:
-        w_b = sample.body_lateral_velocity_m_s + sample.axle_position_m * sample.body_yaw_rate_rad_s
-    return z, np.array([sample.torque_N_m, w_b], dtype=float)
+        w_b = sample.body_lateral_velocity_m_s + x_a * sample.body_yaw_rate_rad_s
+        b = sample.body_lateral_displacement_m + x_a * sample.body_yaw_angle_rad
+    # z_F = K_l (b − (y − y_t)); NaN (not measured) without the suspension channel
+    z_force = k_l * (b - z[1]) if suspension_channel else math.nan
+    # an unknown curve (NaN) is straight level track; x_a κ is 0 without a body (Model 1)
+    kappa = 0.0 if math.isnan(sample.curvature_1_m) else sample.curvature_1_m
+    cant = 0.0 if math.isnan(sample.cant_rad) else sample.cant_rad
+    x_kappa = 0.0 if math.isnan(x_a) else x_a * kappa
+    return np.append(z, z_force), np.array(
+        [sample.torque_N_m, w_b, kappa, cant, x_kappa], dtype=float
+    )
 
 
 def ekf_step(
@@ -372,10 +447,13 @@ def ekf_step(
     that fails numerically keeps x and P as they were (``recoveries``): nothing non-finite
     ever enters the state.
     """
-    z, v = _inputs(sample)
-    D = STATE_SCALE[:4]
+    z, v = _inputs(
+        sample, settings.vehicle.suspension.lateral_stiffness_N_m, settings.suspension_channel
+    )
+    D = STATE_SCALE[:N_MEAS]
     finite = np.isfinite(z)
-    nan_runs = np.where(np.append(finite, np.isfinite(v)), 0, state.nan_runs + 1)
+    held = v[:2]  # torque and body velocity (the curve inputs are always finite)
+    nan_runs = np.where(np.append(finite, np.isfinite(held)), 0, state.nan_runs + 1)
     x, P = state.x, state.P
     samples, updates, started = state.samples + 1, state.updates, state.started
     skipped, rejected, releases = state.skipped, state.rejected, state.gate_releases
@@ -383,14 +461,15 @@ def ekf_step(
     gate_runs = state.gate_runs.copy()
     scale = state.innovation_scale
     counted = False  # this sample already counted in skipped
-    if not started and np.all(finite):
-        # first complete sample: start the measured states at their measurements
+    if not started and np.all(finite[:4]):
+        # first complete sample: start the measured states (F too, if measured) at their
+        # measurements
         x = x.copy()
-        x[:4] = z / D
+        x[:N_MEAS] = np.where(finite, z, x[:N_MEAS] * D) / D
         started = 1
     elif started:
-        y_all = np.where(finite, z, 0.0) / D - x[:4]
-        r2 = y_all**2 / (np.diag(P)[:4] + model.R)  # normalised squared innovation
+        y_all = np.where(finite, z, 0.0) / D - x[:N_MEAS]
+        r2 = y_all**2 / (np.diag(P)[:N_MEAS] + model.R)  # normalised squared innovation
         limit = settings.innovation_gate**2 * np.maximum(1.0, scale)
         inlier = finite & (r2 <= limit)
         outlier = finite & ~inlier
@@ -412,7 +491,7 @@ def ekf_step(
         if not rows.size or updated is None:
             skipped += 1
             counted = True
-    if not (started and np.all(np.isfinite(v))):
+    if not (started and np.all(np.isfinite(held))):
         if started and not counted:
             skipped += 1  # updated, but no prediction over this sample
         return EkfState(
@@ -512,13 +591,13 @@ def kernel_constants(settings: EkfSettings) -> K.Constants:
 @functools.lru_cache(maxsize=32)
 def _kernel_constants(settings: EkfSettings) -> K.Constants:
     model = _model(settings)
-    A_f22, A_f11, A_f11lam = model.dA
-    dA = np.array([A_f11, A_f22, A_f11lam])  # θ order, as _transition's partials
+    (A_f22, A_f11, A_f11lam), (B_f22, B_f11, B_f11lam) = model.dA, model.dB
+    # ∂[A, B]/∂θ in θ order, as _transition's partials
+    dA = np.array([np.hstack(p) for p in ((A_f11, B_f11), (A_f22, B_f22), (A_f11lam, B_f11lam))])
     # a power-of-two balance of Z at the initial θ (LAPACK gebal): exact to apply
     theta0 = initial_ekf_state(settings).x[N_DYN:]
     Z = np.zeros((K.N_AUG, K.N_AUG))
-    Z[:N_DYN, :N_DYN] = model.A0 + np.tensordot(theta0, dA, axes=1)
-    Z[:N_DYN, N_DYN:] = model.B
+    Z[:N_DYN, :] = np.hstack((model.A0, model.B)) + np.tensordot(theta0, dA, axes=1)
     _, (balance, _) = scipy.linalg.matrix_balance(
         Z * settings.sample_period_s, permute=False, separate=True
     )
@@ -531,9 +610,11 @@ def _kernel_constants(settings: EkfSettings) -> K.Constants:
     coef[K.COEF_GATE_WEIGHT] = 1.0 / settings.gate_memory_samples
     coef[K.COEF_F_REF] = NOMINAL_CONTACT.f11_N
     coef[K.COEF_CONICITY_REF] = NOMINAL_CONTACT.conicity
+    coef[K.COEF_LATERAL_STIFFNESS] = settings.vehicle.suspension.lateral_stiffness_N_m
     flags = np.zeros(K.N_FLAGS, dtype=np.int64)
     flags[K.FLAG_MIN_SAMPLES] = settings.min_samples
     flags[K.FLAG_RELEASE_SAMPLES] = settings.gate_release_samples
+    flags[K.FLAG_SUSPENSION_CHANNEL] = int(settings.suspension_channel)
     constants = K.Constants(
         A0=model.A0.copy(),
         dA=dA,
@@ -586,6 +667,10 @@ _INPUT_FIELDS = (
     "torque_N_m",
     "body_lateral_velocity_m_s",
     "body_yaw_rate_rad_s",
+    "body_lateral_displacement_m",
+    "body_yaw_angle_rad",
+    "curvature_1_m",
+    "cant_rad",
 )
 
 
@@ -615,7 +700,7 @@ class EkfEstimator(KernelBackedState):
     """
 
     required_signals = REQUIRED_SIGNALS
-    required_body_signals = REQUIRED_BODY_SIGNALS
+    required_body_signals = (*REQUIRED_BODY_SIGNALS, "lateral_displacement", "yaw_angle")
 
     def __init__(self, settings: EkfSettings) -> None:
         if not isinstance(settings, EkfSettings):
@@ -717,6 +802,11 @@ class EkfEstimator(KernelBackedState):
         ]
         if "body" in out:
             out[out.index("body")] = "body.lateral_velocity"
+        if "suspension_force" in out:
+            # derived: without y − y_t, or without the body's displacement or yaw angle
+            out.remove("suspension_force")
+            if self._settings.suspension_channel and "lateral_displacement" not in out:
+                out.append("body.lateral_displacement")
         return tuple(out)
 
     def diagnostics(self) -> dict[str, float]:
@@ -778,3 +868,20 @@ def ekf(
             f"unknown setting(s) {sorted(unknown)} for ekf; accepted: {sorted(_FIELDS)}"
         )
     return EkfEstimator(EkfSettings(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **overrides))
+
+
+def ekf_random_walk(
+    *,
+    vehicle: VehicleParams,
+    sample_rate_hz: float,
+    sensor_noise: SensorNoise | None = None,
+    **overrides: Any,
+) -> EkfEstimator:
+    """Registry factory of ``"ekf-random-walk"``: :func:`ekf` with neither the curve inputs
+    nor the suspension channel (``curve_input=False``, ``suspension_channel=False``): the
+    curving force and moment, and the offset of F, left to the random walks of F, M and their
+    rates, as the EKF had them before; kept for comparison (docs/structured.md)."""
+    settings = {"curve_input": False, "suspension_channel": False, **overrides}
+    return ekf(
+        vehicle=vehicle, sample_rate_hz=sample_rate_hz, sensor_noise=sensor_noise, **settings
+    )

@@ -57,16 +57,20 @@ from railsim.jit import kernel
 
 # --- input columns of a block
 IN_LATERAL_VELOCITY, IN_DISPLACEMENT, IN_YAW_RATE, IN_YAW_ANGLE = 0, 1, 2, 3  # z, in order
-IN_TORQUE, IN_BODY_VELOCITY, IN_BODY_YAW_RATE, IN_AXLE = 4, 5, 6, 7
-N_INPUTS = 8
+IN_TORQUE, IN_BODY_VELOCITY, IN_BODY_YAW_RATE = 4, 5, 6
+IN_BODY_DISPLACEMENT, IN_BODY_YAW_ANGLE, IN_CURVATURE, IN_CANT, IN_AXLE = 7, 8, 9, 10, 11
+N_INPUTS = 12
 
-# --- sizes (estimators.ekf: N_DYN, N_PAR, N; measured channels; inputs [u, w_B])
-N_DYN, N_PAR, N_MEAS, N_U = 8, 3, 4, 2
+# --- sizes (estimators.ekf: N_DYN, N_PAR, N; measured channels, the last the suspension force
+# z_F; inputs [u, w_B, κ, θ_c, x_a κ], of which the first N_HELD must be finite to predict, the
+# curve's being 0 when unknown)
+N_DYN, N_PAR, N_MEAS, N_U, N_HELD = 8, 3, 5, 5, 2
+MEAS_FORCE = 4
 N = N_DYN + N_PAR
 N_AUG = N_DYN + N_U  # ξ and the held inputs
 #: slots of KernelState.nan_runs after the measured channels
-RUN_TORQUE, RUN_BODY = 4, 5
-N_RUNS = 6
+RUN_TORQUE, RUN_BODY = 5, 6
+N_RUNS = 7
 
 # --- Constants.coef
 COEF_T = 0  # sample period, s
@@ -75,12 +79,14 @@ COEF_GATE = 2  # innovation gate, standard deviations (inf: off)
 COEF_GATE_WEIGHT = 3  # 1 / gate_memory_samples
 COEF_F_REF = 4  # f_ref, N
 COEF_CONICITY_REF = 5  # λ_ref
-N_COEF = 6
+COEF_LATERAL_STIFFNESS = 6  # K_l, N/m (z_F)
+N_COEF = 7
 
 # --- Constants.flags
 FLAG_MIN_SAMPLES = 0
 FLAG_RELEASE_SAMPLES = 1
-N_FLAGS = 2
+FLAG_SUSPENSION_CHANNEL = 2  # 1: z_F is measured (EkfSettings.suspension_channel)
+N_FLAGS = 3
 
 # --- KernelState.counts (the integer fields of estimators.ekf.EkfState)
 COUNT_SAMPLES, COUNT_UPDATES, COUNT_SKIPPED, COUNT_STARTED = 0, 1, 2, 3
@@ -117,10 +123,11 @@ class Constants(NamedTuple):
     Attributes
     ----------
     A0 : (N_DYN, N_DYN) θ-independent part of A.
-    dA : (N_PAR, N_DYN, N_DYN) ∂A/∂θ in θ order (f11, f22, f11 λ).
-    dA_nonzero : (n, 3) the (p, i, j) of the non-zero entries of dA (each ∂A/∂θ has one or
-        two).
-    B : (N_DYN, N_U) input matrix.
+    dA : (N_PAR, N_DYN, N_AUG) ∂[A, B]/∂θ in θ order (f11, f22, f11 λ): B is linear in θ
+        too (the curving terms of the curve inputs).
+    dA_nonzero : (n, 3) the (p, i, j) of the non-zero entries of dA (each ∂[A, B]/∂θ has one
+        to three).
+    B : (N_DYN, N_U) θ-independent part of the input matrix.
     Qc : (N_DYN, N_DYN) continuous process noise intensity of ξ.
     balance : (N_AUG,) powers of two ``d``: the exponentials are taken of the balanced
         ``D⁻¹ Z D`` (D = diag d), whose norm is some four times smaller (fewer squarings);
@@ -211,7 +218,7 @@ def work() -> Work:
         np.zeros((N_AUG_SLOTS, N_AUG, N_AUG)), np.zeros((N_DYN_SLOTS, N_DYN, N_DYN)),
         np.zeros((N_BIG_SLOTS, N, N)), np.zeros(N_AUG, dtype=np.int64),
         np.zeros((2, N_DYN), dtype=np.int64), np.zeros((4, 1 + N_PAR, N_AUG)),
-        np.zeros(N_PAR * N_DYN * N_DYN), np.zeros((N_DYN, N)),
+        np.zeros(N_PAR * N_DYN * N_AUG), np.zeros((N_DYN, N)),
         np.zeros(N_DYN), np.zeros(N_MEAS), np.zeros(N_MEAS, dtype=np.int64),
         np.zeros((N_MEAS, N_MEAS)), np.zeros(N_MEAS, dtype=np.int64), np.zeros((N_MEAS, N)),
         np.zeros(N), np.zeros(N_MEAS), np.zeros(N_MEAS), np.zeros(N_U),
@@ -611,7 +618,7 @@ def _transition(c: Constants, s: KernelState, w: Work) -> bool:
             for p in range(N_PAR):
                 acc += theta[p] * c.dA[p, i, j]
             A[i, j] = (c.A0[i, j] + acc) * (d[j] / d[i])
-    # Z = D⁻¹ [[A, B], [0, 0]] D T, scaled by 2^−s
+    # Z = D⁻¹ [[A, B], [0, 0]] D T, scaled by 2^−s; B = B0 + Σ θ_p ∂B/∂θ_p
     Z = w.aug[AUG_Z]
     for i in range(N_AUG):
         for j in range(N_AUG):
@@ -620,7 +627,10 @@ def _transition(c: Constants, s: KernelState, w: Work) -> bool:
         for j in range(N_DYN):
             Z[i, j] = A[i, j] * T
         for j in range(N_U):
-            Z[i, N_DYN + j] = c.B[i, j] * T * (d[N_DYN + j] / d[i])
+            acc = 0.0
+            for p in range(N_PAR):
+                acc += theta[p] * c.dA[p, i, N_DYN + j]
+            Z[i, N_DYN + j] = (c.B[i, j] + acc) * T * (d[N_DYN + j] / d[i])
     sq = _squarings(_norm1(Z))
     if sq < 0:
         return False
@@ -817,27 +827,40 @@ def ekf_sample(c: Constants, s: KernelState, w: Work, inp: np.ndarray, out: np.n
     """One sample ``inp`` (N_INPUTS,) in place of ``ekf_step``; estimate into ``out`` (5,)."""
     cnt = s.counts
     z, v = w.z, w.v
-    for i in range(N_MEAS):
+    for i in range(MEAS_FORCE):
         z[i] = inp[IN_LATERAL_VELOCITY + i]
     axle = inp[IN_AXLE]
+    # z_F = K_l (b − (y − y_t)), b the body's displacement at the axle (0 without a body)
+    b = 0.0 if math.isnan(axle) else inp[IN_BODY_DISPLACEMENT] + axle * inp[IN_BODY_YAW_ANGLE]
+    z[MEAS_FORCE] = math.nan
+    if c.flags[FLAG_SUSPENSION_CHANNEL] != 0:
+        z[MEAS_FORCE] = c.coef[COEF_LATERAL_STIFFNESS] * (b - z[IN_DISPLACEMENT])
     v[0] = inp[IN_TORQUE]
     v[1] = 0.0 if math.isnan(axle) else inp[IN_BODY_VELOCITY] + axle * inp[IN_BODY_YAW_RATE]
-    all_z = True
+    # an unknown curve (NaN) is straight level track; x_a κ is 0 without a body (Model 1)
+    kappa = inp[IN_CURVATURE]
+    v[2] = 0.0 if math.isnan(kappa) else kappa
+    v[3] = 0.0 if math.isnan(inp[IN_CANT]) else inp[IN_CANT]
+    v[4] = 0.0 if math.isnan(axle) else axle * v[2]
+    all_z = True  # of the states' channels (z_F is not needed to start)
     for i in range(N_MEAS):
         ok = math.isfinite(z[i])
-        all_z = all_z and ok
+        if i < MEAS_FORCE:
+            all_z = all_z and ok
         s.nan_runs[i] = 0 if ok else s.nan_runs[i] + 1
     finite_v = True
-    for j in range(N_U):
+    for j in range(N_HELD):
         ok = math.isfinite(v[j])
         finite_v = finite_v and ok
         s.nan_runs[RUN_TORQUE + j] = 0 if ok else s.nan_runs[RUN_TORQUE + j] + 1
     cnt[COUNT_SAMPLES] += 1
     counted = False  # this sample already counted in skipped
     if cnt[COUNT_STARTED] == 0 and all_z:
-        # first complete sample: start the measured states at their measurements
+        # first complete sample: start the measured states (F too, if measured) at their
+        # measurements
         for i in range(N_MEAS):
-            s.x[i] = z[i] / c.scale[i]
+            if math.isfinite(z[i]):
+                s.x[i] = z[i] / c.scale[i]
         cnt[COUNT_STARTED] = 1
     elif cnt[COUNT_STARTED] != 0:
         gate = c.coef[COEF_GATE]

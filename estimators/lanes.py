@@ -63,12 +63,18 @@ COUNTERS = (
 
 
 def wheelset_sample(
-    t_s: float, z: np.ndarray, offset: int, torque: float, axle_position_m: float = math.nan
+    t_s: float,
+    z: np.ndarray,
+    offset: int,
+    torque: float,
+    axle_position_m: float = math.nan,
+    curve: tuple[float, float] = (math.nan, math.nan),
 ) -> WheelsetSample:
     """The sample of one wheelset from the measured stabilisable state ``z``.
 
     ``z`` of Model 2 also holds the body's states (from ``BODY_OFFSET``): they go into the
     sample's ``body_*`` fields, with the axle position ``x_a`` (+l_B front, −l_B rear).
+    ``curve`` is the track's (curvature 1/m, cant rad) at the wheelset, if known.
     """
     has_body = z.shape[0] >= BODY_OFFSET + 4
     body = z[BODY_OFFSET : BODY_OFFSET + 4] if has_body else np.full(4, math.nan)
@@ -83,14 +89,22 @@ def wheelset_sample(
         body_lateral_displacement_m=float(body[1]),
         body_yaw_rate_rad_s=float(body[2]),
         body_yaw_angle_rad=float(body[3]),
+        curvature_1_m=float(curve[0]),
+        cant_rad=float(curve[1]),
         axle_position_m=float(axle_position_m) if has_body else math.nan,
     )
 
 
 def wheelset_block(
-    t_s: np.ndarray, z: np.ndarray, offset: int, torque: np.ndarray, axle_position_m: float
+    t_s: np.ndarray,
+    z: np.ndarray,
+    offset: int,
+    torque: np.ndarray,
+    axle_position_m: float,
+    curve: np.ndarray | None = None,
 ) -> WheelsetBlock:
-    """:func:`wheelset_sample` of every row of ``z`` (N, n_s), as one :class:`WheelsetBlock`."""
+    """:func:`wheelset_sample` of every row of ``z`` (N, n_s), as one :class:`WheelsetBlock`;
+    ``curve`` (N, 2) the track's (curvature, cant) at the wheelset, if known."""
     has_body = z.shape[1] >= BODY_OFFSET + 4
     columns = {
         "t_s": t_s,
@@ -109,6 +123,8 @@ def wheelset_block(
             "body_yaw_angle_rad": z[:, b + 3],
             "axle_position_m": axle_position_m,
         }
+    if curve is not None:
+        columns |= {"curvature_1_m": curve[:, 0], "cant_rad": curve[:, 1]}
     return WheelsetBlock.of(**columns)
 
 
@@ -254,12 +270,15 @@ class EstimatorBank:
         u: np.ndarray,
         offsets: Sequence[int],
         axles: Sequence[float],
+        curves: Sequence[np.ndarray | None] | None = None,
     ) -> tuple[np.ndarray, ...]:
         """Feed a block of samples (measured ``z`` (N, n_s), applied ``u`` (N, n_u)) to each
         wheelset's estimator; the estimates after each sample, (N, 5) per wheelset as
-        :data:`railsim.topics.ESTIMATE_FIELDS` (:meth:`update_blocks`)."""
+        :data:`railsim.topics.ESTIMATE_FIELDS` (:meth:`update_blocks`). ``curves``: per
+        wheelset the track's (curvature, cant) (N, 2), if known."""
+        curves = curves if curves is not None else (None,) * len(offsets)
         blocks = [
-            wheelset_block(t_s, z, o, u[:, i], axles[i])
+            wheelset_block(t_s, z, o, u[:, i], axles[i], curves[i])
             if self._way[ws] in (_SAMPLES, _UPDATE)
             # an estimator that reads ψ̇ and u only: those two columns, without the checks
             else WheelsetBlock(t_s, z[:, o + 2], u[:, i])

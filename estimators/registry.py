@@ -472,6 +472,7 @@ register("structured-vff", "estimators.structured:structured_vff")
 register("structured-vff-fast", "estimators.structured:structured_vff_fast")
 register("structured-vff-adaptive", "estimators.structured:structured_vff_adaptive")
 register("ekf", "estimators.ekf:ekf")
+register("ekf-random-walk", "estimators.ekf:ekf_random_walk")
 #: The estimators of this module, trusted (neither wrapped nor checked).
 _BUILTIN: dict[str, Factory | str] = dict(_registry)
 

@@ -29,6 +29,7 @@ from estimators.lanes import (
     redesign_every,
     wheelset_sample,
 )
+from railsim import track
 from railsim.control import GuardOutcome, GuardSettings, LqrWeights, Refusal
 from railsim.controllers import Channel, Event, GuardedLqr, control_law
 from railsim.models import WHEELSET_OFFSET
@@ -96,6 +97,8 @@ class SelfTuningLqr(GuardedLqr):
         wheelsets = settings.wheelsets
         self.offsets = [WHEELSET_OFFSET[ws] for ws in wheelsets]
         self.axles = axle_positions(wheelsets, settings.vehicle)
+        # the track's geometry is known (a line's survey): curvature and cant at each axle
+        self._track = settings if settings.track == "curved" else None
         self.bank = EstimatorBank(
             self.estimator_name,
             wheelsets,
@@ -148,11 +151,28 @@ class SelfTuningLqr(GuardedLqr):
         if self.stuck is not None:
             z = self.stuck.mask(z[None, :])[0]
         u = np.asarray(u_applied, dtype=float).reshape(-1)
+        curve = self.curve(np.array([t_s]))
         estimates = self.bank.update(
-            [wheelset_sample(t_s, z, o, u[i], self.axles[i]) for i, o in enumerate(self.offsets)]
+            [
+                wheelset_sample(t_s, z, o, u[i], self.axles[i], tuple(curve[i][0]))
+                for i, o in enumerate(self.offsets)
+            ]
         )
         self._log_outcome(t_s, self.scheduler.after_sample(estimates))
         self._record = tuple(np.array(e, dtype=float) for e in estimates) + (K.ravel(),)
+
+    def curve(self, t_s: np.ndarray) -> list[np.ndarray]:
+        """Per wheelset, the track's (curvature 1/m, cant rad) at the sample times ``t_s``
+        (N, 2), as :func:`railsim.track.curve_profile` gives the plant (zeros on straight
+        track); the rear wheelset reaches each point ``2 l_B / v`` after the front one."""
+        s = self._track
+        if s is None:
+            return [np.zeros((t_s.size, 2)) for _ in self.offsets]
+        delays = (0.0, s.vehicle.rear_delay_s)
+        return [
+            np.column_stack(track.curve_profile(s.curve, s.vehicle.speed_m_s, t_s, d))
+            for d in delays[: len(self.offsets)]
+        ]
 
     def _log_outcome(self, t_s: float, outcome: GuardOutcome | None) -> None:
         """On a re-design sample (an outcome), record the identifiability and log it."""
@@ -208,7 +228,9 @@ class SelfTuningLqr(GuardedLqr):
             raise ValueError(f"a block must end at or before the next re-design, got {n}")
         if self.stuck is not None:
             z = self.stuck.mask(z)
-        rows = self.bank.update_block(t_s, z, u_applied, self.offsets, self.axles)
+        rows = self.bank.update_block(
+            t_s, z, u_applied, self.offsets, self.axles, self.curve(np.asarray(t_s))
+        )
         self.compiled_samples += n
         outcome = self.scheduler.after_block(n, self.bank.estimates)
         self._log_outcome(float(t_s[-1]), outcome)

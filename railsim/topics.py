@@ -135,6 +135,9 @@ WHEELSET_SIGNALS = {
     "f11": (TRUTH, "f11_N"),
     "f22": (TRUTH, "f22_N"),
     "conicity": (TRUTH, "conicity"),
+    # the track's geometry at the wheelset (curved track only): an input the EKF takes
+    "curvature": (CURVE, "curvature_1_m"),
+    "cant": (CURVE, "cant_rad"),
 }
 #: Replay signal key of the body -> (topic spec, field).
 BODY_SIGNALS = {

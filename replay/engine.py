@@ -182,6 +182,8 @@ def _block_inputs(streams: Streams, ws: str, axle_position_m: float) -> Wheelset
         "body_lateral_displacement_m": sig.get("body.lateral_displacement"),
         "body_yaw_rate_rad_s": sig.get("body.yaw_rate"),
         "body_yaw_angle_rad": sig.get("body.yaw_angle"),
+        "curvature_1_m": sig.get(f"{ws}.curvature"),
+        "cant_rad": sig.get(f"{ws}.cant"),
     }
     n = len(streams.t_ns)
     nan = np.full(n, np.nan)

@@ -5,7 +5,10 @@ sample (two ``scipy.linalg.expm`` per sample, numpy's solve); the kernel is
 :meth:`EkfEstimator.update_samples` (blockwise Padé exponentials, its own LU). Both take the
 front wheelset's samples of short oracle runs of Model 1 and Model 2 with sensor and actuator
 faults (a dropout of ψ, spikes on y − y_t, a saturated torque), with a dropout of ẏ and of the
-body's yaw rate and a gap in the torque written in.
+body's yaw rate and a gap in the torque written in; Model 2 runs into a tight curve (the
+curvature and cant as inputs, the ramp of the transition and the constant curve) and gives
+the body's displacement and yaw angle (the suspension channel). Its torque is not saturated:
+on that curve the saturated oracle loop lets the plant diverge.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from estimators.ekf import N_DYN, EkfEstimator, _model, _transition, kernel_cons
 from railsim import faults as F
 from railsim.controllers import OracleLqr
 from railsim.jit import as_python
-from railsim.params import RunSettings, VehicleParams
+from railsim.params import CurveSettings, RunSettings, VehicleParams
 from railsim.simulate import simulate
 
 VEHICLE = VehicleParams()
@@ -36,6 +39,8 @@ DROPPED = ("lateral_velocity_m_s", "body_yaw_rate_rad_s")
 #: samples [start, stop) of a non-finite torque (no prediction)
 TORQUE_GAP = (460, 463)
 RTOL = 1e-12
+#: Model 2's curve: 1500 m, 7°, reached over 100 m from the start (1.2 s at 83 m/s)
+CURVE = CurveSettings(radius_m=1500.0, cant_rad=0.122173, straight_m=0.0, transition_m=100.0)
 
 
 def recorded_block(model: int) -> WheelsetBlock:
@@ -46,7 +51,9 @@ def recorded_block(model: int) -> WheelsetBlock:
             model=model,
             duration_s=2.5,
             seed=4,
-            faults=tuple(F.parse_spec(t) for t in FAULTS),
+            faults=tuple(F.parse_spec(t) for t in (FAULTS if model == 1 else FAULTS[:2])),
+            track="curved" if model == 2 else "straight",
+            curve=CURVE,
         ),
         OracleLqr(),
     )
@@ -60,7 +67,14 @@ def recorded_block(model: int) -> WheelsetBlock:
     }
     if model == 2:
         body = result.measured("body")
-        cols |= {"body_lateral_velocity_m_s": body[:, 0], "body_yaw_rate_rad_s": body[:, 2]}
+        cols |= {
+            "body_lateral_velocity_m_s": body[:, 0],
+            "body_lateral_displacement_m": body[:, 1],
+            "body_yaw_rate_rad_s": body[:, 2],
+            "body_yaw_angle_rad": body[:, 3],
+            "curvature_1_m": result.curve[:, i, 0],
+            "cant_rad": result.curve[:, i, 1],
+        }
     cols = {k: np.array(v, dtype=float) for k, v in cols.items()}
     a, b = DROPOUT
     for name in DROPPED:
@@ -96,7 +110,10 @@ def part(block: WheelsetBlock, a: int, b: int) -> WheelsetBlock:
 
 def assert_same_estimates(got: np.ndarray, want: np.ndarray) -> None:
     np.testing.assert_array_equal(got[:, 4], want[:, 4])  # valid flags
-    np.testing.assert_allclose(got[:, :4], want[:, :4], rtol=RTOL, atol=0.0)
+    # relative to each column's largest entry: λ̂ passes near 0 on the curve's transient
+    for c in range(4):
+        scale = np.max(np.abs(want[:, c]))
+        np.testing.assert_allclose(got[:, c], want[:, c], rtol=RTOL, atol=RTOL * scale)
 
 
 def assert_same_state(a: EkfEstimator, b: EkfEstimator, rtol: float = RTOL) -> None:
@@ -190,24 +207,27 @@ def test_the_kernel_as_python_gives_the_bits_of_the_compiled_kernel(blocks):
         np.testing.assert_array_equal(outs[1][2][key], value, err_msg=key)
 
 
-@pytest.mark.parametrize(("theta_f22", "squarings"), [(1.0, 0), (20.0, 2), (200.0, 5)])
+@pytest.mark.parametrize(("theta_f22", "squarings"), [(1.0, 0), (10.0, 2), (100.0, 5)])
 def test_the_transition_with_many_squarings_is_the_reference(blocks, theta_f22, squarings):
     """A stiffer lateral contact needs more squarings (s = 5: the sensitivities as matrices,
     not as vectors through the sub-steps): ξ⁻, the Jacobian [Φ, ∂ξ⁻/∂θ] and Q_d of the
     kernel against ``estimators.ekf._transition`` (scipy's ``expm`` of the whole matrices).
 
     Q_d is compared up to s = 2 only: the Van Loan matrix holds ``e^(−AT)``, which grows as
-    ``e^(|λ| T)`` with the stiff eigenvalues, and at θ_f22 = 200 neither exponential gives
+    ``e^(|λ| T)`` with the stiff eigenvalues, and at θ_f22 = 100 neither exponential gives
     Q_d to more than a few digits."""
     est = create()
     est.update_samples(part(blocks[2], 0, 300))
     c, state, w = kernel_constants(est.settings), est._kernel_state(), EK.work()
     state.x[N_DYN + 1] = theta_f22
     d = c.balance
-    A = c.A0 + np.tensordot(state.x[N_DYN:], c.dA, axes=1)
-    Z = np.hstack((A, c.B)) * c.coef[EK.COEF_T] * (d[None, :] / d[:N_DYN, None])
+    AB = np.hstack((c.A0, c.B)) + np.tensordot(state.x[N_DYN:], c.dA, axes=1)
+    Z = AB * c.coef[EK.COEF_T] * (d[None, :] / d[:N_DYN, None])
     assert EK._squarings(np.max(np.sum(np.abs(Z), axis=0))) == squarings
-    w.v[:] = (850.0, 0.02)  # torque, N m; body velocity at the axle, m/s
+    # torque, N m; body velocity at the axle, m/s; the front wheelset on a 1500 m, 7° curve
+    # (κ 1/m, θ_c rad, x_a κ): the θ-dependent curving inputs enter the sensitivities
+    x_a = VEHICLE.body.semi_wheelbase_m
+    w.v[:] = (850.0, 0.02, 1.0 / 1500.0, 0.122173, x_a / 1500.0)
     assert EK._transition(c, state, w)
     settings = est.settings
     xi, J, Q = _transition(
