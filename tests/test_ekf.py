@@ -1,0 +1,149 @@
+"""The EKF's process model on curved track (estimators/ekf.py) against the plant's.
+
+The curving terms the EKF takes from the curvature and cant are checked against the
+equilibrium of :func:`railsim.models.model2` on a constant curve (solved from the plant's own
+matrices), the suspension channel against the spring force there, and the estimates after
+the transition into the published 1500 m, 7° curve against the settled error of straight
+track; ``"ekf-random-walk"``, the model without them, fails the last two.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import estimators
+from estimators.base import WheelsetSample
+from estimators.ekf import N_DYN, STATE_SCALE, EkfSettings, _inputs, _model, _transition
+from estimators.lanes import wheelset_block
+from railsim.controllers import OracleLqr
+from railsim.models import BODY_OFFSET, WHEELSET_OFFSET, model2
+from railsim.params import NOMINAL_CONTACT, CurveSettings, RunSettings, VehicleParams
+from railsim.simulate import simulate
+
+VEHICLE = VehicleParams()
+FS = 300.0
+CURVE = CurveSettings.published()
+KAPPA, CANT = 1.0 / CURVE.radius_m, CURVE.cant_rad
+
+
+def equilibrium() -> np.ndarray:
+    """Model 2's 12 stabilisable states at rest on the constant curve, no torque, level
+    irregularity: ``A x + B_d d = 0`` (the track states are 0)."""
+    plant = model2(VEHICLE, NOMINAL_CONTACT, NOMINAL_CONTACT)
+    d = np.array([KAPPA, KAPPA, CANT, CANT])
+    n = 12
+    return np.linalg.solve(plant.A[:n, :n], -plant.B_d[:n] @ d)
+
+
+def ekf_state(x: np.ndarray, wheelset: str) -> tuple[np.ndarray, WheelsetSample]:
+    """The EKF's physical ξ of ``wheelset`` at the plant's state ``x`` (F the spring force,
+    M and the rates 0), and the sample it measures there."""
+    o, b = WHEELSET_OFFSET[wheelset], BODY_OFFSET
+    x_a = VEHICLE.body.semi_wheelbase_m * (1.0 if wheelset == "front" else -1.0)
+    k_l = VEHICLE.suspension.lateral_stiffness_N_m
+    spring = k_l * (x[b + 1] + x_a * x[b + 3] - x[o + 1])
+    xi = np.array([x[o], x[o + 1], x[o + 2], x[o + 3], spring, 0.0, 0.0, 0.0])
+    sample = WheelsetSample(
+        t_s=0.0,
+        yaw_rate_rad_s=x[o + 2],
+        torque_N_m=0.0,
+        lateral_displacement_m=x[o + 1],
+        lateral_velocity_m_s=x[o],
+        yaw_angle_rad=x[o + 3],
+        body_lateral_velocity_m_s=x[b],
+        body_lateral_displacement_m=x[b + 1],
+        body_yaw_rate_rad_s=x[b + 2],
+        body_yaw_angle_rad=x[b + 3],
+        curvature_1_m=KAPPA,
+        cant_rad=CANT,
+        axle_position_m=x_a,
+    )
+    return xi, sample
+
+
+@pytest.mark.parametrize("wheelset", ["front", "rear"])
+def test_the_curving_terms_keep_the_plants_curve_equilibrium_at_rest(wheelset):
+    """At the plant's equilibrium on the constant curve, with the true θ, the EKF's
+    prediction over a sample does not move ξ: its curving force ``(m v² + 2 f22 x_a) κ −
+    m g θ_c`` and moment ``2 f11 l² κ`` are the plant's. The wheelset sits millimetres off
+    the track centre there, held by forces of tens of kN; without the curve inputs the
+    prediction leaves it at once."""
+    x = equilibrium()
+    xi, sample = ekf_state(x, wheelset)
+    assert abs(xi[1]) > 1e-4 and abs(xi[4]) > 1e4  # a real offset and spring force
+    theta = np.ones(3)  # the nominal contact is the reference: θ = 1
+    T = 1.0 / FS
+    for curve_input, moves in ((True, False), (False, True)):
+        settings = EkfSettings(vehicle=VEHICLE, sample_rate_hz=FS, curve_input=curve_input)
+        k_l = VEHICLE.suspension.lateral_stiffness_N_m
+        _, v = _inputs(sample, k_l, suspension_channel=True)
+        scaled = xi / STATE_SCALE[:N_DYN]
+        after, _, _ = _transition(_model(settings), theta, scaled, v, T)
+        change = np.abs(after - scaled)
+        # the measured states in units of their sensor noise (scaled: ~1e-2 of the scale)
+        if moves:
+            assert np.max(change[:4]) > 1e-2
+        else:
+            np.testing.assert_allclose(after, scaled, rtol=0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("wheelset", ["front", "rear"])
+def test_the_suspension_channel_is_the_spring_force_on_level_track(wheelset):
+    """``z_F = K_l (b − (y − y_t))`` with b the body's displacement at the axle is the spring
+    force ``K_l (y_B + x_a ψ_B − y)`` when the track is level (y_t = ȳ_t = 0); NaN when the
+    channel is off."""
+    xi, sample = ekf_state(equilibrium(), wheelset)
+    k_l = VEHICLE.suspension.lateral_stiffness_N_m
+    z, _ = _inputs(sample, k_l, suspension_channel=True)
+    assert z[4] == pytest.approx(xi[4], rel=1e-12)
+    z_off, _ = _inputs(sample, k_l, suspension_channel=False)
+    assert math.isnan(z_off[4])
+
+
+@pytest.fixture(scope="module")
+def tight_curve_errors() -> dict[str, dict[str, float]]:
+    """Mean |error| in % of f_wheel and λ of each wheelset, over 14–28 s of a 120 s oracle
+    run of Variation A (constant parameters to 30 s) on the 1500 m, 7° curve whose transition
+    ends at 12 s, and on straight track; the estimator sees the curve the plant was given."""
+    out: dict[str, dict[str, float]] = {}
+    for track in ("curved", "straight"):
+        s = RunSettings(model=2, track=track, variation="A", seed=3, curve=CURVE)
+        res = simulate(s, OracleLqr())
+        window = (res.t_s > 14.0) & (res.t_s < 28.0)
+        for name in ("ekf", "ekf-random-walk"):
+            for i, ws in enumerate(s.wheelsets):
+                est = estimators.create(
+                    name, vehicle=s.vehicle, sample_rate_hz=FS, sensor_noise=s.noise
+                )
+                x_a = VEHICLE.body.semi_wheelbase_m * (1.0 if ws == "front" else -1.0)
+                block = wheelset_block(
+                    res.t_s, res.z, WHEELSET_OFFSET[ws], res.u[:, i], x_a, res.curve[:, i, :]
+                )
+                e = est.update_samples(block).estimates
+                truth = res.truth[:, i]
+                f_wheel = 0.5 * (truth[:, 0] + truth[:, 1])
+                out[f"{track} {name} {ws}"] = {
+                    "f_wheel": 100.0
+                    * float(np.mean(np.abs(e.f_wheel_hat_N / f_wheel - 1)[window])),
+                    "conicity": 100.0
+                    * float(np.mean(np.abs(e.conicity_hat / truth[:, 2] - 1)[window])),
+                }
+    return out
+
+
+@pytest.mark.parametrize("wheelset", ["front", "rear"])
+def test_after_the_transition_into_the_tight_curve_the_estimates_are_as_on_straight_track(
+    tight_curve_errors, wheelset
+):
+    """After the transition the error is within 0.5 percentage points of the same run's on
+    straight track (measured: f_wheel 0.18 % against 0.24 %, λ 0.66 % against 0.42 %); the
+    random walks of the curving force and moment leave a bias of several % on the front
+    wheelset (measured: 7.7 %)."""
+    err = tight_curve_errors
+    for parameter in ("f_wheel", "conicity"):
+        straight = err[f"straight ekf {wheelset}"][parameter]
+        assert err[f"curved ekf {wheelset}"][parameter] < straight + 0.5, parameter
+    assert err["curved ekf-random-walk front"]["f_wheel"] > 3.0
