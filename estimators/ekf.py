@@ -11,28 +11,37 @@ State ``x = [ẏ, y − y_t, ψ̇, ψ, F, M, Ḟ_c, Ṁ_c, θ_f11, θ_f22, θ_f1
 for given states; a parametrisation in λ itself diverged at λ = 0.05, where f11 and λ are
 barely separable)::
 
-    m ÿ    = −(2 f22/v + C_l) ẏ + 2 f22 ψ + C_l w_B + F
+    m ÿ    = −(2 f22/v + C_l) ẏ + 2 f22 ψ + C_l w_B + F + (m v² + 2 f22 x_a) κ − m g θ_c
     d/dt (y − y_t) = ẏ − ẏ_t                       (ẏ_t: track velocity, process noise)
-    I ψ̈    = −(2 f11 l λ/r0)(y − y_t) − (2 f11 l²/v) ψ̇ + u + M
+    I ψ̈    = −(2 f11 l λ/r0)(y − y_t) − (2 f11 l²/v) ψ̇ + u + 2 f11 l² κ + M
     Ḟ      = K_l (w_B − ẏ) + Ḟ_c,   Ṁ = Ṁ_c         (+ process noise)
     d/dt Ḟ_c = d/dt Ṁ_c = 0,  θ̇ = 0                  (random walks)
 
 F is the suspension spring force on the wheelset, ``−K_l y`` in Model 1 and
-``K_l (y_B + x_a ψ_B − y)`` plus the curving forces in Model 2; integrating ``Ḟ`` from the
-measured ẏ and the body velocity at the axle ``w_B = ẏ_B + x_a ψ̇_B`` (0 in Model 1) avoids
-the unmeasured absolute y and track y_t. M is the curving moment ``2 f11 l²/R`` (0 on straight
-track); Ḟ_c and Ṁ_c are the rates of the curving force and moment (constant on a clothoid
-transition, 0 elsewhere). The torque u and w_B are held over the sample.
+``K_l (y_B + x_a ψ_B − y)`` in Model 2; integrating ``Ḟ`` from the measured ẏ and the body
+velocity at the axle ``w_B = ẏ_B + x_a ψ̇_B`` (0 in Model 1) avoids the unmeasured absolute y
+and track y_t. The curving terms of Eq. 2 come from the track's curvature κ = 1/R and cant θ_c
+at the wheelset, known inputs (``curve_input``; 0 on straight track), and are linear in θ:
+``B = B0 + Σ θ_i B_i``. M and the rates Ḟ_c, Ṁ_c take what the model lacks (with
+``curve_input=False``, the whole curving force and moment). The torque u, w_B, κ and θ_c are
+held over the sample.
+
+Measurement ``z = [ẏ, y − y_t, ψ̇, ψ, z_F] + noise``: ``z_F = K_l (b − (y − y_t))``, with the
+body's displacement at the axle ``b = (y_B − ȳ_t) + x_a ψ_B`` (0 in Model 1), is F up to the
+track under the wheelset against that under the body, ``K_l (y_t − ȳ_t)`` (``suspension
+channel``): it pins F's offset, which on a curve is otherwise one constant with the f22 of the
+curving force.
 
 Filter
 ------
 Prediction over one sample with the exact zero-order-hold transition of the linear part for
 the current θ, and its exact sensitivity to θ from one block exponential (Van Loan)::
 
-    d/dt [ξ; s_i; v] = [[A, 0, B], [A_i, A, 0], [0, 0, 0]] [ξ; s_i; v],   A_i = ∂A/∂θ_i
+    d/dt [ξ; s_i; v] = [[A, 0, B], [A_i, A, B_i], [0, 0, 0]] [ξ; s_i; v],
+    A_i = ∂A/∂θ_i,  B_i = ∂B/∂θ_i
 
-so ``ξ_(k+1) = Φ ξ_k + Γ v_k`` and ``∂ξ_(k+1)/∂θ_i = s_i(T)``. Measurement
-``z = [ẏ, y − y_t, ψ̇, ψ] + noise``; the covariance update is in Joseph form. States are
+so ``ξ_(k+1) = Φ ξ_k + Γ v_k`` and ``∂ξ_(k+1)/∂θ_i = s_i(T)``. The covariance update is in
+Joseph form. States are
 scaled internally so that P is well conditioned.
 
 References

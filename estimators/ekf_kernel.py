@@ -10,20 +10,21 @@ compiled by numba *without* ``fastmath`` at its first call, plain Python inside
 
 The exponentials
 ----------------
-The reference takes two dense exponentials per sample: the (8·4 + 2)-square block matrix of
+The reference takes two dense exponentials per sample: the (8·4 + 5)-square block matrix of
 the transition and its θ-sensitivities, and the 16-square Van Loan matrix. Here both come
 from the same scaling and squaring with the [13/13] Padé approximant (Higham 2005; the
 threshold θ₁₃ = 4.74 of Al-Mohy & Higham 2009 for the Fréchet derivative), evaluated on the
 blocks:
 
-* the 10-square ``Z = [[A, B], [0, 0]] T`` gives ``r(Z)`` and, by ``s`` squarings,
+* the 13-square ``Z = [[A, B], [0, 0]] T`` gives ``r(Z)`` and, by ``s`` squarings,
   ``e^(ZT) = [[Φ, Γ], [0, I]]``;
-* the sensitivity blocks of the large matrix ``M`` (``Z`` on the diagonal, ``E_i = A_i T``
-  below it) are the Fréchet derivatives of the exponential at ``Z`` in the directions
-  ``E_i``, and only their product with ``w = [ξ; v]`` is needed: ``r(M) [w; 0]`` is taken
-  with matrix–vector products by ``M`` and block forward substitution with the LU factors
-  of ``q(Z)``, once per ``2^s`` sub-step (``e^M = (e^(M/2^s))^(2^s)``; beyond
-  :data:`MAX_VECTOR_SQUARINGS` squarings, as matrices formed column by column and squared);
+* the sensitivity blocks of the large matrix ``M`` (``Z`` on the diagonal,
+  ``E_i = ∂[A, B]/∂θ_i T`` below it: B is linear in θ too) are the Fréchet derivatives of the
+  exponential at ``Z`` in the directions ``E_i``, and only their product with
+  ``w = [ξ; v]`` is needed: ``r(M) [w; 0]`` is taken with matrix–vector products by ``M``
+  and block forward substitution with the LU factors of ``q(Z)``, once per ``2^s``
+  sub-step (``e^M = (e^(M/2^s))^(2^s)``; beyond :data:`MAX_VECTOR_SQUARINGS` squarings, as
+  matrices formed column by column and squared);
 * the Van Loan matrix ``[[−A, Q_c], [0, Aᵀ]] T`` is block upper triangular: its Padé
   approximant is evaluated with 8-square blocks (the off-diagonal block by the product rule,
   as the Fréchet derivative of Al-Mohy & Higham) and squared blockwise.
