@@ -709,7 +709,7 @@ class EkfEstimator(KernelBackedState):
     """
 
     required_signals = REQUIRED_SIGNALS
-    required_body_signals = (*REQUIRED_BODY_SIGNALS, "lateral_displacement", "yaw_angle")
+    required_body_signals = REQUIRED_BODY_SIGNALS
 
     def __init__(self, settings: EkfSettings) -> None:
         if not isinstance(settings, EkfSettings):

@@ -168,9 +168,12 @@ class SelfTuningLqr(GuardedLqr):
         s = self._track
         if s is None:
             return [np.zeros((t_s.size, 2)) for _ in self.offsets]
+        # on the simulator's internal grid, t = j h, as it gives the plant (and the log) them
+        h = 1.0 / s.internal_rate_hz
+        t = np.rint(np.asarray(t_s, dtype=float) * s.internal_rate_hz) * h
         delays = (0.0, s.vehicle.rear_delay_s)
         return [
-            np.column_stack(track.curve_profile(s.curve, s.vehicle.speed_m_s, t_s, d))
+            np.column_stack(track.curve_profile(s.curve, s.vehicle.speed_m_s, t, d))
             for d in delays[: len(self.offsets)]
         ]
 

@@ -12,16 +12,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import polars as pl
 import pytest
 
 import estimators
 from estimators.base import WheelsetSample
 from estimators.ekf import N_DYN, STATE_SCALE, EkfSettings, _inputs, _model, _transition
 from estimators.lanes import wheelset_block
-from railsim.controllers import OracleLqr
+from railsim.controllers import OracleLqr, make_controller
 from railsim.models import BODY_OFFSET, WHEELSET_OFFSET, model2
 from railsim.params import NOMINAL_CONTACT, CurveSettings, RunSettings, VehicleParams
+from railsim.run import record_run
 from railsim.simulate import simulate
+from replay.run import Outputs, replay_log
 
 VEHICLE = VehicleParams()
 FS = 300.0
@@ -147,3 +150,21 @@ def test_after_the_transition_into_the_tight_curve_the_estimates_are_as_on_strai
         straight = err[f"straight ekf {wheelset}"][parameter]
         assert err[f"curved ekf {wheelset}"][parameter] < straight + 0.5, parameter
     assert err["curved ekf-random-walk front"]["f_wheel"] > 3.0
+
+
+def test_a_replay_reproduces_a_self_tuning_ekf_run_on_the_curve(tmp_path):
+    """The loop takes the curve from the run's settings, the replay from the log's
+    ``/<wheelset>/curve``: the same inputs, so the same estimates, bit for bit."""
+    curve = CurveSettings(radius_m=1500.0, cant_rad=0.122173, straight_m=0.0, transition_m=100.0)
+    s = RunSettings(model=2, track="curved", duration_s=4.0, seed=5, curve=curve)
+    path = tmp_path / "curve.mcap"
+    controller = make_controller("self-tuning", estimator="ekf")
+    result = record_run(s, controller, path, controller_name="self-tuning")
+    out = tmp_path / "est.parquet"
+    replay_log(path, estimators=["ekf"], outputs=Outputs(table=out))
+    table = pl.read_parquet(out)
+    for ws in ("front", "rear"):
+        rows = table.filter(pl.col("wheelset") == ws).sort("t_ns")
+        recorded = result.records[f"/{ws}/estimate"]
+        np.testing.assert_array_equal(rows["f11_hat_N"].to_numpy(), recorded[:, 0])
+        np.testing.assert_array_equal(rows["conicity_hat"].to_numpy(), recorded[:, 3])
