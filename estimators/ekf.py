@@ -163,8 +163,8 @@ class EkfSettings:
         leaves its fast part to the velocities. False: F's offset is known only through the
         dynamics (the ``"ekf-random-walk"`` variant).
     track_difference_std_m : standard deviation σ of ``y_t − ȳ_t``, m (default: that of
-        y_t itself, ``√(A v (λ_max − λ_min)/v)`` for A = 1e-8 m, v = 83 m/s and wavelengths
-        3–150 m, 1.2 mm: an upper bound of the difference).
+        y_t itself, ``√(A (λ_max − λ_min))`` (the integral of ``A v / f²`` over the band) for
+        A = 1e-8 m and wavelengths 3–150 m, 1.2 mm: an upper bound of the difference).
     track_correlation_s : its correlation time τ, s (default 0.3 s, ``1/(2π f)`` at the
         band's lower edge v/150 m).
     """
@@ -187,7 +187,7 @@ class EkfSettings:
     gate_memory_samples: int = 100
     curve_input: bool = True
     suspension_channel: bool = True
-    track_difference_std_m: float = math.sqrt(1.0e-8 * 83.0 * (150.0 / 83.0 - 3.0 / 83.0))
+    track_difference_std_m: float = math.sqrt(1.0e-8 * (150.0 - 3.0))
     track_correlation_s: float = 0.3
 
     def __post_init__(self) -> None:
@@ -269,7 +269,7 @@ class EkfState(NamedTuple):
 class _Model(NamedTuple):
     A0: np.ndarray  # θ-independent part of A (scaled)
     dA: tuple[np.ndarray, ...]  # building blocks: A = A0 + Σ coefficient_j(θ) · dA_j
-    B: np.ndarray  # (8, 5) scaled, inputs [u, w_B, κ, θ_c, x_a κ] at the initial θ = 0
+    B: np.ndarray  # (8, 5) scaled θ-independent part, inputs [u, w_B, κ, θ_c, x_a κ]
     dB: tuple[np.ndarray, ...]  # ∂B/∂θ, in the order of dA
     Qc: np.ndarray  # (6, 6) continuous process noise intensity of ξ (scaled)
     q_theta: float  # discrete random-walk variance of each scaled θ per sample
