@@ -129,6 +129,42 @@ def _signals_held() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
+@contextlib.contextmanager
+def library_stderr_on_interrupt_dropped() -> Iterator[None]:
+    """What a compiled library writes to the standard error inside the block is held back:
+    passed on when the block ends normally, dropped when it is interrupted.
+
+    polars' parquet writer, interrupted by SIGINT, panics in its worker threads and prints a
+    Rust backtrace before raising; the command's own one-line message says what happened.
+    The file descriptor 2 itself is redirected, since the library writes to it directly.
+    """
+    import tempfile
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable descriptor 2: nothing to hold back
+        yield
+        return
+    held = tempfile.TemporaryFile()
+    os.dup2(held.fileno(), 2)
+    interrupted = False
+    try:
+        yield
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        if not interrupted:
+            held.seek(0)
+            text = held.read()
+            if text:
+                os.write(2, text)
+        held.close()
+
+
 def _kind(mode: int) -> str:
     for test, name in (
         (stat.S_ISDIR, "a folder"),
