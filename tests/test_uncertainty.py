@@ -309,3 +309,49 @@ def test_block_output_default_keeps_old_callers():
 
     out = BlockOutput(None, np.empty((0, 2)))
     assert out.standard_errors is None
+
+
+def _sandwich_z(settings, seed: int, *, moving_average: int, lags_used: int | None = None) -> float:
+    """(θ̂_0 − θ_0) / se_0 of a recursion on ``y = φᵀθ + e`` after 1200 samples (φ smooth),
+    with e white
+    or a moving average of ``moving_average + 1`` white terms (correlated over that many
+    lags, as the LIF-filtered equation errors are), se from the sandwich of ``score_step``."""
+    from estimators.algorithms import initial_state, update
+    from estimators.structured import score_step
+
+    rng = np.random.default_rng(seed)
+    theta = np.array([1.0, 0.5])
+    state = initial_state(np.zeros(2), 1.0)
+    L = moving_average
+    cov, lags = np.zeros((2, 2)), np.zeros((L if lags_used is None else lags_used, 2))
+    white = rng.standard_normal(1200 + L)
+    phi = 3.0 * rng.standard_normal(2)
+    for k in range(1200):
+        # smooth regressors (an AR(1) of unit variance, as the filtered states are): the
+        # errors' correlation then carries over to the scores
+        phi = 0.9 * phi + np.sqrt(1 - 0.81) * 3.0 * rng.standard_normal(2)
+        e = white[k : k + L + 1].sum() / np.sqrt(L + 1)
+        before = state
+        state, out = update(state, phi, float(phi @ theta + e), settings)
+        cov, lags = score_step(cov, lags, before.P, phi, out, settings)
+    C = state.P @ cov @ state.P
+    return float((state.theta[0] - theta[0]) / np.sqrt(C[0, 0]))
+
+
+@pytest.mark.parametrize("moving_average", [0, 5], ids=["white", "correlated"])
+def test_the_sandwich_interval_of_least_squares_covers_the_truth_95_percent(moving_average):
+    """Monte Carlo over 160 independent runs: the 95 % interval of the recursive least squares
+    (μ = 0.99 per second at 300 Hz) covers the true θ in 90–98 % of them, with white and with
+    correlated errors; without the lags of Ω the correlated case is overconfident."""
+    from estimators.algorithms import LseSettings
+
+    settings = LseSettings(forgetting=0.99, sample_period_s=1 / 300)
+    runs = range(160)
+    z = np.array([_sandwich_z(settings, s, moving_average=moving_average) for s in runs])
+    coverage = float(np.mean(np.abs(z) < 1.96))
+    assert 0.90 <= coverage <= 0.98, coverage
+    if moving_average:
+        z = np.array(
+            [_sandwich_z(settings, s, moving_average=moving_average, lags_used=0) for s in runs]
+        )
+        assert float(np.mean(np.abs(z) < 1.96)) < 0.85
