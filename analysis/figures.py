@@ -180,17 +180,13 @@ ENVELOPE_COLUMNS = (
 )
 
 
-def envelope_stats(run_metrics: pl.DataFrame, experiment: Experiment) -> pl.DataFrame:
-    """E_m of the tables that have envelope cells (:attr:`analysis.experiments.Cell.
-    is_envelope`), what the heat maps draw: per estimator, condition
-    (:meth:`~analysis.experiments.Cell.conditions`), parameter (f_wheel, λ) and variation,
-    ``e_m_pct`` (the mean of Λ_j over the seeds and the wheelsets), ``e_m_min_pct``,
-    ``e_m_max_pct`` and ``runs``; ``order`` is the condition's place in the file. Empty
-    without envelope cells."""
+def envelope_labels(experiment: Experiment) -> pl.DataFrame:
+    """``cell``, ``condition`` (:meth:`~analysis.experiments.Cell.conditions`) and ``order``
+    (the condition's place in the file) of the cells of the tables that have envelope cells."""
     tables = {c.table for c in experiment.cells if c.is_envelope}
     cells = [c for c in experiment.cells if c.table in tables]
     conditions = list(dict.fromkeys(c.conditions() for c in cells))
-    labels = pl.DataFrame(
+    return pl.DataFrame(
         {
             "cell": [c.key for c in cells],
             "condition": [c.conditions() for c in cells],
@@ -198,7 +194,17 @@ def envelope_stats(run_metrics: pl.DataFrame, experiment: Experiment) -> pl.Data
         },
         schema={"cell": pl.String, "condition": pl.String, "order": pl.Int64},
     )
-    if run_metrics.is_empty() or not cells:
+
+
+def envelope_stats(run_metrics: pl.DataFrame, experiment: Experiment) -> pl.DataFrame:
+    """E_m of the tables that have envelope cells (:attr:`analysis.experiments.Cell.
+    is_envelope`), what the heat maps draw: per estimator, condition
+    (:meth:`~analysis.experiments.Cell.conditions`), parameter (f_wheel, λ) and variation,
+    ``e_m_pct`` (the mean of Λ_j over the seeds and the wheelsets), ``e_m_min_pct``,
+    ``e_m_max_pct`` and ``runs``; ``order`` is the condition's place in the file. Empty
+    without envelope cells."""
+    labels = envelope_labels(experiment)
+    if run_metrics.is_empty() or labels.is_empty():
         return labels.clear()
     lam = pl.col("mape_pct").fill_nan(None)
     return (

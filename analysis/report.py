@@ -153,7 +153,7 @@ def write_envelope_table(
     """``envelope.csv`` (:func:`analysis.figures.envelope_stats`) and ``envelope.md``: per
     estimator, a row per condition with E_m (%) of f_wheel and λ in Variations A and B; then,
     given the per-run interval ``coverage``, the calibration section of the envelope's cells
-    (:func:`analysis.tables.coverage_markdown`)."""
+    (:func:`envelope_coverage_lines`)."""
     from analysis.figures import ENVELOPE_COLUMNS, envelope_stats
 
     stats = envelope_stats(runs, experiment)
@@ -180,12 +180,57 @@ def write_envelope_table(
             cells = [r.get(c) or "—" for c in columns]
             lines.append(f"| {r['condition']} | " + " | ".join(cells) + " |")
     if coverage is not None and not coverage.is_empty():
-        tables = [c.table for c in experiment.cells if c.is_envelope]
-        calibration = coverage_markdown(coverage.filter(pl.col("table").is_in(tables)))
-        if calibration:
-            lines += ["", calibration]
+        lines += envelope_coverage_lines(coverage, experiment)
     (out / "envelope.md").write_text("\n".join(lines) + "\n")
     return [out / "envelope.csv", out / "envelope.md"]
+
+
+def envelope_coverage_lines(coverage: pl.DataFrame, experiment: Experiment) -> list[str]:
+    """The envelope's calibration section: per estimator with standard errors, a row per
+    condition (as the E_m tables) with the interval coverage (%) of f11, f22 and λ in each
+    variation (:func:`analysis.tables.coverage_frame`: pooled over runs and wheelsets, their
+    range in brackets); none when no estimator has standard errors."""
+    from analysis.figures import envelope_labels
+    from analysis.tables import COVERAGE_TARGET_PCT, coverage_frame
+
+    frame = coverage_frame(coverage)
+    if frame.is_empty():
+        return []
+    frame = frame.join(envelope_labels(experiment), on="cell").filter(
+        pl.col("coverage_pct").is_not_null()
+    )
+    if frame.is_empty():
+        return []
+    names = {"f11": "f11", "f22": "f22", "conicity": "λ"}
+    wide = frame.with_columns(
+        pl.format(
+            "{} ({}–{})",
+            *(pl.col(c).round(1) for c in ("coverage_pct", "run_min_pct", "run_max_pct")),
+        ).alias("text"),
+        (pl.col("parameter").replace(names) + " " + pl.col("variation")).alias("column"),
+    ).pivot("column", index=["estimator", "order", "condition"], values="text")
+    variations = sorted(frame["variation"].unique())
+    columns = [f"{p} {v}" for v in variations for p in names.values()]
+    lo, hi = COVERAGE_TARGET_PCT
+    lines = [
+        "",
+        "## Calibration: interval coverage",
+        "",
+        "Share (%) of the settled samples (the tail of each constant segment, as for the "
+        "steady-state error) whose 95 % interval estimate ± 1.96 se covers the truth, pooled "
+        f"over the seeds and wheelsets (their range in brackets); target {lo:g}–{hi:g} %. "
+        "Below, the standard errors are too small (or the estimate biased); above, too large. "
+        "Estimators without standard errors are left out. Definitions: docs/metrics.md.",
+    ]
+    for estimator in wide["estimator"].unique(maintain_order=True):
+        rows = wide.filter(pl.col("estimator") == estimator).sort("order")
+        lines += ["", f"### {estimator}", "", "| condition | " + " | ".join(columns) + " |"]
+        lines.append("|---" * (len(columns) + 1) + "|")
+        for r in rows.iter_rows(named=True):
+            lines.append(
+                f"| {r['condition']} | " + " | ".join(r.get(c) or "—" for c in columns) + " |"
+            )
+    return lines
 
 
 def write_tables(

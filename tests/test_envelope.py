@@ -128,6 +128,21 @@ def test_envelope_runs_through_the_sweep_and_writes_its_heat_map(tmp_path):
     drawn = table.filter(pl.col("parameter") == "f_wheel")
     assert sorted(drawn["e_m_pct"].to_list()) == pytest.approx(sorted(fast), rel=1e-12)
     assert set(drawn["condition"]) == {"vehicle.speed_m_s = 50", "defaults"}
+    # the calibration section: a row per condition, the pooled coverage of the cell's run
+    coverage = outcome["sweep"].coverage
+    text = (tmp_path / "report" / "envelope.md").read_text()
+    section = text[text.index("## Calibration: interval coverage") :]
+    assert "### structured-vff-fast" in section
+    header = "| condition | f11 A | f22 A | λ A |"
+    assert header in section
+    for cell, condition in zip(
+        [c.key for c in experiment.cells], ["vehicle.speed_m_s = 50", "defaults"], strict=True
+    ):
+        rows = coverage.filter(pl.col("cell") == cell, pl.col("parameter") == "f11")
+        assert rows["samples"].sum() > 0
+        share = round(100.0 * rows["covered"].sum() / rows["samples"].sum(), 1)
+        line = next(x for x in section.splitlines() if x.startswith(f"| {condition} |"))
+        assert line.split("|")[2].strip().startswith(f"{share} ("), line
 
 
 def test_no_heat_map_without_envelope_cells(tmp_path):
