@@ -355,3 +355,21 @@ def test_the_sandwich_interval_of_least_squares_covers_the_truth_95_percent(movi
             [_sandwich_z(settings, s, moving_average=moving_average, lags_used=0) for s in runs]
         )
         assert float(np.mean(np.abs(z) < 1.96)) < 0.85
+
+
+def test_structured_standard_errors_shrink_with_the_run_length():
+    """A probed run in its first constant segment (Variation A, 120 s: the first step at
+    30 s): the sandwich standard errors of structured-lse fall at every doubling of the
+    length, and over an eightfold length by at least 0.75 √8 (1/√T for information growing as
+    T; measured 3.2, 2.7 and 2.5 for f11, f22 and λ: the forgetting keeps some of the
+    start)."""
+    run = RunSettings(
+        model=1, duration_s=120.0, seed=7, probe=ProbeSettings(kind="prbs", amplitude_N_m=2000.0)
+    )
+    streams = streams_of_run(simulate(run, OracleLqr()))
+    table = replay_streams(streams, ReplaySettings(estimators=("structured-lse",))).table
+    front = table.filter(pl.col("wheelset") == "front")
+    index = [round(T * FS) - 1 for T in (3.5, 7.0, 14.0, 28.0)]
+    se = front.select("f11_se_N", "f22_se_N", "conicity_se").to_numpy()[index]
+    assert np.all(np.diff(se, axis=0) < 0), se
+    assert np.all(se[0] / se[-1] > 0.75 * np.sqrt(8.0)), se
