@@ -214,7 +214,7 @@ def work(n_rows: int) -> Work:
     )  # fmt: skip
 
 
-@kernel
+@kernel(inline=True)
 def _push_lines(c: Constants, s: KernelState, w: Work) -> None:
     """One sample (``w.line_in``) through every line's bank into ``w.lif``, then shift."""
     for r in range(c.taps.shape[0]):
@@ -230,7 +230,7 @@ def _push_lines(c: Constants, s: KernelState, w: Work) -> None:
             s.lines[i, 0] = w.line_in[i]
 
 
-@kernel
+@kernel(inline=True)
 def _update(
     alg: np.ndarray,
     theta: np.ndarray,
@@ -271,35 +271,33 @@ def _update(
     return eps, weight
 
 
-@kernel
+@kernel(inline=True)
 def _score_step(
     cov: np.ndarray, lags: np.ndarray, w: Work, n: int, scale: float, gamma: float
 ) -> None:
     """Ω ← γ² Ω + g gᵀ + Σ_l (g d_lᵀ + d_l gᵀ), g = ``scale`` φ, after the lags were
     discounted by γ; then g enters the lags (``estimators.structured.score_step``)."""
-    g = w.g  # P_before φ is no longer needed: the weight is taken
-    for i in range(n):
-        g[i] = scale * w.phi[i]
+    g, total = w.g, w.new_theta  # P_before φ is no longer needed: the weight is taken
     L = lags.shape[0]
     for i in range(n):
-        acc = 0.0
-        for q in range(L):
-            lags[q, i] *= gamma
-            acc += lags[q, i]
-        w.new_theta[i] = acc  # Σ_l d_l
-    for i in range(n):
-        for j in range(n):
-            cov[i, j] = gamma * gamma * cov[i, j] + g[i] * g[j] + g[i] * w.new_theta[j]
-            cov[i, j] += w.new_theta[i] * g[j]
+        g[i] = scale * w.phi[i]
+        total[i] = gamma * lags[L - 1, i] if L > 0 else 0.0  # the one leaving the window
+    # discount, sum and shift in one pass: lag q ← γ · lag q−1
     for q in range(L - 1, 0, -1):
         for i in range(n):
-            lags[q, i] = lags[q - 1, i]
+            d = gamma * lags[q - 1, i]
+            lags[q, i] = d
+            total[i] += d
     if L > 0:
         for i in range(n):
             lags[0, i] = g[i]
+    for i in range(n):
+        for j in range(n):
+            cov[i, j] = gamma * gamma * cov[i, j] + g[i] * g[j] + g[i] * total[j]
+            cov[i, j] += total[i] * g[j]
 
 
-@kernel
+@kernel(inline=True)
 def _bias_weight(
     alg: np.ndarray,
     weight: float,
@@ -340,7 +338,7 @@ def _bias_weight(
     return weight, sample_weight
 
 
-@kernel
+@kernel(inline=True)
 def _reset_on_change(
     c: Constants, P: np.ndarray, counters: np.ndarray, error: float, run: int, threshold: float
 ) -> int:
@@ -358,7 +356,7 @@ def _reset_on_change(
     return run
 
 
-@kernel
+@kernel(inline=True)
 def _error_variance(alg: np.ndarray, variance: float, error: float, n: int) -> float:
     """σ̂² after the a-priori error of the ``n``-th regression sample
     (``estimators.structured.error_variance_step``)."""
@@ -371,7 +369,7 @@ def _error_variance(alg: np.ndarray, variance: float, error: float, n: int) -> f
     return variance + a * (error * error - variance)
 
 
-@kernel
+@kernel(inline=True)
 def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     """Both scaled regressions from the LIF outputs and the Table 1 updates (structured_step)."""
     lif, t, k = w.lif, c.term, c.coef
@@ -442,7 +440,7 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     s.error_variance[1] = _error_variance(c.lateral_algorithm, s.error_variance[1], err, n_reg)
 
 
-@kernel
+@kernel(inline=True)
 def _compensated(
     theta: np.ndarray,
     P: np.ndarray,
@@ -496,7 +494,7 @@ def _compensated(
         out[i] = acc / M[i, i]
 
 
-@kernel
+@kernel(inline=True)
 def _estimated_theta(c: Constants, s: KernelState, w: Work) -> None:
     """θ̃ the estimate is made of into ``w.theta_yaw``, ``w.theta_lateral``
     (``estimators.structured.estimated_theta``)."""
@@ -521,7 +519,7 @@ def _estimated_theta(c: Constants, s: KernelState, w: Work) -> None:
             w.theta_lateral[i] = s.theta_lateral[i]
 
 
-@kernel
+@kernel(inline=True)
 def _estimate(c: Constants, s: KernelState, w: Work, out: np.ndarray) -> None:
     """The mapping θ̃ → (f11, f22, f_wheel, λ) and ``valid`` into ``out`` (:func:`estimate_of`);
     a valid estimate becomes ``last_valid``."""
@@ -566,13 +564,13 @@ def _estimate(c: Constants, s: KernelState, w: Work, out: np.ndarray) -> None:
             s.last_valid[i] = out[i]
 
 
-@kernel
+@kernel(inline=True)
 def _sqrt_or_nan(v: float) -> float:
     """√v, NaN for a negative (or NaN) v."""
     return math.sqrt(v) if v >= 0 else math.nan
 
 
-@kernel
+@kernel(inline=True)
 def _sandwich(
     P: np.ndarray,
     cov: np.ndarray,
@@ -638,7 +636,7 @@ def _sandwich(
                 C[i, j], C[j, i] = C[j, i], C[i, j]
 
 
-@kernel
+@kernel(inline=True)
 def _standard_errors(c: Constants, s: KernelState, w: Work, se: np.ndarray) -> None:
     """Delta-method standard errors of (f11, f22, λ) from the sandwich covariances into
     ``se`` (3,) (``estimators.structured.standard_errors_of``); NaN before the warm-up."""
@@ -650,7 +648,7 @@ def _standard_errors(c: Constants, s: KernelState, w: Work, se: np.ndarray) -> N
     n_yaw, n_lat = c.flags[FLAG_N_YAW], c.flags[FLAG_N_LATERAL]
     compensate = c.flags[FLAG_BIAS_COMPENSATION] != 0
     share = k[COEF_MAX_NOISE_SHARE]
-    _estimated_theta(c, s, w)
+    # w.theta_* hold the θ̃ of the estimate: _estimate made them for this sample
     _sandwich(s.P_yaw, s.score_cov[0], s.bias_weight[0], c.noise_yaw, compensate, share, n_yaw, w)
     C = w.chol
     c0, c1 = k[COEF_YAW_COLUMN], k[COEF_YAW_COLUMN + 1]
@@ -672,7 +670,7 @@ def _standard_errors(c: Constants, s: KernelState, w: Work, se: np.ndarray) -> N
     se[1] = abs(k[COEF_LATERAL_COLUMN]) * _sqrt_or_nan(w.chol[0, 0])
 
 
-@kernel
+@kernel(inline=True)
 def structured_sample(c: Constants, s: KernelState, w: Work, x: np.ndarray, out: np.ndarray):
     """One sample ``x`` (N_INPUTS,) in place of ``structured_step``; estimate into ``out`` (5,)."""
     axle = x[IN_AXLE]

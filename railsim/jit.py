@@ -44,8 +44,9 @@ class Kernel:
     py_func : the plain Python function.
     """
 
-    def __init__(self, py_func: Callable[..., Any]) -> None:
+    def __init__(self, py_func: Callable[..., Any], *, inline: bool = False) -> None:
         self.py_func = py_func
+        self.inline = inline
         self._dispatcher: Any = None
         functools.update_wrapper(self, py_func)
 
@@ -69,7 +70,8 @@ class Kernel:
                     scope[name] = scope[name].dispatcher()
             rebound = types.FunctionType(f.__code__, scope, f.__name__, f.__defaults__)
             rebound.__qualname__ = f.__qualname__
-            self._dispatcher = numba.njit(cache=True)(rebound)
+            options = {"inline": "always"} if self.inline else {}
+            self._dispatcher = numba.njit(cache=True, **options)(rebound)
             if _notice:
                 _listen()
         return self._dispatcher
@@ -80,10 +82,17 @@ class Kernel:
         return self._dispatcher is not None and bool(self._dispatcher.overloads)
 
 
-def kernel(py_func: Callable[..., Any]) -> Kernel:
+def kernel(
+    py_func: Callable[..., Any] | None = None, *, inline: bool = False
+) -> Kernel | Callable[[Callable[..., Any]], Kernel]:
     """Decorator: ``py_func`` becomes a :class:`Kernel` (numba ``njit(cache=True)`` on first
-    call)."""
-    return Kernel(py_func)
+    call). ``@kernel(inline=True)``: numba inlines it into the kernels that call it
+    (``inline="always"``). A helper called once or twice per sample that takes the grouped
+    arguments is worth it: a call passes each NamedTuple of arrays by value (measured in
+    ``docs/performance.md``); the first compilation takes longer."""
+    if py_func is None:
+        return lambda f: Kernel(f, inline=inline)
+    return Kernel(py_func, inline=inline)
 
 
 @contextlib.contextmanager

@@ -70,3 +70,19 @@ def test_as_python_runs_the_plain_function():
 
 def test_a_kernel_pickles_by_reference():
     assert pickle.loads(pickle.dumps(control_law)) is control_law
+
+
+def test_an_inlined_kernel_gives_the_bits_of_its_python_function():
+    """``@kernel(inline=True)`` helpers (the structured kernel's) are inlined into their
+    caller by numba and give the same bits as the plain Python functions."""
+    from estimators import structured_kernel as K
+    from railsim.jit import Kernel
+
+    assert isinstance(K._update, Kernel) and K._update.inline
+    assert not K.structured_run.inline
+    assert K._update.dispatcher().targetoptions.get("inline") == "always"
+    values = np.array([0.3, -2.5, 7.0, 1e-300, np.inf, -0.0])
+    got = [K._sqrt_or_nan(float(v)) for v in values]
+    with as_python():
+        want = [K._sqrt_or_nan(float(v)) for v in values]
+    np.testing.assert_array_equal(got, want)
