@@ -233,7 +233,7 @@ def front_block(result):
 def test_bias_compensation_removes_most_of_the_bias_at_three_times_the_noise():
     """At 3× the default sensor noise the estimates of f11 are biased low (errors in
     variables); compensated for the told noise, the mean error of f11 after the warm-up of a
-    60 s run with steps is under half of it (measured: −1.0 % and −0.03 %)."""
+    60 s run with steps is under half of it (measured: −0.94 % and +0.45 %)."""
     noise = SensorNoise.scaled(3.0)
     settings = RunSettings(model=1, duration_s=60.0, seed=100, variation="A", noise=noise)
     result = simulate(settings, OracleLqr())
