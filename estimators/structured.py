@@ -796,9 +796,6 @@ class StructuredState(NamedTuple):
     change_runs : (2,) consecutive updates of the yaw and lateral regression with a large
         a-priori error (``change_reset_samples``).
     noise_floor : (2,) ε̂ of the yaw and lateral regression (``noise_floor_time_s``).
-    error_variance : (2,) σ̂², the running mean of the squared a-priori error ε² of the yaw
-        and lateral regression in their scaling (:func:`error_variance_step`), NaN before the
-        first finite ε.
     bias_weight : (2,) W of the yaw and lateral regression, the forgetting-weighted sum of the
         recursion's sample weights (:func:`bias_weight_step`; 0 after a reset of P).
     score_cov : (2, 3, 3) Ω of each regression (zero-padded to 3): the forgetting-weighted
@@ -817,7 +814,6 @@ class StructuredState(NamedTuple):
     last_valid: np.ndarray
     change_runs: np.ndarray
     noise_floor: np.ndarray
-    error_variance: np.ndarray
     bias_weight: np.ndarray
     score_cov: np.ndarray
     score_lags: np.ndarray
@@ -838,7 +834,6 @@ def initial_structured_state(settings: StructuredEstimatorSettings) -> Structure
         last_valid=np.full(4, np.nan),
         change_runs=np.zeros(2, dtype=np.int64),
         noise_floor=np.array([DEFAULT_EPS_MIN_YAW, DEFAULT_EPS_MIN_LATERAL]),
-        error_variance=np.full(2, np.nan),
         bias_weight=np.zeros(2),
         score_cov=np.zeros((2, 3, 3)),
         score_lags=np.zeros((2, score_lag_count(settings.regression), 3)),
@@ -917,17 +912,12 @@ def bias_weight_step(
         return weight
     if event == Event.RESET:
         return 0.0
-    gamma, eps = step.gamma, step.error
+    gamma = step.gamma
     g = P_before @ phi
-    s = float(phi @ g)
-    if isinstance(settings, LseSettings):
-        w, den = 1.0, gamma + s
-    else:
-        sgn = 1.0 if eps > 0 else (-1.0 if eps < 0 else 0.0)
-        post = abs(eps - s / gamma * sgn)  # > 0: a smaller |ε̃| is held
-        w, den = 1.0 / post, gamma * post + s
+    w = sample_weight(P_before, phi, step, settings)
     weight = gamma * weight + w
     if event == Event.CLAMPED:
+        den = gamma / w + float(phi @ g)  # γ + φᵀPφ (LSE), γ|ε̃| + φᵀPφ (LAE)
         unclamped = (float(np.trace(P_before)) - float(g @ g) / den) / gamma
         weight *= unclamped / settings.covariance_trace_max
     return weight
@@ -937,36 +927,29 @@ def bias_weight_step(
 MAX_NOISE_SHARE = 0.5
 
 
+def compensation_matrix(P: np.ndarray, weight: float, noise_phi: np.ndarray) -> np.ndarray | None:
+    """M = I − W P Σ_φ of the bias compensation, or None when the noise is more than
+    :data:`MAX_NOISE_SHARE` of the information (``trace(W P Σ_φ)`` bounds the eigenvalues of
+    the product of the two positive semi-definite matrices): the correction would then
+    amplify the noise more than it removes bias."""
+    A = weight * (P @ noise_phi)
+    if not (np.trace(A) <= MAX_NOISE_SHARE):
+        return None
+    return np.eye(P.shape[0]) - A
+
+
 def compensated_theta(
     theta: np.ndarray, P: np.ndarray, weight: float, noise_phi: np.ndarray, cross: np.ndarray
 ) -> np.ndarray:
     """θ of the bias-compensated normal equations ``(P⁻¹ − W Σ_φ) θ = P⁻¹ θ̂ − W s``:
     ``θ = (I − W P Σ_φ)⁻¹ (θ̂ − W P s)``.
 
-    When the noise is more than :data:`MAX_NOISE_SHARE` of the information in some
-    direction (``trace(W P Σ_φ)`` bounds the eigenvalues of the product of the two positive
-    semi-definite matrices), the correction would amplify the noise more than it removes
-    bias, and ``theta`` is returned unchanged.
+    ``theta`` unchanged where :func:`compensation_matrix` declines.
     """
-    A = weight * (P @ noise_phi)
-    if not (np.trace(A) <= MAX_NOISE_SHARE):
+    M = compensation_matrix(P, weight, noise_phi)
+    if M is None:
         return theta
-    return np.linalg.solve(np.eye(theta.size) - A, theta - weight * (P @ cross))
-
-
-def error_variance_step(variance: float, error: float, n: int, gamma: float) -> float:
-    """σ̂² after the a-priori error ``error`` of the ``n``-th regression sample (1-based).
-
-    An exponential running mean of ε² with the regression's memory ``1/(1 − γ)`` samples
-    (γ its slow per-sample forgetting), a plain mean over the first samples:
-    ``σ̂² ← σ̂² + a (ε² − σ̂²)``, ``a = max(1 − γ, 1/n)``. A non-finite ε leaves it as it is.
-    """
-    if not math.isfinite(error):
-        return variance
-    if not math.isfinite(variance):
-        return error * error
-    a = max(1.0 - gamma, 1.0 / n)
-    return variance + a * (error * error - variance)
+    return np.linalg.solve(M, theta - weight * (P @ cross))
 
 
 def _reset_on_change(
@@ -1004,67 +987,40 @@ def structured_step(
     finite = np.isfinite(np.asarray(_channel_values(sample), dtype=float))
     nan_runs = np.where(finite, 0, state.nan_runs + 1)
     samples = state.samples + 1
-    yaw, lateral = state.yaw, state.lateral
+    algorithms = [state.yaw, state.lateral]
     runs, floor = state.change_runs, state.noise_floor
-    variance, weight = state.error_variance, state.bias_weight
-    score_cov, score_lags = state.score_cov, state.score_lags
+    weight, score_cov, score_lags = state.bias_weight, state.score_cov, state.score_lags
     if samples > ops.warmup:
-        n_reg = samples - ops.warmup
-        variance, weight = variance.copy(), weight.copy()
-        score_cov, score_lags = score_cov.copy(), score_lags.copy()
+        weight, score_cov, score_lags = weight.copy(), score_cov.copy(), score_lags.copy()
         y_yaw, phi_yaw, y_lat, phi_lat = regressions_from_lif(outputs, reg)
         factor = settings.change_reset_factor
         adaptive = settings.noise_floor_time_s > 0
         alpha = reg.sample_period_s / settings.noise_floor_time_s if adaptive else 0.0
         calibrated = (DEFAULT_EPS_MIN_YAW, DEFAULT_EPS_MIN_LATERAL)
         scale = floor / np.array(calibrated) if adaptive else np.array(settings.threshold_scale)
-        new_floor = floor.copy()
-        before = yaw
-        yaw, out = update_scaled(yaw, phi_yaw, float(y_yaw), settings.yaw_algorithm, scale[0])
-        weight[0] = bias_weight_step(weight[0], before.P, phi_yaw, out, settings.yaw_algorithm)
-        n = reg.n_yaw
-        score_cov[0, :n, :n], score_lags[0, :, :n] = score_step(
-            score_cov[0, :n, :n], score_lags[0, :, :n], before.P, phi_yaw, out,
-            settings.yaw_algorithm,
-        )  # fmt: skip
-        yaw, run_yaw = _reset_on_change(
-            yaw, out.error, int(runs[0]), factor * calibrated[0] * scale[0], settings
-        )
-        if yaw.covariance_resets != before.covariance_resets:
-            weight[0] = 0.0
-            score_cov[0], score_lags[0] = 0.0, 0.0
-        if adaptive and math.isfinite(out.error):
-            new_floor[0] += alpha * (min(abs(out.error), factor * floor[0]) - floor[0])
-        variance[0] = error_variance_step(
-            variance[0], out.error, n_reg, _slow_forgetting(settings.yaw_algorithm)
-        )
-        run_lat = int(runs[1])
+        new_floor, new_runs = floor.copy(), [int(r) for r in runs]
+        regressions = [(phi_yaw, y_yaw, settings.yaw_algorithm)]
         if reg.uses_lateral:
-            before = lateral
-            lateral, out = update_scaled(
-                lateral, phi_lat, float(y_lat), settings.lateral_algorithm, scale[1]
+            regressions.append((phi_lat, y_lat, settings.lateral_algorithm))
+        for i, (phi, y, alg_settings) in enumerate(regressions):
+            before, n = algorithms[i], phi.size
+            alg, out = update_scaled(before, phi, float(y), alg_settings, scale[i])
+            weight[i] = bias_weight_step(weight[i], before.P, phi, out, alg_settings)
+            score_cov[i, :n, :n], score_lags[i, :, :n] = score_step(
+                score_cov[i, :n, :n], score_lags[i, :, :n], before.P, phi, out, alg_settings
             )
-            weight[1] = bias_weight_step(
-                weight[1], before.P, phi_lat, out, settings.lateral_algorithm
+            alg, new_runs[i] = _reset_on_change(
+                alg, out.error, new_runs[i], factor * calibrated[i] * scale[i], settings
             )
-            n = reg.n_lateral
-            score_cov[1, :n, :n], score_lags[1, :, :n] = score_step(
-                score_cov[1, :n, :n], score_lags[1, :, :n], before.P, phi_lat, out,
-                settings.lateral_algorithm,
-            )  # fmt: skip
-            lateral, run_lat = _reset_on_change(
-                lateral, out.error, run_lat, factor * calibrated[1] * scale[1], settings
-            )
-            if lateral.covariance_resets != before.covariance_resets:
-                weight[1] = 0.0
-                score_cov[1], score_lags[1] = 0.0, 0.0
+            if alg.covariance_resets != before.covariance_resets:
+                weight[i] = 0.0
+                score_cov[i], score_lags[i] = 0.0, 0.0
             if adaptive and math.isfinite(out.error):
-                new_floor[1] += alpha * (min(abs(out.error), factor * floor[1]) - floor[1])
-            variance[1] = error_variance_step(
-                variance[1], out.error, n_reg, _slow_forgetting(settings.lateral_algorithm)
-            )
-        runs = np.array([run_yaw, run_lat], dtype=np.int64)
+                new_floor[i] += alpha * (min(abs(out.error), factor * floor[i]) - floor[i])
+            algorithms[i] = alg
+        runs = np.array(new_runs, dtype=np.int64)
         floor = new_floor
+    yaw, lateral = algorithms
     new = StructuredState(
         lines=tuple(lines),
         yaw=yaw,
@@ -1075,7 +1031,6 @@ def structured_step(
         last_valid=state.last_valid,
         change_runs=runs,
         noise_floor=floor,
-        error_variance=variance,
         bias_weight=weight,
         score_cov=score_cov,
         score_lags=score_lags,
@@ -1084,12 +1039,6 @@ def structured_step(
     if estimate.valid:
         new = new._replace(last_valid=np.array(estimate[:4], dtype=float))
     return new, estimate
-
-
-def _slow_forgetting(settings) -> float:
-    """γ of a regression's slow forgetting, per sample."""
-    a = _args(settings)
-    return a.mu_slow**a.exponent
 
 
 def theta_covariances(
@@ -1106,9 +1055,9 @@ def theta_covariances(
         C = P @ state.score_cov[i, :n, :n] @ P
         if noise is not None:
             sigma = noise.yaw_phi if i == 0 else noise.lateral_phi
-            A = state.bias_weight[i] * (P @ sigma)
-            if np.trace(A) <= MAX_NOISE_SHARE:
-                M_inv = np.linalg.inv(np.eye(n) - A)
+            M = compensation_matrix(P, float(state.bias_weight[i]), sigma)
+            if M is not None:
+                M_inv = np.linalg.inv(M)
                 C = M_inv @ C @ M_inv.T
         out.append(C)
     return out[0], out[1]
@@ -1172,7 +1121,8 @@ def estimated_theta(
     yaw, lateral = state.yaw.theta, state.lateral.theta
     if not settings.bias_compensation:
         return yaw, lateral
-    noise = regressor_noise(settings.regression, settings.sensor_noise, bool(state.body))
+    # the body's sensors enter the lateral ỹ only, not Σ_φ or s
+    noise = regressor_noise(settings.regression, settings.sensor_noise)
     W = state.bias_weight
     yaw = compensated_theta(yaw, state.yaw.P, float(W[0]), noise.yaw_phi, noise.yaw_cross)
     if settings.regression.uses_lateral:
@@ -1331,7 +1281,6 @@ def kernel_state_of(state: StructuredState) -> K.KernelState:
         np.array(state.last_valid, dtype=float),
         np.array(state.change_runs, dtype=np.int64),
         np.array(state.noise_floor, dtype=float),
-        np.array(state.error_variance, dtype=float),
         np.array(state.bias_weight, dtype=float),
         np.array(state.score_cov, dtype=float),
         np.array(state.score_lags, dtype=float),
@@ -1351,7 +1300,6 @@ def structured_state_of(k: K.KernelState, settings: StructuredEstimatorSettings)
         last_valid=k.last_valid.copy(),
         change_runs=k.change_runs.copy(),
         noise_floor=k.noise_floor.copy(),
-        error_variance=k.error_variance.copy(),
         bias_weight=k.bias_weight.copy(),
         score_cov=k.score_cov.copy(),
         score_lags=k.score_lags.copy(),
@@ -1578,7 +1526,7 @@ class StructuredEstimator(KernelBackedState):
         """A copy of the learned state: ``line_<name>`` delay lines, ``yaw_<field>`` and
         ``lateral_<field>`` (:class:`~estimators.algorithms.AlgorithmState` fields),
         ``samples``, ``nan_runs``, ``body``, ``last_valid``, ``change_runs``, ``noise_floor``,
-        ``error_variance``."""
+        ``bias_weight``, ``score_cov``, ``score_lags``."""
         s = self._state
         out: dict[str, Any] = {
             f"line_{n}": line.copy() for n, line in zip(LINES, s.lines, strict=True)
@@ -1595,7 +1543,6 @@ class StructuredEstimator(KernelBackedState):
             "last_valid": s.last_valid.copy(),
             "change_runs": s.change_runs.copy(),
             "noise_floor": s.noise_floor.copy(),
-            "error_variance": s.error_variance.copy(),
             "bias_weight": s.bias_weight.copy(),
             "score_cov": s.score_cov.copy(),
             "score_lags": s.score_lags.copy(),
@@ -1604,11 +1551,9 @@ class StructuredEstimator(KernelBackedState):
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`get_state` result (keys and shapes are checked; a state saved
-        without ``error_variance``, ``bias_weight``, ``score_cov`` or ``score_lags`` restarts
-        them)."""
+        without ``bias_weight``, ``score_cov`` or ``score_lags`` restarts them)."""
         lags = score_lag_count(self._settings.regression)
         state = {
-            "error_variance": np.full(2, np.nan),
             "bias_weight": np.zeros(2),
             "score_cov": np.zeros((2, 3, 3)),
             "score_lags": np.zeros((2, lags, 3)),
@@ -1647,7 +1592,6 @@ class StructuredEstimator(KernelBackedState):
             last_valid=arrays["last_valid"],
             change_runs=arrays["change_runs"],
             noise_floor=arrays["noise_floor"],
-            error_variance=arrays["error_variance"],
             bias_weight=arrays["bias_weight"],
             score_cov=arrays["score_cov"],
             score_lags=arrays["score_lags"],

@@ -168,7 +168,6 @@ class KernelState(NamedTuple):
     last_valid : (4,) the last valid (f11, f22, f_wheel, λ).
     change_runs : (2,) consecutive large a-priori errors of each regression.
     noise_floor : (2,) ε̂ of each regression.
-    error_variance : (2,) σ̂² of each regression (running mean of ε²).
     bias_weight : (2,) W of each regression (the bias compensation's weight sum).
     score_cov : (2, 3, 3) Ω of each regression (the standard errors' score covariance).
     score_lags : (2, L, 3) the last L discounted scores of each regression.
@@ -186,7 +185,6 @@ class KernelState(NamedTuple):
     last_valid: np.ndarray
     change_runs: np.ndarray
     noise_floor: np.ndarray
-    error_variance: np.ndarray
     bias_weight: np.ndarray
     score_cov: np.ndarray
     score_lags: np.ndarray
@@ -357,16 +355,40 @@ def _reset_on_change(
 
 
 @kernel(inline=True)
-def _error_variance(alg: np.ndarray, variance: float, error: float, n: int) -> float:
-    """σ̂² after the a-priori error of the ``n``-th regression sample
-    (``estimators.structured.error_variance_step``)."""
-    if not math.isfinite(error):
-        return variance
-    if not math.isfinite(variance):
-        return error * error
-    gamma = alg[ALG_MU_SLOW] ** alg[ALG_EXPONENT]
-    a = max(1.0 - gamma, 1.0 / n)
-    return variance + a * (error * error - variance)
+def _regression(
+    c: Constants,
+    alg: np.ndarray,
+    theta: np.ndarray,
+    P: np.ndarray,
+    counters: np.ndarray,
+    y: float,
+    i: int,
+    scale: float,
+    calibrated: float,
+    s: KernelState,
+    w: Work,
+    n: int,
+) -> None:
+    """The ``i``-th regression's update (φ in ``w.phi``), its covariance resetting on a
+    change, and with it W, Ω, the lags and the noise floor (``structured_step``)."""
+    k = c.coef
+    factor = k[COEF_RESET_FACTOR]
+    err, s.bias_weight[i] = _update(
+        alg, theta, P, counters, y, scale, w, n, s.bias_weight[i], s.score_cov[i],
+        s.score_lags[i],
+    )  # fmt: skip
+    resets = counters[COUNT_RESETS]
+    s.change_runs[i] = _reset_on_change(
+        c, P, counters, err, s.change_runs[i], factor * calibrated * scale
+    )
+    if counters[COUNT_RESETS] != resets:
+        s.bias_weight[i] = 0.0
+        s.score_cov[i] = 0.0
+        s.score_lags[i] = 0.0
+    alpha = k[COEF_FLOOR_ALPHA]
+    if alpha > 0.0 and math.isfinite(err):
+        floor = s.noise_floor[i]
+        s.noise_floor[i] += alpha * (min(abs(err), factor * floor) - floor)
 
 
 @kernel(inline=True)
@@ -383,29 +405,15 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
     )
     for i in range(n_yaw):
         w.phi[i] = cols[i] * k[COEF_YAW_WEIGHT + i]
-    floor0, floor1 = s.noise_floor[0], s.noise_floor[1]
-    factor = k[COEF_RESET_FACTOR]
-    alpha = k[COEF_FLOOR_ALPHA]
-    adaptive = alpha > 0.0
+    # the thresholds' factors: the noise floors before this sample's updates, or fixed
+    adaptive = k[COEF_FLOOR_ALPHA] > 0.0
     cal_yaw, cal_lat = k[COEF_CALIBRATED_YAW], k[COEF_CALIBRATED_LATERAL]
-    scale0 = floor0 / cal_yaw if adaptive else k[COEF_THRESHOLD_SCALE_YAW]
-    scale1 = floor1 / cal_lat if adaptive else k[COEF_THRESHOLD_SCALE_LATERAL]
-    err, s.bias_weight[0] = _update(
-        c.yaw_algorithm, s.theta_yaw, s.P_yaw, s.counters_yaw, y_yaw, scale0, w, n_yaw,
-        s.bias_weight[0], s.score_cov[0], s.score_lags[0],
+    scale0 = s.noise_floor[0] / cal_yaw if adaptive else k[COEF_THRESHOLD_SCALE_YAW]
+    scale1 = s.noise_floor[1] / cal_lat if adaptive else k[COEF_THRESHOLD_SCALE_LATERAL]
+    _regression(
+        c, c.yaw_algorithm, s.theta_yaw, s.P_yaw, s.counters_yaw, y_yaw, 0, scale0, cal_yaw, s,
+        w, n_yaw,
     )  # fmt: skip
-    resets = s.counters_yaw[COUNT_RESETS]
-    s.change_runs[0] = _reset_on_change(
-        c, s.P_yaw, s.counters_yaw, err, s.change_runs[0], factor * cal_yaw * scale0
-    )
-    if s.counters_yaw[COUNT_RESETS] != resets:
-        s.bias_weight[0] = 0.0
-        s.score_cov[0] = 0.0
-        s.score_lags[0] = 0.0
-    if adaptive and math.isfinite(err):
-        s.noise_floor[0] += alpha * (min(abs(err), factor * floor0) - floor0)
-    n_reg = s.counts[COUNT_SAMPLES_TAKEN] - c.flags[FLAG_WARMUP]
-    s.error_variance[0] = _error_variance(c.yaw_algorithm, s.error_variance[0], err, n_reg)
     if c.flags[FLAG_USES_LATERAL] == 0:
         return
     # lateral, differentiated: m J_2[ẏ] + C_l J_1[ẏ − w_B] + K_l J_0[ẏ − w_B], / s_lat
@@ -423,21 +431,68 @@ def _regressions(c: Constants, s: KernelState, w: Work) -> None:
         w.phi[mass] = -lif[t[TERM_VELOCITY_2]]  # × m (estimate_mass; COEF_MASS is then 0)
     for i in range(n_lat):
         w.phi[i] *= k[COEF_LATERAL_WEIGHT + i]
-    err, s.bias_weight[1] = _update(
-        c.lateral_algorithm, s.theta_lateral, s.P_lateral, s.counters_lateral, y_lat, scale1, w,
-        n_lat, s.bias_weight[1], s.score_cov[1], s.score_lags[1],
+    _regression(
+        c, c.lateral_algorithm, s.theta_lateral, s.P_lateral, s.counters_lateral, y_lat, 1,
+        scale1, cal_lat, s, w, n_lat,
     )  # fmt: skip
-    resets = s.counters_lateral[COUNT_RESETS]
-    s.change_runs[1] = _reset_on_change(
-        c, s.P_lateral, s.counters_lateral, err, s.change_runs[1], factor * cal_lat * scale1
-    )
-    if s.counters_lateral[COUNT_RESETS] != resets:
-        s.bias_weight[1] = 0.0
-        s.score_cov[1] = 0.0
-        s.score_lags[1] = 0.0
-    if adaptive and math.isfinite(err):
-        s.noise_floor[1] += alpha * (min(abs(err), factor * floor1) - floor1)
-    s.error_variance[1] = _error_variance(c.lateral_algorithm, s.error_variance[1], err, n_reg)
+
+
+@kernel(inline=True)
+def _compensation_matrix(
+    P: np.ndarray, noise: np.ndarray, weight: float, max_share: float, n: int, M: np.ndarray
+) -> bool:
+    """M = I − W P Σ_φ into ``M[:n, :n]``; False (M untouched) when the noise holds more than
+    ``max_share`` of the information (``estimators.structured.compensation_matrix``)."""
+    trace = 0.0
+    for i in range(n):
+        for j in range(n):
+            trace += P[i, j] * noise[j, i]
+    if not (weight * trace <= max_share):
+        return False
+    _product(P, noise, n, M)
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = (1.0 if i == j else 0.0) - weight * M[i, j]
+    return True
+
+
+@kernel(inline=True)
+def _product(a: np.ndarray, b: np.ndarray, n: int, out: np.ndarray) -> None:
+    """``out[:n, :n] = a[:n, :n] @ b[:n, :n]`` (``out`` distinct from both; the arrays may be
+    zero-padded beyond n)."""
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for q in range(n):
+                acc += a[i, q] * b[q, j]
+            out[i, j] = acc
+
+
+@kernel(inline=True)
+def _solve(M: np.ndarray, B: np.ndarray, n: int, m: int) -> None:
+    """``B[:n, :m] ← M⁻¹ B`` by Gauss–Jordan elimination with partial pivoting (M is
+    overwritten)."""
+    for col in range(n):
+        pivot = col
+        for r in range(col + 1, n):
+            if abs(M[r, col]) > abs(M[pivot, col]):
+                pivot = r
+        for j in range(n):
+            M[col, j], M[pivot, j] = M[pivot, j], M[col, j]
+        for j in range(m):
+            B[col, j], B[pivot, j] = B[pivot, j], B[col, j]
+        d = M[col, col]
+        for j in range(n):
+            M[col, j] /= d
+        for j in range(m):
+            B[col, j] /= d
+        for r in range(n):
+            if r != col:
+                f = M[r, col]
+                for j in range(n):
+                    M[r, j] -= f * M[col, j]
+                for j in range(m):
+                    B[r, j] -= f * B[col, j]
 
 
 @kernel(inline=True)
@@ -448,50 +503,25 @@ def _compensated(
     noise: np.ndarray,
     cross: np.ndarray,
     max_share: float,
-    M: np.ndarray,
+    w: Work,
     out: np.ndarray,
 ) -> None:
     """``estimators.structured.compensated_theta`` into ``out`` (n,) (``noise``, ``cross``
-    zero-padded beyond n); ``M`` (≥ n, ≥ n) is scratch. Gaussian elimination with partial
-    pivoting."""
+    zero-padded beyond n); ``w.new_P`` and ``w.chol`` are scratch."""
     n = theta.size
-    for i in range(n):
-        out[i] = theta[i]
-    trace = 0.0
-    for i in range(n):
-        for j in range(n):
-            trace += P[i, j] * noise[j, i]
-    trace *= weight
-    if not (trace <= max_share):
+    M, rhs = w.new_P, w.chol
+    if not _compensation_matrix(P, noise, weight, max_share, n, M):
+        for i in range(n):
+            out[i] = theta[i]
         return
     for i in range(n):
         acc = theta[i]
         for j in range(n):
-            a = 0.0
-            for q in range(n):
-                a += P[i, q] * noise[q, j]
-            M[i, j] = (1.0 if i == j else 0.0) - weight * a
             acc -= weight * P[i, j] * cross[j]
-        out[i] = acc
-    for col in range(n):
-        pivot = col
-        for r in range(col + 1, n):
-            if abs(M[r, col]) > abs(M[pivot, col]):
-                pivot = r
-        if pivot != col:
-            for j in range(n):
-                M[col, j], M[pivot, j] = M[pivot, j], M[col, j]
-            out[col], out[pivot] = out[pivot], out[col]
-        for r in range(col + 1, n):
-            f = M[r, col] / M[col, col]
-            for j in range(col, n):
-                M[r, j] -= f * M[col, j]
-            out[r] -= f * out[col]
-    for i in range(n - 1, -1, -1):
-        acc = out[i]
-        for j in range(i + 1, n):
-            acc -= M[i, j] * out[j]
-        out[i] = acc / M[i, i]
+        rhs[i, 0] = acc
+    _solve(M, rhs, n, 1)
+    for i in range(n):
+        out[i] = rhs[i, 0]
 
 
 @kernel(inline=True)
@@ -503,7 +533,7 @@ def _estimated_theta(c: Constants, s: KernelState, w: Work) -> None:
     share = c.coef[COEF_MAX_NOISE_SHARE]
     if compensate:
         _compensated(
-            s.theta_yaw, s.P_yaw, s.bias_weight[0], c.noise_yaw, c.cross_yaw, share, w.new_P,
+            s.theta_yaw, s.P_yaw, s.bias_weight[0], c.noise_yaw, c.cross_yaw, share, w,
             w.theta_yaw,
         )  # fmt: skip
     else:
@@ -512,7 +542,7 @@ def _estimated_theta(c: Constants, s: KernelState, w: Work) -> None:
     if compensate and c.flags[FLAG_USES_LATERAL] != 0:
         _compensated(
             s.theta_lateral, s.P_lateral, s.bias_weight[1], c.noise_lateral, c.cross_lateral,
-            share, w.new_P, w.theta_lateral,
+            share, w, w.theta_lateral,
         )  # fmt: skip
     else:
         for i in range(n_lat):
@@ -584,53 +614,16 @@ def _sandwich(
     """C = P Ω P into ``w.chol[:n, :n]``, and with the compensation applied ``M⁻¹ C M⁻ᵀ``
     (``estimators.structured.theta_covariances``); ``w.new_P`` is scratch."""
     T, C = w.new_P, w.chol
-    for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for q in range(n):
-                acc += P[i, q] * cov[q, j]
-            T[i, j] = acc
-    for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for q in range(n):
-                acc += T[i, q] * P[q, j]
-            C[i, j] = acc
+    _product(P, cov, n, T)
+    _product(T, P, n, C)
     if not compensate:
         return
-    trace = 0.0
-    for i in range(n):
-        for j in range(n):
-            trace += P[i, j] * noise[j, i]
-    if not (weight * trace <= max_share):
-        return
-    # M = I − W P Σ into T; C ← M⁻¹ C M⁻ᵀ by two solves (Gauss–Jordan on [M | C], then on
-    # [M | (M⁻¹C)ᵀ])
+    # C ← M⁻¹ C M⁻ᵀ: M X = C, then M Y = Xᵀ (C and Y symmetric); M is rebuilt, the solve
+    # overwrites it
     for _pass in range(2):
-        for i in range(n):
-            for j in range(n):
-                acc = 0.0
-                for q in range(n):
-                    acc += P[i, q] * noise[q, j]
-                T[i, j] = (1.0 if i == j else 0.0) - weight * acc
-        for col in range(n):
-            pivot = col
-            for r in range(col + 1, n):
-                if abs(T[r, col]) > abs(T[pivot, col]):
-                    pivot = r
-            for j in range(n):
-                T[col, j], T[pivot, j] = T[pivot, j], T[col, j]
-                C[col, j], C[pivot, j] = C[pivot, j], C[col, j]
-            d = T[col, col]
-            for j in range(n):
-                T[col, j] /= d
-                C[col, j] /= d
-            for r in range(n):
-                if r != col:
-                    f = T[r, col]
-                    for j in range(n):
-                        T[r, j] -= f * T[col, j]
-                        C[r, j] -= f * C[col, j]
+        if not _compensation_matrix(P, noise, weight, max_share, n, T):
+            return
+        _solve(T, C, n, n)
         for i in range(n):  # transpose C in place
             for j in range(i + 1, n):
                 C[i, j], C[j, i] = C[j, i], C[i, j]

@@ -17,6 +17,7 @@ from estimators import structured as S
 from estimators.algorithms import Event, LaeSettings, LaeVffSettings, LseSettings, initial_state
 from estimators.algorithms import update as algorithm_update
 from estimators.base import WheelsetBlock
+from estimators.lanes import wheelset_block
 from railsim.controllers import OracleLqr
 from railsim.params import RunSettings, SensorNoise, VehicleParams
 from railsim.simulate import simulate
@@ -218,16 +219,9 @@ def test_the_calibrated_thresholds_are_the_sensor_noise():
     np.testing.assert_allclose(est.settings.threshold_scale, 3.0, rtol=1e-12)
 
 
-def front_block(result):
-    z, i = result.measured("front"), result.wheelset_index("front")
-    return WheelsetBlock.of(
-        t_s=result.t_s,
-        lateral_velocity_m_s=z[:, 0],
-        lateral_displacement_m=z[:, 1],
-        yaw_rate_rad_s=z[:, 2],
-        yaw_angle_rad=z[:, 3],
-        torque_N_m=result.u[:, i],
-    )
+def front_block(result) -> WheelsetBlock:
+    """The samples of Model 1's wheelset."""
+    return wheelset_block(result.t_s, result.z, 0, result.u[:, 0], np.nan)
 
 
 def test_bias_compensation_removes_most_of_the_bias_at_three_times_the_noise():

@@ -222,19 +222,8 @@ def test_the_bank_keeps_the_standard_errors_of_its_last_call_whichever_way(name)
     assert np.isfinite(want).any() == (name != "lae-vff")
 
 
-ALL_ESTIMATORS = (
-    "lse",
-    "lae",
-    "lae-vff",
-    "structured-lse",
-    "structured-lae",
-    "structured-vff",
-    "structured-vff-fast",
-    "structured-vff-adaptive",
-    "structured-vff-noise",
-    "structured-vff-bc",
-    "ekf",
-)
+#: every estimator the project registers
+ALL_ESTIMATORS = tuple(n for n in registry.available() if registry.is_builtin(n))
 
 
 @pytest.fixture

@@ -124,18 +124,7 @@ CLOSED_LOOP_FAULTS = (
 @pytest.mark.parametrize("model", [1, 2])
 @pytest.mark.parametrize(
     "estimator",
-    [
-        "lse",
-        "lae",
-        "lae-vff",
-        "structured-lse",
-        "structured-lae",
-        "structured-vff",
-        "structured-vff-fast",
-        "structured-vff-adaptive",
-        "structured-vff-bc",
-        "ekf",
-    ],
+    [n for n in registry.available() if registry.is_builtin(n)],
 )
 def test_self_tuning_closed_loop_compiled_equals_python_loop(model, estimator):
     """The self-tuning LQR run in the compiled fixed-gain loop between re-designs, the block

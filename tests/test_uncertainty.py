@@ -13,9 +13,11 @@ import estimators
 from analysis import metrics
 from estimators.base import WheelsetBlock
 from estimators.ekf import N_DYN, contact_of, initial_ekf_state, standard_errors_of
-from estimators.structured import contact_from_theta, error_variance_step
+from estimators.lanes import axle_positions, wheelset_block
+from estimators.structured import contact_from_theta
 from estimators.structured import standard_errors_of as structured_standard_errors_of
 from railsim.controllers import OracleLqr
+from railsim.models import WHEELSET_OFFSET
 from railsim.params import ProbeSettings, RunSettings, SensorNoise, VehicleParams
 from railsim.simulate import simulate
 from replay.engine import ReplaySettings, replay_streams, streams_of_run
@@ -26,17 +28,21 @@ RTOL = 1e-12
 
 
 def front_block(result) -> WheelsetBlock:
-    """The front wheelset's samples of a Model 1 run."""
-    z, i = result.measured("front"), result.wheelset_index("front")
-    return WheelsetBlock.of(
-        t_s=result.t_s,
-        lateral_velocity_m_s=z[:, 0],
-        lateral_displacement_m=z[:, 1],
-        yaw_rate_rad_s=z[:, 2],
-        yaw_angle_rad=z[:, 3],
-        torque_N_m=result.u[:, i],
-        axle_position_m=np.nan,
-    )
+    """The front wheelset's samples of a run (with the body's, and its axle, on Model 2)."""
+    offset = WHEELSET_OFFSET["front"]
+    axle = axle_positions(result.settings.wheelsets, result.settings.vehicle)[0]
+    i = result.wheelset_index("front")
+    return wheelset_block(result.t_s, result.z, offset, result.u[:, i], axle)
+
+
+def reference_standard_errors(estimator, block: WheelsetBlock) -> np.ndarray:
+    """(N, 3) the standard errors of ``estimator``'s reference path (``update``) after each
+    sample of ``block``."""
+    rows = []
+    for k in range(block.size):
+        estimator.update(block.sample(k))
+        rows.append(estimator.standard_errors())
+    return np.array(rows)
 
 
 def create_ekf(**overrides):
@@ -47,11 +53,7 @@ def test_kernel_standard_errors_are_the_reference_ones():
     block = front_block(simulate(RunSettings(model=1, duration_s=1.0, seed=4), OracleLqr()))
     compiled, reference = create_ekf(), create_ekf()
     got = compiled.update_samples(block).standard_errors
-    want = []
-    for k in range(block.size):
-        reference.update(block.sample(k))
-        want.append(reference.standard_errors())
-    want = np.array(want)
+    want = reference_standard_errors(reference, block)
     assert got.shape == (block.size, 3) and np.all(np.isfinite(want))
     np.testing.assert_allclose(got, want, rtol=RTOL, atol=0.0)
     # the method on the compiled path's state gives its last row
@@ -84,19 +86,7 @@ def test_delta_method_is_the_numerical_gradient_of_the_mapping():
 
 def model2_front_block(duration_s: float = 1.0) -> WheelsetBlock:
     """The front wheelset's samples of a Model 2 oracle run, with the body's channels."""
-    result = simulate(RunSettings(model=2, duration_s=duration_s, seed=4), OracleLqr())
-    z, i, body = result.measured("front"), result.wheelset_index("front"), result.measured("body")
-    return WheelsetBlock.of(
-        t_s=result.t_s,
-        lateral_velocity_m_s=z[:, 0],
-        lateral_displacement_m=z[:, 1],
-        yaw_rate_rad_s=z[:, 2],
-        yaw_angle_rad=z[:, 3],
-        torque_N_m=result.u[:, i],
-        body_lateral_velocity_m_s=body[:, 0],
-        body_yaw_rate_rad_s=body[:, 2],
-        axle_position_m=result.settings.vehicle.body.semi_wheelbase_m,
-    )
+    return front_block(simulate(RunSettings(model=2, duration_s=duration_s, seed=4), OracleLqr()))
 
 
 def create_structured(name: str):
@@ -111,11 +101,7 @@ def test_structured_kernel_standard_errors_are_the_reference_ones(name):
     block = model2_front_block()
     compiled, reference = create_structured(name), create_structured(name)
     got = compiled.update_samples(block).standard_errors
-    want = []
-    for k in range(block.size):
-        reference.update(block.sample(k))
-        want.append(reference.standard_errors())
-    want = np.array(want)
+    want = reference_standard_errors(reference, block)
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
     assert np.isfinite(want[-1]).all() and np.isnan(want[0]).all()  # none before the warm-up
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=0.0)
@@ -162,17 +148,6 @@ def test_score_covariance_is_the_double_sum_of_discounted_scores(kind):
             if abs(i - j) <= L:
                 want += discount[i] * discount[j] * np.outer(scores[i], scores[j])
     np.testing.assert_allclose(cov, want, rtol=1e-10)
-
-
-def test_error_variance_is_a_plain_then_an_exponential_mean():
-    # γ = 0.5: a = max(0.5, 1/n): n = 1 -> ε², n = 2 -> mean of two, then weight 0.5
-    v = float("nan")
-    for n, e in enumerate((1.0, 3.0, 2.0), start=1):
-        v = error_variance_step(v, e, n, 0.5)
-        if n == 2:
-            assert v == pytest.approx((1.0 + 9.0) / 2)
-    assert v == pytest.approx(5.0 + 0.5 * (4.0 - 5.0))
-    assert error_variance_step(v, float("nan"), 4, 0.5) == v  # a skipped sample
 
 
 def test_structured_delta_method_is_the_numerical_gradient_of_the_mapping():
