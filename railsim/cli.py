@@ -569,7 +569,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from railsim.params import VehicleParams
     from replay.reader import MapError, ReplayInputError, parse_map
     from replay.run import Outputs, replay_log
-    from replay.vehicle import VehicleInputError, build, load_file, parse_params
+    from replay.vehicle import VehicleInputError, build, load_file, noise_of, parse_params
 
     if args.out is None and args.rrd is None and not args.spawn and args.connect is None:
         raise UsageError("replay: give --out EST.parquet, --rrd OUT.rrd, --spawn or --connect URL")
@@ -586,6 +586,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         vehicle = load_file(args.vehicle) if args.vehicle else {}
         vehicle |= parse_params(args.param)
         build(VehicleParams(), vehicle)  # each value checked before the log is read
+        noise_of(None, vehicle)
     except VehicleInputError as exc:
         raise UsageError(str(exc)) from None
     realtime = args.realtime
@@ -970,7 +971,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="a vehicle parameter, e.g. vehicle.wheelset.mass_kg=1300 (repeatable)",
+        help="a vehicle parameter or the sensors' noise, e.g. vehicle.wheelset.mass_kg=1300, "
+        "noise.yaw_rate_rad_s=3e-4 (repeatable)",
     )
     p.add_argument("--redesign-hz", type=_positive, default=None, help="LQR re-design rate, Hz")
     p.add_argument(
@@ -1124,6 +1126,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt as exc:
         return _interrupted(exc)
+    except BrokenPipeError:
+        # the reader of the standard output has gone (``railsim info log | head``): stop
+        # quietly, as a tool killed by SIGPIPE does, and keep the exit's flush from failing
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + 13
     except Exception as exc:  # noqa: BLE001 - the CLI's one-line contract
         interrupt = interruption(exc)
         if interrupt is not None:

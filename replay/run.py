@@ -32,7 +32,7 @@ from replay.engine import (
     replay_streams,
 )
 from replay.reader import Source, Streams, iter_streams, read_streams
-from replay.vehicle import flatten, resolve
+from replay.vehicle import flatten, noise_of, resolve
 
 #: Sensor signal -> its column in the tables and plots (the field it is recorded in).
 SENSOR_COLUMNS = {signal: field_of(signal) for signal in SENSOR_SIGNALS}
@@ -138,6 +138,9 @@ def replay_log(
             # after the first read, so that damage in the samples is named by the sample reader
             from_log = estimator_settings_from_log(log_config(log))
             chosen, source, defaulted = resolve(from_log.pop("vehicle", None), given)
+            noise = noise_of(from_log.pop("sensor_noise", None), given)
+            if noise is not None:
+                from_log["sensor_noise"] = noise
             if redesign_hz is not None:
                 from_log["redesign_hz"] = redesign_hz
             notes: list[dict[str, Any]] = []

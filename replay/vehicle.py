@@ -13,6 +13,12 @@ the same keys as tables::
     [vehicle.wheelset]
     mass_kg = 1350.0
     rolling_radius_m = 0.46
+
+The sensors' noise (:class:`railsim.params.SensorNoise`, standard deviations at fs) is
+described the same way, under ``noise`` (:data:`NOISE_KEYS`: ``noise.yaw_rate_rad_s``, …; a
+``[noise]`` table): the estimators that take the sensors' noise (the ``ekf``'s R,
+``structured-vff-noise`` and ``structured-vff-bc``'s thresholds and compensation) get it; a
+simulated run's log states its own.
 """
 
 from __future__ import annotations
@@ -24,9 +30,10 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from railsim.params import VehicleParams
+from railsim.params import SensorNoise, VehicleParams
 
 PREFIX = "vehicle"
+NOISE_PREFIX = "noise"
 
 
 class VehicleInputError(ValueError):
@@ -51,6 +58,8 @@ def flatten(vehicle: VehicleParams) -> dict[str, float]:
 
 #: Every key a vehicle has, in field order.
 VEHICLE_KEYS = tuple(flatten(VehicleParams()))
+#: Every key of the sensors' noise, in field order.
+NOISE_KEYS = tuple(f"{NOISE_PREFIX}.{f.name}" for f in dataclasses.fields(SensorNoise))
 
 
 def _value(key: str, raw: object, where: str) -> float:
@@ -66,9 +75,9 @@ def _value(key: str, raw: object, where: str) -> float:
 
 
 def _known(key: str, where: str) -> str:
-    if key not in VEHICLE_KEYS:
+    if key not in VEHICLE_KEYS and key not in NOISE_KEYS:
         raise VehicleInputError(
-            f"{where}unknown vehicle key {key!r} (keys: {', '.join(VEHICLE_KEYS)})"
+            f"{where}unknown vehicle key {key!r} (keys: {', '.join(VEHICLE_KEYS + NOISE_KEYS)})"
         )
     return key
 
@@ -134,6 +143,18 @@ def build(base: VehicleParams, values: Mapping[str, float]) -> VehicleParams:
         return replace(base, PREFIX)
     except ValueError as exc:
         raise VehicleInputError(f"vehicle: {exc}") from None
+
+
+def noise_of(from_log: SensorNoise | None, values: Mapping[str, float]) -> SensorNoise | None:
+    """The sensors' noise to replay with: the log's (or the defaults) with the given
+    ``noise.*`` keys replaced; None when the log states none and none is given."""
+    given = {k.split(".", 1)[1]: v for k, v in values.items() if k in NOISE_KEYS}
+    if not given:
+        return from_log
+    try:
+        return dataclasses.replace(from_log if from_log is not None else SensorNoise(), **given)
+    except ValueError as exc:
+        raise VehicleInputError(f"noise: {exc}") from None
 
 
 def resolve(

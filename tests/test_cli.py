@@ -171,3 +171,16 @@ def test_guard_options_reach_the_controller(tmp_path, capsys):
     options = json.loads(read_attachments(out)["config.json"])["controller"]
     assert "f_range_N=(1000000.0, 30000000.0)" in options["guard"]
     assert options["predict_missing"] == "False"
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly(short_log):
+    """``railsim info log | head``: the pipe closed before the output is written is the
+    SIGPIPE exit (141) with nothing on the standard error, as for other command-line tools."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "railsim.cli", "info", str(short_log)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    proc.stdout.close()  # the reader is gone before the first line
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 141 and err == b"", err

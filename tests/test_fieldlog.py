@@ -21,7 +21,7 @@ from mcap.writer import Writer
 
 from railsim.cli import main
 from railsim.controllers import make_controller
-from railsim.params import RunSettings
+from railsim.params import RunSettings, SensorNoise
 from railsim.recording import log_info, read_log
 from railsim.run import record_run
 from replay.reader import ReplayInputError, iter_streams, parse_map, read_streams
@@ -350,6 +350,38 @@ def test_the_vehicle_of_a_field_log_is_given_and_recorded(ros2_log, tmp_path):
     assert not np.array_equal(
         table["implied_torque_N_m"].to_numpy(), default.table["implied_torque_N_m"].to_numpy()
     )
+
+
+def test_the_sensor_noise_of_a_field_log_is_given_and_recorded(ros2_log, tmp_path):
+    """A field log states no sensor noise: ``--param noise.*`` (or a ``[noise]`` table)
+    gives it to the estimators that take it, and the table records it; a bad value is one
+    line before the log is read."""
+    path, entries = ros2_log
+    maps = [a for e in entries for a in ("--map", e)]
+    default = replay_log(path, estimators=["ekf"], mapping=parse_map(entries))
+    toml = tmp_path / "sensors.toml"
+    toml.write_text("[noise]\nyaw_rate_rad_s = 3e-4\nyaw_angle_rad = 3e-5\n")
+    out = tmp_path / "e.parquet"
+    proc = run_cli(
+        "replay", str(path), *maps, "--estimator", "ekf", "--vehicle", str(toml),
+        "--param", "noise.lateral_velocity_m_s=3e-4", "--out", str(out), "--quiet",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads(pq.read_metadata(out).metadata[TABLE_METADATA_KEY.encode()])
+    assert record["sensor_noise"] == {
+        "yaw_rate_rad_s": 3e-4,
+        "lateral_displacement_m": SensorNoise().lateral_displacement_m,
+        "lateral_velocity_m_s": 3e-4,
+        "yaw_angle_rad": 3e-5,
+    }
+    told = pl.read_parquet(out)
+    assert not np.array_equal(told["f11_hat_N"].to_numpy(), default.table["f11_hat_N"].to_numpy())
+    proc = run_cli(
+        "replay", str(path), *maps, "--estimator", "ekf", "--param", "noise.yaw_rate_rad_s=-1",
+        "--out", str(tmp_path / "bad.parquet"),
+    )  # fmt: skip
+    _one_line_error(proc, 2, r"noise: .*yaw_rate_rad_s")
+    assert not (tmp_path / "bad.parquet").exists()
 
 
 def test_a_simulated_log_records_its_own_vehicle(model2, tmp_path):
