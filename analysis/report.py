@@ -22,6 +22,7 @@ from analysis.tables import (
     summary_csv_frame,
     tables_markdown,
 )
+from railsim.outputs import write_parquet
 
 
 def with_runs(
@@ -100,13 +101,13 @@ def write_outputs(
     runs = sweep.run_metrics
     for name, frame in (("run_metrics", runs), ("settling", sweep.settling)):
         frame.write_csv(out / f"{name}.csv")
-        frame.write_parquet(out / f"{name}.parquet")
+        write_parquet(frame, out / f"{name}.parquet")
         written += [out / f"{name}.csv", out / f"{name}.parquet"]
     if not sweep.guard.is_empty():
         sweep.guard.write_csv(out / "guard.csv")
         written.append(out / "guard.csv")
     if not sweep.coverage.is_empty():
-        sweep.coverage.write_parquet(out / "coverage_runs.parquet")
+        write_parquet(sweep.coverage, out / "coverage_runs.parquet")
         written.append(out / "coverage_runs.parquet")
     written += write_tables(
         runs,

@@ -464,7 +464,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from railsim.outputs import AtomicOutput, library_stderr_on_interrupt_dropped
+    from railsim.outputs import AtomicOutput, write_parquet
     from railsim.recording import OpenLog, export_table
 
     _check_outputs({"--out": args.out}, [args.log], force=args.force)
@@ -494,11 +494,11 @@ def cmd_export(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    with AtomicOutput(args.out) as output, library_stderr_on_interrupt_dropped():
+    with AtomicOutput(args.out) as output:
         if fmt == "csv":
             table.write_csv(output.partial)
         else:
-            table.write_parquet(output.partial)
+            write_parquet(table, output.partial)
     print(f"wrote {args.out}: {table.height} rows, {table.width} columns ({fmt})")
     return 0
 

@@ -30,6 +30,7 @@ import sys
 import threading
 from collections.abc import Iterator, Mapping, Sequence
 from types import TracebackType
+from typing import Any
 
 #: Suffix of the file (or folder) an output is written to before it is renamed into place.
 TEMPORARY_SUFFIX = ".tmp"
@@ -129,40 +130,23 @@ def _signals_held() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
-@contextlib.contextmanager
-def library_stderr_on_interrupt_dropped() -> Iterator[None]:
-    """What a compiled library writes to the standard error inside the block is held back:
-    passed on when the block ends normally, dropped when it is interrupted.
+def write_parquet(
+    frame: Any, path: str | os.PathLike, metadata: Mapping[str, str] | None = None
+) -> None:
+    """``frame`` (a polars DataFrame) to a parquet file at ``path`` (zstd), with ``metadata``
+    in its schema's key-value metadata.
 
-    polars' parquet writer, interrupted by SIGINT, panics in its worker threads and prints a
-    Rust backtrace before raising; the command's own one-line message says what happened.
-    The file descriptor 2 itself is redirected, since the library writes to it directly.
+    Written by pyarrow, not polars: polars' parquet sink turns a SIGINT that lands while it
+    writes into a panic of its worker threads, whose Rust backtrace reaches the standard
+    error after the command's one-line message; pyarrow finishes the file, and the interrupt
+    is raised when it returns (the :class:`AtomicOutput` around it then removes the file).
     """
-    import tempfile
+    import pyarrow.parquet as pq
 
-    try:
-        sys.stderr.flush()
-        saved = os.dup(2)
-    except (OSError, ValueError):  # no usable descriptor 2: nothing to hold back
-        yield
-        return
-    held = tempfile.TemporaryFile()
-    os.dup2(held.fileno(), 2)
-    interrupted = False
-    try:
-        yield
-    except KeyboardInterrupt:
-        interrupted = True
-        raise
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        if not interrupted:
-            held.seek(0)
-            text = held.read()
-            if text:
-                os.write(2, text)
-        held.close()
+    arrow = frame.to_arrow()
+    if metadata:
+        arrow = arrow.replace_schema_metadata({**(arrow.schema.metadata or {}), **metadata})
+    pq.write_table(arrow, path, compression="zstd")
 
 
 def _kind(mode: int) -> str:

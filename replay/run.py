@@ -16,7 +16,7 @@ import polars as pl
 
 from estimators import registry
 from estimators.structured import REQUIRED_BODY_SIGNALS, REQUIRED_SIGNALS
-from railsim.outputs import AtomicOutput, library_stderr_on_interrupt_dropped
+from railsim.outputs import AtomicOutput, write_parquet
 from railsim.recording import (
     LogSource,
     LogTruncatedWarning,
@@ -191,8 +191,7 @@ def replay_log(
         with contextlib.ExitStack() as stack:
             if outputs.table is not None:
                 table = stack.enter_context(AtomicOutput(outputs.table))
-                with library_stderr_on_interrupt_dropped():
-                    result.table.write_parquet(table.partial, metadata=metadata)
+                write_parquet(result.table, table.partial, metadata)
             if outputs.rrd is not None or outputs.spawn or outputs.connect:
                 write_rerun(log, result, outputs)
         return result
