@@ -117,8 +117,9 @@ def measured_state(streams: Streams) -> np.ndarray:
 
 def streams_of_run(result) -> Streams:
     """The streams a log of the in-memory run ``result`` (a
-    :class:`railsim.simulate.RunResult`) gives: the measured states ``z``, the applied torques
-    and the true parameters, on the run's clock (t0 = 0)."""
+    :class:`railsim.simulate.RunResult`) gives: the measured states ``z``, the applied torques,
+    the true parameters and, on curved track, the curve at each wheelset, on the run's clock
+    (t0 = 0)."""
     signals: dict[str, np.ndarray] = {}
     wheelsets = tuple(result.settings.wheelsets)
     groups = [(ws, WHEELSET_OFFSET[ws]) for ws in wheelsets]
@@ -131,6 +132,9 @@ def streams_of_run(result) -> Streams:
         signals[f"{ws}.torque"] = result.u[:, i]
         for j, name in enumerate(TRUTH_SIGNALS):
             signals[f"{ws}.{name}"] = result.truth[:, i, j]
+        if result.settings.track == "curved":  # as the log's curve topic, curved track only
+            signals[f"{ws}.curvature"] = result.curve[:, i, 0]
+            signals[f"{ws}.cant"] = result.curve[:, i, 1]
     n = len(result.t_ns)
     return Streams(
         t_ns=np.asarray(result.t_ns, dtype=np.int64),

@@ -401,3 +401,27 @@ def test_replay_reproduces_a_self_tuning_run_with_a_stuck_sensor(tmp_path):
             recorded = result.records[f"/{ws}/estimate"]
             np.testing.assert_array_equal(rows["f11_hat_N"].to_numpy(), recorded[:, 0])
             np.testing.assert_array_equal(rows["conicity_hat"].to_numpy(), recorded[:, 3])
+
+
+@pytest.mark.parametrize("track", ["straight", "curved"])
+def test_the_streams_of_a_run_in_memory_are_those_its_log_gives(tmp_path, track):
+    """What the sweep replays without writing a log (``streams_of_run``) is what the log of
+    the same run gives, signal for signal: on a curve the EKF's curvature and cant too."""
+    from railsim.params import CurveSettings
+    from replay.engine import streams_of_run
+
+    curve = CurveSettings(straight_m=20.0, transition_m=100.0)  # into the curve within 2 s
+    settings = RunSettings(model=2, track=track, curve=curve, duration_s=2.0, seed=4)
+    path = tmp_path / "run.mcap"
+    result = record_run(settings, make_controller("oracle"), path, controller_name="oracle")
+    memory, logged = streams_of_run(result), read_streams(path)
+    assert logged.wheelsets == memory.wheelsets == ("front", "rear")
+    np.testing.assert_array_equal(memory.t_ns - memory.t_ns[0], logged.t_ns - logged.t_ns[0])
+    assert sorted(memory.signals) == sorted(logged.signals)
+    if track == "curved":
+        assert {"front.curvature", "front.cant", "rear.curvature", "rear.cant"} <= set(
+            memory.signals
+        )
+        assert np.ptp(memory.signals["front.curvature"]) > 0  # the transition into the curve
+    for key, values in memory.signals.items():
+        np.testing.assert_allclose(values, logged.signals[key], rtol=1e-6, atol=0, err_msg=key)
