@@ -940,7 +940,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME",
         help="registered name or package.module:factory (repeatable; default: the paper's "
-        "three, and structured-vff-fast and ekf when the log has the states they read); an "
+        "three, and fused and structured-vff-fast when the log has the states they read); an "
         "import path imports that module and runs its code, as any Python import does",
     )
     p.add_argument(

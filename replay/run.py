@@ -38,9 +38,11 @@ from replay.vehicle import flatten, noise_of, resolve
 SENSOR_COLUMNS = {signal: field_of(signal) for signal in SENSOR_SIGNALS}
 #: The paper's estimators: replayed by default whatever the log holds (they read ψ̇ and u).
 PAPER_ESTIMATORS = ("lse", "lae", "lae-vff")
-#: Replayed by default too when the log has every state they read: the best structured
-#: estimator (docs/structured.md) and the EKF.
-STATE_ESTIMATORS = ("structured-vff-fast", "ekf")
+#: Replayed by default too when the log has every state they read: the fused estimator (the
+#: structured regression and the EKF combined, the one that holds across the operating
+#: envelope, docs/results/envelope) and the structured estimator tuned for tracking
+#: (docs/structured.md).
+STATE_ESTIMATORS = ("fused", "structured-vff-fast")
 #: Key of the estimates table's (parquet) metadata that holds what the replay assumed.
 TABLE_METADATA_KEY = "railsim.replay"
 

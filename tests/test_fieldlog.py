@@ -404,7 +404,7 @@ def test_the_default_estimators_follow_the_signals_of_the_log(tmp_path, model2):
     names = [e["estimator"] for e in out.events if e["kind"] == "summary"]
     assert names == [*PAPER_ESTIMATORS, *STATE_ESTIMATORS]
     (note,) = (e["message"] for e in out.events if e["kind"] == "note")
-    assert "structured-vff-fast, ekf as the log has the states" in note
+    assert "fused, structured-vff-fast as the log has the states" in note
     _, run, _ = model2
     lean = tmp_path / "lean.mcap"
     F.write_json(lean, F.Run(run.t_ns[:300], ("front",), {"front": run.yaw_rate["front"][:300]},
@@ -414,7 +414,7 @@ def test_the_default_estimators_follow_the_signals_of_the_log(tmp_path, model2):
                    str(tmp_path / "e.parquet"))  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert "estimators lse, lae, lae-vff" in proc.stdout
-    assert "structured-vff-fast, ekf left out: the log has no front.lateral_displacement" in (
+    assert "fused, structured-vff-fast left out: the log has no front.lateral_displacement" in (
         proc.stdout
     )
 

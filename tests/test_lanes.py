@@ -267,7 +267,10 @@ def test_compiled_equals_the_reference_in_the_closed_loop_and_in_replay(
     differences (docs/structured.md), most after a dropout or spikes: measured on these runs,
     at most 1.5e−13 relative on Model 1 for all but structured-vff-adaptive (3.2e−11), and up
     to 2.9e−10 on Model 2 (structured-vff), 7.7e−11 for the EKF. Hence 1e−9 here; the
-    kernels' own tests hold 1e−12 on fault-free runs."""
+    kernels' own tests hold 1e−12 on fault-free runs. The fused estimator weighs its members
+    by their standard errors, whose differences are larger than the estimates' (2.4e−9 on
+    Model 2): 1e−8 for it."""
+    rtol = 1e-8 if name == "fused" else 1e-9
     s = RunSettings(model=model, duration_s=2.5, seed=6, faults=_faults())
     ref = reference_of(name)
     fast = simulate(s, make_controller("self-tuning", estimator=name))
@@ -275,7 +278,7 @@ def test_compiled_equals_the_reference_in_the_closed_loop_and_in_replay(
     for ws in s.wheelsets:
         a, b = fast.records[f"/{ws}/estimate"], slow.records[f"/{ws}/estimate"]
         np.testing.assert_array_equal(a[:, 4], b[:, 4])
-        np.testing.assert_allclose(a[:, :4], b[:, :4], rtol=1e-9, atol=0)
+        np.testing.assert_allclose(a[:, :4], b[:, :4], rtol=rtol, atol=0)
     # replay of one log
     path = tmp_path / "run.mcap"
     record_run(s, make_controller("oracle"), path, controller_name="oracle")
@@ -285,5 +288,5 @@ def test_compiled_equals_the_reference_in_the_closed_loop_and_in_replay(
         replayer = Replayer(ReplaySettings(estimators=(n,)), streams.wheelsets, 300.0)
         tables.append(replayer.feed(streams)[0])
     for column in ("f11_hat_N", "f22_hat_N", "conicity_hat"):
-        np.testing.assert_allclose(tables[0][column], tables[1][column], rtol=1e-9, atol=0)
+        np.testing.assert_allclose(tables[0][column], tables[1][column], rtol=rtol, atol=0)
     np.testing.assert_array_equal(tables[0]["valid"], tables[1]["valid"])

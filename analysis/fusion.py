@@ -1,0 +1,126 @@
+"""The calibration runs of the fused estimator's interval scales (:mod:`estimators.fused`).
+
+For each condition of ``analysis/experiments/envelope.toml`` without model mismatch (its
+``structured-vff-bc`` cells: both variations, the three controllers), with seeds that are
+neither the envelope's (100–102) nor the paper's (0–9), the run is simulated as the envelope
+makes it (the self-tuning loop with ``structured-vff-bc``, or the cell's fixed controller),
+and each member of ``"fused"`` replays it, told the run's sensor noise. Over the settled tails
+(the last quarter of each constant segment, as the steady-state error and the coverage take
+them) of every run and wheelset, :func:`estimators.fused.interval_scales` of each member's
+(f11, f22, λ) gives the scales::
+
+    python -m analysis.fusion            # seeds 200-202, both cores; prints the scales
+
+The envelope then judges the fused estimator on its own seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from analysis.metrics import TAIL_FRACTION
+
+#: The seeds of the calibration runs.
+SEEDS = (200, 201, 202)
+#: The experiment whose conditions the runs take.
+ENVELOPE = os.path.join(os.path.dirname(__file__), "experiments", "envelope.toml")
+
+
+def calibration_cells(path: str = ENVELOPE) -> list:
+    """The cells whose runs calibrate: the envelope's ``structured-vff-bc`` cells without
+    model mismatch."""
+    from analysis import experiments
+
+    exp = experiments.load_experiment(path)
+    return [c for c in exp.cells if c.estimator == "structured-vff-bc" and not c.estimator_vehicle]
+
+
+def settled(t_s: np.ndarray, variation: str, duration_s: float) -> np.ndarray:
+    """(N,) whether each sample lies in a settled tail (``docs/metrics.md``)."""
+    from railsim.scenarios import segments
+
+    keep = np.zeros(len(t_s), dtype=bool)
+    for start, end in segments(variation, duration_s):
+        keep |= (t_s >= end - TAIL_FRACTION * (end - start)) & (t_s < end)
+    return keep
+
+
+def member_errors(task: tuple[int, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Errors and standard errors of each member over the settled tails of one run:
+    member -> ((n, 3) estimate − truth, (n, 3) se), every wheelset stacked."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    import polars as pl
+
+    from analysis import sweep
+    from estimators.base import STANDARD_ERROR_FIELDS
+    from estimators.fused import MEMBERS
+    from replay.engine import Replayer, ReplaySettings, streams_of_run
+
+    index, seed = task
+    cell = calibration_cells()[index]
+    output, result = sweep._simulated(cell, seed, False)
+    if result is None:
+        raise RuntimeError(f"calibration run {cell.key}/{seed} failed: {output.error}")
+    streams = streams_of_run(result)
+    tail = settled(result.t_s, result.settings.variation, result.settings.duration_s)
+    out = {}
+    for name in MEMBERS:
+        settings = ReplaySettings(
+            estimators=(name,),
+            vehicle=result.settings.vehicle,
+            sensor_noise=result.settings.noise,
+        )
+        table, _ = Replayer(settings, streams.wheelsets, streams.sample_rate_hz).feed(streams)
+        errors, ses = [], []
+        for i, ws in enumerate(streams.wheelsets):
+            rows = table.filter(pl.col("wheelset") == ws)
+            est = rows.select("f11_hat_N", "f22_hat_N", "conicity_hat").to_numpy()
+            errors.append((est - result.truth[:, i, :3])[tail])
+            ses.append(rows.select(*STANDARD_ERROR_FIELDS).to_numpy()[tail])
+        out[name] = (np.concatenate(errors), np.concatenate(ses))
+    return out
+
+
+def calibrate(seeds: Sequence[int] = SEEDS, workers: int = 2, progress=None) -> dict:
+    """Member -> (3,) interval scales of (f11, f22, λ) over the calibration runs."""
+    from estimators.fused import MEMBERS, interval_scales
+
+    tasks = [(i, s) for i in range(len(calibration_cells())) for s in seeds]
+    runs = []
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for k, run in enumerate(pool.map(member_errors, tasks), start=1):
+            runs.append(run)
+            if progress is not None:
+                progress(k, len(tasks))
+    scales = {}
+    for name in MEMBERS:
+        errors = np.concatenate([r[name][0] for r in runs])
+        ses = np.concatenate([r[name][1] for r in runs])
+        scales[name] = interval_scales(errors, ses)
+    return scales
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m analysis.fusion", description=__doc__)
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args(argv)
+
+    def progress(done: int, total: int) -> None:
+        print(f"\r{done}/{total} runs", end="", file=sys.stderr, flush=True)
+
+    scales = calibrate(args.seeds, args.workers, progress)
+    print(file=sys.stderr)
+    for name, c in scales.items():
+        print(f"{name}: f11 {c[0]:.3f}, f22 {c[1]:.3f}, conicity {c[2]:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

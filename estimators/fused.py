@@ -1,0 +1,349 @@
+"""Fused estimator: the structured LIF regression and the EKF of one wheelset, combined.
+
+The two estimators read the same samples but fit them differently — an equation-error
+regression with variable forgetting (:mod:`estimators.structured`) and an output-error
+state-space filter with random-walk parameters (:mod:`estimators.ekf`) — and they fail in
+different places of the operating envelope (``docs/results/envelope``): the regression at
+low excitation and high sensor noise, the filter on λ at high speed and low rates. Each
+reports a standard error, so each parameter j ∈ (f11, f22, λ) is their inverse-variance
+combination, sample by sample::
+
+    σ_ij = c_ij se_ij                       (member i's interval, calibrated)
+    θ̂_j  = Σ_i θ̂_ij / σ_ij²  /  Σ_i 1 / σ_ij²
+    σ_j² = 1 / Σ_i 1 / σ_ij²  ×  max(1, χ²_j),   χ²_j = Σ_i (θ̂_ij − θ̂_j)² / σ_ij²
+
+over the members whose estimate is valid and whose interval is finite (one member alone:
+its own estimate and calibrated interval; none: the first member's estimate, not valid).
+``f̂_wheel = (f̂11 + f̂22) / 2``.
+
+Calibration ``c``: neither member's own interval is right — the regression's (a sandwich
+that leaves out the data dependence of the LAE weights and the tracking lag) is about twice
+too narrow, the filter's (its random walk keeps P_θθ above the error of a constant
+parameter) about four times too wide. ``c_ij`` is the 95th percentile of
+``|θ̂_ij − θ_j| / se_ij`` over the settled tails of runs made for it, divided by 1.96
+(:func:`interval_scales`; the runs: :mod:`analysis.fusion`, seeds 200–202, apart from the
+envelope's and the paper's). With it, each member's interval would cover the truth in 95 %
+of those tails, and the weights compare the members' actual errors rather than their claims.
+
+The factor ``max(1, χ²)`` (the scale factor of the Particle Data Group's averages; R. T.
+Birge, Phys. Rev. 40, 1932) widens the interval when the members disagree by more than
+their intervals allow: then at least one of them is biased, and the combined interval must
+not claim what neither can.
+
+The members are created by the registry with the same vehicle, sample rate and sensor noise
+(the regression's thresholds and bias compensation and the filter's R come from it); each
+keeps its own state, and so the estimate after a block is that after the same samples one by
+one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from estimators.base import (
+    STANDARD_ERROR_FIELDS,
+    BlockOutput,
+    ContactEstimate,
+    ContactEstimates,
+    SampleBlockEstimator,
+    WheelsetBlock,
+    WheelsetSample,
+)
+from railsim.params import SensorNoise, VehicleParams
+
+#: The members of ``"fused"``: the regression first (its identifiability is the fused one's).
+MEMBERS = ("structured-vff-bc", "ekf")
+#: Interval scale c of each member for (f11, f22, λ): :func:`interval_scales` of the
+#: calibration runs (:mod:`analysis.fusion`, ``docs/structured.md`` "Fusion").
+INTERVAL_SCALES = {
+    "structured-vff-bc": (2.278, 2.559, 2.208),
+    "ekf": (0.253, 0.416, 0.243),
+}
+#: The z of a 95 % interval.
+Z95 = 1.959963984540054
+
+
+def interval_scales(errors: np.ndarray, standard_errors: np.ndarray) -> np.ndarray:
+    """(P,) interval scale of each of P parameters: the 95th percentile of ``|error| / se``
+    over the rows where both are finite and se > 0, divided by :data:`Z95` — the factor by
+    which ``se`` must be multiplied for its 95 % interval to cover the truth in 95 % of the
+    rows.
+
+    Parameters
+    ----------
+    errors : (N, P) estimate − truth.
+    standard_errors : (N, P) the estimator's standard errors.
+    """
+    errors = np.asarray(errors, dtype=float)
+    se = np.asarray(standard_errors, dtype=float)
+    if errors.shape != se.shape or errors.ndim != 2:
+        raise ValueError(f"errors {errors.shape} and standard errors {se.shape} must be (N, P)")
+    out = np.full(errors.shape[1], math.nan)
+    for j in range(errors.shape[1]):
+        ok = np.isfinite(errors[:, j]) & np.isfinite(se[:, j]) & (se[:, j] > 0)
+        if ok.any():
+            out[j] = np.quantile(np.abs(errors[ok, j]) / se[ok, j], 0.95) / Z95
+    return out
+
+
+def fuse(
+    estimates: Sequence[np.ndarray],
+    standard_errors: Sequence[np.ndarray],
+    valid: Sequence[np.ndarray],
+    scales: Sequence[Sequence[float]],
+    widen: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The inverse-variance combination of the members' (f11, f22, λ) (module notes).
+
+    Parameters
+    ----------
+    estimates : per member, (N, 3) f̂11, f̂22, λ̂.
+    standard_errors : per member, (N, 3) their standard errors (NaN where unknown).
+    valid : per member, (N,) whether its estimate is valid.
+    scales : per member, the interval scales c of (f11, f22, λ).
+    widen : multiply the variance by max(1, χ²) (module notes).
+
+    Returns
+    -------
+    (N, 3) fused estimates, (N, 3) their standard errors (NaN where no member counts), and
+    (N, 3) the number of members that count.
+    """
+    first = np.asarray(estimates[0], dtype=float)
+    info = np.zeros_like(first)
+    weighted = np.zeros_like(first)
+    count = np.zeros(first.shape, dtype=np.int64)
+    for est, se, ok, c in zip(estimates, standard_errors, valid, scales, strict=True):
+        est = np.asarray(est, dtype=float)
+        sigma = np.asarray(se, dtype=float) * np.asarray(c, dtype=float)
+        use = (
+            np.asarray(ok, dtype=bool)[:, None]
+            & np.isfinite(est)
+            & np.isfinite(sigma)
+            & (sigma > 0)
+        )
+        w = np.zeros_like(first)
+        np.divide(1.0, sigma * sigma, out=w, where=use)
+        info += w
+        weighted += w * np.where(use, est, 0.0)
+        count += use
+    some = count > 0
+    fused = np.where(some, weighted / np.where(some, info, 1.0), first)
+    variance = np.full(first.shape, math.nan)
+    np.divide(1.0, info, out=variance, where=some)
+    if widen:
+        chi2 = np.zeros_like(first)
+        for est, se, ok, c in zip(estimates, standard_errors, valid, scales, strict=True):
+            est = np.asarray(est, dtype=float)
+            sigma = np.asarray(se, dtype=float) * np.asarray(c, dtype=float)
+            use = (
+                np.asarray(ok, dtype=bool)[:, None]
+                & np.isfinite(est)
+                & np.isfinite(sigma)
+                & (sigma > 0)
+            )
+            d = np.where(use, est - fused, 0.0)
+            chi2 += np.where(use, d * d / np.where(use, sigma * sigma, 1.0), 0.0)
+        variance = variance * np.maximum(1.0, chi2)
+    return fused, np.sqrt(variance), count
+
+
+@dataclass(frozen=True)
+class FusedSettings:
+    """Settings of :class:`FusedEstimator` (never changed after construction).
+
+    Attributes
+    ----------
+    vehicle : known vehicle parameters (both members').
+    sample_rate_hz : fs.
+    sensor_noise : the sensors' noise as the run or the log states it (both members'); None:
+        the simulator's.
+    members : registry names of the members, the first one's identifiability the fused one's.
+    scales : per member, its interval scales c of (f11, f22, λ).
+    widen : widen the interval by the members' disagreement (module notes).
+    """
+
+    vehicle: VehicleParams
+    sample_rate_hz: float = 300.0
+    sensor_noise: SensorNoise | None = None
+    members: tuple[str, ...] = MEMBERS
+    scales: tuple[tuple[float, float, float], ...] = tuple(INTERVAL_SCALES[m] for m in MEMBERS)
+    widen: bool = True
+
+    def __post_init__(self) -> None:
+        if len(self.members) < 2:
+            raise ValueError(f"FusedSettings.members: give at least two, got {self.members!r}")
+        if len(self.scales) != len(self.members):
+            raise ValueError(
+                f"FusedSettings.scales: one (f11, f22, λ) triple per member, got "
+                f"{len(self.scales)} for {len(self.members)} members"
+            )
+        for member, c in zip(self.members, self.scales, strict=True):
+            c = tuple(c)
+            if len(c) != 3 or not all(
+                isinstance(v, int | float) and math.isfinite(v) and v > 0 for v in c
+            ):
+                raise ValueError(
+                    f"FusedSettings.scales of {member!r} must be three positive numbers, got {c!r}"
+                )
+        if not isinstance(self.widen, bool):
+            raise ValueError(f"FusedSettings.widen must be True or False, got {self.widen!r}")
+
+
+class FusedEstimator:
+    """The members of :class:`FusedSettings` side by side, their estimates combined (module
+    notes); the Estimator protocol, and blocks of samples (each member's fastest path).
+
+    Parameters
+    ----------
+    settings : :class:`FusedSettings`.
+    """
+
+    def __init__(self, settings: FusedSettings) -> None:
+        from estimators import registry
+
+        self._settings = settings
+        self.members = tuple(
+            registry.create(
+                name,
+                vehicle=settings.vehicle,
+                sample_rate_hz=settings.sample_rate_hz,
+                sensor_noise=settings.sensor_noise,
+            )
+            for name in settings.members
+        )
+        for name, member in zip(settings.members, self.members, strict=True):
+            if not (
+                isinstance(member, SampleBlockEstimator)
+                and callable(getattr(member, "standard_errors", None))
+            ):
+                raise ValueError(
+                    f"fused: member {name!r} must take blocks of samples and give standard errors"
+                )
+        signals = [getattr(m, "required_signals", ()) for m in self.members]
+        self.required_signals = tuple(dict.fromkeys(s for group in signals for s in group))
+        body = [getattr(m, "required_body_signals", ()) for m in self.members]
+        self.required_body_signals = tuple(dict.fromkeys(s for group in body for s in group))
+        self._estimate, self._se = self._combine_now()
+
+    @property
+    def settings(self) -> FusedSettings:
+        return self._settings
+
+    def _combine(self, estimates, errors, valid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, 4) f̂11, f̂22, f̂_wheel, λ̂; (N,) valid; (N, 3) standard errors."""
+        s = self._settings
+        fused, se, _ = fuse(estimates, errors, valid, s.scales, s.widen)
+        f_wheel = 0.5 * (fused[:, 0] + fused[:, 1])
+        out = np.column_stack([fused[:, 0], fused[:, 1], f_wheel, fused[:, 2]])
+        ok = np.logical_or.reduce([np.asarray(v, dtype=bool) for v in valid])
+        ok &= np.all(np.isfinite(out) & (out > 0), axis=1)
+        return out, ok, se
+
+    def _combine_now(self) -> tuple[ContactEstimate, np.ndarray]:
+        estimates = [
+            np.array([[e.f11_hat_N, e.f22_hat_N, e.conicity_hat]], dtype=float)
+            for e in (m.estimate for m in self.members)
+        ]
+        valid = [np.array([m.estimate.valid]) for m in self.members]
+        errors = [np.asarray(m.standard_errors(), dtype=float)[None, :] for m in self.members]
+        out, ok, se = self._combine(estimates, errors, valid)
+        return ContactEstimate(*(float(v) for v in out[0]), valid=bool(ok[0])), se[0]
+
+    def reset(self) -> None:
+        for m in self.members:
+            m.reset()
+        self._estimate, self._se = self._combine_now()
+
+    def update(self, sample: WheelsetSample) -> ContactEstimate:
+        for m in self.members:
+            m.update(sample)
+        self._estimate, self._se = self._combine_now()
+        return self._estimate
+
+    def update_samples(self, block: WheelsetBlock, snapshot_every: int = 0) -> BlockOutput:
+        """Each member's block (:class:`~estimators.base.SampleBlockEstimator` where it is
+        one), combined after each sample; the identifiability is the first member's."""
+        outputs = [m.update_samples(block, snapshot_every) for m in self.members]
+        estimates = [
+            np.column_stack(
+                [o.estimates.f11_hat_N, o.estimates.f22_hat_N, o.estimates.conicity_hat]
+            )
+            for o in outputs
+        ]
+        valid = [np.asarray(o.estimates.valid, dtype=bool) for o in outputs]
+        n = block.size
+        errors = [
+            np.full((n, len(STANDARD_ERROR_FIELDS)), np.nan)
+            if o.standard_errors is None
+            else np.asarray(o.standard_errors, dtype=float)
+            for o in outputs
+        ]
+        out, ok, se = self._combine(estimates, errors, valid)
+        if n:
+            self._estimate = ContactEstimate(*(float(v) for v in out[-1]), valid=bool(ok[-1]))
+            self._se = se[-1].copy()
+        combined = ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], ok)
+        return BlockOutput(combined, outputs[0].identifiability, se)
+
+    @property
+    def estimate(self) -> ContactEstimate:
+        return self._estimate
+
+    def standard_errors(self) -> np.ndarray:
+        """(3,) standard errors of the fused (f̂11 in N, f̂22 in N, λ̂) now."""
+        return self._se.copy()
+
+    def missing_channels(self) -> tuple[str, ...]:
+        """The channels any member lacks."""
+        lacking = [getattr(m, "missing_channels", tuple)() for m in self.members]
+        return tuple(dict.fromkeys(c for group in lacking for c in group))
+
+    def diagnostics(self) -> dict[str, float]:
+        """The first member's identifiability (the regression's information)."""
+        return self.members[0].diagnostics()
+
+    def get_state(self) -> dict[str, Any]:
+        """Every member's state, its keys prefixed ``<i>.`` (i the member's place)."""
+        return {f"{i}.{k}": v for i, m in enumerate(self.members) for k, v in m.get_state().items()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        for i, m in enumerate(self.members):
+            prefix = f"{i}."
+            m.set_state({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)})
+        self._estimate, self._se = self._combine_now()
+
+
+def fused(
+    *,
+    vehicle: VehicleParams,
+    sample_rate_hz: float,
+    sensor_noise: SensorNoise | None = None,
+    **overrides: Any,
+) -> FusedEstimator:
+    """Registry factory of ``"fused"``: :class:`FusedEstimator` with :class:`FusedSettings`
+    fields (``members``, ``scales``, ``widen``) as overrides."""
+    accepted = {"members", "scales", "widen"}
+    unknown = set(overrides) - accepted
+    if unknown:
+        raise ValueError(
+            f"unknown setting(s) {sorted(unknown)} for fused; accepted: {sorted(accepted)}"
+        )
+    if "members" in overrides:
+        overrides["members"] = tuple(overrides["members"])
+        if "scales" not in overrides:
+            missing = [m for m in overrides["members"] if m not in INTERVAL_SCALES]
+            if missing:
+                raise ValueError(f"fused: give the scales of member(s) {missing}")
+            overrides["scales"] = tuple(INTERVAL_SCALES[m] for m in overrides["members"])
+    if "scales" in overrides:
+        overrides["scales"] = tuple(tuple(float(v) for v in c) for c in overrides["scales"])
+    return FusedEstimator(
+        FusedSettings(
+            vehicle=vehicle, sample_rate_hz=sample_rate_hz, sensor_noise=sensor_noise, **overrides
+        )
+    )

@@ -1,0 +1,155 @@
+"""The fused estimator: the inverse-variance combination of its members, checked against the
+closed form worked by hand, against the members run alone, and through its state."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import estimators
+from estimators.fused import INTERVAL_SCALES, MEMBERS, Z95, fuse, interval_scales
+from estimators.lanes import axle_positions, wheelset_block
+from railsim.controllers import make_controller
+from railsim.models import WHEELSET_OFFSET
+from railsim.params import RunSettings, SensorNoise
+from railsim.simulate import simulate
+
+
+def _one(value):
+    return np.array([[value, value, value]], dtype=float)
+
+
+def test_fuse_is_the_inverse_variance_mean_widened_by_the_disagreement():
+    # member 1: 1.00, se 0.05 scaled by 2 -> sigma 0.1; member 2: 1.30, sigma 0.2.
+    # weights 100 and 25: mean (100 + 32.5) / 125 = 1.06, variance 1/125 = 0.008;
+    # chi2 = 100 (0.06)^2 + 25 (0.24)^2 = 0.36 + 1.44 = 1.8 -> variance 0.0144, se 0.12
+    est = [_one(1.0), _one(1.3)]
+    se = [_one(0.05), _one(0.2)]
+    ok = [np.array([True]), np.array([True])]
+    scales = [(2.0, 2.0, 2.0), (1.0, 1.0, 1.0)]
+    fused, sigma, count = fuse(est, se, ok, scales, widen=True)
+    np.testing.assert_allclose(fused, 1.06, rtol=1e-14)
+    np.testing.assert_allclose(sigma, 0.12, rtol=1e-14)
+    assert (count == 2).all()
+    _, narrow, _ = fuse(est, se, ok, scales, widen=False)
+    np.testing.assert_allclose(narrow, math.sqrt(0.008), rtol=1e-14)
+    # members that agree within their intervals (chi2 = 0.008 < 1): not widened
+    fused, sigma, _ = fuse([_one(1.0), _one(1.02)], se, ok, scales, widen=True)
+    np.testing.assert_allclose(fused, 1.004, rtol=1e-14)
+    np.testing.assert_allclose(sigma, math.sqrt(0.008), rtol=1e-14)
+
+
+def test_fuse_takes_the_members_that_count():
+    est = [np.array([[1.0, 2.0, 3.0]] * 3), np.array([[1.5, 2.5, 3.5]] * 3)]
+    se = [np.full((3, 3), 0.1), np.array([[0.2, np.nan, 0.2]] * 3)]
+    ok = [np.array([True, False, False]), np.array([False, True, False])]
+    fused, sigma, count = fuse(est, se, ok, [(3.0,) * 3, (1.0,) * 3])
+    # sample 0: only member 1 (its scaled interval); sample 1: only member 2, whose f22 has
+    # no interval (then member 1's estimate, not valid, and no interval); sample 2: none
+    np.testing.assert_array_equal(fused[0], [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(sigma[0], [0.3, 0.3, 0.3], rtol=1e-14)
+    np.testing.assert_array_equal(fused[1], [1.5, 2.0, 3.5])
+    np.testing.assert_allclose(sigma[1, [0, 2]], [0.2, 0.2], rtol=1e-14)
+    assert math.isnan(sigma[1, 1]) and np.isnan(sigma[2]).all()
+    np.testing.assert_array_equal(fused[2], [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(count, [[1, 1, 1], [1, 0, 1], [0, 0, 0]])
+
+
+def test_interval_scales_recover_the_factor_an_interval_is_off_by():
+    rng = np.random.default_rng(5)
+    se = rng.uniform(0.5, 2.0, size=(200_000, 2))
+    errors = rng.standard_normal(se.shape) * se * np.array([2.0, 0.5])
+    se[:1000, 0] = np.nan  # left out
+    c = interval_scales(errors, se)
+    np.testing.assert_allclose(c, [2.0, 0.5], rtol=0.02)
+    # by construction the scaled interval covers 95 % of the rows
+    z = np.abs(errors[1000:, 0]) / (c[0] * se[1000:, 0])
+    assert abs(np.mean(z < Z95) - 0.95) < 1e-4
+    with pytest.raises(ValueError, match="must be"):
+        interval_scales(errors, se[:, :1])
+
+
+@pytest.fixture(scope="module")
+def run():
+    s = RunSettings(model=2, duration_s=6.0, seed=12, variation="A")
+    return s, simulate(s, make_controller("nominal"))
+
+
+def _blocks(s, r):
+    axles = axle_positions(s.wheelsets, s.vehicle)
+    return [
+        wheelset_block(r.t_s, r.z, WHEELSET_OFFSET[ws], r.u[:, i], axles[i])
+        for i, ws in enumerate(s.wheelsets)
+    ]
+
+
+def test_the_estimator_combines_its_members_run_alone(run):
+    s, r = run
+    noise = SensorNoise.scaled(2.0)
+    for block in _blocks(s, r):
+        est = estimators.create(
+            "fused", vehicle=s.vehicle, sample_rate_hz=300.0, sensor_noise=noise
+        )
+        out = est.update_samples(block, snapshot_every=60)
+        alone = [
+            estimators.create(
+                m, vehicle=s.vehicle, sample_rate_hz=300.0, sensor_noise=noise
+            ).update_samples(block, snapshot_every=60)
+            for m in MEMBERS
+        ]
+        want, sigma, _ = fuse(
+            [np.column_stack([a.estimates[0], a.estimates[1], a.estimates[3]]) for a in alone],
+            [a.standard_errors for a in alone],
+            [a.estimates.valid for a in alone],
+            [INTERVAL_SCALES[m] for m in MEMBERS],
+        )
+        got = np.column_stack([out.estimates[0], out.estimates[1], out.estimates[3]])
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)
+        np.testing.assert_allclose(out.standard_errors, sigma, rtol=1e-13, atol=0)
+        np.testing.assert_allclose(out.estimates[2], 0.5 * (want[:, 0] + want[:, 1]), rtol=1e-15)
+        valid = alone[0].estimates.valid | alone[1].estimates.valid
+        np.testing.assert_array_equal(out.estimates.valid, valid)
+        assert valid[-1] and not valid[0]
+        np.testing.assert_array_equal(out.identifiability, alone[0].identifiability)
+        np.testing.assert_allclose(est.standard_errors(), sigma[-1], rtol=1e-13)
+
+
+def test_a_state_put_back_goes_on_as_the_run_it_came_from(run):
+    s, r = run
+    block = _blocks(s, r)[0]
+    n = block.size // 2
+
+    def half(a, b):
+        return type(block)(*(c[a:b] if isinstance(c, np.ndarray) else c for c in block))
+
+    whole = estimators.create("fused", vehicle=s.vehicle, sample_rate_hz=300.0)
+    want = whole.update_samples(block).estimates
+    first = estimators.create("fused", vehicle=s.vehicle, sample_rate_hz=300.0)
+    first.update_samples(half(0, n))
+    second = estimators.create("fused", vehicle=s.vehicle, sample_rate_hz=300.0)
+    second.set_state(first.get_state())
+    got = second.update_samples(half(n, block.size)).estimates
+    np.testing.assert_allclose(np.array(got)[:4], np.array(want)[:4, n:], rtol=1e-12, atol=0)
+    second.reset()
+    assert not second.estimate.valid
+
+
+@pytest.mark.parametrize(
+    ("options", "needle"),
+    [
+        ({"sigma": 1.0}, r"unknown setting\(s\) \['sigma'\] for fused"),
+        ({"scales": ((1.0, 1.0),) * 2}, "three positive numbers"),
+        ({"scales": ((1.0, 1.0, 1.0),)}, "one .* triple per member"),
+        ({"members": ("structured-vff-bc", "lae-vff")}, r"give the scales of member\(s\)"),
+        (
+            {"members": ("structured-vff-bc", "lae-vff"), "scales": ((1, 1, 1),) * 2},
+            "member 'lae-vff' must take blocks of samples and give standard errors",
+        ),
+    ],
+)
+def test_bad_settings_are_one_line(options, needle, run):
+    s, _ = run
+    with pytest.raises(ValueError, match=needle):
+        estimators.create("fused", vehicle=s.vehicle, sample_rate_hz=300.0, **options)
