@@ -47,6 +47,7 @@ HEADLINE_KEYS = (
     "sim_model2_selftuning_structured_x_realtime",
     "replay_1h_model2_working_s",
     "record_1h_model2_peak_rss_mb",
+    "fused_tick_samples_per_s",
 )
 
 

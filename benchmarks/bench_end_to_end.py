@@ -14,10 +14,12 @@ import os
 import tempfile
 
 from benchmarks import common
+from replay.run import STATE_ESTIMATORS
 
 ESTIMATORS = ("lse", "lae", "lae-vff")
-#: The estimators that identify the contact, beside the paper's best (what a field user runs).
-WORKING_ESTIMATORS = ("structured-vff-fast", "ekf", "lae-vff")
+#: The estimators that identify the contact, beside the paper's best (what a field user runs:
+#: the replay's default state estimators, replay.run.STATE_ESTIMATORS).
+WORKING_ESTIMATORS = (*STATE_ESTIMATORS, "lae-vff")
 
 
 def record(duration_s: float, log: str) -> tuple[float, float]:

@@ -115,7 +115,11 @@ def main(smoke: bool = False) -> tuple[str, dict[str, float]]:
 
 
 #: The estimators that identify the contact (docs/structured.md), timed as users run them.
-WORKING = {"structured-vff-fast": "structured_tick_samples_per_s", "ekf": "ekf_tick_samples_per_s"}
+WORKING = {
+    "structured-vff-fast": "structured_tick_samples_per_s",
+    "ekf": "ekf_tick_samples_per_s",
+    "fused": "fused_tick_samples_per_s",
+}
 
 
 def working_ticks(smoke: bool, reps: int) -> tuple[list[str], dict[str, float]]:

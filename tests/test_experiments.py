@@ -444,7 +444,7 @@ def test_packaged_noise_experiment_loads() -> None:
 def test_beyond_table_cells_cover_every_model_track_and_variation() -> None:
     cells = [c for c in paper_experiment().cells if c.table == "Beyond the paper"]
     conditions = {(1, "straight"), (2, "straight"), (2, "curved")}
-    for estimator in ("lae-vff", "structured-vff", "structured-vff-fast", "ekf"):
+    for estimator in ("lae-vff", "structured-vff", "structured-vff-fast", "ekf", "fused"):
         got = {(c.model, c.track, c.variation) for c in cells if c.estimator == estimator}
         assert got == {(m, t, v) for m, t in conditions for v in "AB"}, estimator
     # the paper's estimator keeps its Table 4 runs (same run keys, shared)
@@ -480,3 +480,12 @@ def test_beyond_markdown_puts_the_published_lae_vff_beside_each_estimator() -> N
     # f_wheel 0.5 % and λ 2.5 % with 0.4 % steady state meet the goal; LAE+VFF does not
     assert "- structured-vff-fast: 6 of 6 rows" in text
     assert "- lae-vff: 0 of 6 rows" in text
+
+
+def test_the_estimators_an_experiment_takes_by_default_are_the_registered_built_ins() -> None:
+    from analysis.experiments import KNOWN_ESTIMATORS
+    from estimators import registry
+
+    builtins = {n for n in registry.available() if registry.is_builtin(n)}
+    assert set(KNOWN_ESTIMATORS) == builtins
+    assert len(KNOWN_ESTIMATORS) == len(builtins)

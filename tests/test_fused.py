@@ -153,3 +153,16 @@ def test_bad_settings_are_one_line(options, needle, run):
     s, _ = run
     with pytest.raises(ValueError, match=needle):
         estimators.create("fused", vehicle=s.vehicle, sample_rate_hz=300.0, **options)
+
+
+def test_the_calibration_takes_the_settled_tails_of_each_segment():
+    from analysis.fusion import settled
+
+    t = np.arange(1200) / 10.0  # 120 s at 10 Hz
+    a = settled(t, "A", 120.0)  # steps at 30, 60, 90 s: the last 7.5 s of each quarter
+    want = np.zeros(1200, dtype=bool)
+    for end in (30.0, 60.0, 90.0, 120.0):
+        want |= (t >= end - 7.5) & (t < end)
+    np.testing.assert_array_equal(a, want)
+    assert a.sum() == 300
+    np.testing.assert_array_equal(settled(t, "B", 120.0), t >= 90.0)
