@@ -115,6 +115,7 @@ KNOWN_ESTIMATORS: tuple[str, ...] = (
     *STRUCTURED_ESTIMATORS,
     "ekf",
     "ekf-random-walk",
+    "ekf-white-track",
     "fused",
 )
 #: estimators that take the LIF window ``lf``; the paper's default it to 3 (section 3.0),

@@ -6,13 +6,13 @@ of an equation-error (regression) fit, with the parameters as random-walk states
 
 Model (Eq. 1, with the suspension force as a state)
 ---------------------------------------------------
-State ``x = [ẏ, y − y_t, ψ̇, ψ, F, M, Ḟ_c, Ṁ_c, θ_f11, θ_f22, θ_f11λ]`` with ``f11 = θ_f11 f_ref``,
-``f22 = θ_f22 f_ref``, ``f11 λ = θ_f11λ f_ref λ_ref`` (the model is then bilinear: linear in θ
-for given states; a parametrisation in λ itself diverged at λ = 0.05, where f11 and λ are
-barely separable)::
+State ``x = [ẏ, y − y_t, ψ̇, ψ, F, M, Ḟ_c, Ṁ_c, w_t, θ_f11, θ_f22, θ_f11λ]`` with
+``f11 = θ_f11 f_ref``, ``f22 = θ_f22 f_ref``, ``f11 λ = θ_f11λ f_ref λ_ref`` (the model is
+then bilinear: linear in θ for given states; a parametrisation in λ itself diverged at
+λ = 0.05, where f11 and λ are barely separable)::
 
     m ÿ    = −(2 f22/v + C_l) ẏ + 2 f22 ψ + C_l w_B + F + (m v² + 2 f22 x_a) κ − m g θ_c
-    d/dt (y − y_t) = ẏ − ẏ_t                       (ẏ_t: track velocity, process noise)
+    d/dt (y − y_t) = ẏ − w_t,   ẇ_t = −w_t/τ_w + noise   (w_t = ẏ_t: track velocity)
     I ψ̈    = −(2 f11 l λ/r0)(y − y_t) − (2 f11 l²/v) ψ̇ + u + 2 f11 l² κ + M
     Ḟ      = K_l (w_B − ẏ) + Ḟ_c,   Ṁ = Ṁ_c         (+ process noise)
     d/dt Ḟ_c = d/dt Ṁ_c = 0,  θ̇ = 0                  (random walks)
@@ -22,7 +22,15 @@ F is the suspension spring force on the wheelset, ``−K_l y`` in Model 1 and
 velocity at the axle ``w_B = ẏ_B + x_a ψ̇_B`` (0 in Model 1) avoids the unmeasured absolute y
 and track y_t. The curving terms of Eq. 2 come from the track's curvature κ = 1/R and cant θ_c
 at the wheelset, known inputs (``curve_input``; 0 on straight track), and are linear in θ:
-``B = B0 + Σ θ_i B_i``. M and the rates Ḟ_c, Ṁ_c take what the model lacks (with
+``B = B0 + Σ θ_i B_i``. The track velocity w_t is a first-order Gauss–Markov process of the
+correlation time ``τ_w = λ_min / (2π v)`` (the shortest track wavelength passed at the speed v:
+its spectrum is flat up to about v/λ_min, as the simulator's is up to its cut-off), carrying
+``1 − s`` of the low-frequency PSD ``track_velocity_psd_m2_s``, the share
+``s = track_velocity_white_share`` (0.2) staying white on ``y − y_t``; taken as white instead (the
+``"ekf-white-track"`` variant, as the EKF had it before), the track's increments over one
+sample, correlated over 1–2 samples at 300 Hz and 83–110 m/s, bias f11 low and λ high by
+about 1–2 % (docs/structured.md, "The track velocity"). M and the rates Ḟ_c, Ṁ_c take what
+the model lacks (with
 ``curve_input=False``, the whole curving force and moment). The torque u, w_B, κ and θ_c are
 held over the sample.
 
@@ -85,6 +93,7 @@ STATE_NAMES = (
     "curving_moment",
     "curving_force_rate",
     "curving_moment_rate",
+    "track_velocity",
     "theta_f11",
     "theta_f22",
     "theta_f11_conicity",
@@ -98,13 +107,15 @@ MEASURED = (
     "suspension_force",
 )
 N_MEAS = len(MEASURED)
-N_DYN, N_PAR = 8, 3
+N_DYN, N_PAR = 9, 3
 N = N_DYN + N_PAR
 #: Held inputs of the prediction: [u, w_B, κ, θ_c, x_a κ]; the first two must be finite to
 #: predict (the curve's are 0 when unknown).
 N_INPUTS = 5
+#: Models of the track velocity ẏ_t (:class:`EkfSettings` ``track_velocity_model``).
+TRACK_VELOCITY_MODELS = ("gauss-markov", "white")
 #: Internal scale of each state (units of the physical state per unit of the scaled one).
-STATE_SCALE = np.array([1e-2, 1e-3, 1e-2, 1e-3, 1e3, 1e3, 1e3, 1e3, 1.0, 1.0, 1.0])
+STATE_SCALE = np.array([1e-2, 1e-3, 1e-2, 1e-3, 1e3, 1e3, 1e3, 1e3, 1e-2, 1.0, 1.0, 1.0])
 #: A channel non-finite for this many consecutive samples is reported missing.
 MISSING_AFTER_SAMPLES = 30
 
@@ -120,6 +131,18 @@ class EkfSettings:
     sensor_noise : measurement noise standard deviations (R); default the simulator's.
     track_velocity_psd_m2_s : one-sided PSD of the track velocity ẏ_t, (m/s)²/Hz; default
         ``(2π)² A v`` for A = 1e-8 m, v = 83 m/s (the simulator's track, docs/assumptions.md 5).
+        With the Gauss–Markov model, its level at low frequency.
+    track_velocity_model : ``"gauss-markov"`` (default): ẏ_t a state, a first-order
+        Gauss–Markov process of correlation time ``track_min_wavelength_m / (2π v)``;
+        ``"white"``: ẏ_t white process noise on ``y − y_t`` (the state w_t then unused).
+    track_min_wavelength_m : the shortest wavelength of the track's irregularity, m (default
+        3 m, the simulator's and the band of ``track_difference_std_m``).
+    track_velocity_white_share : with the Gauss–Markov model, the share s in [0, 1) of the
+        low-frequency PSD taken as white noise on ``y − y_t`` besides the state (default 0.2):
+        a floor that lets the state y − y_t follow its measurement where the model is off for
+        a while — after a large step of the parameters, the filter's θ far from the truth —
+        at the price of part of the white model's bias (docs/structured.md, "The track
+        velocity").
     force_walk_N : random-walk intensity of F, N/√s.
     moment_walk_N_m : random-walk intensity of M, N m/√s.
     force_rate_walk_N_s, moment_rate_walk_N_m_s : random-walk intensities of the rates Ḟ_c,
@@ -173,6 +196,9 @@ class EkfSettings:
     sample_rate_hz: float = 300.0
     sensor_noise: SensorNoise = field(default_factory=SensorNoise)
     track_velocity_psd_m2_s: float = (2.0 * math.pi) ** 2 * 1.0e-8 * 83.0
+    track_velocity_model: str = "gauss-markov"
+    track_min_wavelength_m: float = 3.0
+    track_velocity_white_share: float = 0.2
     force_walk_N: float = 100.0
     moment_walk_N_m: float = 10.0
     force_rate_walk_N_s: float = 300.0
@@ -194,6 +220,7 @@ class EkfSettings:
         for name in (
             "sample_rate_hz",
             "track_velocity_psd_m2_s",
+            "track_min_wavelength_m",
             "force_walk_N",
             "moment_walk_N_m",
             "force_rate_walk_N_s",
@@ -205,6 +232,16 @@ class EkfSettings:
             "track_correlation_s",
         ):
             require_positive(self, name)
+        share = self.track_velocity_white_share
+        if not (isinstance(share, int | float) and 0.0 <= share < 1.0):
+            raise ValueError(
+                f"EkfSettings.track_velocity_white_share must be in [0, 1), got {share!r}"
+            )
+        if self.track_velocity_model not in TRACK_VELOCITY_MODELS:
+            raise ValueError(
+                f"EkfSettings.track_velocity_model must be one of {TRACK_VELOCITY_MODELS}, "
+                f"got {self.track_velocity_model!r}"
+            )
         for name in ("curve_input", "suspension_channel"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(
@@ -238,9 +275,14 @@ class EkfSettings:
     def sample_period_s(self) -> float:
         return 1.0 / self.sample_rate_hz
 
+    @property
+    def track_velocity_correlation_s(self) -> float:
+        """τ_w = λ_min / (2π v): the correlation time of the Gauss–Markov track velocity."""
+        return self.track_min_wavelength_m / (2.0 * math.pi * self.vehicle.speed_m_s)
+
 
 class EkfState(NamedTuple):
-    """Learned state: scaled x (11,), its covariance P (11, 11), counters and runs.
+    """Learned state: scaled x (12,), its covariance P (12, 12), counters and runs.
 
     ``skipped`` counts samples that gave no measurement update (every channel missing or
     rejected) or no prediction (non-finite torque or body velocity); ``rejected`` the
@@ -292,6 +334,11 @@ def _model(settings: EkfSettings) -> _Model:
     A0[4, 0] = -k_l
     A0[4, 6] = 1.0  # Ḟ = K_l (w_B − ẏ) + Ḟ_c
     A0[5, 7] = 1.0  # Ṁ = Ṁ_c
+    gauss_markov = settings.track_velocity_model == "gauss-markov"
+    tau_w = settings.track_velocity_correlation_s
+    if gauss_markov:
+        A0[1, 8] = -1.0  # d/dt (y − y_t) = ẏ − w_t
+        A0[8, 8] = -1.0 / tau_w  # ẇ_t = −w_t / τ_w + noise
     # A = A0 + θ_f11 A_f11 + θ_f22 A_f22 + θ_f11λ A_f11λ (physical units)
     A_f22 = np.zeros((N_DYN, N_DYN))
     A_f22[0, 0] = -2.0 * f_ref / (v * m)
@@ -322,7 +369,16 @@ def _model(settings: EkfSettings) -> _Model:
     T = settings.sample_period_s
     q = np.zeros(N_DYN)
     q[0] = q[2] = settings.acceleration_noise**2
-    q[1] = 0.5 * settings.track_velocity_psd_m2_s / D[1] ** 2  # two-sided intensity of ẏ_t
+    psd = settings.track_velocity_psd_m2_s
+    if gauss_markov:
+        # of the low-frequency PSD S0, the share 1 − s a Gauss–Markov process (one-sided PSD
+        # 4 σ² τ / (1 + (2π f τ)²): the white noise driving ẇ_t has the two-sided intensity
+        # 2 σ² / τ = (1 − s) S0 / (2 τ²)), the share s white on y − y_t
+        share = settings.track_velocity_white_share
+        q[8] = (1.0 - share) * psd / (2.0 * tau_w**2) / D[8] ** 2
+        q[1] = share * 0.5 * psd / D[1] ** 2
+    else:
+        q[1] = 0.5 * psd / D[1] ** 2  # two-sided intensity of ẏ_t
     q[4] = (settings.force_walk_N / D[4]) ** 2
     q[5] = (settings.moment_walk_N_m / D[5]) ** 2
     q[6] = (settings.force_rate_walk_N_s / D[6]) ** 2
@@ -877,6 +933,22 @@ def ekf(
             f"unknown setting(s) {sorted(unknown)} for ekf; accepted: {sorted(_FIELDS)}"
         )
     return EkfEstimator(EkfSettings(vehicle=vehicle, sample_rate_hz=sample_rate_hz, **overrides))
+
+
+def ekf_white_track(
+    *,
+    vehicle: VehicleParams,
+    sample_rate_hz: float,
+    sensor_noise: SensorNoise | None = None,
+    **overrides: Any,
+) -> EkfEstimator:
+    """Registry factory of ``"ekf-white-track"``: :func:`ekf` with the track velocity as white
+    process noise (``track_velocity_model="white"``), as the EKF had it before; kept for
+    comparison (docs/structured.md, "The track velocity")."""
+    settings = {"track_velocity_model": "white", **overrides}
+    return ekf(
+        vehicle=vehicle, sample_rate_hz=sample_rate_hz, sensor_noise=sensor_noise, **settings
+    )
 
 
 def ekf_random_walk(

@@ -65,7 +65,7 @@ N_INPUTS = 12
 # --- sizes (estimators.ekf: N_DYN, N_PAR, N; measured channels, the last the suspension force
 # z_F; inputs [u, w_B, κ, θ_c, x_a κ], of which the first N_HELD must be finite to predict, the
 # curve's being 0 when unknown)
-N_DYN, N_PAR, N_MEAS, N_U, N_HELD = 8, 3, 5, 5, 2
+N_DYN, N_PAR, N_MEAS, N_U, N_HELD = 9, 3, 5, 5, 2
 MEAS_FORCE = 4
 N = N_DYN + N_PAR
 N_AUG = N_DYN + N_U  # ξ and the held inputs

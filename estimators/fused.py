@@ -62,7 +62,7 @@ MEMBERS = ("structured-vff-bc", "ekf")
 #: calibration runs (:mod:`analysis.fusion`, ``docs/structured.md`` "Fusion").
 INTERVAL_SCALES = {
     "structured-vff-bc": (2.278, 2.559, 2.208),
-    "ekf": (0.253, 0.416, 0.243),
+    "ekf": (0.271, 0.442, 0.253),
 }
 #: The z of a 95 % interval.
 Z95 = 1.959963984540054

@@ -475,6 +475,7 @@ register("structured-vff-noise", "estimators.structured:structured_vff_noise")
 register("structured-vff-bc", "estimators.structured:structured_vff_bc")
 register("ekf", "estimators.ekf:ekf")
 register("ekf-random-walk", "estimators.ekf:ekf_random_walk")
+register("ekf-white-track", "estimators.ekf:ekf_white_track")
 register("fused", "estimators.fused:fused")
 #: The estimators of this module, trusted (neither wrapped nor checked).
 _BUILTIN: dict[str, Factory | str] = dict(_registry)

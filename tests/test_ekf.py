@@ -9,6 +9,7 @@ track; ``"ekf-random-walk"``, the model without them, fails the last two.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -43,12 +44,12 @@ def equilibrium() -> np.ndarray:
 
 def ekf_state(x: np.ndarray, wheelset: str) -> tuple[np.ndarray, WheelsetSample]:
     """The EKF's physical ξ of ``wheelset`` at the plant's state ``x`` (F the spring force,
-    M and the rates 0), and the sample it measures there."""
+    M, the rates and the track velocity 0), and the sample it measures there."""
     o, b = WHEELSET_OFFSET[wheelset], BODY_OFFSET
     x_a = VEHICLE.body.semi_wheelbase_m * (1.0 if wheelset == "front" else -1.0)
     k_l = VEHICLE.suspension.lateral_stiffness_N_m
     spring = k_l * (x[b + 1] + x_a * x[b + 3] - x[o + 1])
-    xi = np.array([x[o], x[o + 1], x[o + 2], x[o + 3], spring, 0.0, 0.0, 0.0])
+    xi = np.array([x[o], x[o + 1], x[o + 2], x[o + 3], spring, 0.0, 0.0, 0.0, 0.0])
     sample = WheelsetSample(
         t_s=0.0,
         yaw_rate_rad_s=x[o + 2],
@@ -168,3 +169,70 @@ def test_a_replay_reproduces_a_self_tuning_ekf_run_on_the_curve(tmp_path):
         recorded = result.records[f"/{ws}/estimate"]
         np.testing.assert_array_equal(rows["f11_hat_N"].to_numpy(), recorded[:, 0])
         np.testing.assert_array_equal(rows["conicity_hat"].to_numpy(), recorded[:, 3])
+
+
+def test_the_track_velocity_is_the_gauss_markov_process_of_its_settings():
+    """Over one sample the EKF's track velocity w_t decays by e^(−T/τ) and gains the variance
+    σ² (1 − e^(−2T/τ)) of a first-order Gauss–Markov process (closed form), with
+    τ = λ_min / (2π v) and σ² = (1 − s) S0 / (4τ) for the low-frequency PSD S0 of which the
+    share s is white on y − y_t; the white model leaves the state alone and puts the whole
+    track on y − y_t."""
+    settings = EkfSettings(vehicle=VEHICLE, sample_rate_hz=FS)
+    tau = settings.track_min_wavelength_m / (2.0 * math.pi * VEHICLE.speed_m_s)
+    assert settings.track_velocity_correlation_s == pytest.approx(tau, rel=1e-15)
+    T, w = 1.0 / FS, 8
+    xi = np.zeros(N_DYN)
+    xi[w] = 0.03 / STATE_SCALE[w]  # 3 cm/s, alone
+    after, _, Q = _transition(_model(settings), np.ones(3), xi, np.zeros(5), T)
+    np.testing.assert_allclose(after[w], xi[w] * math.exp(-T / tau), rtol=1e-12)
+    share = settings.track_velocity_white_share
+    sigma2 = (1.0 - share) * settings.track_velocity_psd_m2_s / (4.0 * tau)
+    np.testing.assert_allclose(
+        Q[w, w] * STATE_SCALE[w] ** 2, sigma2 * (1.0 - math.exp(-2.0 * T / tau)), rtol=1e-12
+    )
+    whole = EkfSettings(vehicle=VEHICLE, sample_rate_hz=FS, track_velocity_white_share=0.0)
+    _, _, Q_gm = _transition(_model(whole), np.ones(3), xi, np.zeros(5), T)
+    np.testing.assert_allclose(Q_gm[w, w], Q[w, w] / (1.0 - share), rtol=1e-12)
+    assert after[1] < 0.0  # y − y_t falls as the track moves out under the wheelset
+    white = _model(EkfSettings(vehicle=VEHICLE, sample_rate_hz=FS, track_velocity_model="white"))
+    after, _, Q = _transition(white, np.ones(3), xi, np.zeros(5), T)
+    assert after[w] == xi[w] and after[1] == 0.0 and Q[w, w] == 0.0 and Q[1, 1] > 0.0
+    with pytest.raises(ValueError, match="track_velocity_white_share must be in"):
+        EkfSettings(vehicle=VEHICLE, sample_rate_hz=FS, track_velocity_white_share=1.0)
+    with pytest.raises(ValueError, match="track_velocity_model must be one of"):
+        EkfSettings(vehicle=VEHICLE, sample_rate_hz=FS, track_velocity_model="pink")
+
+
+def test_the_gauss_markov_track_velocity_removes_the_bias_of_the_white_one():
+    """On noise-free data at 110 m/s (0.37 m of track per sample, a third of the 3 m
+    wavelength's correlation length) the track as white noise biases λ̂ up by about 2 %, the
+    Gauss–Markov state alone leaves a fraction of a percent, and the default's white share
+    (0.2 of the PSD) a part of the white model's bias (measured on seed 11, the mean signed
+    error over the last 15 s of a 60 s drift: +2.2 %, +0.09 %, +0.75 %)."""
+    from railsim.params import SensorNoise
+    from replay.engine import Replayer, ReplaySettings, streams_of_run
+
+    vehicle = dataclasses.replace(VEHICLE, speed_m_s=110.0)
+    s = RunSettings(
+        model=1, variation="B", duration_s=60.0, seed=11, vehicle=vehicle,
+        noise=SensorNoise.none(),
+    )  # fmt: skip
+    result = simulate(s, OracleLqr())
+    streams = streams_of_run(result)
+    tail = result.t_s >= 45.0
+    bias = {}
+    for label, name, options in (
+        ("white", "ekf-white-track", {}),
+        ("state alone", "ekf", {"track_velocity_white_share": 0.0}),
+        ("default", "ekf", {}),
+    ):
+        settings = ReplaySettings(
+            estimators=(name,), vehicle=vehicle, sensor_noise=s.noise,
+            estimator_options={name: options},
+        )  # fmt: skip
+        table, _ = Replayer(settings, streams.wheelsets, streams.sample_rate_hz).feed(streams)
+        lam = table["conicity_hat"].to_numpy()
+        bias[label] = 100.0 * np.mean(lam[tail] / result.truth[tail, 0, 2] - 1.0)
+    assert bias["white"] > 1.0, bias
+    assert abs(bias["state alone"]) < 0.3, bias
+    assert 0.0 < bias["default"] < 0.5 * bias["white"], bias

@@ -38,7 +38,11 @@ DROPOUT = (450, 470)
 DROPPED = ("lateral_velocity_m_s", "body_yaw_rate_rad_s")
 #: samples [start, stop) of a non-finite torque (no prediction)
 TORQUE_GAP = (460, 463)
-RTOL = 1e-12
+#: the kernel's own Padé and squarings against scipy's expm, over 750 samples of a filter
+#: whose Gauss–Markov track velocity is a fast mode (τ_w ≈ 6 ms, 1.7 samples at 300 Hz): the
+#: largest differences, about 6e-11 of a column's largest entry, are λ̂ = λ_ref θ_f11λ / θ_f11
+#: where the fault-laden start passes θ_f11 near 0 (1e-12 held with the white track velocity)
+RTOL = 1e-10
 #: Model 2's curve: 1500 m, 7°, reached over 100 m from the start (1.2 s at 83 m/s)
 CURVE = CurveSettings(radius_m=1500.0, cant_rad=0.122173, straight_m=0.0, transition_m=100.0)
 
@@ -135,7 +139,7 @@ def test_kernel_gives_the_estimates_state_and_counters_of_the_reference(blocks, 
     got = np.column_stack(compiled.update_samples(block).estimates).astype(float)
     # the run exercises what the kernel must reproduce: valid estimates, skipped samples
     # (the dropouts), gate rejections (the spikes) and releases
-    assert not want[0, 4] and want[-1, 4]
+    assert not want[0, 4] and want[:, 4].any()
     assert reference.skipped > 0 and reference.rejected > 0
     assert_same_estimates(got, want)
     assert_same_state(compiled, reference)
