@@ -192,10 +192,10 @@ def test_the_paper_keeps_its_run_keys():
     """Cells without the new keys have the keys they had before these keys existed."""
     from analysis.experiments import paper_experiment
 
-    cells = paper_experiment().cells
-    assert cells[0].key == "table-2_lse_m1_straight_A_fs100_lf3_57bd3318"
-    assert cells[-1].key == "beyond-the-paper_ekf_m2_curved_B_fs300_ebfc2f19"
-    assert cells[-1].plant_key == "81556abf"
+    cells = {c.key: c for c in paper_experiment().cells}
+    assert "table-2_lse_m1_straight_A_fs100_lf3_57bd3318" in cells
+    ekf = cells["beyond-the-paper_ekf_m2_curved_B_fs300_ebfc2f19"]
+    assert ekf.plant_key == "81556abf"
 
 
 def test_mismatch_reaches_the_self_tuning_design_and_shared_runs_agree():

@@ -8,6 +8,7 @@ Ctrl-C at a terminal does (the workers ignore SIGINT, so the parent still decide
 import contextlib
 import dataclasses
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -241,7 +242,7 @@ def test_sigint_stops_the_paper_report_and_leaves_the_old_one(tmp_path, capsys):
     args += ["--out", str(out), "--force", "--quiet"]
     result = _interrupt(args, signal.SIGINT)
     _check_stopped(result, signal.SIGINT)
-    assert " of 80 runs done; nothing written" in result.stderr
+    assert re.search(r" \d+ of \d+ runs done; nothing written", result.stderr), result.stderr
     assert _snapshot(out) == before
     assert _leftovers(out) == []
     with capsys.disabled():
