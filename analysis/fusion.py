@@ -69,17 +69,15 @@ def member_errors(task: tuple[int, int]) -> dict[str, tuple[np.ndarray, np.ndarr
         raise RuntimeError(f"calibration run {cell.key}/{seed} failed: {output.error}")
     streams = streams_of_run(result)
     tail = settled(result.t_s, result.settings.variation, result.settings.duration_s)
+    settings = ReplaySettings(
+        estimators=MEMBERS, vehicle=result.settings.vehicle, sensor_noise=result.settings.noise
+    )
+    table, _ = Replayer(settings, streams.wheelsets, streams.sample_rate_hz).feed(streams)
     out = {}
     for name in MEMBERS:
-        settings = ReplaySettings(
-            estimators=(name,),
-            vehicle=result.settings.vehicle,
-            sensor_noise=result.settings.noise,
-        )
-        table, _ = Replayer(settings, streams.wheelsets, streams.sample_rate_hz).feed(streams)
         errors, ses = [], []
         for i, ws in enumerate(streams.wheelsets):
-            rows = table.filter(pl.col("wheelset") == ws)
+            rows = table.filter((pl.col("estimator") == name) & (pl.col("wheelset") == ws))
             est = rows.select("f11_hat_N", "f22_hat_N", "conicity_hat").to_numpy()
             errors.append((est - result.truth[:, i, :3])[tail])
             ses.append(rows.select(*STANDARD_ERROR_FIELDS).to_numpy()[tail])

@@ -4,7 +4,9 @@ The two estimators read the same samples but fit them differently — an equatio
 regression with variable forgetting (:mod:`estimators.structured`) and an output-error
 state-space filter with random-walk parameters (:mod:`estimators.ekf`) — and they fail in
 different places of the operating envelope (``docs/results/envelope``): the regression at
-low excitation and high sensor noise, the filter on λ at high speed and low rates. Each
+low excitation and high sensor noise, the filter at high noise and after the steps of the
+tight curve (and, with its former white track velocity, on λ at high speed and low rates).
+Each
 reports a standard error, so each parameter j ∈ (f11, f22, λ) is their inverse-variance
 combination, sample by sample::
 
@@ -38,6 +40,7 @@ one.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -114,18 +117,17 @@ def fuse(
     (N, 3) the number of members that count.
     """
     first = np.asarray(estimates[0], dtype=float)
-    info = np.zeros_like(first)
-    weighted = np.zeros_like(first)
-    count = np.zeros(first.shape, dtype=np.int64)
+    members = []  # per member: estimate, calibrated σ, where it counts
     for est, se, ok, c in zip(estimates, standard_errors, valid, scales, strict=True):
         est = np.asarray(est, dtype=float)
         sigma = np.asarray(se, dtype=float) * np.asarray(c, dtype=float)
-        use = (
-            np.asarray(ok, dtype=bool)[:, None]
-            & np.isfinite(est)
-            & np.isfinite(sigma)
-            & (sigma > 0)
-        )
+        use = np.asarray(ok, dtype=bool)[:, None] & np.isfinite(est) & np.isfinite(sigma)
+        use &= sigma > 0
+        members.append((est, sigma, use))
+    info = np.zeros_like(first)
+    weighted = np.zeros_like(first)
+    count = np.zeros(first.shape, dtype=np.int64)
+    for est, sigma, use in members:
         w = np.zeros_like(first)
         np.divide(1.0, sigma * sigma, out=w, where=use)
         info += w
@@ -137,15 +139,7 @@ def fuse(
     np.divide(1.0, info, out=variance, where=some)
     if widen:
         chi2 = np.zeros_like(first)
-        for est, se, ok, c in zip(estimates, standard_errors, valid, scales, strict=True):
-            est = np.asarray(est, dtype=float)
-            sigma = np.asarray(se, dtype=float) * np.asarray(c, dtype=float)
-            use = (
-                np.asarray(ok, dtype=bool)[:, None]
-                & np.isfinite(est)
-                & np.isfinite(sigma)
-                & (sigma > 0)
-            )
+        for est, sigma, use in members:
             d = np.where(use, est - fused, 0.0)
             chi2 += np.where(use, d * d / np.where(use, sigma * sigma, 1.0), 0.0)
         variance = variance * np.maximum(1.0, chi2)
@@ -318,6 +312,14 @@ class FusedEstimator:
         self._estimate, self._se = self._combine_now()
 
 
+#: the settings the registry factory takes as overrides
+_FIELDS = frozenset(f.name for f in dataclasses.fields(FusedSettings)) - {
+    "vehicle",
+    "sample_rate_hz",
+    "sensor_noise",
+}
+
+
 def fused(
     *,
     vehicle: VehicleParams,
@@ -327,11 +329,10 @@ def fused(
 ) -> FusedEstimator:
     """Registry factory of ``"fused"``: :class:`FusedEstimator` with :class:`FusedSettings`
     fields (``members``, ``scales``, ``widen``) as overrides."""
-    accepted = {"members", "scales", "widen"}
-    unknown = set(overrides) - accepted
+    unknown = set(overrides) - _FIELDS
     if unknown:
         raise ValueError(
-            f"unknown setting(s) {sorted(unknown)} for fused; accepted: {sorted(accepted)}"
+            f"unknown setting(s) {sorted(unknown)} for fused; accepted: {sorted(_FIELDS)}"
         )
     if "members" in overrides:
         overrides["members"] = tuple(overrides["members"])
