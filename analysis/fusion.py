@@ -7,7 +7,9 @@ makes it (the self-tuning loop with ``structured-vff-bc``, or the cell's fixed c
 and each member of ``"fused"`` replays it, told the run's sensor noise. Over the settled tails
 (the last quarter of each constant segment, as the steady-state error and the coverage take
 them) of every run and wheelset, :func:`estimators.fused.interval_scales` of each member's
-(f11, f22, λ) gives the scales::
+(f11, f22, λ) at each noise level of the runs (0.3, 1 and 3 times the simulator's), and
+:func:`estimators.fused.noise_law` through them, give the scales at ν = 1 and their
+exponents::
 
     python -m analysis.fusion            # seeds 200-202, both cores; prints the scales
 
@@ -53,13 +55,14 @@ def settled(t_s: np.ndarray, variation: str, duration_s: float) -> np.ndarray:
 
 def member_errors(task: tuple[int, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Errors and standard errors of each member over the settled tails of one run:
-    member -> ((n, 3) estimate − truth, (n, 3) se), every wheelset stacked."""
+    member -> ((n, 3) estimate − truth, (n, 3) se), every wheelset stacked; and ``"level"``
+    -> the run's noise level (:func:`estimators.fused.noise_level`)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import polars as pl
 
     from analysis import sweep
     from estimators.base import STANDARD_ERROR_FIELDS
-    from estimators.fused import MEMBERS
+    from estimators.fused import MEMBERS, noise_level
     from replay.engine import Replayer, ReplaySettings, streams_of_run
 
     index, seed = task
@@ -73,7 +76,7 @@ def member_errors(task: tuple[int, int]) -> dict[str, tuple[np.ndarray, np.ndarr
         estimators=MEMBERS, vehicle=result.settings.vehicle, sensor_noise=result.settings.noise
     )
     table, _ = Replayer(settings, streams.wheelsets, streams.sample_rate_hz).feed(streams)
-    out = {}
+    out: dict = {"level": noise_level(result.settings.noise)}
     for name in MEMBERS:
         errors, ses = [], []
         for i, ws in enumerate(streams.wheelsets):
@@ -86,8 +89,10 @@ def member_errors(task: tuple[int, int]) -> dict[str, tuple[np.ndarray, np.ndarr
 
 
 def calibrate(seeds: Sequence[int] = SEEDS, workers: int = 2, progress=None) -> dict:
-    """Member -> (3,) interval scales of (f11, f22, λ) over the calibration runs."""
-    from estimators.fused import MEMBERS, interval_scales
+    """Member -> {"levels": (L,) the runs' noise levels, "scales": (L, 3) the interval scales
+    of (f11, f22, λ) at each, "c": (3,) the noise law's scales at ν = 1, "gamma": (3,) its
+    exponents} over the calibration runs."""
+    from estimators.fused import MEMBERS, interval_scales, noise_law
 
     tasks = [(i, s) for i in range(len(calibration_cells())) for s in seeds]
     runs = []
@@ -96,12 +101,18 @@ def calibrate(seeds: Sequence[int] = SEEDS, workers: int = 2, progress=None) -> 
             runs.append(run)
             if progress is not None:
                 progress(k, len(tasks))
-    scales = {}
+    levels = sorted({round(r["level"], 6) for r in runs})
+    out = {}
     for name in MEMBERS:
-        errors = np.concatenate([r[name][0] for r in runs])
-        ses = np.concatenate([r[name][1] for r in runs])
-        scales[name] = interval_scales(errors, ses)
-    return scales
+        scales = []
+        for level in levels:
+            at = [r for r in runs if round(r["level"], 6) == level]
+            errors = np.concatenate([r[name][0] for r in at])
+            ses = np.concatenate([r[name][1] for r in at])
+            scales.append(interval_scales(errors, ses))
+        c, gamma = noise_law(levels, np.array(scales))
+        out[name] = {"levels": np.array(levels), "scales": np.array(scales), "c": c, "gamma": gamma}
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -113,10 +124,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     def progress(done: int, total: int) -> None:
         print(f"\r{done}/{total} runs", end="", file=sys.stderr, flush=True)
 
-    scales = calibrate(args.seeds, args.workers, progress)
+    fits = calibrate(args.seeds, args.workers, progress)
     print(file=sys.stderr)
-    for name, c in scales.items():
-        print(f"{name}: f11 {c[0]:.3f}, f22 {c[1]:.3f}, conicity {c[2]:.3f}")
+    for name, fit in fits.items():
+        for level, c in zip(fit["levels"], fit["scales"], strict=True):
+            print(f"{name} at noise {level:g}: f11 {c[0]:.3f}, f22 {c[1]:.3f}, conicity {c[2]:.3f}")
+        c, g = fit["c"], fit["gamma"]
+        print(
+            f"{name} law c nu^gamma: c f11 {c[0]:.3f}, f22 {c[1]:.3f}, conicity {c[2]:.3f}; "
+            f"gamma f11 {g[0]:.3f}, f22 {g[1]:.3f}, conicity {g[2]:.3f}"
+        )
     return 0
 
 

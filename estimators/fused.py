@@ -27,6 +27,14 @@ parameter) about four times too wide. ``c_ij`` is the 95th percentile of
 envelope's and the paper's). With it, each member's interval would cover the truth in 95 %
 of those tails, and the weights compare the members' actual errors rather than their claims.
 
+The factor depends on the sensor noise: the filter's error grows faster with the noise than
+its P_θθ does (c of λ 0.13, 0.24, 0.46 at 0.3, 1 and 3 times the simulator's noise), the
+regression's a little slower. So ``c_ij`` is a power law ``c_ij(ν) = c_ij ν^γ_ij`` of the
+noise level ν the estimator is told (:func:`noise_level`: the geometric mean of the channels'
+σ over the simulator's), fitted through the scales measured at each level of the calibration
+runs (:func:`noise_law`), and taken at the nearer end outside the levels they span
+(:data:`CALIBRATED_NOISE_LEVELS`).
+
 The factor ``max(1, χ²)`` (the scale factor of the Particle Data Group's averages; R. T.
 Birge, Phys. Rev. 40, 1932) widens the interval when the members disagree by more than
 their intervals allow: then at least one of them is biased, and the combined interval must
@@ -61,12 +69,21 @@ from railsim.params import SensorNoise, VehicleParams
 
 #: The members of ``"fused"``: the regression first (its identifiability is the fused one's).
 MEMBERS = ("structured-vff-bc", "ekf")
-#: Interval scale c of each member for (f11, f22, λ): :func:`interval_scales` of the
-#: calibration runs (:mod:`analysis.fusion`, ``docs/structured.md`` "Fusion").
+#: Interval scale c of each member for (f11, f22, λ) at the simulator's sensor noise
+#: (noise level ν = 1), and the exponent γ of its noise law ``c ν^γ``: :func:`noise_law` of
+#: the :func:`interval_scales` of the calibration runs at ν = 0.3, 1 and 3
+#: (:mod:`analysis.fusion`, ``docs/structured.md`` "Fusion").
 INTERVAL_SCALES = {
-    "structured-vff-bc": (2.278, 2.559, 2.208),
-    "ekf": (0.271, 0.442, 0.253),
+    "structured-vff-bc": (2.247, 2.412, 2.101),
+    "ekf": (0.273, 0.445, 0.245),
 }
+NOISE_EXPONENTS = {
+    "structured-vff-bc": (-0.148, -0.198, 0.012),
+    "ekf": (0.513, 0.258, 0.561),
+}
+#: The noise levels the calibration runs span; a level outside is taken at the nearer end
+#: (the law is not extrapolated).
+CALIBRATED_NOISE_LEVELS = (0.3, 3.0)
 #: The z of a 95 % interval.
 Z95 = 1.959963984540054
 
@@ -92,6 +109,49 @@ def interval_scales(errors: np.ndarray, standard_errors: np.ndarray) -> np.ndarr
         if ok.any():
             out[j] = np.quantile(np.abs(errors[ok, j]) / se[ok, j], 0.95) / Z95
     return out
+
+
+def noise_level(noise: SensorNoise | None) -> float:
+    """The noise level ν of the sensors relative to the simulator's (:class:`SensorNoise`
+    defaults): the geometric mean over the channels of ``σ / σ_default``, each ratio first
+    taken into :data:`CALIBRATED_NOISE_LEVELS` (so a noise-free channel counts as the lowest
+    calibrated level rather than as zero); None (not told): 1."""
+    if noise is None:
+        return 1.0
+    lo, hi = CALIBRATED_NOISE_LEVELS
+    default = SensorNoise()
+    logs = [
+        math.log(min(max(getattr(noise, f.name) / getattr(default, f.name), lo), hi))
+        for f in dataclasses.fields(SensorNoise)
+        if getattr(default, f.name) > 0
+    ]
+    return math.exp(sum(logs) / len(logs))
+
+
+def noise_law(levels: Sequence[float], scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The power law ``c(ν) = c_1 ν^γ`` through interval scales measured at noise levels:
+    the least-squares line of ``log c`` on ``log ν``, per parameter.
+
+    Parameters
+    ----------
+    levels : (L,) noise levels ν > 0 (at least one; one level gives γ = 0).
+    scales : (L, P) the :func:`interval_scales` at each level.
+
+    Returns
+    -------
+    (P,) c_1, the scale at ν = 1, and (P,) γ.
+    """
+    nu = np.asarray(levels, dtype=float)
+    c = np.asarray(scales, dtype=float)
+    if c.ndim != 2 or c.shape[0] != nu.size or nu.size == 0:
+        raise ValueError(f"scales {c.shape} must be (L, P) for {nu.size} noise level(s)")
+    if not (np.all(nu > 0) and np.all(np.isfinite(c)) and np.all(c > 0)):
+        raise ValueError("noise levels and interval scales must be finite and positive")
+    if np.unique(nu).size == 1:
+        return np.exp(np.log(c).mean(axis=0)), np.zeros(c.shape[1])
+    design = np.column_stack([np.ones(nu.size), np.log(nu)])
+    coef = np.linalg.lstsq(design, np.log(c), rcond=None)[0]
+    return np.exp(coef[0]), coef[1]
 
 
 def fuse(
@@ -157,7 +217,9 @@ class FusedSettings:
     sensor_noise : the sensors' noise as the run or the log states it (both members'); None:
         the simulator's.
     members : registry names of the members, the first one's identifiability the fused one's.
-    scales : per member, its interval scales c of (f11, f22, λ).
+    scales : per member, its interval scales c of (f11, f22, λ) at the noise level ν = 1.
+    noise_exponents : per member, the exponents γ of (f11, f22, λ): the scale at the sensors'
+        noise level ν (:func:`noise_level`) is ``c ν^γ`` (module notes).
     widen : widen the interval by the members' disagreement (module notes).
     """
 
@@ -166,6 +228,9 @@ class FusedSettings:
     sensor_noise: SensorNoise | None = None
     members: tuple[str, ...] = MEMBERS
     scales: tuple[tuple[float, float, float], ...] = tuple(INTERVAL_SCALES[m] for m in MEMBERS)
+    noise_exponents: tuple[tuple[float, float, float], ...] = tuple(
+        NOISE_EXPONENTS[m] for m in MEMBERS
+    )
     widen: bool = True
 
     def __post_init__(self) -> None:
@@ -183,6 +248,18 @@ class FusedSettings:
             ):
                 raise ValueError(
                     f"FusedSettings.scales of {member!r} must be three positive numbers, got {c!r}"
+                )
+        if len(self.noise_exponents) != len(self.members):
+            raise ValueError(
+                f"FusedSettings.noise_exponents: one (f11, f22, λ) triple per member, got "
+                f"{len(self.noise_exponents)} for {len(self.members)} members"
+            )
+        for member, g in zip(self.members, self.noise_exponents, strict=True):
+            g = tuple(g)
+            if len(g) != 3 or not all(isinstance(v, int | float) and math.isfinite(v) for v in g):
+                raise ValueError(
+                    f"FusedSettings.noise_exponents of {member!r} must be three finite numbers, "
+                    f"got {g!r}"
                 )
         if not isinstance(self.widen, bool):
             raise ValueError(f"FusedSettings.widen must be True or False, got {self.widen!r}")
@@ -222,16 +299,30 @@ class FusedEstimator:
         self.required_signals = tuple(dict.fromkeys(s for group in signals for s in group))
         body = [getattr(m, "required_body_signals", ()) for m in self.members]
         self.required_body_signals = tuple(dict.fromkeys(s for group in body for s in group))
+        self._scales = self.interval_scales
         self._estimate, self._se = self._combine_now()
 
     @property
     def settings(self) -> FusedSettings:
         return self._settings
 
+    @property
+    def noise_level(self) -> float:
+        """The sensors' noise level ν the interval scales are taken at (:func:`noise_level`)."""
+        return noise_level(self._settings.sensor_noise)
+
+    @property
+    def interval_scales(self) -> tuple[tuple[float, float, float], ...]:
+        """Per member, the interval scales ``c ν^γ`` of (f11, f22, λ) at the sensors' noise."""
+        nu = self.noise_level
+        return tuple(
+            tuple(c * nu**g for c, g in zip(cs, gs, strict=True))
+            for cs, gs in zip(self._settings.scales, self._settings.noise_exponents, strict=True)
+        )
+
     def _combine(self, estimates, errors, valid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(N, 4) f̂11, f̂22, f̂_wheel, λ̂; (N,) valid; (N, 3) standard errors."""
-        s = self._settings
-        fused, se, _ = fuse(estimates, errors, valid, s.scales, s.widen)
+        fused, se, _ = fuse(estimates, errors, valid, self._scales, self._settings.widen)
         f_wheel = 0.5 * (fused[:, 0] + fused[:, 1])
         out = np.column_stack([fused[:, 0], fused[:, 1], f_wheel, fused[:, 2]])
         ok = np.logical_or.reduce([np.asarray(v, dtype=bool) for v in valid])
@@ -328,7 +419,8 @@ def fused(
     **overrides: Any,
 ) -> FusedEstimator:
     """Registry factory of ``"fused"``: :class:`FusedEstimator` with :class:`FusedSettings`
-    fields (``members``, ``scales``, ``widen``) as overrides."""
+    fields (``members``, ``scales``, ``noise_exponents``, ``widen``) as overrides. Scales
+    given without exponents hold at every noise level (exponents 0)."""
     unknown = set(overrides) - _FIELDS
     if unknown:
         raise ValueError(
@@ -341,8 +433,18 @@ def fused(
             if missing:
                 raise ValueError(f"fused: give the scales of member(s) {missing}")
             overrides["scales"] = tuple(INTERVAL_SCALES[m] for m in overrides["members"])
+            if "noise_exponents" not in overrides:
+                overrides["noise_exponents"] = tuple(
+                    NOISE_EXPONENTS[m] for m in overrides["members"]
+                )
     if "scales" in overrides:
         overrides["scales"] = tuple(tuple(float(v) for v in c) for c in overrides["scales"])
+        if "noise_exponents" not in overrides:
+            overrides["noise_exponents"] = tuple((0.0, 0.0, 0.0) for _ in overrides["scales"])
+    if "noise_exponents" in overrides:
+        overrides["noise_exponents"] = tuple(
+            tuple(float(v) for v in g) for g in overrides["noise_exponents"]
+        )
     return FusedEstimator(
         FusedSettings(
             vehicle=vehicle, sample_rate_hz=sample_rate_hz, sensor_noise=sensor_noise, **overrides

@@ -9,7 +9,17 @@ import numpy as np
 import pytest
 
 import estimators
-from estimators.fused import INTERVAL_SCALES, MEMBERS, Z95, fuse, interval_scales
+from estimators.fused import (
+    CALIBRATED_NOISE_LEVELS,
+    INTERVAL_SCALES,
+    MEMBERS,
+    NOISE_EXPONENTS,
+    Z95,
+    fuse,
+    interval_scales,
+    noise_law,
+    noise_level,
+)
 from estimators.lanes import axle_positions, wheelset_block
 from railsim.controllers import make_controller
 from railsim.models import WHEELSET_OFFSET
@@ -71,6 +81,69 @@ def test_interval_scales_recover_the_factor_an_interval_is_off_by():
         interval_scales(errors, se[:, :1])
 
 
+def test_the_noise_level_is_the_geometric_mean_of_the_channels_over_the_simulators():
+    assert noise_level(None) == 1.0
+    for k in (0.5, 1.0, 2.0):
+        assert noise_level(SensorNoise.scaled(k)) == pytest.approx(k, rel=1e-14)
+    lo, hi = CALIBRATED_NOISE_LEVELS
+    # outside the calibrated levels, the nearer end; a noise-free channel counts as the lowest
+    assert noise_level(SensorNoise.none()) == pytest.approx(lo, rel=1e-14)
+    assert noise_level(SensorNoise.scaled(10.0)) == pytest.approx(hi, rel=1e-14)
+    base = SensorNoise()
+    one_channel = SensorNoise(yaw_rate_rad_s=2.0 * base.yaw_rate_rad_s)  # 1 of 4 channels x2
+    assert noise_level(one_channel) == pytest.approx(2.0**0.25, rel=1e-14)
+
+
+def test_the_noise_law_recovers_the_power_law_the_intervals_are_off_by():
+    # member intervals off by c nu^gamma (f11: 0.3 nu^0.5; lam: 2 nu^-0.2): the scales measured
+    # at each level, and the law through them, give c and gamma back
+    rng = np.random.default_rng(8)
+    levels = (0.3, 1.0, 3.0)
+    want_c, want_g = np.array([0.3, 2.0]), np.array([0.5, -0.2])
+    measured = []
+    for nu in levels:
+        se = rng.uniform(0.5, 2.0, size=(200_000, 2))
+        errors = rng.standard_normal(se.shape) * se * want_c * nu**want_g
+        measured.append(interval_scales(errors, se))
+    c, g = noise_law(levels, np.array(measured))
+    np.testing.assert_allclose(c, want_c, rtol=0.02)
+    np.testing.assert_allclose(g, want_g, atol=0.02)
+    # one level: its scales, no exponent
+    c1, g1 = noise_law([1.0], np.array(measured[1:2]))
+    np.testing.assert_array_equal(c1, measured[1])
+    np.testing.assert_array_equal(g1, [0.0, 0.0])
+    with pytest.raises(ValueError, match="must be"):
+        noise_law(levels, np.array(measured[:2]))
+
+
+def test_the_estimator_takes_its_scales_at_the_noise_it_is_told():
+    from railsim.params import VehicleParams
+
+    for k, nu in ((3.0, 3.0), (0.5, 0.5), (10.0, 3.0)):
+        est = estimators.create(
+            "fused",
+            vehicle=VehicleParams(),
+            sample_rate_hz=300.0,
+            sensor_noise=SensorNoise.scaled(k),
+        )
+        want = [
+            [c * nu**g for c, g in zip(INTERVAL_SCALES[m], NOISE_EXPONENTS[m], strict=True)]
+            for m in MEMBERS
+        ]
+        np.testing.assert_allclose(est.interval_scales, want, rtol=1e-14)
+    told = estimators.create("fused", vehicle=VehicleParams(), sample_rate_hz=300.0)
+    np.testing.assert_allclose(told.interval_scales, [INTERVAL_SCALES[m] for m in MEMBERS])
+    # scales given without exponents hold at every noise level
+    given = estimators.create(
+        "fused",
+        vehicle=VehicleParams(),
+        sample_rate_hz=300.0,
+        sensor_noise=SensorNoise.scaled(3.0),
+        scales=((1.0, 2.0, 3.0), (4.0, 5.0, 6.0)),
+    )
+    assert given.interval_scales == ((1.0, 2.0, 3.0), (4.0, 5.0, 6.0))
+
+
 @pytest.fixture(scope="module")
 def run():
     s = RunSettings(model=2, duration_s=6.0, seed=12, variation="A")
@@ -103,7 +176,11 @@ def test_the_estimator_combines_its_members_run_alone(run):
             [np.column_stack([a.estimates[0], a.estimates[1], a.estimates[3]]) for a in alone],
             [a.standard_errors for a in alone],
             [a.estimates.valid for a in alone],
-            [INTERVAL_SCALES[m] for m in MEMBERS],
+            # at twice the simulator's noise, the scales of the noise law c 2^gamma
+            [
+                [c * 2.0**g for c, g in zip(INTERVAL_SCALES[m], NOISE_EXPONENTS[m], strict=True)]
+                for m in MEMBERS
+            ],
         )
         got = np.column_stack([out.estimates[0], out.estimates[1], out.estimates[3]])
         np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)
@@ -143,6 +220,11 @@ def test_a_state_put_back_goes_on_as_the_run_it_came_from(run):
         ({"scales": ((1.0, 1.0),) * 2}, "three positive numbers"),
         ({"scales": ((1.0, 1.0, 1.0),)}, "one .* triple per member"),
         ({"members": ("structured-vff-bc", "lae-vff")}, r"give the scales of member\(s\)"),
+        ({"noise_exponents": ((0.5, 0.5, 0.5),)}, "noise_exponents: one .* triple per member"),
+        (
+            {"noise_exponents": ((0.5, 0.5, math.nan), (0.0, 0.0, 0.0))},
+            "noise_exponents of 'structured-vff-bc' must be three finite numbers",
+        ),
         (
             {"members": ("structured-vff-bc", "lae-vff"), "scales": ((1, 1, 1),) * 2},
             "member 'lae-vff' must take blocks of samples and give standard errors",
