@@ -116,7 +116,9 @@ KNOWN_ESTIMATORS: tuple[str, ...] = (
     "ekf",
     "ekf-random-walk",
     "ekf-white-track",
+    "ekf-slow-walk",
     "fused",
+    "fused-single-rate",
 )
 #: estimators that take the LIF window ``lf``; the paper's default it to 3 (section 3.0),
 #: the others to their own default when the cell gives none.

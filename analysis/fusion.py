@@ -4,7 +4,8 @@ For each condition of ``analysis/experiments/envelope.toml`` without model misma
 ``structured-vff-bc`` cells: both variations, the three controllers), with seeds that are
 neither the envelope's (100–102) nor the paper's (0–9), the run is simulated as the envelope
 makes it (the self-tuning loop with ``structured-vff-bc``, or the cell's fixed controller),
-and each member of ``"fused"`` replays it, told the run's sensor noise. Over the settled tails
+and each member of ``"fused"`` (and the EKF's slow filter, ``"ekf-slow-walk"``) replays it,
+told the run's sensor noise. Over the settled tails
 (the last quarter of each constant segment, as the steady-state error and the coverage take
 them) of every run and wheelset, :func:`estimators.fused.interval_scales` of each member's
 (f11, f22, λ) at each noise level of the runs (0.3, 1 and 3 times the simulator's), and
@@ -30,6 +31,9 @@ from analysis.metrics import TAIL_FRACTION
 
 #: The seeds of the calibration runs.
 SEEDS = (200, 201, 202)
+#: The estimators calibrated: the members of ``"fused"`` and their slow filters
+#: (:mod:`estimators.fused`).
+CALIBRATED = ("structured-vff-bc", "ekf", "ekf-slow-walk")
 #: The experiment whose conditions the runs take.
 ENVELOPE = os.path.join(os.path.dirname(__file__), "experiments", "envelope.toml")
 
@@ -62,7 +66,7 @@ def member_errors(task: tuple[int, int]) -> dict[str, tuple[np.ndarray, np.ndarr
 
     from analysis import sweep
     from estimators.base import STANDARD_ERROR_FIELDS
-    from estimators.fused import MEMBERS, noise_level
+    from estimators.fused import noise_level
     from replay.engine import Replayer, ReplaySettings, streams_of_run
 
     index, seed = task
@@ -73,11 +77,11 @@ def member_errors(task: tuple[int, int]) -> dict[str, tuple[np.ndarray, np.ndarr
     streams = streams_of_run(result)
     tail = settled(result.t_s, result.settings.variation, result.settings.duration_s)
     settings = ReplaySettings(
-        estimators=MEMBERS, vehicle=result.settings.vehicle, sensor_noise=result.settings.noise
+        estimators=CALIBRATED, vehicle=result.settings.vehicle, sensor_noise=result.settings.noise
     )
     table, _ = Replayer(settings, streams.wheelsets, streams.sample_rate_hz).feed(streams)
     out: dict = {"level": noise_level(result.settings.noise)}
-    for name in MEMBERS:
+    for name in CALIBRATED:
         errors, ses = [], []
         for i, ws in enumerate(streams.wheelsets):
             rows = table.filter((pl.col("estimator") == name) & (pl.col("wheelset") == ws))
@@ -92,7 +96,7 @@ def calibrate(seeds: Sequence[int] = SEEDS, workers: int = 2, progress=None) -> 
     """Member -> {"levels": (L,) the runs' noise levels, "scales": (L, 3) the interval scales
     of (f11, f22, λ) at each, "c": (3,) the noise law's scales at ν = 1, "gamma": (3,) its
     exponents} over the calibration runs."""
-    from estimators.fused import MEMBERS, interval_scales, noise_law
+    from estimators.fused import interval_scales, noise_law
 
     tasks = [(i, s) for i in range(len(calibration_cells())) for s in seeds]
     runs = []
@@ -103,7 +107,7 @@ def calibrate(seeds: Sequence[int] = SEEDS, workers: int = 2, progress=None) -> 
                 progress(k, len(tasks))
     levels = sorted({round(r["level"], 6) for r in runs})
     out = {}
-    for name in MEMBERS:
+    for name in CALIBRATED:
         scales = []
         for level in levels:
             at = [r for r in runs if round(r["level"], 6) == level]

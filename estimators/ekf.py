@@ -966,3 +966,24 @@ def ekf_random_walk(
     return ekf(
         vehicle=vehicle, sample_rate_hz=sample_rate_hz, sensor_noise=sensor_noise, **settings
     )
+
+
+#: the parameter walk of ``"ekf-slow-walk"`` (a quarter of the default's)
+SLOW_PARAMETER_WALK = 0.0125
+
+
+def ekf_slow_walk(
+    *,
+    vehicle: VehicleParams,
+    sample_rate_hz: float,
+    sensor_noise: SensorNoise | None = None,
+    **overrides: Any,
+) -> EkfEstimator:
+    """Registry factory of ``"ekf-slow-walk"``: :func:`ekf` with a quarter of the parameter
+    walk (:data:`SLOW_PARAMETER_WALK`): a memory about four times longer, less noise in the
+    estimate where the parameters hold and more lag where they move; the slow filter of
+    ``"fused"`` (docs/structured.md, "Fusion")."""
+    settings = {"parameter_walk": SLOW_PARAMETER_WALK, **overrides}
+    return ekf(
+        vehicle=vehicle, sample_rate_hz=sample_rate_hz, sensor_noise=sensor_noise, **settings
+    )

@@ -40,6 +40,15 @@ Birge, Phys. Rev. 40, 1932) widens the interval when the members disagree by mor
 their intervals allow: then at least one of them is biased, and the combined interval must
 not claim what neither can.
 
+Two rates of the filter: the EKF's parameter walk sets its memory, short enough to follow
+the steps and the drift, and so its estimate carries more noise than a constant parameter
+needs — most at high sensor noise. A second EKF with a quarter of the walk
+(``"ekf-slow-walk"``, :data:`DUAL_RATE_SLOW`) runs beside it; where both are valid and
+agree within their calibrated intervals (:func:`choose_rate`,
+``|θ̂_slow − θ̂_fast| ≤ 2 √(σ_fast² + σ_slow²)``) the slow one stands in for the EKF member,
+elsewhere — after a step, where it lags — the EKF itself. ``"fused-single-rate"`` is the
+fused estimator without it, as it was before.
+
 The members are created by the registry with the same vehicle, sample rate and sensor noise
 (the regression's thresholds and bias compensation and the filter's R come from it); each
 keeps its own state, and so the estimate after a block is that after the same samples one by
@@ -84,6 +93,14 @@ NOISE_EXPONENTS = {
 #: The noise levels the calibration runs span; a level outside is taken at the nearer end
 #: (the law is not extrapolated).
 CALIBRATED_NOISE_LEVELS = (0.3, 3.0)
+#: Per member of ``"fused"``, the slow filter that stands in for it where the two agree
+#: (None: the member alone; ``"fused-single-rate"``: none), its interval scales and exponents
+#: calibrated as theirs.
+DUAL_RATE_SLOW = (None, "ekf-slow-walk")
+SLOW_INTERVAL_SCALES = {"ekf-slow-walk": (0.822, 0.513, 0.507)}
+SLOW_NOISE_EXPONENTS = {"ekf-slow-walk": (0.111, 0.279, 0.182)}
+#: the slow filter stands in where |θ̂_slow − θ̂_fast| ≤ AGREEMENT_Z √(σ_fast² + σ_slow²)
+AGREEMENT_Z = 2.0
 #: The z of a 95 % interval.
 Z95 = 1.959963984540054
 
@@ -154,6 +171,33 @@ def noise_law(levels: Sequence[float], scales: np.ndarray) -> tuple[np.ndarray, 
     return np.exp(coef[0]), coef[1]
 
 
+def choose_rate(
+    fast: tuple[np.ndarray, np.ndarray, np.ndarray],
+    slow: tuple[np.ndarray, np.ndarray, np.ndarray],
+    z: float = AGREEMENT_Z,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A member and its slow filter as one: per sample and parameter, the slow filter's
+    estimate and calibrated σ where both are valid, both σ finite and they agree,
+    ``|θ̂_slow − θ̂_fast| ≤ z √(σ_fast² + σ_slow²)``; the member's own elsewhere (after a step
+    the slow filter lags and disagrees, so the member's faster memory counts there).
+
+    Parameters
+    ----------
+    fast, slow : each (N, 3) estimates, (N, 3) calibrated σ, (N,) valid.
+    z : the agreement threshold.
+
+    Returns
+    -------
+    (N, 3) estimates, (N, 3) σ, and (N,) the member's valid (the slow filter only stands in).
+    """
+    f_est, f_sig, f_ok = (np.asarray(a) for a in fast)
+    s_est, s_sig, s_ok = (np.asarray(a) for a in slow)
+    both = (np.asarray(f_ok, dtype=bool) & np.asarray(s_ok, dtype=bool))[:, None]
+    with np.errstate(invalid="ignore"):
+        agree = both & (np.abs(s_est - f_est) <= z * np.sqrt(f_sig * f_sig + s_sig * s_sig))
+    return np.where(agree, s_est, f_est), np.where(agree, s_sig, f_sig), np.asarray(f_ok, bool)
+
+
 def fuse(
     estimates: Sequence[np.ndarray],
     standard_errors: Sequence[np.ndarray],
@@ -221,6 +265,11 @@ class FusedSettings:
     noise_exponents : per member, the exponents γ of (f11, f22, λ): the scale at the sensors'
         noise level ν (:func:`noise_level`) is ``c ν^γ`` (module notes).
     widen : widen the interval by the members' disagreement (module notes).
+    slow : per member, the registry name of a slow filter that stands in for it where the two
+        agree (:func:`choose_rate`), or None (default :data:`DUAL_RATE_SLOW`: the EKF's
+        ``"ekf-slow-walk"``); empty: none. Its interval scales are those of
+        :data:`SLOW_INTERVAL_SCALES` and :data:`SLOW_NOISE_EXPONENTS`.
+    agreement_z : the agreement threshold of :func:`choose_rate`.
     """
 
     vehicle: VehicleParams
@@ -232,6 +281,8 @@ class FusedSettings:
         NOISE_EXPONENTS[m] for m in MEMBERS
     )
     widen: bool = True
+    slow: tuple[str | None, ...] = DUAL_RATE_SLOW
+    agreement_z: float = AGREEMENT_Z
 
     def __post_init__(self) -> None:
         if len(self.members) < 2:
@@ -261,6 +312,21 @@ class FusedSettings:
                     f"FusedSettings.noise_exponents of {member!r} must be three finite numbers, "
                     f"got {g!r}"
                 )
+        if self.slow:
+            if len(self.slow) != len(self.members):
+                raise ValueError(
+                    f"FusedSettings.slow: one name (or None) per member, got {len(self.slow)} "
+                    f"for {len(self.members)} members"
+                )
+            unknown = [n for n in self.slow if n is not None and n not in SLOW_INTERVAL_SCALES]
+            if unknown:
+                raise ValueError(
+                    f"FusedSettings.slow: no calibrated interval scales for {unknown}; "
+                    f"calibrated: {sorted(SLOW_INTERVAL_SCALES)}"
+                )
+        z = self.agreement_z
+        if not (isinstance(z, int | float) and math.isfinite(z) and z > 0):
+            raise ValueError(f"FusedSettings.agreement_z must be a positive number, got {z!r}")
         if not isinstance(self.widen, bool):
             raise ValueError(f"FusedSettings.widen must be True or False, got {self.widen!r}")
 
@@ -295,11 +361,24 @@ class FusedEstimator:
                 raise ValueError(
                     f"fused: member {name!r} must take blocks of samples and give standard errors"
                 )
-        signals = [getattr(m, "required_signals", ()) for m in self.members]
+        self.slow_members = tuple(
+            None
+            if name is None
+            else registry.create(
+                name,
+                vehicle=settings.vehicle,
+                sample_rate_hz=settings.sample_rate_hz,
+                sensor_noise=settings.sensor_noise,
+            )
+            for name in (settings.slow or (None,) * len(settings.members))
+        )
+        every = self.members + tuple(m for m in self.slow_members if m is not None)
+        signals = [getattr(m, "required_signals", ()) for m in every]
         self.required_signals = tuple(dict.fromkeys(s for group in signals for s in group))
-        body = [getattr(m, "required_body_signals", ()) for m in self.members]
+        body = [getattr(m, "required_body_signals", ()) for m in every]
         self.required_body_signals = tuple(dict.fromkeys(s for group in body for s in group))
         self._scales = self.interval_scales
+        self._slow_scales = self.slow_interval_scales
         self._estimate, self._se = self._combine_now()
 
     @property
@@ -314,15 +393,42 @@ class FusedEstimator:
     @property
     def interval_scales(self) -> tuple[tuple[float, float, float], ...]:
         """Per member, the interval scales ``c ν^γ`` of (f11, f22, λ) at the sensors' noise."""
+        s = self._settings
+        return _at_level(s.scales, s.noise_exponents, self.noise_level)
+
+    @property
+    def slow_interval_scales(self) -> tuple[tuple[float, float, float] | None, ...]:
+        """Per member, its slow filter's interval scales at the sensors' noise (None: none)."""
         nu = self.noise_level
         return tuple(
-            tuple(c * nu**g for c, g in zip(cs, gs, strict=True))
-            for cs, gs in zip(self._settings.scales, self._settings.noise_exponents, strict=True)
+            None
+            if name is None
+            else _at_level([SLOW_INTERVAL_SCALES[name]], [SLOW_NOISE_EXPONENTS[name]], nu)[0]
+            for name in (self._settings.slow or (None,) * len(self.members))
         )
 
-    def _combine(self, estimates, errors, valid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(N, 4) f̂11, f̂22, f̂_wheel, λ̂; (N,) valid; (N, 3) standard errors."""
-        fused, se, _ = fuse(estimates, errors, valid, self._scales, self._settings.widen)
+    def _combine(
+        self, estimates, errors, valid, slow=None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, 4) f̂11, f̂22, f̂_wheel, λ̂; (N,) valid; (N, 3) standard errors. ``slow``: per
+        member None or its slow filter's (estimates, standard errors, valid)."""
+        sigmas = [
+            np.asarray(e, dtype=float) * np.asarray(c)
+            for e, c in zip(errors, self._scales, strict=True)
+        ]
+        if slow is not None:
+            estimates, sigmas, valid = list(estimates), list(sigmas), list(valid)
+            for i, (other, c) in enumerate(zip(slow, self._slow_scales, strict=True)):
+                if other is None:
+                    continue
+                s_est, s_se, s_ok = other
+                estimates[i], sigmas[i], valid[i] = choose_rate(
+                    (estimates[i], sigmas[i], valid[i]),
+                    (s_est, np.asarray(s_se, dtype=float) * np.asarray(c), s_ok),
+                    self._settings.agreement_z,
+                )
+        ones = [(1.0, 1.0, 1.0)] * len(sigmas)
+        fused, se, _ = fuse(estimates, sigmas, valid, ones, self._settings.widen)
         f_wheel = 0.5 * (fused[:, 0] + fused[:, 1])
         out = np.column_stack([fused[:, 0], fused[:, 1], f_wheel, fused[:, 2]])
         ok = np.logical_or.reduce([np.asarray(v, dtype=bool) for v in valid])
@@ -330,22 +436,21 @@ class FusedEstimator:
         return out, ok, se
 
     def _combine_now(self) -> tuple[ContactEstimate, np.ndarray]:
-        estimates = [
-            np.array([[e.f11_hat_N, e.f22_hat_N, e.conicity_hat]], dtype=float)
-            for e in (m.estimate for m in self.members)
-        ]
-        valid = [np.array([m.estimate.valid]) for m in self.members]
-        errors = [np.asarray(m.standard_errors(), dtype=float)[None, :] for m in self.members]
-        out, ok, se = self._combine(estimates, errors, valid)
+        now = [_now(m) for m in self.members]
+        slow = [None if m is None else _now(m) for m in self.slow_members]
+        out, ok, se = self._combine(*zip(*((e, s, v) for e, s, v in now), strict=True), slow)
         return ContactEstimate(*(float(v) for v in out[0]), valid=bool(ok[0])), se[0]
 
+    def _every(self) -> tuple[Any, ...]:
+        return self.members + tuple(m for m in self.slow_members if m is not None)
+
     def reset(self) -> None:
-        for m in self.members:
+        for m in self._every():
             m.reset()
         self._estimate, self._se = self._combine_now()
 
     def update(self, sample: WheelsetSample) -> ContactEstimate:
-        for m in self.members:
+        for m in self._every():
             m.update(sample)
         self._estimate, self._se = self._combine_now()
         return self._estimate
@@ -354,22 +459,13 @@ class FusedEstimator:
         """Each member's block (:class:`~estimators.base.SampleBlockEstimator` where it is
         one), combined after each sample; the identifiability is the first member's."""
         outputs = [m.update_samples(block, snapshot_every) for m in self.members]
-        estimates = [
-            np.column_stack(
-                [o.estimates.f11_hat_N, o.estimates.f22_hat_N, o.estimates.conicity_hat]
-            )
-            for o in outputs
+        mine = [_of_block(o, block.size) for o in outputs]
+        slow = [
+            None if m is None else _of_block(m.update_samples(block, 0), block.size)
+            for m in self.slow_members
         ]
-        valid = [np.asarray(o.estimates.valid, dtype=bool) for o in outputs]
-        n = block.size
-        errors = [
-            np.full((n, len(STANDARD_ERROR_FIELDS)), np.nan)
-            if o.standard_errors is None
-            else np.asarray(o.standard_errors, dtype=float)
-            for o in outputs
-        ]
-        out, ok, se = self._combine(estimates, errors, valid)
-        if n:
+        out, ok, se = self._combine(*zip(*mine, strict=True), slow)
+        if block.size:
             self._estimate = ContactEstimate(*(float(v) for v in out[-1]), valid=bool(ok[-1]))
             self._se = se[-1].copy()
         combined = ContactEstimates(out[:, 0], out[:, 1], out[:, 2], out[:, 3], ok)
@@ -384,23 +480,59 @@ class FusedEstimator:
         return self._se.copy()
 
     def missing_channels(self) -> tuple[str, ...]:
-        """The channels any member lacks."""
-        lacking = [getattr(m, "missing_channels", tuple)() for m in self.members]
+        """The channels any member (or slow filter) lacks."""
+        lacking = [getattr(m, "missing_channels", tuple)() for m in self._every()]
         return tuple(dict.fromkeys(c for group in lacking for c in group))
 
     def diagnostics(self) -> dict[str, float]:
         """The first member's identifiability (the regression's information)."""
         return self.members[0].diagnostics()
 
+    def _keyed(self) -> list[tuple[str, Any]]:
+        """Each member and slow filter with the prefix of its state keys: ``<i>.`` for member
+        i, ``s<i>.`` for its slow filter."""
+        keyed = [(f"{i}.", m) for i, m in enumerate(self.members)]
+        return keyed + [(f"s{i}.", m) for i, m in enumerate(self.slow_members) if m is not None]
+
     def get_state(self) -> dict[str, Any]:
-        """Every member's state, its keys prefixed ``<i>.`` (i the member's place)."""
-        return {f"{i}.{k}": v for i, m in enumerate(self.members) for k, v in m.get_state().items()}
+        """Every member's (and slow filter's) state, its keys prefixed (:meth:`_keyed`)."""
+        return {p + k: v for p, m in self._keyed() for k, v in m.get_state().items()}
 
     def set_state(self, state: dict[str, Any]) -> None:
-        for i, m in enumerate(self.members):
-            prefix = f"{i}."
+        for prefix, m in self._keyed():
             m.set_state({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)})
         self._estimate, self._se = self._combine_now()
+
+
+def _at_level(scales, exponents, nu: float) -> tuple[tuple[float, float, float], ...]:
+    """Each triple of scales c at the noise level ν: ``c ν^γ``."""
+    return tuple(
+        tuple(c * nu**g for c, g in zip(cs, gs, strict=True))
+        for cs, gs in zip(scales, exponents, strict=True)
+    )
+
+
+def _now(member) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A member's estimate now: (1, 3) f̂11, f̂22, λ̂; (1, 3) standard errors; (1,) valid."""
+    e = member.estimate
+    return (
+        np.array([[e.f11_hat_N, e.f22_hat_N, e.conicity_hat]], dtype=float),
+        np.asarray(member.standard_errors(), dtype=float)[None, :],
+        np.array([e.valid]),
+    )
+
+
+def _of_block(output: BlockOutput, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A member's block output: (n, 3) f̂11, f̂22, λ̂; (n, 3) standard errors; (n,) valid."""
+    e = output.estimates
+    se = output.standard_errors
+    return (
+        np.column_stack([e.f11_hat_N, e.f22_hat_N, e.conicity_hat]),
+        np.full((n, len(STANDARD_ERROR_FIELDS)), np.nan)
+        if se is None
+        else np.asarray(se, dtype=float),
+        np.asarray(e.valid, dtype=bool),
+    )
 
 
 #: the settings the registry factory takes as overrides
@@ -419,8 +551,9 @@ def fused(
     **overrides: Any,
 ) -> FusedEstimator:
     """Registry factory of ``"fused"``: :class:`FusedEstimator` with :class:`FusedSettings`
-    fields (``members``, ``scales``, ``noise_exponents``, ``widen``) as overrides. Scales
-    given without exponents hold at every noise level (exponents 0)."""
+    fields (``members``, ``scales``, ``noise_exponents``, ``widen``, ``slow``,
+    ``agreement_z``) as overrides. Scales given without exponents hold at every noise level
+    (exponents 0); members given without ``slow`` have no slow filters."""
     unknown = set(overrides) - _FIELDS
     if unknown:
         raise ValueError(
@@ -428,6 +561,7 @@ def fused(
         )
     if "members" in overrides:
         overrides["members"] = tuple(overrides["members"])
+        overrides.setdefault("slow", ())  # slow filters belong to the default members
         if "scales" not in overrides:
             missing = [m for m in overrides["members"] if m not in INTERVAL_SCALES]
             if missing:
@@ -445,8 +579,26 @@ def fused(
         overrides["noise_exponents"] = tuple(
             tuple(float(v) for v in g) for g in overrides["noise_exponents"]
         )
+    if "slow" in overrides:
+        overrides["slow"] = tuple(overrides["slow"])
     return FusedEstimator(
         FusedSettings(
             vehicle=vehicle, sample_rate_hz=sample_rate_hz, sensor_noise=sensor_noise, **overrides
         )
+    )
+
+
+def fused_single_rate(
+    *,
+    vehicle: VehicleParams,
+    sample_rate_hz: float,
+    sensor_noise: SensorNoise | None = None,
+    **overrides: Any,
+) -> FusedEstimator:
+    """Registry factory of ``"fused-single-rate"``: :func:`fused` without the EKF's slow
+    filter (``slow=()``), as the fused estimator was before; kept for comparison
+    (docs/structured.md, "Fusion")."""
+    settings = {"slow": (), **overrides}
+    return fused(
+        vehicle=vehicle, sample_rate_hz=sample_rate_hz, sensor_noise=sensor_noise, **settings
     )

@@ -476,7 +476,9 @@ register("structured-vff-bc", "estimators.structured:structured_vff_bc")
 register("ekf", "estimators.ekf:ekf")
 register("ekf-random-walk", "estimators.ekf:ekf_random_walk")
 register("ekf-white-track", "estimators.ekf:ekf_white_track")
+register("ekf-slow-walk", "estimators.ekf:ekf_slow_walk")
 register("fused", "estimators.fused:fused")
+register("fused-single-rate", "estimators.fused:fused_single_rate")
 #: The estimators of this module, trusted (neither wrapped nor checked).
 _BUILTIN: dict[str, Factory | str] = dict(_registry)
 

@@ -11,10 +11,14 @@ import pytest
 import estimators
 from estimators.fused import (
     CALIBRATED_NOISE_LEVELS,
+    DUAL_RATE_SLOW,
     INTERVAL_SCALES,
     MEMBERS,
     NOISE_EXPONENTS,
+    SLOW_INTERVAL_SCALES,
+    SLOW_NOISE_EXPONENTS,
     Z95,
+    choose_rate,
     fuse,
     interval_scales,
     noise_law,
@@ -163,7 +167,7 @@ def test_the_estimator_combines_its_members_run_alone(run):
     noise = SensorNoise.scaled(2.0)
     for block in _blocks(s, r):
         est = estimators.create(
-            "fused", vehicle=s.vehicle, sample_rate_hz=300.0, sensor_noise=noise
+            "fused-single-rate", vehicle=s.vehicle, sample_rate_hz=300.0, sensor_noise=noise
         )
         out = est.update_samples(block, snapshot_every=60)
         alone = [
@@ -193,7 +197,57 @@ def test_the_estimator_combines_its_members_run_alone(run):
         np.testing.assert_allclose(est.standard_errors(), sigma[-1], rtol=1e-13)
 
 
-def test_a_state_put_back_goes_on_as_the_run_it_came_from(run):
+def test_the_slow_filter_stands_in_where_it_agrees_with_the_fast_one():
+    # fast 1.0, sigma 0.1; the threshold 2 sqrt(0.1^2 + 0.05^2) = 0.2236
+    fast = (np.full((4, 3), 1.0), np.full((4, 3), 0.1), np.array([True, True, True, False]))
+    slow_est = np.array([[1.1, 1.2, 1.3]] * 4)  # agrees, agrees, disagrees (0.3 > 0.2236)
+    slow = (slow_est, np.full((4, 3), 0.05), np.array([True, True, False, True]))
+    est, sigma, ok = choose_rate(fast, slow, z=2.0)
+    np.testing.assert_array_equal(est[0], [1.1, 1.2, 1.0])
+    np.testing.assert_array_equal(sigma[0], [0.05, 0.05, 0.1])
+    np.testing.assert_array_equal(est[2], [1.0, 1.0, 1.0])  # the slow filter not valid
+    np.testing.assert_array_equal(est[3], [1.0, 1.0, 1.0])  # the fast one not valid
+    np.testing.assert_array_equal(ok, fast[2])
+    est, _, _ = choose_rate(fast, slow, z=3.0)  # 0.3 <= 3 x 0.1118: agrees
+    np.testing.assert_array_equal(est[0], [1.1, 1.2, 1.3])
+
+
+def test_the_estimator_combines_its_members_and_the_ekfs_slow_filter_run_alone(run):
+    s, r = run
+    noise = SensorNoise.scaled(2.0)
+    block = _blocks(s, r)[0]
+    est = estimators.create("fused", vehicle=s.vehicle, sample_rate_hz=300.0, sensor_noise=noise)
+    out = est.update_samples(block)
+
+    def alone(name):
+        o = estimators.create(
+            name, vehicle=s.vehicle, sample_rate_hz=300.0, sensor_noise=noise
+        ).update_samples(block)
+        e = np.column_stack([o.estimates[0], o.estimates[1], o.estimates[3]])
+        return e, o.standard_errors, o.estimates.valid
+
+    def law(c, g):
+        return np.array([ci * 2.0**gi for ci, gi in zip(c, g, strict=True)])
+
+    slow_name = DUAL_RATE_SLOW[1]
+    (e0, s0, v0), (e1, s1, v1) = alone(MEMBERS[0]), alone(MEMBERS[1])
+    e2, s2, v2 = alone(slow_name)
+    c0 = law(INTERVAL_SCALES[MEMBERS[0]], NOISE_EXPONENTS[MEMBERS[0]])
+    c1 = law(INTERVAL_SCALES[MEMBERS[1]], NOISE_EXPONENTS[MEMBERS[1]])
+    c2 = law(SLOW_INTERVAL_SCALES[slow_name], SLOW_NOISE_EXPONENTS[slow_name])
+    sig1, sig2 = s1 * c1, s2 * c2
+    with np.errstate(invalid="ignore"):
+        agree = (v1 & v2)[:, None] & (np.abs(e2 - e1) <= 2.0 * np.sqrt(sig1**2 + sig2**2))
+    assert agree.any() and not agree.all()  # the slow filter stands in somewhere, not everywhere
+    ekf_est, ekf_sigma = np.where(agree, e2, e1), np.where(agree, sig2, sig1)
+    want, sigma, _ = fuse([e0, ekf_est], [s0 * c0, ekf_sigma], [v0, v1], [(1.0,) * 3] * 2)
+    got = np.column_stack([out.estimates[0], out.estimates[1], out.estimates[3]])
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(out.standard_errors, sigma, rtol=1e-13, atol=0)
+
+
+@pytest.mark.parametrize("name", ["fused", "fused-single-rate"])
+def test_a_state_put_back_goes_on_as_the_run_it_came_from(run, name):
     s, r = run
     block = _blocks(s, r)[0]
     n = block.size // 2
@@ -201,11 +255,11 @@ def test_a_state_put_back_goes_on_as_the_run_it_came_from(run):
     def half(a, b):
         return type(block)(*(c[a:b] if isinstance(c, np.ndarray) else c for c in block))
 
-    whole = estimators.create("fused", vehicle=s.vehicle, sample_rate_hz=300.0)
+    whole = estimators.create(name, vehicle=s.vehicle, sample_rate_hz=300.0)
     want = whole.update_samples(block).estimates
-    first = estimators.create("fused", vehicle=s.vehicle, sample_rate_hz=300.0)
+    first = estimators.create(name, vehicle=s.vehicle, sample_rate_hz=300.0)
     first.update_samples(half(0, n))
-    second = estimators.create("fused", vehicle=s.vehicle, sample_rate_hz=300.0)
+    second = estimators.create(name, vehicle=s.vehicle, sample_rate_hz=300.0)
     second.set_state(first.get_state())
     got = second.update_samples(half(n, block.size)).estimates
     np.testing.assert_allclose(np.array(got)[:4], np.array(want)[:4, n:], rtol=1e-12, atol=0)
@@ -221,6 +275,9 @@ def test_a_state_put_back_goes_on_as_the_run_it_came_from(run):
         ({"scales": ((1.0, 1.0, 1.0),)}, "one .* triple per member"),
         ({"members": ("structured-vff-bc", "lae-vff")}, r"give the scales of member\(s\)"),
         ({"noise_exponents": ((0.5, 0.5, 0.5),)}, "noise_exponents: one .* triple per member"),
+        ({"slow": ("ekf-slow-walk",)}, r"slow: one name \(or None\) per member"),
+        ({"slow": (None, "ekf")}, r"slow: no calibrated interval scales for \['ekf'\]"),
+        ({"slow": DUAL_RATE_SLOW, "agreement_z": 0}, "agreement_z must be a positive number"),
         (
             {"noise_exponents": ((0.5, 0.5, math.nan), (0.0, 0.0, 0.0))},
             "noise_exponents of 'structured-vff-bc' must be three finite numbers",

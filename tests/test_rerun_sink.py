@@ -256,7 +256,13 @@ def test_streams_to_a_grpc_server(tmp_path):
         time.sleep(2.0)
     finally:
         os.killpg(server.pid, signal.SIGINT)  # the server writes out what it holds and exits
-        server.wait(timeout=30)
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            # seen once under full load: the server had written its file and then hung in its
+            # shutdown, ignoring further SIGINTs; what it wrote is still what is checked
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait(timeout=30)
     rows, _ = _rows(received)
     # the temporal rows only: the server's file holds the static run document on most runs
     # but not all (1 in 4 under load: the server's shutdown races its write of static chunks);
