@@ -287,31 +287,10 @@ class FusedSettings:
     def __post_init__(self) -> None:
         if len(self.members) < 2:
             raise ValueError(f"FusedSettings.members: give at least two, got {self.members!r}")
-        if len(self.scales) != len(self.members):
-            raise ValueError(
-                f"FusedSettings.scales: one (f11, f22, λ) triple per member, got "
-                f"{len(self.scales)} for {len(self.members)} members"
-            )
-        for member, c in zip(self.members, self.scales, strict=True):
-            c = tuple(c)
-            if len(c) != 3 or not all(
-                isinstance(v, int | float) and math.isfinite(v) and v > 0 for v in c
-            ):
-                raise ValueError(
-                    f"FusedSettings.scales of {member!r} must be three positive numbers, got {c!r}"
-                )
-        if len(self.noise_exponents) != len(self.members):
-            raise ValueError(
-                f"FusedSettings.noise_exponents: one (f11, f22, λ) triple per member, got "
-                f"{len(self.noise_exponents)} for {len(self.members)} members"
-            )
-        for member, g in zip(self.members, self.noise_exponents, strict=True):
-            g = tuple(g)
-            if len(g) != 3 or not all(isinstance(v, int | float) and math.isfinite(v) for v in g):
-                raise ValueError(
-                    f"FusedSettings.noise_exponents of {member!r} must be three finite numbers, "
-                    f"got {g!r}"
-                )
+        _check_triples("scales", self.scales, self.members, "three positive numbers", 0.0)
+        _check_triples(
+            "noise_exponents", self.noise_exponents, self.members, "three finite numbers", None
+        )
         if self.slow:
             if len(self.slow) != len(self.members):
                 raise ValueError(
@@ -331,6 +310,23 @@ class FusedSettings:
             raise ValueError(f"FusedSettings.widen must be True or False, got {self.widen!r}")
 
 
+def _check_triples(field: str, triples, members, what: str, above: float | None) -> None:
+    """One (f11, f22, λ) triple of finite numbers (greater than ``above`` unless None) per
+    member in ``FusedSettings.<field>``; ValueError naming the field and member if not."""
+    if len(triples) != len(members):
+        raise ValueError(
+            f"FusedSettings.{field}: one (f11, f22, λ) triple per member, got "
+            f"{len(triples)} for {len(members)} members"
+        )
+    for member, t in zip(members, triples, strict=True):
+        t = tuple(t)
+        if len(t) != 3 or not all(
+            isinstance(v, int | float) and math.isfinite(v) and (above is None or v > above)
+            for v in t
+        ):
+            raise ValueError(f"FusedSettings.{field} of {member!r} must be {what}, got {t!r}")
+
+
 class FusedEstimator:
     """The members of :class:`FusedSettings` side by side, their estimates combined (module
     notes); the Estimator protocol, and blocks of samples (each member's fastest path).
@@ -344,15 +340,16 @@ class FusedEstimator:
         from estimators import registry
 
         self._settings = settings
-        self.members = tuple(
-            registry.create(
+
+        def create(name: str):
+            return registry.create(
                 name,
                 vehicle=settings.vehicle,
                 sample_rate_hz=settings.sample_rate_hz,
                 sensor_noise=settings.sensor_noise,
             )
-            for name in settings.members
-        )
+
+        self.members = tuple(create(name) for name in settings.members)
         for name, member in zip(settings.members, self.members, strict=True):
             if not (
                 isinstance(member, SampleBlockEstimator)
@@ -361,16 +358,10 @@ class FusedEstimator:
                 raise ValueError(
                     f"fused: member {name!r} must take blocks of samples and give standard errors"
                 )
+        #: per member, its slow filter's name or None
+        self._slow_names = settings.slow or (None,) * len(settings.members)
         self.slow_members = tuple(
-            None
-            if name is None
-            else registry.create(
-                name,
-                vehicle=settings.vehicle,
-                sample_rate_hz=settings.sample_rate_hz,
-                sensor_noise=settings.sensor_noise,
-            )
-            for name in (settings.slow or (None,) * len(settings.members))
+            None if name is None else create(name) for name in self._slow_names
         )
         every = self.members + tuple(m for m in self.slow_members if m is not None)
         signals = [getattr(m, "required_signals", ()) for m in every]
@@ -404,7 +395,7 @@ class FusedEstimator:
             None
             if name is None
             else _at_level([SLOW_INTERVAL_SCALES[name]], [SLOW_NOISE_EXPONENTS[name]], nu)[0]
-            for name in (self._settings.slow or (None,) * len(self.members))
+            for name in self._slow_names
         )
 
     def _combine(
@@ -438,7 +429,7 @@ class FusedEstimator:
     def _combine_now(self) -> tuple[ContactEstimate, np.ndarray]:
         now = [_now(m) for m in self.members]
         slow = [None if m is None else _now(m) for m in self.slow_members]
-        out, ok, se = self._combine(*zip(*((e, s, v) for e, s, v in now), strict=True), slow)
+        out, ok, se = self._combine(*zip(*now, strict=True), slow)
         return ContactEstimate(*(float(v) for v in out[0]), valid=bool(ok[0])), se[0]
 
     def _every(self) -> tuple[Any, ...]:
