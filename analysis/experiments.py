@@ -34,6 +34,7 @@ The schema (``docs/metrics.md`` has it with an example)::
     controller = "self-tuning"   # "self-tuning" (default) | "oracle" | "nominal"
     plant = { "vehicle.speed_m_s" = [50, 110] }        # the simulator's settings
     estimator_vehicle = { "wheelset.mass_kg" = "+5%" } # what the estimator assumes
+    estimator_tolerance = { "wheelset.mass_kg" = "5%" } # how well it knows it
 
 *The plant* (``plant``, a table; ``[cell.plant]`` after a ``[[cell]]`` reads the same): any
 field of :class:`railsim.params.RunSettings` under ``vehicle``, ``track_settings``, ``curve``
@@ -61,14 +62,20 @@ lateral_stiffness_N_m"``, ``"speed_m_s"``: the ``vehicle.*`` keys of ``plant`` w
 estimators and LQR use ``wheelset.*``, ``suspension.*`` and ``speed_m_s``
 (:data:`ASSUMED_VEHICLE_KEYS`); a mismatch on another parameter is refused.
 
+*Tolerance* (``estimator_tolerance``, a table): how well the estimator knows each assumed
+vehicle parameter, as a fraction of it (``0.05`` or ``"5%"``; the keys of
+:data:`estimators.tolerance.SENSITIVITIES`). The estimator's standard errors widen by the bias
+that tolerance allows (:mod:`estimators.tolerance`); nothing simulated or estimated changes.
+Default: none, the assumed vehicle taken as exact.
+
 *Sweeps*: ``variation``, ``fs_hz``, ``lf``, ``eps_min``, ``eps_min_paper``, ``noise_scale``
-and ``controller`` may be lists, and so may each value of ``plant`` and ``estimator_vehicle``;
-a cell expands to their product (in that order, then the plant's keys and the estimator's
-vehicle's keys in their sorted order). ``eps_min`` at cell level is the same as
-``overrides.eps_min``. Known override keys are checked here: ``lf`` int >= 1, ``eps_min`` >= 0
-(lae, lae-vff), ``mu`` in (0, 1] (lse, lae), ``kappa`` >= 0, ``mu1``, ``mu2`` in (0, 1]
-(lae-vff); others pass through to the estimator registry. Any problem raises
-:class:`ExperimentError` naming the file, the cell and the key.
+and ``controller`` may be lists, and so may each value of ``plant``, ``estimator_vehicle`` and
+``estimator_tolerance``; a cell expands to their product (in that order, then the plant's
+keys, the estimator's vehicle's and its tolerances' in their sorted order). ``eps_min`` at
+cell level is the same as ``overrides.eps_min``. Known override keys are checked here:
+``lf`` int >= 1, ``eps_min`` >= 0 (lae, lae-vff), ``mu`` in (0, 1] (lse, lae), ``kappa`` >= 0,
+``mu1``, ``mu2`` in (0, 1] (lae-vff); others pass through to the estimator registry. Any
+problem raises :class:`ExperimentError` naming the file, the cell and the key.
 """
 
 from __future__ import annotations
@@ -225,9 +232,10 @@ _CELL_KEYS = (
     "controller",
     "plant",
     "estimator_vehicle",
+    "estimator_tolerance",
 )
 #: cell keys whose value is a table of dotted keys, merged key by key with the defaults'.
-_TABLE_KEYS = ("plant", "estimator_vehicle")
+_TABLE_KEYS = ("plant", "estimator_vehicle", "estimator_tolerance")
 _TOP_KEYS = ("experiment", "defaults", "cell")
 _EXPERIMENT_KEYS = ("name", "description")
 #: descriptor columns :func:`with_cell_descriptors` adds, with their types.
@@ -256,6 +264,7 @@ ESTIMATOR_KEYS = (
     "kappa_paper",
     "eps_min_scale",
     "estimator_vehicle",
+    "estimator_tolerance",
 )
 #: The plant rate of a sweep's runs, as a multiple of fs (:func:`analysis.sweep.run_task`).
 INTERNAL_RATE_FACTOR = 10
@@ -309,6 +318,8 @@ class Cell:
         the default).
     estimator_vehicle : what the estimator assumes, sorted ``(key, value)`` pairs, a value a
         number or a ``"+5%"`` string relative to the plant's.
+    estimator_tolerance : how well it knows them, sorted ``(key, fraction)`` pairs
+        (:mod:`estimators.tolerance`; none zero).
     """
 
     table: str
@@ -330,6 +341,7 @@ class Cell:
     controller: str = "self-tuning"
     plant: tuple[tuple[str, Any], ...] = ()
     estimator_vehicle: tuple[tuple[str, Any], ...] = ()
+    estimator_tolerance: tuple[tuple[str, float], ...] = ()
     source: str = field(default="<memory>", compare=False)
 
     @property
@@ -359,6 +371,11 @@ class Cell:
             **(
                 {"estimator_vehicle": [list(kv) for kv in self.estimator_vehicle]}
                 if self.estimator_vehicle
+                else {}
+            ),
+            **(
+                {"estimator_tolerance": [list(kv) for kv in self.estimator_tolerance]}
+                if self.estimator_tolerance
                 else {}
             ),
         }
@@ -459,12 +476,18 @@ class Cell:
             f"assumed {key} {'= ' if _is_number(value) else ''}{_label(value)}"
             for key, value in self.estimator_vehicle
         ]
+        parts += [f"tolerance {key} ±{100 * t:.3g}%" for key, t in self.estimator_tolerance]
         return ", ".join(parts) or "defaults"
 
     @property
     def is_envelope(self) -> bool:
         """Whether the cell sets the plant, the controller or the estimator's vehicle."""
-        return bool(self.plant or self.estimator_vehicle or self.controller != "self-tuning")
+        return bool(
+            self.plant
+            or self.estimator_vehicle
+            or self.estimator_tolerance
+            or self.controller != "self-tuning"
+        )
 
     def descriptors(self) -> dict[str, Any]:
         """The cell's descriptor columns (:data:`DESCRIPTOR_SCHEMA`) as a dict."""
@@ -609,6 +632,7 @@ def _build_cell(where: _Where, spec: Mapping[str, Any], estimators: Sequence[str
     estimator_vehicle = _estimator_vehicle(
         where, spec["estimator_vehicle"], settings.vehicle, model
     )
+    estimator_tolerance = _estimator_tolerance(where, spec["estimator_tolerance"])
 
     overrides = dict(spec["overrides"])
     for key, value in overrides.items():
@@ -686,6 +710,7 @@ def _build_cell(where: _Where, spec: Mapping[str, Any], estimators: Sequence[str
         controller=controller,
         plant=plant,
         estimator_vehicle=estimator_vehicle,
+        estimator_tolerance=estimator_tolerance,
         source=where.source,
     )
 
@@ -832,6 +857,23 @@ def _estimator_vehicle(
             raise where.error(name, f"{value!r} is out of range: {message}") from None
         if vehicle != plant:
             kept.append((key, value))
+    return tuple(kept)
+
+
+def _estimator_tolerance(where: _Where, given: Mapping[str, Any]) -> tuple[tuple[str, float], ...]:
+    """The ``estimator_tolerance`` pairs, checked (:func:`estimators.tolerance.parse_tolerance`),
+    zeros dropped."""
+    from estimators.tolerance import ToleranceError, parse_tolerance
+
+    kept = []
+    for key, value in sorted(given.items()):
+        try:
+            fraction = parse_tolerance(key, value)
+        except ToleranceError as exc:
+            message = str(exc).removeprefix(f"tolerance {key}: ")
+            raise where.error(f"estimator_tolerance.{key}", message) from None
+        if fraction > 0.0:
+            kept.append((key, fraction))
     return tuple(kept)
 
 

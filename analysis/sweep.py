@@ -232,6 +232,7 @@ def _simulated(cell: Cell, seed: int, keep_trace: bool) -> tuple[RunOutput, obje
             estimator=cell.estimator,
             redesign_hz=cell.redesign_hz or DEFAULT_REDESIGN_HZ,
             estimator_options=estimator_options(cell),
+            estimator_tolerance=dict(cell.estimator_tolerance),
         )
         result = simulate(settings, controller)
         estimates = np.stack([result.records[f"/{ws}/estimate"] for ws in settings.wheelsets])
@@ -328,6 +329,7 @@ def _replayed(cell: Cell, seed: int, result, recorded, keep_trace: bool) -> RunO
         redesign_hz=cell.redesign_hz or DEFAULT_REDESIGN_HZ,
         estimator_options={cell.estimator: estimator_options(cell)},
         sensor_noise=result.settings.noise,  # as the closed loop tells its estimators
+        tolerance=dict(cell.estimator_tolerance),
     )
     streams = streams_of_run(result)
     wheelsets = streams.wheelsets

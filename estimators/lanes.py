@@ -40,6 +40,7 @@ from estimators.base import (
     WheelsetSample,
 )
 from estimators.paper_lif import information_diagnostics_many
+from estimators.tolerance import relative_bounds, widened
 from railsim.control import ACCEPTED, GainGuard, GuardOutcome, Refusal
 from railsim.models import BODY_OFFSET
 from railsim.params import SensorNoise, VehicleParams
@@ -210,7 +211,9 @@ def _diagnostics_kind(est: Estimator) -> str:
 class EstimatorBank:
     """One independent estimator per wheelset, all of the same registered variant, built with
     the vehicle, the rate and the sensors' noise they are told about
-    (:func:`estimators.registry.create`)."""
+    (:func:`estimators.registry.create`). With ``tolerance`` (vehicle parameter -> the
+    fraction of its assumed value it is known to, :mod:`estimators.tolerance`), the standard
+    errors the bank hands on are widened by the bias those tolerances allow."""
 
     def __init__(
         self,
@@ -220,8 +223,12 @@ class EstimatorBank:
         sample_rate_hz: float,
         options: Mapping[str, Any] | None = None,
         sensor_noise: SensorNoise | None = None,
+        tolerance: Mapping[str, float] | None = None,
     ) -> None:
         self.name = name
+        #: (3,) the relative bias bounds of (f̂11, f̂22, λ̂) the tolerances allow, or None
+        bounds = relative_bounds(tolerance)
+        self.bias_bounds = bounds if bounds.any() else None
         self.wheelsets = tuple(wheelsets)
         # the estimator's own settings win over what the run or the log says
         told = dict(options or {})
@@ -265,6 +272,9 @@ class EstimatorBank:
             else:
                 out.append(est.update(sample))
         self.samples += 1
+        if self.bias_bounds is not None:
+            values = np.array([[[e.f11_hat_N, e.f22_hat_N, e.conicity_hat]] for e in out])
+            se = widened(se, values, self.bias_bounds)
         self.standard_errors = se
         return tuple(out)
 
@@ -358,6 +368,8 @@ class EstimatorBank:
                 a = b
             identifiability.append(np.array(values, dtype=float).reshape(-1, 2))
         self.samples += n
+        if self.bias_bounds is not None:
+            se = widened(se, out[:, :, [0, 1, 3]], self.bias_bounds)
         self.standard_errors = se
         if standard_errors:
             return out, identifiability, se

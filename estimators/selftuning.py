@@ -29,6 +29,7 @@ from estimators.lanes import (
     redesign_every,
     wheelset_sample,
 )
+from estimators.tolerance import check_tolerances
 from railsim import track
 from railsim.control import GuardOutcome, GuardSettings, LqrWeights, Refusal
 from railsim.controllers import Channel, Event, GuardedLqr, control_law
@@ -54,6 +55,9 @@ class SelfTuningLqr(GuardedLqr):
     stuck_after : a channel that repeats the same value this many samples in a row is stuck
         and its readings reach the estimators as NaN (:class:`StuckChannels`; default 5, None
         turns it off). The control law still uses them.
+    estimator_tolerance : vehicle parameter -> the fraction of its value it is known to
+        (:mod:`estimators.tolerance`): the estimators' standard errors widen by the bias it
+        allows; the estimates and the gains do not change.
 
     Notes
     -----
@@ -79,8 +83,10 @@ class SelfTuningLqr(GuardedLqr):
         guard: GuardSettings | None = None,
         predict_missing: bool = True,
         stuck_after: int | None = DEFAULT_STUCK_AFTER,
+        estimator_tolerance: Mapping[str, object] | None = None,
     ) -> None:
         super().__init__(weights, method, guard, predict_missing)
+        self.estimator_tolerance = check_tolerances(estimator_tolerance)
         if stuck_after is not None:
             StuckChannels(1, stuck_after)  # validate early
         self.stuck_after = stuck_after
@@ -106,6 +112,7 @@ class SelfTuningLqr(GuardedLqr):
             settings.sample_rate_hz,
             self.estimator_options,
             sensor_noise=settings.noise,
+            tolerance=self.estimator_tolerance,
         )
         self.scheduler = GainScheduler(
             self.guard, redesign_every(settings.sample_rate_hz, self.redesign_hz)

@@ -566,6 +566,7 @@ def _check_estimators(names: Sequence[str]) -> None:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from estimators.registry import EstimatorNameError
+    from estimators.tolerance import ToleranceError, parse_tolerances
     from railsim.params import VehicleParams
     from replay.reader import MapError, ReplayInputError, parse_map
     from replay.run import Outputs, replay_log
@@ -587,7 +588,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         vehicle |= parse_params(args.param)
         build(VehicleParams(), vehicle)  # each value checked before the log is read
         noise_of(None, vehicle)
-    except VehicleInputError as exc:
+        tolerance = parse_tolerances(args.tolerance)
+    except (VehicleInputError, ToleranceError) as exc:
         raise UsageError(str(exc)) from None
     realtime = args.realtime
     _check_rate(args.resample, "--resample")
@@ -612,6 +614,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             time_source=args.time_source,
             resample_hz=args.resample,
             vehicle=vehicle,
+            tolerance=tolerance,
         )
     except (MapError, EstimatorNameError, VehicleInputError) as exc:
         close()
@@ -973,6 +976,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="a vehicle parameter or the sensors' noise, e.g. vehicle.wheelset.mass_kg=1300, "
         "noise.yaw_rate_rad_s=3e-4 (repeatable)",
+    )
+    p.add_argument(
+        "--tolerance",
+        action="append",
+        default=[],
+        metavar="KEY=FRACTION",
+        help="how well a vehicle parameter is known, e.g. wheelset.mass_kg=5%% (repeatable): "
+        "the standard errors widen by the bias it allows",
     )
     p.add_argument("--redesign-hz", type=_positive, default=None, help="LQR re-design rate, Hz")
     p.add_argument(

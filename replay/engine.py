@@ -28,6 +28,7 @@ from estimators.lanes import (
     axle_positions,
     redesign_every,
 )
+from estimators.tolerance import check_tolerances
 from railsim.control import GainGuard, LqrWeights, Refusal
 from railsim.models import BODY_OFFSET, WHEELSET_OFFSET
 from railsim.params import NOMINAL_CONTACT, SensorNoise, VehicleParams
@@ -53,6 +54,9 @@ class ReplaySettings:
     stuck_after : a state channel that repeats the same value this many samples in a row
         reaches the estimators as NaN, as in the self-tuning LQR
         (:class:`~estimators.lanes.StuckChannels`; None: off).
+    tolerance : vehicle parameter -> the fraction of its value in ``vehicle`` it is known to
+        (:mod:`estimators.tolerance`); every estimator's standard errors widen by the bias
+        they allow. Empty: the vehicle is taken as exact.
     """
 
     estimators: tuple[str, ...] = ("lse", "lae", "lae-vff")
@@ -63,8 +67,10 @@ class ReplaySettings:
     method: str = "continuous"
     stuck_after: int | None = DEFAULT_STUCK_AFTER
     sensor_noise: SensorNoise | None = None
+    tolerance: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "tolerance", check_tolerances(self.tolerance))
         if not self.estimators:
             raise ValueError("ReplaySettings.estimators: give at least one estimator")
         if len(set(self.estimators)) != len(self.estimators):
@@ -210,6 +216,7 @@ class _Lane:
             fs,
             settings.estimator_options.get(name),
             sensor_noise=settings.sensor_noise,
+            tolerance=settings.tolerance,
         )
         self.guard = GainGuard(
             model=model,

@@ -16,6 +16,7 @@ import polars as pl
 
 from estimators import registry
 from estimators.structured import REQUIRED_BODY_SIGNALS, REQUIRED_SIGNALS
+from estimators.tolerance import check_tolerances
 from railsim.outputs import AtomicOutput, write_parquet
 from railsim.recording import (
     LogSource,
@@ -103,6 +104,7 @@ def replay_log(
     time_source: str = "log",
     resample_hz: float | None = None,
     vehicle: Mapping[str, float] | None = None,
+    tolerance: Mapping[str, object] | None = None,
 ) -> ReplayResult:
     """Replay a log through the named estimators and write the outputs.
 
@@ -111,7 +113,9 @@ def replay_log(
     naming the defaults used); ``vehicle`` replaces keys of either
     (:mod:`replay.vehicle`: ``{"vehicle.wheelset.mass_kg": 1300.0}``), ``redesign_hz`` the
     re-design rate. Without ``estimators``, :func:`default_estimators` chooses, and a
-    ``note`` event says which.
+    ``note`` event says which. ``tolerance`` (``{"wheelset.mass_kg": "5%"}``,
+    :mod:`estimators.tolerance`) says how well the vehicle parameters are known: every
+    estimator's standard errors widen by the bias it allows.
 
     With ``window_s`` the log is streamed: read, replayed and written ``window_s`` seconds at
     a time (:func:`replay.reader.iter_streams`, :class:`replay.engine.Replayer`), so memory
@@ -122,17 +126,19 @@ def replay_log(
     end (:class:`railsim.outputs.AtomicOutput`); a failure or an interrupt removes them and
     leaves what was at their paths as it was. The table's
     parquet metadata ``railsim.replay`` (JSON) records the vehicle, the estimators, the time
-    source and the resample rate used.
+    source, the resample rate and the tolerances used.
 
     Raises
     ------
     ValueError : an unknown estimator (the message lists the registered ones), a missing
         channel or a bad topic map (see :func:`replay.reader.read_streams`), a bad vehicle
-        key or value (:class:`replay.vehicle.VehicleInputError`).
+        key or value (:class:`replay.vehicle.VehicleInputError`), a bad tolerance
+        (:class:`estimators.tolerance.ToleranceError`).
     """
     for name in estimators or ():
         registry.resolve(name)
     given = dict(vehicle or {})
+    tolerances = check_tolerances(tolerance)
 
     with OpenLog(path) as log:  # opened once for everything the replay reads
 
@@ -173,8 +179,11 @@ def replay_log(
                 "time_source": time_source,
                 "resample_hz": resample_hz,
                 "sample_rate_hz": first.sample_rate_hz,
+                "tolerance": tolerances,
             }
-            replay = ReplaySettings(estimators=names, vehicle=chosen, **from_log)
+            replay = ReplaySettings(
+                estimators=names, vehicle=chosen, tolerance=tolerances, **from_log
+            )
             return replay, notes, {TABLE_METADATA_KEY: json.dumps(record)}
 
         read = {"mapping": mapping, "start_s": start_s, "end_s": end_s}
