@@ -79,6 +79,8 @@ class ContactEstimate(NamedTuple):
 #: The standard errors an estimator may give (:attr:`BlockOutput.standard_errors`), in order:
 #: of f̂11 (N), f̂22 (N) and λ̂; also the replay table's column names.
 STANDARD_ERROR_FIELDS = ("f11_se_N", "f22_se_N", "conicity_se")
+#: The z of a 95 % interval of a Gaussian error, ``θ̂ ± Z95 se``.
+Z95 = 1.959963984540054
 
 
 class KernelBackedState:

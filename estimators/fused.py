@@ -67,6 +67,7 @@ import numpy as np
 
 from estimators.base import (
     STANDARD_ERROR_FIELDS,
+    Z95,
     BlockOutput,
     ContactEstimate,
     ContactEstimates,
@@ -101,8 +102,6 @@ SLOW_INTERVAL_SCALES = {"ekf-slow-walk": (0.822, 0.513, 0.507)}
 SLOW_NOISE_EXPONENTS = {"ekf-slow-walk": (0.111, 0.279, 0.182)}
 #: the slow filter stands in where |θ̂_slow − θ̂_fast| ≤ AGREEMENT_Z √(σ_fast² + σ_slow²)
 AGREEMENT_Z = 2.0
-#: The z of a 95 % interval.
-Z95 = 1.959963984540054
 
 
 def interval_scales(errors: np.ndarray, standard_errors: np.ndarray) -> np.ndarray:

@@ -33,6 +33,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from estimators.base import Z95
+
 #: Per vehicle parameter (its path in :class:`railsim.params.VehicleParams`, as
 #: ``estimator_vehicle`` and ``railsim replay --vehicle`` name it), the elasticity
 #: |d log θ̂ / d log p̂| of (f̂11, f̂22, λ̂): exact for the half gauge and the rolling radius
@@ -51,8 +53,6 @@ SENSITIVITIES: dict[str, tuple[float, float, float]] = {
 EXACT = ("wheelset.half_gauge_m", "wheelset.rolling_radius_m")
 #: A tolerance is a fraction in [0, MAX_TOLERANCE) of the assumed value.
 MAX_TOLERANCE = 0.5
-#: The z of a 95 % interval (:data:`estimators.fused.Z95`).
-Z95 = 1.959963984540054
 
 
 class ToleranceError(ValueError):
