@@ -278,3 +278,90 @@ def envelope_figures(run_metrics: pl.DataFrame, experiment: Experiment, out: Pat
         plt.close(fig)
         written.append(path)
     return written
+
+
+def coverage_stats(coverage: pl.DataFrame, experiment: Experiment) -> pl.DataFrame:
+    """The interval coverage of the tables that have envelope cells, what
+    :func:`coverage_figure` draws: per estimator and condition
+    (:meth:`~analysis.experiments.Cell.conditions`), ``coverage_pct`` pooled over the runs,
+    wheelsets, parameters (f11, f22, λ) and variations (``100 · covered / samples`` of every
+    settled sample), ``lowest_pct`` (the lowest parameter pooled over the runs) and
+    ``order``; empty without envelope cells or without an estimator that gives standard
+    errors."""
+    labels = envelope_labels(experiment)
+    if coverage.is_empty() or labels.is_empty():
+        return pl.DataFrame()
+    per_parameter = (
+        coverage.lazy()
+        .join(labels.lazy(), on="cell")
+        .group_by("estimator", "order", "condition", "parameter")
+        .agg(pl.col("samples").sum(), pl.col("covered").sum())
+    )
+    return (
+        per_parameter.group_by("estimator", "order", "condition")
+        .agg(
+            (100.0 * pl.col("covered").sum() / pl.col("samples").sum()).alias("coverage_pct"),
+            (100.0 * pl.col("covered") / pl.col("samples")).min().alias("lowest_pct"),
+            pl.col("samples").sum().alias("samples"),
+        )
+        .filter(pl.col("samples") > 0)
+        .sort("order", "estimator")
+        .collect()
+    )
+
+
+def coverage_figure(coverage: pl.DataFrame, experiment: Experiment, out: Path) -> Path | None:
+    """``coverage.png``: a heat map of :func:`coverage_stats`, a row per condition (in the
+    file's order), a column per estimator with standard errors; the number is the pooled
+    coverage (%) with the lowest parameter's below it, the colour says where it lies against
+    the 90–98 % target (:data:`analysis.tables.COVERAGE_TARGET_PCT`): red below (the interval
+    claims more than it holds), green inside, blue above (wider than needed), grey no runs.
+    None without envelope cells or standard errors."""
+    stats = coverage_stats(coverage, experiment)
+    if stats.is_empty():
+        return None
+    import matplotlib.colors as mcolors
+    import numpy as np
+
+    from analysis.tables import COVERAGE_TARGET_PCT
+
+    plt = _pyplot()
+    low, high = COVERAGE_TARGET_PCT
+    rows = stats.sort("order")["condition"].unique(maintain_order=True).to_list()
+    # the estimators in the order the file first names them
+    named = list(dict.fromkeys(c.estimator for c in experiment.cells))
+    columns = sorted(stats["estimator"].unique().to_list(), key=named.index)
+    pooled = np.full((len(rows), len(columns)), np.nan)
+    lowest = np.full_like(pooled, np.nan)
+    for r in stats.iter_rows(named=True):
+        i, j = rows.index(r["condition"]), columns.index(r["estimator"])
+        pooled[i, j], lowest[i, j] = r["coverage_pct"], r["lowest_pct"]
+    # below the target: reds, darker the lower; inside: green; above: blue
+    cmap = mcolors.ListedColormap(["#b2182b", "#ef8a62", "#fddbc7", "#a6dba0", "#92c5de"])
+    norm = mcolors.BoundaryNorm([0.0, 50.0, 80.0, low, high, 100.01], cmap.N)
+    cmap = cmap.with_extremes(bad="0.85")
+    fig, ax = plt.subplots(
+        figsize=(
+            2.2 + 1.3 * len(columns) + 0.055 * max(len(r) for r in rows),
+            1.6 + 0.34 * len(rows),
+        ),
+        constrained_layout=True,
+    )
+    image = ax.imshow(np.ma.masked_invalid(pooled), cmap=cmap, norm=norm, aspect="auto")
+    for i in range(len(rows)):
+        for j in range(len(columns)):
+            v = pooled[i, j]
+            text = "–" if not np.isfinite(v) else f"{v:.0f} ({lowest[i, j]:.0f})"
+            ax.text(j, i, text, ha="center", va="center", fontsize=7.5)
+    ax.set_xticks(range(len(columns)), columns, fontsize=8, rotation=20, ha="left")
+    ax.xaxis.tick_top()
+    ax.set_yticks(range(len(rows)), rows, fontsize=7.5)
+    bar = fig.colorbar(image, ax=ax, shrink=0.6, ticks=[0, 50, 80, low, high, 100])
+    bar.set_label(f"coverage of the 95 % interval (%), target {low:g}–{high:g}")
+    ax.set_title(
+        "Interval coverage over the operating envelope: pooled (lowest parameter)", fontsize=10
+    )
+    path = out / "coverage.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -120,6 +120,7 @@ def write_outputs(
     )
     from analysis.figures import (
         beyond_figures,
+        coverage_figure,
         degradation_figure,
         envelope_figures,
         estimate_figures,
@@ -142,6 +143,9 @@ def write_outputs(
         written += envelope + write_envelope_table(
             runs, sweep.experiment, out, coverage=sweep.coverage
         )
+        calibration = coverage_figure(sweep.coverage, sweep.experiment, out)
+        if calibration is not None:
+            written.append(calibration)
     return written
 
 

@@ -143,6 +143,24 @@ def test_envelope_runs_through_the_sweep_and_writes_its_heat_map(tmp_path):
         share = round(100.0 * rows["covered"].sum() / rows["samples"].sum(), 1)
         line = next(x for x in section.splitlines() if x.startswith(f"| {condition} |"))
         assert line.split("|")[2].strip().startswith(f"{share} ("), line
+    # the coverage heat map: what it draws is the coverage of every parameter's runs pooled
+    from analysis.figures import coverage_stats
+
+    drawn = coverage_stats(coverage, experiment)
+    for cell, condition in zip(
+        [c.key for c in experiment.cells], ["vehicle.speed_m_s = 50", "defaults"], strict=True
+    ):
+        rows = coverage.filter(pl.col("cell") == cell)
+        row = drawn.filter(pl.col("condition") == condition)
+        assert row["coverage_pct"][0] == pytest.approx(
+            100.0 * rows["covered"].sum() / rows["samples"].sum(), rel=1e-12
+        )
+        by_parameter = rows.group_by("parameter").agg(
+            pl.col("covered").sum() / pl.col("samples").sum()
+        )
+        assert row["lowest_pct"][0] == pytest.approx(100.0 * by_parameter["covered"].min())
+    picture = tmp_path / "report" / "coverage.png"
+    assert picture in outcome["written"] and picture.read_bytes()[:4] == b"\x89PNG"
 
 
 def test_no_heat_map_without_envelope_cells(tmp_path):
