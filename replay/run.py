@@ -164,7 +164,7 @@ def replay_log(
                         "warning",
                         f"{log.path} has no vehicle description (no config.json): replaying "
                         f"with the default {values}; give --vehicle FILE.toml or --param "
-                        "KEY=VALUE",
+                        "KEY=VALUE, and --tolerance KEY=FRACTION for how well you know them",
                     )
                 )
             record = {
