@@ -57,38 +57,67 @@ def settled(t_s: np.ndarray, variation: str, duration_s: float) -> np.ndarray:
     return keep
 
 
+#: The estimate columns of (f11, f22, λ) in the replay's table.
+ESTIMATE_COLUMNS = ("f11_hat_N", "f22_hat_N", "conicity_hat")
+
+
+def simulated_run(cell, seed: int):
+    """``(result, streams, tail)``: the run of ``cell`` with ``seed`` as the envelope makes it
+    (:func:`analysis.sweep._simulated`), its streams for a replay and (N,) its settled tails."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from analysis import sweep
+    from replay.engine import streams_of_run
+
+    output, result = sweep._simulated(cell, seed, False)
+    if result is None:
+        raise RuntimeError(f"run {cell.key}/{seed} failed: {output.error}")
+    tail = settled(result.t_s, result.settings.variation, result.settings.duration_s)
+    return result, streams_of_run(result), tail
+
+
+def replayed(result, streams, estimators: Sequence[str], vehicle=None):
+    """The replay's table of ``estimators`` over ``streams``, told the run's sensor noise and
+    assuming ``vehicle`` (default: the run's)."""
+    from replay.engine import Replayer, ReplaySettings
+
+    settings = ReplaySettings(
+        estimators=tuple(estimators),
+        vehicle=vehicle or result.settings.vehicle,
+        sensor_noise=result.settings.noise,
+    )
+    return Replayer(settings, streams.wheelsets, streams.sample_rate_hz).feed(streams)[0]
+
+
+def columns_of(table, name: str, wheelsets, columns: Sequence[str]) -> list[np.ndarray]:
+    """Per wheelset, (N, k) ``columns`` of estimator ``name`` in a replay's table."""
+    import polars as pl
+
+    return [
+        table.filter((pl.col("estimator") == name) & (pl.col("wheelset") == ws))
+        .select(*columns)
+        .to_numpy()
+        for ws in wheelsets
+    ]
+
+
 def member_errors(task: tuple[int, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Errors and standard errors of each member over the settled tails of one run:
     member -> ((n, 3) estimate − truth, (n, 3) se), every wheelset stacked; and ``"level"``
     -> the run's noise level (:func:`estimators.fused.noise_level`)."""
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    import polars as pl
-
-    from analysis import sweep
     from estimators.base import STANDARD_ERROR_FIELDS
     from estimators.fused import noise_level
-    from replay.engine import Replayer, ReplaySettings, streams_of_run
 
     index, seed = task
-    cell = calibration_cells()[index]
-    output, result = sweep._simulated(cell, seed, False)
-    if result is None:
-        raise RuntimeError(f"calibration run {cell.key}/{seed} failed: {output.error}")
-    streams = streams_of_run(result)
-    tail = settled(result.t_s, result.settings.variation, result.settings.duration_s)
-    settings = ReplaySettings(
-        estimators=CALIBRATED, vehicle=result.settings.vehicle, sensor_noise=result.settings.noise
-    )
-    table, _ = Replayer(settings, streams.wheelsets, streams.sample_rate_hz).feed(streams)
+    result, streams, tail = simulated_run(calibration_cells()[index], seed)
+    table = replayed(result, streams, CALIBRATED)
     out: dict = {"level": noise_level(result.settings.noise)}
     for name in CALIBRATED:
-        errors, ses = [], []
-        for i, ws in enumerate(streams.wheelsets):
-            rows = table.filter((pl.col("estimator") == name) & (pl.col("wheelset") == ws))
-            est = rows.select("f11_hat_N", "f22_hat_N", "conicity_hat").to_numpy()
-            errors.append((est - result.truth[:, i, :3])[tail])
-            ses.append(rows.select(*STANDARD_ERROR_FIELDS).to_numpy()[tail])
-        out[name] = (np.concatenate(errors), np.concatenate(ses))
+        est = columns_of(table, name, streams.wheelsets, ESTIMATE_COLUMNS)
+        ses = columns_of(table, name, streams.wheelsets, STANDARD_ERROR_FIELDS)
+        out[name] = (
+            np.concatenate([(e - result.truth[:, i, :3])[tail] for i, e in enumerate(est)]),
+            np.concatenate([s[tail] for s in ses]),
+        )
     return out
 
 

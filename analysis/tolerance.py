@@ -26,14 +26,13 @@ runs check them.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from analysis.fusion import ENVELOPE, settled
+from analysis.fusion import ENVELOPE, ESTIMATE_COLUMNS, columns_of, replayed, simulated_run
 
 #: The seeds of the runs.
 SEEDS = (200, 201, 202)
@@ -63,36 +62,21 @@ def measured_cells(path: str = ENVELOPE) -> list:
 def elasticities(task: tuple[int, int]) -> dict[tuple[str, str], np.ndarray]:
     """(estimator, vehicle key) -> (n, 3) elasticities of (f11, f22, λ) over the settled
     tails of one run, every wheelset and both signs of the change stacked."""
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    import polars as pl
-
-    from analysis import sweep
     from analysis.experiments import assumed_vehicle
     from estimators.tolerance import SENSITIVITIES
-    from replay.engine import Replayer, ReplaySettings, streams_of_run
 
     index, seed = task
-    cell = measured_cells()[index]
-    output, result = sweep._simulated(cell, seed, False)
-    if result is None:
-        raise RuntimeError(f"run {cell.key}/{seed} failed: {output.error}")
-    streams = streams_of_run(result)
-    tail = settled(result.t_s, result.settings.variation, result.settings.duration_s)
+    result, streams, tail = simulated_run(measured_cells()[index], seed)
     plant = result.settings.vehicle
 
     def estimates(vehicle) -> dict[str, np.ndarray]:
-        settings = ReplaySettings(
-            estimators=MEASURED, vehicle=vehicle, sensor_noise=result.settings.noise
-        )
-        table, _ = Replayer(settings, streams.wheelsets, streams.sample_rate_hz).feed(streams)
-        out = {}
-        for name in MEASURED:
-            parts = []
-            for ws in streams.wheelsets:
-                rows = table.filter((pl.col("estimator") == name) & (pl.col("wheelset") == ws))
-                parts.append(rows.select("f11_hat_N", "f22_hat_N", "conicity_hat").to_numpy()[tail])
-            out[name] = np.concatenate(parts)
-        return out
+        table = replayed(result, streams, MEASURED, vehicle)
+        return {
+            name: np.concatenate(
+                [e[tail] for e in columns_of(table, name, streams.wheelsets, ESTIMATE_COLUMNS)]
+            )
+            for name in MEASURED
+        }
 
     nominal = estimates(plant)
     out: dict[tuple[str, str], list[np.ndarray]] = {}
